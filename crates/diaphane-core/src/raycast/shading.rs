@@ -1,0 +1,50 @@
+//! Blinn–Phong shading with a headlight.
+//!
+//! The light travels along the ray (it sits at the eye), so the light and view
+//! vectors are both `-dir` and the half vector equals them.  Lighting is
+//! two-sided (`|n·l|`): the sign of a volume's gradient says which side is denser,
+//! not which side faces the viewer.  A zero gradient leaves the sample unshaded.
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shading {
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+}
+
+impl Default for Shading {
+    fn default() -> Self {
+        Shading { ambient: 0.2, diffuse: 0.7, specular: 0.3, shininess: 20.0 }
+    }
+}
+
+impl Shading {
+    pub fn validate(&self) -> crate::Result<()> {
+        for (n, v) in [("ambient", self.ambient), ("diffuse", self.diffuse), ("specular", self.specular)] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return crate::error::invalid(format!("shading {n} must be >= 0, got {v}"));
+            }
+        }
+        if !(self.shininess > 0.0 && self.shininess.is_finite()) {
+            return crate::error::invalid(format!("shading shininess must be > 0, got {}", self.shininess));
+        }
+        Ok(())
+    }
+
+    /// Shade colour `c` in place; `light` is the unit vector towards the light.
+    #[inline(always)]
+    pub fn apply(&self, c: &mut [f32; 3], g: [f32; 3], light: [f32; 3]) {
+        let n2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+        if n2 <= 0.0 || !n2.is_finite() {
+            return;
+        }
+        let inv = 1.0 / n2.sqrt();
+        let ndl = ((g[0] * light[0] + g[1] * light[1] + g[2] * light[2]) * inv).abs().min(1.0);
+        let diffuse = self.ambient + self.diffuse * ndl;
+        let spec = if self.specular > 0.0 { self.specular * ndl.powf(self.shininess) } else { 0.0 };
+        for x in c.iter_mut() {
+            *x = (*x * diffuse + spec).min(1.0);
+        }
+    }
+}

@@ -1,0 +1,29 @@
+"""diaphane: parallel and distributed direct volume rendering.
+
+>>> import diaphane
+>>> vol = diaphane.datasets.marschner_lobb(64)
+>>> cam = diaphane.Camera.fit(vol, azimuth=30, elevation=20)
+>>> tf = diaphane.TransferFunction.preset("viridis", vol.value_range)
+>>> img = diaphane.render(vol, cam, tf, 256, 256)
+>>> img.save("ml.png")  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from . import datasets
+from .camera import Camera
+from .errors import DataError, DiaphaneError, SceneError
+from .image import Image
+from .io import open_volume
+from .render import Shading, method_names, render, render_partial
+from .scene import Scene
+from .transfer import TransferFunction
+from .volume import Brick, Volume
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Brick", "Camera", "DataError", "DiaphaneError", "Image", "Scene", "SceneError", "Shading",
+    "TransferFunction", "Volume", "datasets", "method_names", "open_volume", "render",
+    "render_partial",
+]
