@@ -37,3 +37,11 @@ class RenderCancelled(DiaphaneError, KeyboardInterrupt):
 
 class ParallelError(DiaphaneError, RuntimeError):
     """A distributed run failed; the message names the rank and the cause."""
+
+
+class DataWarning(UserWarning):
+    """Something in the input is worth knowing but does not stop reading it.
+
+    Raised for NaN voxels, grid axes that are not aligned with the world axes
+    (the rotation is ignored), and ignored sidecar keys.
+    """

@@ -10,7 +10,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .camera import Camera
-from .errors import SceneError
+from .errors import DataWarning, SceneError
 from .image import Image
 from .transfer import TransferFunction
 from .volume import Brick, Volume
@@ -132,7 +132,8 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
                    rect: Sequence[int] | None = None, threads: int | None = None,
-                   tile: Sequence[int] = (16, 16), progress: Callable[[int, int], Any] | None = None) -> Partial:
+                   tile: Sequence[int] = (16, 16), skipping: bool = True,
+                   progress: Callable[[int, int], Any] | None = None) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
 
     No transfer function default here: for bricks it must come from the whole
@@ -156,13 +157,12 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
         raise SceneError(f"step must be positive (in units of the smallest voxel spacing), got {step!r}")
     handle = volume.native()
     owned = volume.owned if isinstance(volume, Brick) else None
-    grid_like = volume
     out = _native_render(handle, camera, w, h, tf, rect=rect, owned=owned, step=step_f,
                          method=info["name"], shading=shading_arg(shading) if info["uses_opacity"] else None,
                          early_termination=early_termination_arg(early_termination),
-                         crop=crop_arg(grid_like, crop, crop_space), tile=tuple(int(t) for t in tile),
-                         threads=threads, progress=progress)
-    stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells")}
+                         crop=crop_arg(volume, crop, crop_space), tile=tuple(int(t) for t in tile),
+                         threads=threads, skipping=bool(skipping), progress=progress)
+    stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=(w, h),
                    bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
                    stats=stats)
@@ -203,7 +203,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            width: int = 512, height: int = 512, step: float = 0.5, method: str = "composite",
            shading: Any = False, early_termination: Any = 0.99, *, crop: Any = None,
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
-           tile: Sequence[int] = (16, 16), progress: Callable[[int, int], Any] | None = None) -> Image:
+           tile: Sequence[int] = (16, 16), skipping: bool = True,
+           progress: Callable[[int, int], Any] | None = None) -> Image:
     """Render a volume.
 
     Parameters
@@ -232,6 +233,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         Render threads (default: all cores).
     tile : (w, h)
         Task shape; ``(width, 1)`` scanlines and ``(1, 1)`` pixels exist for measuring.
+    skipping : bool
+        Empty-space skipping (on by default; it never changes the image, and
+        turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
 
@@ -257,8 +261,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     if volume.dtype.kind == "f" and id(volume) not in _warned_nan and volume.nan_count:
         _warned_nan.add(id(volume))
         warnings.warn(f"{volume!r} has {volume.nan_count} NaN voxels; samples touching them are "
-                      "transparent", stacklevel=2)
+                      "transparent", DataWarning, stacklevel=2)
     part = render_partial(volume, camera, tf, w, h, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space,
-                          rect=rect, threads=threads, tile=tile, progress=progress)
+                          rect=rect, threads=threads, tile=tile, skipping=skipping, progress=progress)
     return finish(part, tf)

@@ -153,36 +153,14 @@ impl PartialImage {
         if self.kind() != src.kind() || self.width != src.width || self.height != src.height {
             return Err(Error::Shape("partial images of different kinds or image sizes".into()));
         }
-        let ov = self.rect.intersect(&src.rect);
-        if ov.is_empty() {
-            return Ok(());
-        }
-        let (dw, sw) = (self.rect.width() as usize, src.rect.width() as usize);
-        for y in ov.y0..ov.y1 {
-            let d0 = (y - self.rect.y0) as usize * dw + (ov.x0 - self.rect.x0) as usize;
-            let s0 = (y - src.rect.y0) as usize * sw + (ov.x0 - src.rect.x0) as usize;
-            let n = ov.width() as usize;
-            match (&mut self.data, &src.data) {
-                (PartialData::Color(d), PartialData::Color(s)) => {
-                    let dr = &mut d[d0 * 4..(d0 + n) * 4];
-                    let sr = &s[s0 * 4..(s0 + n) * 4];
-                    if src_in_front {
-                        over_front_into(sr, dr);
-                    } else {
-                        over_back_into(dr, sr);
-                    }
-                }
-                (PartialData::Scalar { value: dv, count: dc }, PartialData::Scalar { value: sv, count: sc }) => {
-                    scalar_into(
-                        &mut dv[d0..d0 + n],
-                        &mut dc[d0..d0 + n],
-                        &sv[s0..s0 + n],
-                        &sc[s0..s0 + n],
-                        blend,
-                    );
-                }
-                _ => unreachable!("kinds checked above"),
+        match (&mut self.data, &src.data) {
+            (PartialData::Color(d), PartialData::Color(s)) => {
+                blend_color_rect(d, self.rect, s, src.rect, src_in_front)?
             }
+            (PartialData::Scalar { value: dv, count: dc }, PartialData::Scalar { value: sv, count: sc }) => {
+                blend_scalar_rect(dv, dc, self.rect, sv, sc, src.rect, blend)?
+            }
+            _ => unreachable!("kinds checked above"),
         }
         self.bbox = match (self.bbox, src.bbox) {
             (Some(a), Some(b)) => Some(a.union(&b.intersect(&self.rect))),
@@ -191,6 +169,66 @@ impl PartialImage {
         };
         Ok(())
     }
+}
+
+fn check_len(len: usize, rect: Rect, channels: usize, what: &str) -> Result<()> {
+    if len != rect.area() * channels {
+        return Err(Error::Shape(format!(
+            "{what} buffer of {len} values does not match its rectangle {:?} x {channels}",
+            (rect.x0, rect.y0, rect.x1, rect.y1)
+        )));
+    }
+    Ok(())
+}
+
+/// Rows of the overlap of two rectangles: (destination start, source start, length) in pixels.
+fn overlap_rows(drect: Rect, srect: Rect) -> impl Iterator<Item = (usize, usize, usize)> {
+    let ov = drect.intersect(&srect);
+    let (dw, sw) = (drect.width() as usize, srect.width() as usize);
+    let n = ov.width() as usize;
+    (ov.y0..ov.y1).map(move |y| {
+        (
+            (y - drect.y0) as usize * dw + (ov.x0 - drect.x0) as usize,
+            (y - srect.y0) as usize * sw + (ov.x0 - srect.x0) as usize,
+            n,
+        )
+    })
+}
+
+/// `over` of a premultiplied RGBA rectangle into another, on their overlap.
+pub fn blend_color_rect(dst: &mut [f32], drect: Rect, src: &[f32], srect: Rect, src_in_front: bool) -> Result<()> {
+    check_len(dst.len(), drect, 4, "destination")?;
+    check_len(src.len(), srect, 4, "source")?;
+    for (d0, s0, n) in overlap_rows(drect, srect) {
+        let dr = &mut dst[d0 * 4..(d0 + n) * 4];
+        let sr = &src[s0 * 4..(s0 + n) * 4];
+        if src_in_front {
+            over_front_into(sr, dr);
+        } else {
+            over_back_into(dr, sr);
+        }
+    }
+    Ok(())
+}
+
+/// Max / min / sum of a scalar rectangle into another, on their overlap.
+pub fn blend_scalar_rect(
+    dv: &mut [f32],
+    dc: &mut [u32],
+    drect: Rect,
+    sv: &[f32],
+    sc: &[u32],
+    srect: Rect,
+    blend: Blend,
+) -> Result<()> {
+    check_len(dv.len(), drect, 1, "destination value")?;
+    check_len(dc.len(), drect, 1, "destination count")?;
+    check_len(sv.len(), srect, 1, "source value")?;
+    check_len(sc.len(), srect, 1, "source count")?;
+    for (d0, s0, n) in overlap_rows(drect, srect) {
+        scalar_into(&mut dv[d0..d0 + n], &mut dc[d0..d0 + n], &sv[s0..s0 + n], &sc[s0..s0 + n], blend);
+    }
+    Ok(())
 }
 
 /// `dst = front over dst` for premultiplied RGBA rows.

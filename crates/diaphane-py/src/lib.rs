@@ -98,17 +98,18 @@ impl VolumeHandle {
         self.cells.get_or_init(|| with_view!(self, v => MacrocellGrid::build(&v)))
     }
 
-    fn classification(&self, table: &Table) -> Arc<Vec<u8>> {
+    /// The classification for `table`, and whether it had to be computed.
+    fn classification(&self, table: &Table) -> (Arc<Vec<u8>>, bool) {
         let key = table.fingerprint();
         let mut guard = self.classes.lock().unwrap_or_else(|p| p.into_inner());
         if let Some((k, c)) = guard.as_ref() {
             if *k == key {
-                return c.clone();
+                return (c.clone(), false);
             }
         }
         let c = Arc::new(self.cells().classify(table));
         *guard = Some((key, c.clone()));
-        c
+        (c, true)
     }
 }
 
@@ -343,7 +344,7 @@ fn method_of(name: &str) -> PyResult<Method> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=(16, 16),
-    threads=None, table_size=1024, progress=None))]
+    threads=None, table_size=1024, skipping=true, progress=None))]
 #[allow(clippy::too_many_arguments)]
 fn render<'py>(
     py: Python<'py>,
@@ -362,6 +363,7 @@ fn render<'py>(
     tile: (u32, u32),
     threads: Option<usize>,
     table_size: usize,
+    skipping: bool,
     progress: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cam = camera_of(&camera)?;
@@ -371,13 +373,14 @@ fn render<'py>(
     }
     let table = table_of(&tf, table_size, step)?;
     let mut params = RenderParams::new(cam, width, height);
-    params.rect = rect.map(|r| Rect::new(r.0, r.1, r.2, r.3)).unwrap_or(Rect::new(0, 0, width, height));
+    params.rect = rect.map(rect_of).unwrap_or(Rect::new(0, 0, width, height));
     params.step = step;
     params.method = method;
     params.shading = shading.map(|s| Shading { ambient: s.0, diffuse: s.1, specular: s.2, shininess: s.3 });
     params.early_termination = early_termination;
     params.crop = crop.map(|(lo, hi)| ([lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]));
     params.tile = [tile.0, tile.1];
+    params.skipping = skipping;
     let owned_box = match owned {
         Some(((x0, x1), (y0, y1), (z0, z1))) => IndexBox::new([x0, y0, z0], [x1, y1, z1]),
         None => {
@@ -390,16 +393,16 @@ fn render<'py>(
     let start = Instant::now();
     let cells_ready = volume.cells.get().is_some();
     let work = || -> Result<_, Error> {
-        let classes = volume.classification(&table);
+        let (classes, classified) = volume.classification(&table);
         let prep = Prepared { cells: volume.cells(), table: &table, transparent: &classes };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned_box)?;
-            raycast::render(&brick, &prep, &params, &control)
+            raycast::render(&brick, &prep, &params, &control).map(|r| (r, classified))
         })
     };
     let result = run_interruptible(py, &control, progress.as_ref(), pool.as_deref(), work)?;
     let seconds = start.elapsed().as_secs_f64();
-    let (image, stats) = result.map_err(to_py)?;
+    let ((image, stats), classified) = result.map_err(to_py)?;
     let d = PyDict::new(py);
     let r = image.rect;
     let (h, w) = (r.height() as usize, r.width() as usize);
@@ -421,6 +424,7 @@ fn render<'py>(
     d.set_item("tiles", stats.tiles)?;
     d.set_item("seconds", seconds)?;
     d.set_item("built_macrocells", !cells_ready)?;
+    d.set_item("classified", classified)?;
     Ok(d)
 }
 
@@ -501,33 +505,38 @@ fn encode_png<'py>(py: Python<'py>, pixels: PyReadonlyArray3<'py, u8>, fast: boo
     Ok(pyo3::types::PyBytes::new(py, &data))
 }
 
-/// `dst = src over dst` (src_in_front) or `dst = dst over src`, in place, for
-/// premultiplied RGBA arrays of the same shape.
-#[pyfunction]
-fn over_into(py: Python<'_>, mut dst: PyReadwriteArray3<'_, f32>, src: PyReadonlyArray3<'_, f32>, src_in_front: bool) -> PyResult<()> {
-    if dst.shape() != src.shape() {
-        return Err(ShapeError::new_err(format!("over: shapes differ, {:?} and {:?}", dst.shape(), src.shape())));
-    }
-    let s = contiguous_f32(&src, "source image")?;
-    let d = dst.as_slice_mut().map_err(|_| ShapeError::new_err("destination image must be C-contiguous"))?;
-    py.detach(|| {
-        if src_in_front {
-            dimage::over_front_into(s, d)
-        } else {
-            dimage::over_back_into(d, s)
-        }
-    });
-    Ok(())
+fn rect_of(r: (u32, u32, u32, u32)) -> Rect {
+    Rect::new(r.0, r.1, r.2, r.3)
 }
 
-/// Combine scalar partial images in place by `blend` ("max", "min" or "sum").
+/// `over` of premultiplied RGBA `src` (covering `src_rect`) into `dst` (covering
+/// `dst_rect`), in place, on the overlap; `src_in_front` says which is nearer.
 #[pyfunction]
-fn scalar_into(
+fn blend_color(
+    py: Python<'_>,
+    mut dst: PyReadwriteArray3<'_, f32>,
+    dst_rect: (u32, u32, u32, u32),
+    src: PyReadonlyArray3<'_, f32>,
+    src_rect: (u32, u32, u32, u32),
+    src_in_front: bool,
+) -> PyResult<()> {
+    let s = contiguous_f32(&src, "source image")?;
+    let d = dst.as_slice_mut().map_err(|_| ShapeError::new_err("destination image must be C-contiguous"))?;
+    py.detach(|| dimage::blend_color_rect(d, rect_of(dst_rect), s, rect_of(src_rect), src_in_front))
+        .map_err(to_py)
+}
+
+/// Max / min / sum (`blend`) of a scalar partial image into another, in place, on the overlap.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn blend_scalar(
     py: Python<'_>,
     mut dst_value: numpy::PyReadwriteArrayDyn<'_, f32>,
     mut dst_count: numpy::PyReadwriteArrayDyn<'_, u32>,
+    dst_rect: (u32, u32, u32, u32),
     src_value: numpy::PyReadonlyArrayDyn<'_, f32>,
     src_count: numpy::PyReadonlyArrayDyn<'_, u32>,
+    src_rect: (u32, u32, u32, u32),
     blend: &str,
 ) -> PyResult<()> {
     let b = match blend {
@@ -536,17 +545,13 @@ fn scalar_into(
         "sum" => Blend::Sum,
         other => return Err(SceneError::new_err(format!("unknown scalar blend {other:?} (max, min, sum)"))),
     };
-    let shape = dst_value.shape().to_vec();
-    if dst_count.shape() != shape.as_slice() || src_value.shape() != shape.as_slice() || src_count.shape() != shape.as_slice() {
-        return Err(ShapeError::new_err("scalar images differ in shape"));
-    }
     let err = |w: &str| ShapeError::new_err(format!("{w} must be C-contiguous"));
     let sv = src_value.as_slice().map_err(|_| err("source value"))?;
     let sc = src_count.as_slice().map_err(|_| err("source count"))?;
     let dv = dst_value.as_slice_mut().map_err(|_| err("destination value"))?;
     let dc = dst_count.as_slice_mut().map_err(|_| err("destination count"))?;
-    py.detach(|| dimage::scalar_into(dv, dc, sv, sc, b));
-    Ok(())
+    py.detach(|| dimage::blend_scalar_rect(dv, dc, rect_of(dst_rect), sv, sc, rect_of(src_rect), b))
+        .map_err(to_py)
 }
 
 /// Run-length code of the empty / non-empty pixels of an RGBA image (by alpha)
@@ -648,8 +653,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(to_rgb8, m)?)?;
     m.add_function(wrap_pyfunction!(to_rgba8, m)?)?;
     m.add_function(wrap_pyfunction!(encode_png, m)?)?;
-    m.add_function(wrap_pyfunction!(over_into, m)?)?;
-    m.add_function(wrap_pyfunction!(scalar_into, m)?)?;
+    m.add_function(wrap_pyfunction!(blend_color, m)?)?;
+    m.add_function(wrap_pyfunction!(blend_scalar, m)?)?;
     m.add_function(wrap_pyfunction!(runs_of, m)?)?;
     m.add_function(wrap_pyfunction!(methods, m)?)?;
     m.add_function(wrap_pyfunction!(box_rect, m)?)?;

@@ -60,6 +60,9 @@ pub struct RenderParams {
     /// Task shape in pixels (width, height): tiles by default; `[width, 1]`
     /// gives scanlines and `[1, 1]` single pixels, for measuring their cost.
     pub tile: [u32; 2],
+    /// Empty-space skipping through the macrocell grid (off only to measure it
+    /// or to show that it changes nothing).
+    pub skipping: bool,
 }
 
 impl RenderParams {
@@ -75,6 +78,7 @@ impl RenderParams {
             early_termination: Some(0.99),
             crop: None,
             tile: [16, 16],
+            skipping: true,
         }
     }
 }
@@ -250,7 +254,7 @@ impl<T: Voxel> Ctx<'_, T> {
     }
 
     #[inline(always)]
-    fn walk<A: Accumulate, const SHADE: bool>(&self, s: Vec3, d: Vec3, acc: &mut A) -> (u64, bool) {
+    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool>(&self, s: Vec3, d: Vec3, acc: &mut A) -> (u64, bool) {
         let Some((k0, k1)) = self.k_range(s, d) else {
             return (0, false);
         };
@@ -274,7 +278,7 @@ impl<T: Voxel> Ctx<'_, T> {
             // SAFETY: local cells lie in the stored box, so mi < number of macrocells.
             let mm = unsafe { *self.cells.minmax.get_unchecked(mi) };
             let cell = Cell { min: mm[0], max: mm[1], transparent: unsafe { *self.transparent.get_unchecked(mi) } != 0 };
-            if acc.skip(cell) {
+            if SKIP && acc.skip(cell) {
                 let m = [mx, my, mz];
                 let mut t_exit = f64::INFINITY;
                 for a in 0..3 {
@@ -448,10 +452,11 @@ pub fn render<T: Voxel>(
                             rgb: [0.0; 3],
                             alpha: 0.0,
                         };
-                        let res = if shade {
-                            ctx.walk::<_, true>(st, d, &mut acc)
-                        } else {
-                            ctx.walk::<_, false>(st, d, &mut acc)
+                        let res = match (shade, params.skipping) {
+                            (true, true) => ctx.walk::<_, true, true>(st, d, &mut acc),
+                            (true, false) => ctx.walk::<_, true, false>(st, d, &mut acc),
+                            (false, true) => ctx.walk::<_, false, true>(st, d, &mut acc),
+                            (false, false) => ctx.walk::<_, false, false>(st, d, &mut acc),
                         };
                         // SAFETY: idx is inside this tile's pixels of the rect.
                         unsafe {
@@ -465,19 +470,31 @@ pub fn render<T: Voxel>(
                     }
                     Method::Maximum => {
                         let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
-                        let res = ctx.walk::<_, false>(st, d, &mut acc);
+                        let res = if params.skipping {
+                            ctx.walk::<_, false, true>(st, d, &mut acc)
+                        } else {
+                            ctx.walk::<_, false, false>(st, d, &mut acc)
+                        };
                         unsafe { store_scalar(out, idx, acc.value, acc.count) };
                         res
                     }
                     Method::Minimum => {
                         let mut acc = Minimum { value: f32::INFINITY, count: 0 };
-                        let res = ctx.walk::<_, false>(st, d, &mut acc);
+                        let res = if params.skipping {
+                            ctx.walk::<_, false, true>(st, d, &mut acc)
+                        } else {
+                            ctx.walk::<_, false, false>(st, d, &mut acc)
+                        };
                         unsafe { store_scalar(out, idx, acc.value, acc.count) };
                         res
                     }
                     Method::Average => {
                         let mut acc = Average { sum: 0.0, count: 0 };
-                        let res = ctx.walk::<_, false>(st, d, &mut acc);
+                        let res = if params.skipping {
+                            ctx.walk::<_, false, true>(st, d, &mut acc)
+                        } else {
+                            ctx.walk::<_, false, false>(st, d, &mut acc)
+                        };
                         unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
                         res
                     }

@@ -1,0 +1,1 @@
+"""Parallel rendering: decomposition, visibility order, compositing and drivers."""
