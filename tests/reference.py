@@ -40,7 +40,9 @@ What it implements, in the order of the specification:
   interpolation (same cell and fractions) of the 8 corner gradients. Headlight
   ``L = -dir``, ``n = g / |g|``, ``d = min(|n · L|, 1)``,
   ``c' = min(c * (ka + kd * d) + ks * d ** shininess, 1)``; a zero gradient leaves ``c``
-  unshaded.
+  unshaded. Beyond the spec, which is silent on it: a NaN gradient (a NaN voxel in the
+  stencil of a sample whose 8 corners are finite) also leaves ``c`` unshaded, as
+  diaphane does.
 
 Besides the image, :func:`render` returns diagnostics that say where the comparison is
 ill-conditioned (a sample point within a hair of the domain's faces, an early

@@ -186,9 +186,6 @@ def finish(partial: Partial, tf: TransferFunction) -> Image:
                  method=partial.method, stats=partial.stats)
 
 
-_warned_nan: set[int] = set()
-
-
 def default_transfer_function(volume: Volume) -> TransferFunction:
     """The default: grayscale semi-transparent ramp over the volume's finite range."""
     lo, hi = volume.value_range
@@ -258,8 +255,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         camera = Camera.fit(volume, aspect=w / h)
     if tf is None:
         tf = default_transfer_function(volume)
-    if volume.dtype.kind == "f" and id(volume) not in _warned_nan and volume.nan_count:
-        _warned_nan.add(id(volume))
+    if volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) and volume.nan_count:
+        volume._nan_warned = True
         warnings.warn(f"{volume!r} has {volume.nan_count} NaN voxels; samples touching them are "
                       "transparent", DataWarning, stacklevel=2)
     part = render_partial(volume, camera, tf, w, h, step=step, method=method, shading=shading,

@@ -118,6 +118,9 @@ pub struct Table {
     pub hi: f64,
     scale: f32,
     lo32: f32,
+    last: f32,
+    /// The opacity column alone: the hot path reads it first.
+    alpha: Vec<f32>,
     /// `nonzero[j]` = number of entries `< j` with non-zero opacity (prefix count).
     nonzero: Vec<u32>,
 }
@@ -132,7 +135,18 @@ impl Table {
             count += (e[3] > 0.0) as u32;
             nonzero.push(count);
         }
-        Table { scale: ((n - 1) as f64 / (hi - lo)) as f32, lo32: lo as f32, rgba, rgb, lo, hi, nonzero }
+        let alpha = rgba.iter().map(|e| e[3]).collect();
+        Table {
+            scale: ((n - 1) as f64 / (hi - lo)) as f32,
+            lo32: lo as f32,
+            last: (n - 1) as f32,
+            alpha,
+            rgba,
+            rgb,
+            lo,
+            hi,
+            nonzero,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -143,27 +157,46 @@ impl Table {
         self.rgba.is_empty()
     }
 
-    /// Continuous table coordinate of a value, clamped to `[0, n-1]`.
+    /// Continuous table coordinate of a (non-NaN) value, clamped to `[0, n-1]`:
+    /// entry index `i <= n - 2` and fraction.
     #[inline(always)]
-    fn coord(&self, v: f32) -> (usize, f32) {
-        let n1 = (self.rgba.len() - 1) as f32;
-        let x = ((v - self.lo32) * self.scale).clamp(0.0, n1);
-        let i = (x as usize).min(self.rgba.len() - 2);
+    pub fn coord(&self, v: f32) -> (usize, f32) {
+        let x = ((v - self.lo32) * self.scale).max(0.0).min(self.last);
+        // SAFETY: x is finite and in [0, n-1] after the clamp (v is not NaN).
+        let i = unsafe { x.to_int_unchecked::<i32>() }.min(self.rgba.len() as i32 - 2) as usize;
         (i, x - i as f32)
+    }
+
+    /// Step-corrected opacity at a table coordinate.
+    #[inline(always)]
+    pub fn alpha_at(&self, (i, f): (usize, f32)) -> f32 {
+        // SAFETY: coord() returns i <= n - 2.
+        let (a, b) = unsafe { (*self.alpha.get_unchecked(i), *self.alpha.get_unchecked(i + 1)) };
+        a * (1.0 - f) + b * f
+    }
+
+    /// Straight colour at a table coordinate.
+    #[inline(always)]
+    pub fn rgb_at(&self, (i, f): (usize, f32)) -> [f32; 3] {
+        // SAFETY: coord() returns i <= n - 2.
+        let (a, b) = unsafe { (self.rgba.get_unchecked(i), self.rgba.get_unchecked(i + 1)) };
+        let g = 1.0 - f;
+        [a[0] * g + b[0] * f, a[1] * g + b[1] * f, a[2] * g + b[2] * f]
     }
 
     /// Colour and step-corrected opacity at `v`, linearly interpolated.
     #[inline(always)]
     pub fn lookup(&self, v: f32) -> [f32; 4] {
-        let (i, f) = self.coord(v);
-        // SAFETY: coord() returns i <= n - 2.
-        let (a, b) = unsafe { (self.rgba.get_unchecked(i), self.rgba.get_unchecked(i + 1)) };
-        let g = 1.0 - f;
-        [a[0] * g + b[0] * f, a[1] * g + b[1] * f, a[2] * g + b[2] * f, a[3] * g + b[3] * f]
+        let c = self.coord(v);
+        let rgb = self.rgb_at(c);
+        [rgb[0], rgb[1], rgb[2], self.alpha_at(c)]
     }
 
     /// Colour alone at `v` (projections apply the colour map to the projected value).
     pub fn color(&self, v: f32) -> [f32; 3] {
+        if v.is_nan() {
+            return [0.0; 3];
+        }
         let (i, f) = self.coord(v);
         let (a, b) = (self.rgb[i], self.rgb[i + 1]);
         let g = 1.0 - f;
@@ -178,9 +211,8 @@ impl Table {
             return true; // no finite value in the cell
         }
         let n = self.rgba.len();
-        let n1 = (n - 1) as f32;
-        let x0 = ((vmin - self.lo32) * self.scale).clamp(0.0, n1);
-        let x1 = ((vmax - self.lo32) * self.scale).clamp(0.0, n1);
+        let x0 = ((vmin - self.lo32) * self.scale).clamp(0.0, self.last);
+        let x1 = ((vmax - self.lo32) * self.scale).clamp(0.0, self.last);
         let i0 = (x0 as usize).saturating_sub(1);
         let i1 = ((x1 as usize) + 2).min(n - 1);
         self.nonzero[i1 + 1] - self.nonzero[i0] == 0

@@ -297,6 +297,22 @@ impl Region {
         r
     }
 
+    /// The same region in continuous voxel coordinates of the domain, where
+    /// plane `i` sits at `i` exactly: the form the ray caster tests points in.
+    pub fn owned_voxels(grid: &Grid, owned: &IndexBox) -> Self {
+        let mut r = Region { lo: [0.0; 3], hi: [0.0; 3], hi_closed: [false; 3] };
+        for a in 0..3 {
+            r.lo[a] = owned.lo[a] as f64;
+            if owned.hi[a] >= grid.dims[a] {
+                r.hi[a] = (grid.dims[a] - 1) as f64;
+                r.hi_closed[a] = true;
+            } else {
+                r.hi[a] = owned.hi[a] as f64;
+            }
+        }
+        r
+    }
+
     /// Intersect with a closed crop box `[lo, hi]`.
     pub fn crop(&self, lo: [f64; 3], hi: [f64; 3]) -> Self {
         let mut r = *self;

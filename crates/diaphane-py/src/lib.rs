@@ -20,7 +20,7 @@ use pyo3::types::PyDict;
 use diaphane_core::camera::{Camera, Projection};
 use diaphane_core::geom::Vec3;
 use diaphane_core::image::{self as dimage, PartialData, Rect};
-use diaphane_core::macrocell::{self, MacrocellGrid};
+use diaphane_core::macrocell::{self, Classification, MacrocellGrid};
 use diaphane_core::raycast::{self, Blend, Control, Method, Prepared, RenderParams, Shading, METHODS};
 use diaphane_core::transfer::{Table, TransferFunction};
 use diaphane_core::volume::{Brick, Grid, IndexBox, StridedView, Voxel};
@@ -72,7 +72,7 @@ struct VolumeHandle {
     grid: Grid,
     stored_lo: [usize; 3],
     cells: OnceLock<MacrocellGrid>,
-    classes: Mutex<Option<(u64, Arc<Vec<u8>>)>>,
+    classes: Mutex<Option<(u64, Arc<Classification>)>>,
 }
 
 macro_rules! with_view {
@@ -99,7 +99,7 @@ impl VolumeHandle {
     }
 
     /// The classification for `table`, and whether it had to be computed.
-    fn classification(&self, table: &Table) -> (Arc<Vec<u8>>, bool) {
+    fn classification(&self, table: &Table) -> (Arc<Classification>, bool) {
         let key = table.fingerprint();
         let mut guard = self.classes.lock().unwrap_or_else(|p| p.into_inner());
         if let Some((k, c)) = guard.as_ref() {
@@ -394,7 +394,7 @@ fn render<'py>(
     let cells_ready = volume.cells.get().is_some();
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(&table);
-        let prep = Prepared { cells: volume.cells(), table: &table, transparent: &classes };
+        let prep = Prepared { cells: volume.cells(), table: &table, classes: &classes };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned_box)?;
             raycast::render(&brick, &prep, &params, &control).map(|r| (r, classified))
@@ -640,6 +640,17 @@ fn bake_table<'py>(py: Python<'py>, tf: TfArg, step: f64, table_size: usize) -> 
     Ok(flat.into_pyarray(py).reshape([table_size, 4])?.into_any())
 }
 
+/// The instruction set the ray caster runs ("avx2" or "baseline"; the
+/// environment variable DIAPHANE_ISA=baseline forces the portable path).
+#[pyfunction]
+fn isa() -> &'static str {
+    match raycast::isa() {
+        raycast::Isa::Baseline => "baseline",
+        #[cfg(target_arch = "x86_64")]
+        raycast::Isa::Avx2 => "avx2",
+    }
+}
+
 #[pyfunction]
 fn threads_default() -> usize {
     rayon::current_num_threads()
@@ -661,6 +672,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(bake_table, m)?)?;
     m.add_function(wrap_pyfunction!(threads_default, m)?)?;
     m.add("TABLE_SIZE", diaphane_core::transfer::DEFAULT_TABLE_SIZE)?;
-    m.add("MACROCELL", macrocell::CELL)?;
+    m.add_function(wrap_pyfunction!(isa, m)?)?;
     Ok(())
 }

@@ -129,13 +129,13 @@ impl Accumulate for Composite<'_> {
 
     #[inline(always)]
     fn sample(&mut self, v: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
-        let e = self.table.lookup(v);
-        let a = e[3];
+        let x = self.table.coord(v);
+        let a = self.table.alpha_at(x);
         if a <= 0.0 {
             // adds exactly zero: skipping it changes no bit
             return false;
         }
-        let mut c = [e[0], e[1], e[2]];
+        let mut c = self.table.rgb_at(x);
         if let Some((sh, light)) = &self.shading {
             sh.apply(&mut c, gradient(), *light);
         }

@@ -36,10 +36,13 @@ use crate::camera::{Camera, RayFrame};
 use crate::error::{invalid, Error, Result};
 use crate::geom::Vec3;
 use crate::image::{PartialData, PartialImage, Rect};
-use crate::macrocell::{MacrocellGrid, CELL_SHIFT};
+use crate::macrocell::{Classification, MacrocellGrid};
 use crate::transfer::Table;
 use crate::volume::{Brick, Region, StridedView, Voxel};
 use methods::{Accumulate, Average, Cell, Composite, Maximum, Minimum};
+
+/// Samples whose values are computed together before the method sees them.
+const BATCH: usize = 8;
 
 /// Everything about a frame except the data.
 #[derive(Debug, Clone)]
@@ -105,30 +108,52 @@ pub struct RenderStats {
 pub struct Prepared<'a> {
     pub cells: &'a MacrocellGrid,
     pub table: &'a Table,
-    /// `transparent` flags per macrocell for `table` (see [`MacrocellGrid::classify`]).
-    pub transparent: &'a [u8],
+    /// `cells` classified against `table` (see [`MacrocellGrid::classify`]).
+    pub classes: &'a Classification,
 }
 
 struct Ctx<'a, T> {
     data: StridedView<'a, T>,
+    /// The owned region (∩ crop) in continuous voxel coordinates of the domain.
     region: Region,
     frame: RayFrame,
     dt: f64,
-    eps: f64,
+    inv_dt: f64,
     origin: [f64; 3],
-    spacing: [f64; 3],
     inv_spacing: [f64; 3],
     dims: [i64; 3],
     stored_lo: [i64; 3],
     /// Global index of the last stored cell per axis.
     cell_hi: [i64; 3],
     /// Last stored plane per axis (global).
-    plane_hi: [usize; 3],
+    plane_hi: [i64; 3],
+    shift: u32,
     mdims: [usize; 3],
     cells: &'a MacrocellGrid,
     transparent: &'a [u8],
+    upper_transparent: &'a [Vec<u8>],
     strides: [isize; 3],
     grad_scale: [f32; 3],
+}
+
+/// A ray in continuous voxel coordinates: the lattice point `k` is
+/// `u = u0 + (k * dt) * du` per axis, with `u0 = (start - origin) / spacing` and
+/// `du = dir / spacing` computed once per ray by the same operations everywhere,
+/// so every renderer of the frame gets the same point bit for bit.
+#[derive(Clone, Copy)]
+struct VoxelRay {
+    u0: [f64; 3],
+    du: [f64; 3],
+    /// `1 / du` (infinite on axes the ray does not move along); only used to
+    /// find macrocell exits, never to place a sample.
+    inv_du: [f64; 3],
+}
+
+/// Where a sample falls: cell index in the stored box and fraction per axis.
+#[derive(Clone, Copy)]
+struct Loc {
+    l: [usize; 3],
+    f: [f32; 3],
 }
 
 /// Pointers into the output buffers; each tile writes only its own pixels.
@@ -143,12 +168,61 @@ unsafe impl Send for Out {}
 unsafe impl Sync for Out {}
 
 impl<T: Voxel> Ctx<'_, T> {
-    /// Global cell index (clamped to the stored cells) and fraction along `a`.
+    fn voxel_ray(&self, s: Vec3, d: Vec3) -> VoxelRay {
+        let (sv, dv) = (s.to_array(), d.to_array());
+        let mut r = VoxelRay { u0: [0.0; 3], du: [0.0; 3], inv_du: [0.0; 3] };
+        for a in 0..3 {
+            r.u0[a] = (sv[a] - self.origin[a]) * self.inv_spacing[a];
+            r.du[a] = dv[a] * self.inv_spacing[a];
+            r.inv_du[a] = 1.0 / r.du[a];
+        }
+        r
+    }
+
+    /// The lattice point `k` of a ray, in voxel coordinates.
     #[inline(always)]
-    fn locate(&self, a: usize, p: f64) -> (i64, f32) {
-        let u = (p - self.origin[a]) * self.inv_spacing[a];
-        let ig = (u.floor() as i64).clamp(self.stored_lo[a], self.cell_hi[a]);
-        (ig, (u - ig as f64).clamp(0.0, 1.0) as f32)
+    fn point(&self, r: &VoxelRay, k: u64) -> [f64; 3] {
+        let t = (k as i64) as f64 * self.dt; // via i64: one instruction, k < 2^63
+        [r.u0[0] + t * r.du[0], r.u0[1] + t * r.du[1], r.u0[2] + t * r.du[2]]
+    }
+
+    /// Cell index (clamped to the stored cells) and fraction of a point.
+    #[inline(always)]
+    fn locate(&self, u: [f64; 3]) -> Loc {
+        let l = self.cell_of(u);
+        Loc { l, f: self.fraction(u, l) }
+    }
+
+    /// Stored-box cell of a point.  Only points that passed the region test (on
+    /// these same u values) are located, so stored_lo <= region.lo <= u <= last
+    /// stored plane: truncation is floor, and only a point exactly on the last
+    /// stored plane (the domain's closed far face) needs its cell clamped.
+    #[inline(always)]
+    fn cell_of(&self, u: [f64; 3]) -> [usize; 3] {
+        let mut l = [0usize; 3];
+        for a in 0..3 {
+            // SAFETY: such u are finite and small.
+            let t = unsafe { u[a].to_int_unchecked::<i32>() } as i64;
+            let ig = if t > self.cell_hi[a] { self.cell_hi[a] } else { t };
+            l[a] = (ig - self.stored_lo[a]) as usize;
+        }
+        l
+    }
+
+    /// Fractions of a point in its cell (1 on the clamped far face).
+    #[inline(always)]
+    fn fraction(&self, u: [f64; 3], l: [usize; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|a| (u[a] - (l[a] as i64 + self.stored_lo[a]) as f64) as f32)
+    }
+
+    #[inline(always)]
+    fn local_offset(&self, l: [usize; 3]) -> isize {
+        l[0] as isize * self.strides[0] + l[1] as isize * self.strides[1] + l[2] as isize * self.strides[2]
+    }
+
+    #[inline(always)]
+    fn global(&self, l: [usize; 3]) -> [i64; 3] {
+        [l[0] as i64 + self.stored_lo[0], l[1] as i64 + self.stored_lo[1], l[2] as i64 + self.stored_lo[2]]
     }
 
     #[inline(always)]
@@ -212,22 +286,22 @@ impl<T: Voxel> Ctx<'_, T> {
         out
     }
 
-    /// Range of lattice indices whose sample lies in the region, or None.
+    /// Range of lattice indices whose point lies in the region, or None.
     #[inline(always)]
-    fn k_range(&self, s: Vec3, d: Vec3) -> Option<(u64, u64)> {
-        let r = &self.region;
+    fn k_range(&self, r: &VoxelRay) -> Option<(u64, u64)> {
+        let reg = &self.region;
         let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
         for a in 0..3 {
-            let (sa, da) = (s.get(a), d.get(a));
+            let (ua, da) = (r.u0[a], r.du[a]);
             if da == 0.0 {
                 // no slab on this axis: the start coordinate decides
-                if !r.contains_axis(a, sa) {
+                if !reg.contains_axis(a, ua) {
                     return None;
                 }
             } else {
-                let inv = 1.0 / da;
-                let ta = (r.lo[a] - sa) * inv;
-                let tb = (r.hi[a] - sa) * inv;
+                // approximate is fine: the range is widened and its ends tested exactly
+                let ta = (reg.lo[a] - ua) * r.inv_du[a];
+                let tb = (reg.hi[a] - ua) * r.inv_du[a];
                 t0 = t0.max(ta.min(tb));
                 t1 = t1.min(ta.max(tb));
             }
@@ -235,87 +309,141 @@ impl<T: Voxel> Ctx<'_, T> {
         if !(t0 <= t1 + self.dt) {
             return None;
         }
-        let mut k0 = ((t0 / self.dt).floor() - 1.0).max(0.0) as u64;
-        let mut k1 = ((t1 / self.dt).ceil() + 1.0).max(0.0) as u64;
-        while k0 <= k1 && !r.contains(self.point(s, d, k0)) {
+        let inside = |k: u64| {
+            let u = self.point(r, k);
+            reg.contains_axis(0, u[0]) && reg.contains_axis(1, u[1]) && reg.contains_axis(2, u[2])
+        };
+        // t0 >= 0, so `as` truncation is floor; + 2 covers ceil and the widening
+        let mut k0 = floor_steps(t0 * self.inv_dt).saturating_sub(1);
+        let mut k1 = floor_steps(t1 * self.inv_dt) + 2;
+        while k0 <= k1 && !inside(k0) {
             k0 += 1;
         }
-        while k1 > k0 && !r.contains(self.point(s, d, k1)) {
+        while k1 > k0 && !inside(k1) {
             k1 -= 1;
         }
-        (k0 <= k1 && r.contains(self.point(s, d, k0))).then_some((k0, k1))
+        (k0 <= k1 && inside(k0)).then_some((k0, k1))
     }
 
-    /// The lattice point `p = start + (k * dt) * dir`, the same operations everywhere.
+    /// Ray parameter where the ray leaves the pyramid cell of `level` holding
+    /// macrocell `m` (per-axis indices; level 0 is the macrocell itself).
     #[inline(always)]
-    fn point(&self, s: Vec3, d: Vec3, k: u64) -> Vec3 {
-        let t = k as f64 * self.dt;
-        Vec3::new(s.x + t * d.x, s.y + t * d.y, s.z + t * d.z)
+    fn cell_exit(&self, r: &VoxelRay, m: [usize; 3], level: u32) -> f64 {
+        let mut t_exit = f64::INFINITY;
+        let shift = self.shift + level;
+        for a in 0..3 {
+            let da = r.du[a];
+            if da == 0.0 {
+                continue;
+            }
+            let lo_plane = self.stored_lo[a] + (((m[a] >> level) as i64) << shift);
+            let plane = if da > 0.0 { (lo_plane + (1 << shift)).min(self.plane_hi[a]) } else { lo_plane };
+            t_exit = t_exit.min((plane as f64 - r.u0[a]) * r.inv_du[a]);
+        }
+        t_exit
     }
 
+    /// March one ray.  Macrocells are looked up when the walk enters one: a cell
+    /// the method may skip is jumped over (to the first lattice point at or after
+    /// its exit, a hair short so the landing point is classified by itself); the
+    /// samples of any other cell are taken in one tight loop up to its exit.
     #[inline(always)]
-    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool>(&self, s: Vec3, d: Vec3, acc: &mut A) -> (u64, bool) {
-        let Some((k0, k1)) = self.k_range(s, d) else {
+    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool>(
+        &self,
+        s: Vec3,
+        d: Vec3,
+        acc: &mut A,
+    ) -> (u64, bool) {
+        let r = self.voxel_ray(s, d);
+        let Some((k0, k1)) = self.k_range(&r) else {
             return (0, false);
         };
-        let inv_d = [1.0 / d.x, 1.0 / d.y, 1.0 / d.z];
-        let dv = [d.x, d.y, d.z];
-        let sv = [s.x, s.y, s.z];
         let mut samples = 0u64;
         let mut k = k0;
         while k <= k1 {
-            let p = self.point(s, d, k);
-            let (gx, fx) = self.locate(0, p.x);
-            let (gy, fy) = self.locate(1, p.y);
-            let (gz, fz) = self.locate(2, p.z);
-            let (lx, ly, lz) = (
-                (gx - self.stored_lo[0]) as usize,
-                (gy - self.stored_lo[1]) as usize,
-                (gz - self.stored_lo[2]) as usize,
-            );
-            let (mx, my, mz) = (lx >> CELL_SHIFT, ly >> CELL_SHIFT, lz >> CELL_SHIFT);
-            let mi = mx + self.mdims[0] * (my + self.mdims[1] * mz);
-            // SAFETY: local cells lie in the stored box, so mi < number of macrocells.
-            let mm = unsafe { *self.cells.minmax.get_unchecked(mi) };
-            let cell = Cell { min: mm[0], max: mm[1], transparent: unsafe { *self.transparent.get_unchecked(mi) } != 0 };
-            if SKIP && acc.skip(cell) {
-                let m = [mx, my, mz];
-                let mut t_exit = f64::INFINITY;
-                for a in 0..3 {
-                    if dv[a] == 0.0 {
+            let mut loc = self.locate(self.point(&r, k));
+            let mut k_end = k1;
+            if SKIP {
+                let m = [loc.l[0] >> self.shift, loc.l[1] >> self.shift, loc.l[2] >> self.shift];
+                let mi = m[0] + self.mdims[0] * (m[1] + self.mdims[1] * m[2]);
+                // SAFETY: stored cells map to macrocells < dims, so mi is in range.
+                let (mm, tr) = unsafe { (*self.cells.minmax.get_unchecked(mi), *self.transparent.get_unchecked(mi)) };
+                if acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
+                    // climb the pyramid while the enclosing cell is skippable too
+                    let mut level = 0usize;
+                    while level < self.cells.upper.len() {
+                        let l = &self.cells.upper[level];
+                        let s1 = level as u32 + 1;
+                        let ui = (m[0] >> s1) + l.dims[0] * ((m[1] >> s1) + l.dims[1] * (m[2] >> s1));
+                        let (mm, tr) = (l.minmax[ui], self.upper_transparent[level][ui]);
+                        if !acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
+                            break;
+                        }
+                        level += 1;
+                    }
+                    let x_exit = self.cell_exit(&r, m, level as u32) * self.inv_dt;
+                    // first lattice point at or after the exit, a hair short of it
+                    let c = x_exit - 1e-6;
+                    let f = floor_steps(c);
+                    let kn = f + (((f as i64) as f64) < c) as u64;
+                    k = kn.max(k + 1);
+                    continue;
+                }
+                // exit in lattice steps; x_exit >= k - rounding, and `as` truncates
+                // (floor for the non-negative values that matter, without a libm call)
+                let x_exit = self.cell_exit(&r, m, 0) * self.inv_dt;
+                // samples up to the exit belong to this cell (a point just past it,
+                // by rounding, is still sampled correctly: only skipping needs the cell)
+                k_end = floor_steps(x_exit).max(k).min(k1);
+            }
+            // values of a batch first (independent, branch-free work the CPU can
+            // overlap), then the method's sequential pass over them
+            let mut vals = [0.0f32; BATCH];
+            let mut locs = [loc; BATCH];
+            loop {
+                let todo = ((k_end - k + 1) as usize).min(BATCH);
+                for i in 0..todo {
+                    if i > 0 {
+                        loc = self.locate(self.point(&r, k + i as u64));
+                    }
+                    locs[i] = loc;
+                    vals[i] = self.value_at(self.local_offset(loc.l), loc.f);
+                }
+                for i in 0..todo {
+                    let v = vals[i];
+                    if v.is_nan() {
                         continue;
                     }
-                    let lo_plane = self.stored_lo[a] as usize + (m[a] << CELL_SHIFT);
-                    let plane = if dv[a] > 0.0 {
-                        (lo_plane + (1 << CELL_SHIFT)).min(self.plane_hi[a])
+                    samples += 1;
+                    let done = if SHADE {
+                        let l = locs[i];
+                        acc.sample(v, || self.gradient(self.global(l.l), self.local_offset(l.l), l.f))
                     } else {
-                        lo_plane
+                        acc.sample(v, || [0.0; 3])
                     };
-                    let x = self.origin[a] + plane as f64 * self.spacing[a];
-                    t_exit = t_exit.min((x - sv[a]) * inv_d[a]);
+                    if done {
+                        return (samples, true);
+                    }
                 }
-                let kn = ((t_exit - self.eps) / self.dt).ceil();
-                k = if kn > k as f64 { kn as u64 } else { k + 1 };
-                continue;
-            }
-            let off = self.data.offset(lx, ly, lz);
-            let f = [fx, fy, fz];
-            let v = self.value_at(off, f);
-            k += 1;
-            if v.is_nan() {
-                continue;
-            }
-            samples += 1;
-            let done = if SHADE {
-                acc.sample(v, || self.gradient([gx, gy, gz], off, f))
-            } else {
-                acc.sample(v, || [0.0; 3])
-            };
-            if done {
-                break;
+                k += todo as u64;
+                if k > k_end {
+                    break;
+                }
+                loc = self.locate(self.point(&r, k));
             }
         }
         (samples, true)
+    }
+}
+
+/// `floor(x)` as a lattice index for `x >= 0` (0 below), through i64: one
+/// conversion instruction where a u64 conversion needs a branchy sequence.
+#[inline(always)]
+fn floor_steps(x: f64) -> u64 {
+    if x > 0.0 {
+        (x as i64) as u64
+    } else {
+        0
     }
 }
 
@@ -367,18 +495,20 @@ pub fn render<T: Voxel>(
             return invalid(format!("early termination threshold must be in (0, 1], got {et}"));
         }
     }
-    let cells_expected = {
-        let s = brick.data.shape();
-        [(s[0] - 1).div_ceil(1 << CELL_SHIFT), (s[1] - 1).div_ceil(1 << CELL_SHIFT), (s[2] - 1).div_ceil(1 << CELL_SHIFT)]
-    };
-    if prepared.cells.dims != cells_expected || prepared.transparent.len() != prepared.cells.len() {
+    let cells_expected = MacrocellGrid::dims_for(brick.data.shape(), prepared.cells.shift);
+    let cl = prepared.classes;
+    if prepared.cells.dims != cells_expected
+        || cl.transparent.len() != prepared.cells.len()
+        || cl.upper.len() != prepared.cells.upper.len()
+    {
         return Err(Error::Shape("macrocell grid does not belong to this brick".into()));
     }
 
     let g = &brick.grid;
-    let mut region = Region::owned(g, &brick.owned);
+    let mut region = Region::owned_voxels(g, &brick.owned);
     if let Some((lo, hi)) = params.crop {
-        region = region.crop(lo, hi);
+        let to_voxel = |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - g.origin[a]) / g.spacing[a]);
+        region = region.crop(to_voxel(lo), to_voxel(hi));
     }
     let dt = params.step * g.min_spacing();
     let kind = params.method.info().partial;
@@ -401,15 +531,15 @@ pub fn render<T: Voxel>(
     }
 
     let s = brick.data.shape();
+    let inv_spacing = [1.0 / g.spacing[0], 1.0 / g.spacing[1], 1.0 / g.spacing[2]];
     let ctx = Ctx {
         data: brick.data,
         region,
         frame,
         dt,
-        eps: 1e-7 * g.min_spacing(),
+        inv_dt: 1.0 / dt,
         origin: g.origin,
-        spacing: g.spacing,
-        inv_spacing: [1.0 / g.spacing[0], 1.0 / g.spacing[1], 1.0 / g.spacing[2]],
+        inv_spacing,
         dims: [g.dims[0] as i64, g.dims[1] as i64, g.dims[2] as i64],
         stored_lo: [brick.stored.lo[0] as i64, brick.stored.lo[1] as i64, brick.stored.lo[2] as i64],
         cell_hi: [
@@ -417,10 +547,16 @@ pub fn render<T: Voxel>(
             (brick.stored.lo[1] + s[1] - 2) as i64,
             (brick.stored.lo[2] + s[2] - 2) as i64,
         ],
-        plane_hi: [brick.stored.lo[0] + s[0] - 1, brick.stored.lo[1] + s[1] - 1, brick.stored.lo[2] + s[2] - 1],
+        plane_hi: [
+            (brick.stored.lo[0] + s[0] - 1) as i64,
+            (brick.stored.lo[1] + s[1] - 1) as i64,
+            (brick.stored.lo[2] + s[2] - 1) as i64,
+        ],
+        shift: prepared.cells.shift,
         mdims: prepared.cells.dims,
         cells: prepared.cells,
-        transparent: prepared.transparent,
+        transparent: &prepared.classes.transparent,
+        upper_transparent: &prepared.classes.upper,
         strides: brick.data.strides(),
         grad_scale: [
             (0.5 / g.spacing[0]) as f32,
@@ -431,78 +567,14 @@ pub fn render<T: Voxel>(
     let out = image.out_ptrs();
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);
     let shading = params.shading.unwrap_or_default();
-    let rw = r.width() as usize;
 
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, shade, threshold, shading };
+    let isa = isa();
     tiles.par_iter().with_max_len(1).for_each(|tile| {
         if control.cancel.load(Ordering::Relaxed) {
             return;
         }
-        let (mut samples, mut rays) = (0u64, 0u64);
-        for py in tile.y0..tile.y1 {
-            for px in tile.x0..tile.x1 {
-                let idx = (py - r.y0) as usize * rw + (px - r.x0) as usize;
-                let (st, d) = ctx.frame.ray(px, py);
-                let (n, hit) = match params.method {
-                    Method::Composite => {
-                        let light = [-d.x as f32, -d.y as f32, -d.z as f32];
-                        let mut acc = Composite {
-                            table: prepared.table,
-                            shading: shade.then_some((shading, light)),
-                            threshold,
-                            rgb: [0.0; 3],
-                            alpha: 0.0,
-                        };
-                        let res = match (shade, params.skipping) {
-                            (true, true) => ctx.walk::<_, true, true>(st, d, &mut acc),
-                            (true, false) => ctx.walk::<_, true, false>(st, d, &mut acc),
-                            (false, true) => ctx.walk::<_, false, true>(st, d, &mut acc),
-                            (false, false) => ctx.walk::<_, false, false>(st, d, &mut acc),
-                        };
-                        // SAFETY: idx is inside this tile's pixels of the rect.
-                        unsafe {
-                            let c = out.color.add(idx * 4);
-                            *c = acc.rgb[0];
-                            *c.add(1) = acc.rgb[1];
-                            *c.add(2) = acc.rgb[2];
-                            *c.add(3) = acc.alpha;
-                        }
-                        res
-                    }
-                    Method::Maximum => {
-                        let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
-                        let res = if params.skipping {
-                            ctx.walk::<_, false, true>(st, d, &mut acc)
-                        } else {
-                            ctx.walk::<_, false, false>(st, d, &mut acc)
-                        };
-                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                        res
-                    }
-                    Method::Minimum => {
-                        let mut acc = Minimum { value: f32::INFINITY, count: 0 };
-                        let res = if params.skipping {
-                            ctx.walk::<_, false, true>(st, d, &mut acc)
-                        } else {
-                            ctx.walk::<_, false, false>(st, d, &mut acc)
-                        };
-                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                        res
-                    }
-                    Method::Average => {
-                        let mut acc = Average { sum: 0.0, count: 0 };
-                        let res = if params.skipping {
-                            ctx.walk::<_, false, true>(st, d, &mut acc)
-                        } else {
-                            ctx.walk::<_, false, false>(st, d, &mut acc)
-                        };
-                        unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
-                        res
-                    }
-                };
-                samples += n;
-                rays += hit as u64;
-            }
-        }
+        let (samples, rays) = job.run(tile, isa);
         stats_samples.fetch_add(samples, Ordering::Relaxed);
         stats_rays.fetch_add(rays, Ordering::Relaxed);
         control.tiles_done.fetch_add(1, Ordering::Relaxed);
@@ -519,6 +591,140 @@ pub fn render<T: Voxel>(
             tiles: tiles.len() as u64,
         },
     ))
+}
+
+/// Which instruction set the tile loop is compiled for.  The results are the
+/// same bit for bit (IEEE operations, no fused multiply-add is ever formed); the
+/// wider encodings only run faster.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+/// The instruction set in use: AVX2 where the CPU has it, unless the
+/// environment variable `DIAPHANE_ISA=baseline` asks for the portable path.
+pub fn isa() -> Isa {
+    static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
+    *ISA.get_or_init(|| {
+        if std::env::var("DIAPHANE_ISA").map(|v| v == "baseline").unwrap_or(false) {
+            return Isa::Baseline;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("bmi2") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Baseline
+    })
+}
+
+/// Everything a tile needs; `run` renders one tile and returns (samples, rays hit).
+struct TileJob<'a, T> {
+    ctx: &'a Ctx<'a, T>,
+    params: &'a RenderParams,
+    table: &'a Table,
+    out: Out,
+    rect: Rect,
+    shade: bool,
+    threshold: f32,
+    shading: Shading,
+}
+
+// SAFETY: Out points into disjoint pixels per tile; the rest is shared read-only.
+unsafe impl<T: Sync> Sync for TileJob<'_, T> {}
+
+impl<T: Voxel> TileJob<'_, T> {
+    fn run(&self, tile: &Rect, isa: Isa) -> (u64, u64) {
+        match isa {
+            Isa::Baseline => self.tile(tile),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: isa() returns Avx2 only when the CPU has the features.
+            Isa::Avx2 => unsafe { self.tile_avx2(tile) },
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
+    unsafe fn tile_avx2(&self, tile: &Rect) -> (u64, u64) {
+        self.tile(tile)
+    }
+
+    #[inline(always)]
+    fn tile(&self, tile: &Rect) -> (u64, u64) {
+            let (ctx, params, r, out) = (self.ctx, self.params, self.rect, self.out);
+            let (shade, threshold, shading) = (self.shade, self.threshold, self.shading);
+            let rw = r.width() as usize;
+            let (mut samples, mut rays) = (0u64, 0u64);
+            for py in tile.y0..tile.y1 {
+                for px in tile.x0..tile.x1 {
+                    let idx = (py - r.y0) as usize * rw + (px - r.x0) as usize;
+                    let (st, d) = ctx.frame.ray(px, py);
+                    let (n, hit) = match params.method {
+                        Method::Composite => {
+                            let light = [-d.x as f32, -d.y as f32, -d.z as f32];
+                            let mut acc = Composite {
+                                table: self.table,
+                                shading: shade.then_some((shading, light)),
+                                threshold,
+                                rgb: [0.0; 3],
+                                alpha: 0.0,
+                            };
+                            let res = match (shade, params.skipping) {
+                                (true, true) => ctx.walk::<_, true, true>(st, d, &mut acc),
+                                (true, false) => ctx.walk::<_, true, false>(st, d, &mut acc),
+                                (false, true) => ctx.walk::<_, false, true>(st, d, &mut acc),
+                                (false, false) => ctx.walk::<_, false, false>(st, d, &mut acc),
+                            };
+                            // SAFETY: idx is inside this tile's pixels of the rect.
+                            unsafe {
+                                let c = out.color.add(idx * 4);
+                                *c = acc.rgb[0];
+                                *c.add(1) = acc.rgb[1];
+                                *c.add(2) = acc.rgb[2];
+                                *c.add(3) = acc.alpha;
+                            }
+                            res
+                        }
+                        Method::Maximum => {
+                            let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
+                            let res = if params.skipping {
+                                ctx.walk::<_, false, true>(st, d, &mut acc)
+                            } else {
+                                ctx.walk::<_, false, false>(st, d, &mut acc)
+                            };
+                            unsafe { store_scalar(out, idx, acc.value, acc.count) };
+                            res
+                        }
+                        Method::Minimum => {
+                            let mut acc = Minimum { value: f32::INFINITY, count: 0 };
+                            let res = if params.skipping {
+                                ctx.walk::<_, false, true>(st, d, &mut acc)
+                            } else {
+                                ctx.walk::<_, false, false>(st, d, &mut acc)
+                            };
+                            unsafe { store_scalar(out, idx, acc.value, acc.count) };
+                            res
+                        }
+                        Method::Average => {
+                            let mut acc = Average { sum: 0.0, count: 0 };
+                            let res = if params.skipping {
+                                ctx.walk::<_, false, true>(st, d, &mut acc)
+                            } else {
+                                ctx.walk::<_, false, false>(st, d, &mut acc)
+                            };
+                            unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
+                            res
+                        }
+                    };
+                    samples += n;
+                    rays += hit as u64;
+                }
+            }
+        (samples, rays)
+    }
 }
 
 /// # Safety

@@ -1,0 +1,404 @@
+"""The ``diaphane`` command line: ``render``, ``info`` and ``bench``.
+
+Errors a user can cause end the command with one line on stderr naming the
+problem and exit status 2; no traceback (``--debug`` shows one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from typing import Any, Callable, Sequence
+
+from .errors import DiaphaneError, SceneError
+
+
+# -- argument parsing helpers --------------------------------------------------
+
+def _floats(n: int, name: str) -> Callable[[str], tuple[float, ...]]:
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            vals = tuple(float(v) for v in text.replace(" ", "").split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated numbers, got {text!r}")
+        if len(vals) != n or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated finite numbers, got {text!r}")
+        return vals
+    return parse
+
+
+def _ints(n: int, name: str) -> Callable[[str], tuple[int, ...]]:
+    def parse(text: str) -> tuple[int, ...]:
+        try:
+            vals = tuple(int(v) for v in text.replace(" ", "").split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated integers, got {text!r}")
+        if len(vals) != n:
+            raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated integers, got {text!r}")
+        return vals
+    return parse
+
+
+def _size(text: str) -> tuple[int, int]:
+    t = text.lower().replace("×", "x")
+    parts = t.split("x") if "x" in t else [t, t]
+    try:
+        w, h = int(parts[0]), int(parts[1])
+    except (ValueError, IndexError):
+        raise argparse.ArgumentTypeError(f"size must look like 512x384, got {text!r}")
+    if len(parts) != 2 or not (0 < w <= 16384 and 0 < h <= 16384):
+        raise argparse.ArgumentTypeError(f"size must be WxH with 1..16384 pixels per side, got {text!r}")
+    return w, h
+
+
+def _early_termination(text: str) -> float | None:
+    if text.lower() in ("off", "none", "no", "0"):
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"early termination must be 'off' or a threshold in (0, 1], got {text!r}")
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"early termination threshold must be in (0, 1], got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_input_options(p: argparse.ArgumentParser) -> None:
+    """Where the volume comes from: a file or a built-in demo (shared by every command)."""
+    p.add_argument("input", nargs="?", help="volume file or folder (raw, npy, nrrd, nii, h5, zarr, DICOM, ...)")
+    p.add_argument("--demo", metavar="NAME", help="a built-in volume instead of INPUT "
+                   "(marschner-lobb, ct-phantom, time-varying)")
+    p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
+    p.add_argument("--format", help="input format when the extension does not tell")
+    p.add_argument("--dataset", help="dataset / array path inside an HDF5 file or Zarr group")
+    p.add_argument("--dims", type=_ints(3, "dims"), metavar="X,Y,Z", help="raw: voxels per axis")
+    p.add_argument("--dtype", help="raw: voxel type (uint8, uint16, int16, float32, ...)")
+    p.add_argument("--byte-order", choices=("little", "big"), help="raw: byte order")
+    p.add_argument("--spacing", type=_floats(3, "spacing"), metavar="SX,SY,SZ", help="override the voxel spacing")
+    p.add_argument("--origin", type=_floats(3, "origin"), metavar="OX,OY,OZ", help="override the origin")
+    p.add_argument("-t", "--time-step", type=int, default=0, metavar="T", help="time step of a series")
+
+
+def add_render_options(p: argparse.ArgumentParser) -> None:
+    """Render options shared by ``render`` and, later, ``animate`` and ``serve``."""
+    g = p.add_argument_group("image and camera")
+    g.add_argument("--size", type=_size, default=(512, 512), metavar="WxH", help="image size (default 512x512)")
+    g.add_argument("--azimuth", type=float, default=None, help="degrees about the up axis (default 30)")
+    g.add_argument("--elevation", type=float, default=None, help="degrees above the horizon (default 20)")
+    g.add_argument("--zoom", type=_positive_float, default=1.0, help="magnification of the fitted view")
+    g.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees")
+    g.add_argument("--orthographic", action="store_true", help="parallel projection")
+    g.add_argument("--camera-position", type=_floats(3, "camera position"), metavar="X,Y,Z")
+    g.add_argument("--focal-point", type=_floats(3, "focal point"), metavar="X,Y,Z")
+    g.add_argument("--view-up", type=_floats(3, "view up"), metavar="X,Y,Z", default=(0.0, 0.0, 1.0))
+    g = p.add_argument_group("transfer function")
+    g.add_argument("--preset", default=None, help="colour map: grayscale, viridis, magma, inferno, plasma, "
+                   "cool-warm, bone, hot")
+    g.add_argument("--opacity", default="ramp", help="opacity shape: ramp, linear, flat, bands, high")
+    g.add_argument("--max-opacity", type=float, default=None, help="peak opacity per voxel step (default 0.15)")
+    g.add_argument("--domain", type=_floats(2, "domain"), metavar="LO,HI",
+                   help="value range of the transfer function (default: the data's finite range)")
+    g.add_argument("--scene", metavar="FILE", help="scene JSON (camera, transfer function, settings)")
+    g.add_argument("--save-scene", metavar="FILE", help="write the scene used to this JSON file")
+    g = p.add_argument_group("rendering")
+    g.add_argument("--method", default=None, help="composite, mip, minip, average")
+    g.add_argument("--step", type=_positive_float, default=None, help="sample step in voxels (default 0.5)")
+    g.add_argument("--shading", action="store_true", default=None, help="gradient shading (Blinn-Phong headlight)")
+    g.add_argument("--early-termination", type=_early_termination, default=argparse.SUPPRESS, metavar="off|THRESHOLD",
+                   help="stop rays at this opacity (default 0.99); off renders exactly")
+    g.add_argument("--crop", type=_floats(6, "crop"), metavar="X0,X1,Y0,Y1,Z0,Z1", help="axis-aligned crop box")
+    g.add_argument("--crop-space", choices=("world", "voxel"), default="world", help="units of --crop")
+    g.add_argument("--background", default=None, help="black, white, #rrggbb or R,G,B in [0, 1]")
+    g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
+    g.add_argument("--tile", type=_size, default=(16, 16), metavar="WxH", help="task shape in pixels")
+
+
+# -- building what the options describe ---------------------------------------
+
+def load_volume(args: argparse.Namespace):
+    from . import datasets
+    from .io import open_volume
+    if args.demo and args.input:
+        raise SceneError("give either INPUT or --demo, not both")
+    if args.demo:
+        return datasets.demo(args.demo, args.demo_size)
+    if not args.input:
+        raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
+    options: dict[str, Any] = {}
+    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
+        v = getattr(args, key, None)
+        if v is not None:
+            options[key] = v
+    if args.dataset:
+        options["dataset"] = args.dataset
+    return open_volume(args.input, format=args.format, t=args.time_step, **options)
+
+
+def build_scene(args: argparse.Namespace, volume):
+    from .camera import Camera, DEFAULT_AZIMUTH, DEFAULT_ELEVATION
+    from .render import default_transfer_function, method_info
+    from .scene import Scene
+    from .transfer import TransferFunction
+    w, h = args.size
+    scene = Scene.load(args.scene) if args.scene else None
+    if scene is not None:
+        camera, tf = scene.camera, scene.transfer_function
+        if args.size != (512, 512):
+            scene.width, scene.height = w, h
+    else:
+        camera = tf = None
+    if camera is None or args.azimuth is not None or args.elevation is not None or args.camera_position:
+        if args.camera_position:
+            focal = args.focal_point or volume.center
+            if args.orthographic:
+                camera = Camera(args.camera_position, focal, args.view_up, projection="orthographic",
+                                view_height=volume.diagonal)
+            else:
+                camera = Camera(args.camera_position, focal, args.view_up, fov=args.fov)
+        else:
+            camera = Camera.fit(volume, azimuth=DEFAULT_AZIMUTH if args.azimuth is None else args.azimuth,
+                                elevation=DEFAULT_ELEVATION if args.elevation is None else args.elevation,
+                                fov=args.fov, projection="orthographic" if args.orthographic else "perspective",
+                                aspect=w / h)
+    if args.zoom != 1.0:
+        camera = camera.zoom(args.zoom)
+    if tf is None or args.preset or args.domain or args.max_opacity is not None:
+        domain = args.domain
+        if domain is None:
+            domain = default_transfer_function(volume).domain
+        if args.preset or args.max_opacity is not None or args.opacity != "ramp":
+            tf = TransferFunction.preset(args.preset or "grayscale", domain, args.opacity,
+                                         0.15 if args.max_opacity is None else args.max_opacity)
+        else:
+            tf = TransferFunction.default(domain)
+    if scene is None:
+        scene = Scene(camera=camera, transfer_function=tf, width=w, height=h)
+    scene.camera, scene.transfer_function = camera, tf
+    if args.method is not None:
+        scene.method = method_info(args.method)["name"]
+    if args.step is not None:
+        scene.step = args.step
+    if args.shading:
+        scene.shading = True
+    if hasattr(args, "early_termination"):
+        scene.early_termination = args.early_termination
+    if args.crop is not None:
+        c = args.crop
+        scene.crop = ((c[0], c[2], c[4]), (c[1], c[3], c[5]))
+        scene.crop_space = args.crop_space
+    if args.background is not None:
+        bg = args.background
+        scene.background = _floats(3, "background")(bg) if "," in bg else bg
+    return scene
+
+
+class Progress:
+    """A one-line progress bar on stderr, shown only for renders longer than half a second."""
+
+    def __init__(self, label: str, enabled: bool) -> None:
+        self.label = label
+        self.enabled = enabled and sys.stderr.isatty()
+        self.start = time.perf_counter()
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled or total <= 0:
+            return
+        elapsed = time.perf_counter() - self.start
+        if elapsed < 0.5 and not self.shown:
+            return
+        self.shown = True
+        frac = done / total
+        bar = "#" * int(30 * frac)
+        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {elapsed:5.1f}s, ~{eta:4.1f}s left")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.shown:
+            sys.stderr.write("\r" + " " * 79 + "\r")
+            sys.stderr.flush()
+
+
+def _check_output(path: str, args: argparse.Namespace) -> str:
+    out = os.path.abspath(path)
+    if not out.lower().endswith(".png"):
+        raise SceneError(f"{path}: output images are PNG; give a path ending in .png")
+    if args.input and os.path.exists(args.input) and os.path.exists(out) and os.path.samefile(out, args.input):
+        raise SceneError(f"{path}: refusing to overwrite the input volume with the image")
+    parent = os.path.dirname(out)
+    if not os.path.isdir(parent):
+        raise SceneError(f"{path}: folder {parent} does not exist")
+    return out
+
+
+# -- commands ------------------------------------------------------------------
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from .image import Image  # noqa: F401  (documents the result type)
+    out = _check_output(args.output, args)
+    volume = load_volume(args)
+    scene = build_scene(args, volume)
+    bar = Progress("rendering", not args.quiet)
+    t0 = time.perf_counter()
+    try:
+        img = scene.render(volume, threads=args.threads, tile=args.tile, progress=bar)
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    img.save(out, background=scene.background)
+    if args.save_scene:
+        scene.save(args.save_scene)
+    if not args.quiet:
+        st = img.stats
+        rate = st["samples"] / st["seconds"] / 1e6 if st["seconds"] > 0 else float("nan")
+        print(f"{out}: {img.width}x{img.height} {scene.method} of {volume!r} in "
+              f"{elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, {st['samples'] / 1e6:.1f} M samples, "
+              f"{rate:.0f} M samples/s)")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    import numpy as np
+    volume = load_volume(args)
+    lo, hi = volume.value_range
+    src = volume.source
+    info: dict[str, Any] = {
+        "name": volume.name, "dims": list(volume.dims), "dtype": str(volume.dtype),
+        "spacing": list(volume.spacing), "origin": list(volume.origin),
+        "bounds": [list(b) for b in volume.bounds], "value_range": [lo, hi], "nan_voxels": volume.nan_count,
+        "bytes": int(volume.array.nbytes), "format": getattr(src, "format", None),
+        "time_steps": getattr(src, "n_steps", 1),
+    }
+    bins = 16
+    if math.isfinite(lo) and math.isfinite(hi) and hi > lo:
+        hist = volume.native().histogram(lo, hi, bins)
+        info["histogram"] = {"bins": bins, "edges": np.linspace(lo, hi, bins + 1).tolist(),
+                             "counts": hist.tolist()}
+        total = int(hist.sum())
+        cum = np.cumsum(hist)
+        info["percentiles"] = {str(q): float(lo + (hi - lo) * (np.searchsorted(cum, q / 100 * total) + 0.5) / bins)
+                               for q in (1, 50, 99)}
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"{volume.name or args.input}")
+    print(f"  dims (x, y, z)   {volume.dims[0]} x {volume.dims[1]} x {volume.dims[2]}"
+          f"  ({info['bytes'] / 2**20:.1f} MiB, {info['dtype']})")
+    print(f"  spacing          {', '.join(f'{s:g}' for s in volume.spacing)}")
+    print(f"  origin           {', '.join(f'{o:g}' for o in volume.origin)}")
+    print(f"  value range      {lo:g} .. {hi:g}" + (f"  ({volume.nan_count} NaN voxels)" if volume.nan_count else ""))
+    if info["time_steps"] != 1:
+        print(f"  time steps       {info['time_steps']}")
+    if "histogram" in info:
+        counts = info["histogram"]["counts"]
+        peak = max(counts) or 1
+        print("  histogram")
+        for i, c in enumerate(counts):
+            a = info["histogram"]["edges"][i]
+            print(f"    {a:>12.4g}  {'#' * max(0, round(40 * c / peak)):<40} {c}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench, print_table
+    records = run_bench(sizes=args.sizes, reps=args.reps, threads=args.threads, scenes=args.scenes,
+                        volume_size=args.volume_size)
+    print_table(records)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"records": records}, fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
+COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
+    "render": (cmd_render, "render a volume to a PNG image"),
+    "info": (cmd_info, "describe a volume: dims, dtype, spacing, value range, histogram"),
+    "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
+}
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    r = sub.add_parser("render", help=COMMANDS["render"][1], description=COMMANDS["render"][1])
+    add_input_options(r)
+    r.add_argument("-o", "--output", required=True, help="output PNG file")
+    r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    add_render_options(r)
+    i = sub.add_parser("info", help=COMMANDS["info"][1], description=COMMANDS["info"][1])
+    add_input_options(i)
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
+    b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
+                   help="image sizes, e.g. 512x512,1024x1024")
+    b.add_argument("--reps", type=_positive_int, default=5, help="timed renders per scene")
+    b.add_argument("--threads", type=_positive_int, default=None)
+    b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
+    b.add_argument("--json", metavar="FILE", help="write the records as JSON")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    func = COMMANDS[args.command][0]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            warnings.formatwarning = lambda m, c, f, l, line=None: f"diaphane: warning: {m}\n"
+            return func(args)
+    except KeyboardInterrupt:
+        print("diaphane: interrupted", file=sys.stderr)
+        return 130
+    except (DiaphaneError, OSError, ValueError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"diaphane: error: {msg}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        if args.debug:
+            raise
+        print(f"diaphane: error: {exc} (an optional dependency is missing)", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
