@@ -97,22 +97,26 @@ def ct_phantom(n: int = 128, dtype=np.int16) -> Volume:
     out = np.empty((nz, n, n), dt)
     yy, xx = np.meshgrid(xs, xs, indexing="ij")
     rng = np.random.default_rng(7)
+    voxel = 2.0 / (n - 1)  # one voxel in the phantom's [-1, 1] units
+
+    def coverage(q, radius):
+        # partial-volume coverage of an ellipsoid boundary, about one voxel wide:
+        # smooth edges, as a scanner's point spread gives, and no staircase
+        d = (np.sqrt(q) - 1.0) * radius
+        return np.clip(0.5 - d / voxel, 0.0, 1.0)
+
     for k, z in enumerate(zs):
         slab = np.full((n, n), -1000.0)
-        inside_skull = None
+        # soft tissue (skin and fat) around the skull
+        shell = coverage((xx / 0.73) ** 2 + (yy / 0.96) ** 2 + (z / 0.86) ** 2, 0.73)
+        slab += shell * (-80.0 + 1000.0)
         for (cx, cy, cz), (a, b, c), rot, hu in _HEAD:
             th = math.radians(rot)
             dx, dy = xx - cx, yy - cy
             u = dx * math.cos(th) + dy * math.sin(th)
             v = -dx * math.sin(th) + dy * math.cos(th)
-            m = (u / a) ** 2 + (v / b) ** 2 + ((z - cz) / c) ** 2 <= 1.0
-            if inside_skull is None:
-                inside_skull = m
-            slab[m] = hu
-        # soft tissue (skin/fat) shell just outside the skull
-        a, b, c = 0.73, 0.96, 0.86
-        shell = ((xx / a) ** 2 + (yy / b) ** 2 + (z / c) ** 2 <= 1.0) & ~inside_skull
-        slab[shell] = -80.0
+            m = coverage((u / a) ** 2 + (v / b) ** 2 + ((z - cz) / c) ** 2, min(a, b, c))
+            slab = slab * (1.0 - m) + hu * m
         slab += rng.normal(0.0, 4.0, slab.shape) * (slab > -900)
         out[k] = np.rint(slab).astype(dt) if dt.kind == "i" else slab
     return Volume(out, spacing=(sx, sx, sz), origin=(0.0, 0.0, 0.0), name=f"ct-phantom-{n}")

@@ -570,11 +570,18 @@ pub fn render<T: Voxel>(
 
     let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, shade, threshold, shading };
     let isa = isa();
-    tiles.par_iter().with_max_len(1).for_each(|tile| {
-        if control.cancel.load(Ordering::Relaxed) {
-            return;
+    // Tiles are taken in scan order from one shared counter, so the tiles being
+    // rendered at any moment are neighbours and share the voxels they touch in
+    // the last-level cache (splitting the list in halves, as a parallel iterator
+    // does, sends the threads to distant parts of the volume).
+    let next = AtomicUsize::new(0);
+    let workers = rayon::current_num_threads().min(tiles.len()).max(1);
+    (0..workers).into_par_iter().for_each(|_| loop {
+        let i = next.fetch_add(1, Ordering::Relaxed);
+        if i >= tiles.len() || control.cancel.load(Ordering::Relaxed) {
+            break;
         }
-        let (samples, rays) = job.run(tile, isa);
+        let (samples, rays) = job.run(&tiles[i], isa);
         stats_samples.fetch_add(samples, Ordering::Relaxed);
         stats_rays.fetch_add(rays, Ordering::Relaxed);
         control.tiles_done.fetch_add(1, Ordering::Relaxed);

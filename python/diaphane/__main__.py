@@ -1,0 +1,7 @@
+"""``python -m diaphane`` is the ``diaphane`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

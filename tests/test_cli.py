@@ -1,0 +1,114 @@
+"""The command line: renders, info, bench, and one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run(*args, cwd=None):
+    r = subprocess.run([sys.executable, "-m", "diaphane", *map(str, args)], capture_output=True, text=True,
+                       cwd=cwd, timeout=300)
+    return r.returncode, r.stdout, r.stderr
+
+
+def png_size(path):
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def assert_one_line_error(rc, err, *words):
+    assert rc == 2, err
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_render_demo(tmp_path):
+    out = tmp_path / "ml.png"
+    rc, so, se = run("render", "--demo", "marschner-lobb", "--demo-size", 32, "--size", "64x48", "-o", out,
+                     "--preset", "viridis", "--shading", "--method", "composite", "--early-termination", "off")
+    assert rc == 0, se
+    assert png_size(out) == (64, 48)
+    assert "64x48" in so and "ms" in so
+
+
+def test_render_file_with_scene_round_trip(tmp_path):
+    arr = (np.random.default_rng(0).random((10, 12, 14)) * 200).astype(np.uint8)
+    np.save(tmp_path / "vol.npy", arr)
+    scene = tmp_path / "scene.json"
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    rc, _, se = run("render", tmp_path / "vol.npy", "-o", a, "--size", "40x30", "--azimuth", 60, "--elevation",
+                    -10, "--method", "mip", "--save-scene", scene, "--crop", "1,12,0,10,2,9", "--crop-space", "voxel")
+    assert rc == 0, se
+    rc, _, se = run("render", tmp_path / "vol.npy", "-o", b, "--scene", scene)
+    assert rc == 0, se
+    assert open(a, "rb").read() == open(b, "rb").read()
+    assert json.loads(scene.read_text())["settings"]["method"] == "mip"
+
+
+def test_info(tmp_path):
+    rc, so, se = run("info", "--demo", "ct-phantom", "--demo-size", 16)
+    assert rc == 0, se
+    assert "16 x 16 x 12" in so and "int16" in so and "histogram" in so
+    rc, so, _ = run("info", "--demo", "marschner-lobb", "--demo-size", 8, "--json")
+    info = json.loads(so)
+    assert info["dims"] == [8, 8, 8] and info["dtype"] == "float32"
+
+
+def test_bench_writes_json(tmp_path):
+    out = tmp_path / "bench.json"
+    rc, so, se = run("bench", "--reps", 1, "--volume-size", 24, "--sizes", "32x32", "--scenes",
+                     "ml-composite,ml-mip", "--json", out)
+    assert rc == 0, se
+    recs = json.loads(out.read_text())["records"]
+    assert {r["scene"] for r in recs} == {"ml-composite", "ml-mip"}
+    assert all(r["median_s"] > 0 and r["samples"] > 0 for r in recs)
+
+
+@pytest.mark.parametrize("args, words", [
+    (("render", "nope.nii", "-o", "x.png"), ["nope.nii"]),
+    (("render", "-o", "x.png"), ["no input"]),
+    (("render", "--demo", "teapot", "-o", "x.png"), ["teapot"]),
+    (("render", "--demo", "ml", "-o", "x.jpg"), ["PNG"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--size", "0x10"), ["size"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--method", "xray-vision"), ["xray-vision"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--preset", "unicorn"), ["unicorn"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--early-termination", "2"), ["early termination"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--crop", "1,2,3"), ["crop"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--scene", "missing.json"), ["missing.json"]),
+    (("render", "--demo", "ml", "-o", "no/such/folder/x.png"), ["does not exist"]),
+    (("info", "nope.raw"), ["nope.raw"]),
+    (("frobnicate",), ["invalid choice"]),
+])
+def test_errors_are_one_line(tmp_path, args, words):
+    rc, _, err = run(*args, cwd=tmp_path)
+    assert_one_line_error(rc, err, *words)
+
+
+def test_bad_raw_input_is_one_line(tmp_path):
+    raw = tmp_path / "v.raw"
+    raw.write_bytes(b"\0" * 1000)
+    (tmp_path / "v.json").write_text(json.dumps({"dims": [10, 10, 11], "dtype": "uint8"}))
+    rc, _, err = run("render", raw, "-o", tmp_path / "x.png")
+    assert_one_line_error(rc, err, "v.raw", "1100", "1000")
+    (tmp_path / "v.json").write_text(json.dumps({"dims": [100000, 100000, 100000], "dtype": "uint16"}))
+    rc, _, err = run("info", raw)
+    assert_one_line_error(rc, err, "v.raw")
+
+
+def test_output_never_overwrites_the_input(tmp_path):
+    src = tmp_path / "in.png"
+    src.write_bytes(b"not really a volume")
+    rc, _, err = run("render", src, "-o", src, "--format", "raw", "--dims", "2,2,2", "--dtype", "uint8")
+    assert_one_line_error(rc, err, "overwrite")
+    assert src.read_bytes() == b"not really a volume"
