@@ -60,6 +60,10 @@ fn main() {
     let mut params = RenderParams::new(cam, size, size);
     params.early_termination = std::env::var("EXACT").is_err().then_some(0.99);
     params.shading = std::env::var("SHADE").is_ok().then(Default::default);
+    if let Ok(t) = std::env::var("TILE") {
+        let t: u32 = t.parse().expect("TILE is a number");
+        params.tile = [t, t];
+    }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let prep = Prepared { cells: &cells, table: &table, classes: &classes };
     for _ in 0..reps {

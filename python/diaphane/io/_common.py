@@ -558,3 +558,32 @@ class MappedSource(ReaderSource):
     def _read(self, box: Box, t: int) -> np.ndarray:
         (x0, x1), (y0, y1), (z0, z1) = box
         return to_native(self._mapped()[t, z0:z1, y0:y1, x0:x1])
+
+    def read_brick(self, box: Sequence[Sequence[int]] | None = None, t: int = 0) -> np.ndarray:
+        """Read a sub-box with plain file reads, one z-plane's row block at a time,
+        instead of through the map: pages of the file outside the box (a brick
+        split along x shares every page with its neighbours) never enter this
+        process's memory."""
+        data_path, dt, offset, shape, time_axis, order = self._map_args
+        if order != "C" or not (len(shape) == 3 or time_axis == 0):
+            return super().read_brick(box, t)
+        b = check_box(box, self.dims, self.path)
+        if not 0 <= int(t) < self.n_steps:
+            raise DataError(f"{self.path}: time step {t} out of range (0..{self.n_steps - 1})")
+        (x0, x1), (y0, y1), (z0, z1) = b
+        nx, ny, nz = self.dims
+        item = dt.itemsize
+        out = np.empty((z1 - z0, y1 - y0, x1 - x0), dt.newbyteorder("="))
+        block = np.empty((y1 - y0, nx), dt)
+        raw = block.view(np.uint8).reshape(-1)
+        with open(data_path, "rb", buffering=0) as fh:
+            for k in range(z0, z1):
+                pos = offset + ((int(t) * nz + k) * ny + y0) * nx * item
+                got = os.preadv(fh.fileno(), [raw], pos) if hasattr(os, "preadv") else None
+                if got is None:
+                    fh.seek(pos)
+                    got = fh.readinto(raw)
+                if got != raw.nbytes:
+                    raise DataError(f"{self.path}: short read at byte {pos} ({got} of {raw.nbytes})")
+                out[k - z0] = block[:, x0:x1]
+        return out

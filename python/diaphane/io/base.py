@@ -73,6 +73,11 @@ class Source:
             raise DataError(f"{self.path}: time step {t} out of range (0..{self.n_steps - 1})")
         return self._read(b, int(t))
 
+    def read_brick(self, box: Sequence[Sequence[int]] | None = None, t: int = 0) -> np.ndarray:
+        """Read a sub-box into a compact array of its own (what a rank of a
+        distributed run keeps): its memory is about the box, not the volume."""
+        return np.ascontiguousarray(self.read(box, t))
+
     def _read(self, box: Box, t: int) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 

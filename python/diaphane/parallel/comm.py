@@ -1,0 +1,365 @@
+"""Communicators: the small protocol every parallel schedule is written against.
+
+Two implementations:
+
+* :class:`MPIComm`: MPI through mpi4py, buffer-based for pixels (``Isend`` /
+  ``Irecv`` of uint8 numpy buffers; only small metadata is pickled, in the
+  collectives), the production transport under ``mpiexec``;
+* :class:`ThreadComm`: N ranks as threads of one process, for tests and for
+  simulating schedules at large N; it counts bytes and messages exactly.
+
+Both count ``bytes_sent``, ``bytes_recv``, ``messages_sent`` and the seconds
+spent blocked in waits.  A failure on one rank ends every rank's waits with a
+:class:`~diaphane.errors.ParallelError` naming the rank and the cause.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from ..errors import ParallelError
+
+
+@dataclass
+class Counters:
+    bytes_sent: int = 0
+    bytes_recv: int = 0
+    messages_sent: int = 0
+    messages_recv: int = 0
+    wait_seconds: float = 0.0
+
+    def snapshot(self) -> dict:
+        return dict(bytes_sent=self.bytes_sent, bytes_recv=self.bytes_recv, messages_sent=self.messages_sent,
+                    messages_recv=self.messages_recv, wait_seconds=self.wait_seconds)
+
+
+class Request(Protocol):
+    def wait(self) -> int:
+        """Complete; returns the number of bytes transferred."""
+
+
+class Comm(Protocol):
+    rank: int
+    size: int
+    counters: Counters
+
+    def isend(self, buf: np.ndarray, dest: int, tag: int) -> Request: ...
+    def irecv(self, buf: np.ndarray, source: int, tag: int) -> Request: ...
+    def waitany(self, requests: Sequence[Request]) -> tuple[int, int]: ...
+    def waitall(self, requests: Sequence[Request]) -> None: ...
+    def allgather(self, obj: Any) -> list: ...
+    def bcast(self, obj: Any, root: int = 0) -> Any: ...
+    def barrier(self) -> None: ...
+    def abort(self, message: str) -> None: ...
+
+
+# -- in-process ranks ------------------------------------------------------------
+
+class _World:
+    """Shared state of N thread ranks: mailboxes, collectives and the failure flag."""
+
+    def __init__(self, size: int, timeout: float) -> None:
+        self.size = size
+        self.timeout = timeout
+        self.cond = threading.Condition()
+        self.boxes: dict[tuple[int, int, int], deque] = defaultdict(deque)
+        self.failed: tuple[int, str] | None = None
+        self.gen: dict[str, int] = defaultdict(int)
+        self.slots: dict[tuple[str, int], dict[int, Any]] = defaultdict(dict)
+
+    def check(self) -> None:
+        if self.failed is not None:
+            rank, msg = self.failed
+            raise ParallelError(f"rank {rank} failed: {msg}")
+
+    def wait_for(self, ready: Callable[[], bool], what: str, rank: int) -> None:
+        deadline = time.monotonic() + self.timeout
+        while not ready():
+            self.check()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.failed = self.failed or (rank, f"timed out after {self.timeout:g} s waiting for {what}")
+                self.cond.notify_all()
+                self.check()
+            self.cond.wait(min(left, 0.25))
+        self.check()
+
+
+class _Done:
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def wait(self) -> int:
+        return self.n
+
+
+class _ThreadRecv:
+    def __init__(self, comm: "ThreadComm", buf: np.ndarray, source: int, tag: int) -> None:
+        self.comm, self.buf, self.key = comm, buf, (source, comm.rank, tag)
+        self.n: int | None = None
+
+    def _try(self) -> bool:
+        """Complete if a message is there (call with the world's lock held)."""
+        box = self.comm.world.boxes.get(self.key)
+        if self.n is None and box:
+            data = box.popleft()
+            if len(data) > self.buf.nbytes:
+                raise ParallelError(f"rank {self.comm.rank}: message of {len(data)} bytes from rank "
+                                    f"{self.key[0]} does not fit a {self.buf.nbytes}-byte buffer")
+            self.buf.view(np.uint8).reshape(-1)[:len(data)] = np.frombuffer(data, np.uint8)
+            self.n = len(data)
+            c = self.comm.counters
+            c.bytes_recv += self.n
+            c.messages_recv += 1
+        return self.n is not None
+
+    def wait(self) -> int:
+        self.comm.waitall([self])
+        return self.n  # type: ignore[return-value]
+
+
+class ThreadComm:
+    """One rank of an in-process world (see :func:`run_threads`)."""
+
+    def __init__(self, world: _World, rank: int) -> None:
+        self.world = world
+        self.rank = rank
+        self.size = world.size
+        self.counters = Counters()
+
+    def isend(self, buf: np.ndarray, dest: int, tag: int) -> _Done:
+        data = np.ascontiguousarray(buf).view(np.uint8).reshape(-1).tobytes()
+        with self.world.cond:
+            self.world.check()
+            self.world.boxes[(self.rank, dest, tag)].append(data)
+            self.counters.bytes_sent += len(data)
+            self.counters.messages_sent += 1
+            self.world.cond.notify_all()
+        return _Done(len(data))
+
+    def irecv(self, buf: np.ndarray, source: int, tag: int) -> _ThreadRecv:
+        return _ThreadRecv(self, buf, source, tag)
+
+    def waitany(self, requests: Sequence[Any]) -> tuple[int, int]:
+        t0 = time.perf_counter()
+        found: list[tuple[int, int]] = []
+        pending = [(i, r) for i, r in enumerate(requests) if isinstance(r, _ThreadRecv)]
+
+        def ready() -> bool:
+            # the caller drops each request waitany returns, so a request completed
+            # by an earlier waitall/_try but not yet returned is returned now
+            for i, r in pending:
+                if r.n is not None or r._try():
+                    found.append((i, r.n))
+                    return True
+            return False
+
+        for i, r in enumerate(requests):
+            if isinstance(r, _Done):
+                return i, r.n
+        with self.world.cond:
+            self.world.wait_for(ready, "a message", self.rank)
+        self.counters.wait_seconds += time.perf_counter() - t0
+        return found[0]
+
+    def waitall(self, requests: Sequence[Any]) -> None:
+        t0 = time.perf_counter()
+        recvs = [r for r in requests if isinstance(r, _ThreadRecv)]
+        with self.world.cond:
+            self.world.wait_for(lambda: all(r.n is not None or r._try() for r in recvs), "messages", self.rank)
+        self.counters.wait_seconds += time.perf_counter() - t0
+
+    def _collective(self, kind: str, value: Any) -> dict[int, Any]:
+        w = self.world
+        with w.cond:
+            w.check()
+            g = w.gen[(kind, self.rank)]
+            w.gen[(kind, self.rank)] = g + 1
+            slot = w.slots[(kind, g)]
+            slot[self.rank] = value
+            w.cond.notify_all()
+            w.wait_for(lambda: len(slot) == w.size, f"the other ranks in {kind}", self.rank)
+            return dict(slot)
+
+    def allgather(self, obj: Any) -> list:
+        slot = self._collective("allgather", obj)
+        return [slot[r] for r in range(self.size)]
+
+    def bcast(self, obj: Any, root: int = 0) -> Any:
+        return self._collective("bcast", obj)[root]
+
+    def barrier(self) -> None:
+        self._collective("barrier", None)
+
+    def abort(self, message: str) -> None:
+        with self.world.cond:
+            self.world.failed = self.world.failed or (self.rank, message)
+            self.world.cond.notify_all()
+
+
+def run_threads(size: int, fn: Callable[..., Any], *args: Any, timeout: float = 120.0, **kwargs: Any) -> list:
+    """Run ``fn(comm, *args, **kwargs)`` on ``size`` thread ranks; returns their results.
+
+    If a rank raises, the others are released from their waits and a
+    :class:`ParallelError` naming the first failing rank and its cause is raised.
+    """
+    if int(size) < 1:
+        raise ParallelError(f"need at least one rank, got {size}")
+    world = _World(int(size), timeout)
+    results: list[Any] = [None] * world.size
+    errors: dict[int, BaseException] = {}
+
+    def body(rank: int) -> None:
+        comm = ThreadComm(world, rank)
+        try:
+            results[rank] = fn(comm, *args, **kwargs)
+        except BaseException as exc:  # noqa: BLE001 - reported below with the rank
+            errors[rank] = exc
+            if not isinstance(exc, ParallelError) or world.failed is None:
+                comm.abort(f"{type(exc).__name__}: {exc}")
+
+    threads = [threading.Thread(target=body, args=(r,), name=f"rank-{r}", daemon=True) for r in range(world.size)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        rank, msg = world.failed if world.failed else (min(errors), str(errors[min(errors)]))
+        first = errors.get(rank) or errors[min(errors)]
+        raise ParallelError(f"rank {rank} failed: {msg}") from first
+    return results
+
+
+# -- MPI -------------------------------------------------------------------------
+
+class _MPIRequest:
+    def __init__(self, req: Any, nbytes: int | None, comm: "MPIComm") -> None:
+        self.req, self.nbytes, self.comm = req, nbytes, comm
+
+    def wait(self) -> int:
+        from mpi4py import MPI
+        st = MPI.Status()
+        t0 = time.perf_counter()
+        self.req.Wait(st)
+        self.comm.counters.wait_seconds += time.perf_counter() - t0
+        return self.nbytes if self.nbytes is not None else st.Get_count(MPI.BYTE)
+
+
+class MPIComm:
+    """MPI through mpi4py; pixels travel as raw byte buffers, never pickled."""
+
+    def __init__(self, comm: Any = None) -> None:
+        from mpi4py import MPI
+        self.MPI = MPI
+        self.comm = comm if comm is not None else MPI.COMM_WORLD
+        self.rank = self.comm.Get_rank()
+        self.size = self.comm.Get_size()
+        self.counters = Counters()
+
+    def isend(self, buf: np.ndarray, dest: int, tag: int) -> _MPIRequest:
+        b = np.ascontiguousarray(buf).view(np.uint8).reshape(-1)
+        self.counters.bytes_sent += b.nbytes
+        self.counters.messages_sent += 1
+        r = _MPIRequest(self.comm.Isend([b, self.MPI.BYTE], dest=dest, tag=tag), b.nbytes, self)
+        r.buf = b  # keep the buffer alive until the send completes
+        return r
+
+    def irecv(self, buf: np.ndarray, source: int, tag: int) -> _MPIRequest:
+        b = buf.view(np.uint8).reshape(-1)
+        return _MPIRequest(self.comm.Irecv([b, self.MPI.BYTE], source=source, tag=tag), None, self)
+
+    def waitany(self, requests: Sequence[_MPIRequest]) -> tuple[int, int]:
+        st = self.MPI.Status()
+        t0 = time.perf_counter()
+        i = self.MPI.Request.Waitany([r.req for r in requests], st)
+        self.counters.wait_seconds += time.perf_counter() - t0
+        r = requests[i]
+        n = r.nbytes if r.nbytes is not None else st.Get_count(self.MPI.BYTE)
+        if r.nbytes is None:
+            self.counters.bytes_recv += n
+            self.counters.messages_recv += 1
+        return i, n
+
+    def waitall(self, requests: Sequence[_MPIRequest]) -> None:
+        t0 = time.perf_counter()
+        sts = [self.MPI.Status() for _ in requests]
+        self.MPI.Request.Waitall([r.req for r in requests], sts)
+        self.counters.wait_seconds += time.perf_counter() - t0
+        for r, st in zip(requests, sts):
+            if r.nbytes is None:
+                self.counters.bytes_recv += st.Get_count(self.MPI.BYTE)
+                self.counters.messages_recv += 1
+
+    def allgather(self, obj: Any) -> list:
+        return self.comm.allgather(obj)
+
+    def bcast(self, obj: Any, root: int = 0) -> Any:
+        return self.comm.bcast(obj, root=root)
+
+    def barrier(self) -> None:
+        self.comm.Barrier()
+
+    def abort(self, message: str) -> None:
+        import sys
+        sys.stderr.write(f"diaphane: error: rank {self.rank}: {message}\n")
+        sys.stderr.flush()
+        self.comm.Abort(1)
+
+
+class SelfComm:
+    """One rank, no launcher: collectives are identities, nothing is sent."""
+
+    rank = 0
+    size = 1
+
+    def __init__(self) -> None:
+        self.counters = Counters()
+
+    def isend(self, buf, dest, tag):  # pragma: no cover - a 1-rank schedule sends nothing
+        raise ParallelError("a single rank has nobody to send to")
+
+    irecv = isend
+
+    def waitany(self, requests):  # pragma: no cover
+        raise ParallelError("a single rank waits for nobody")
+
+    def waitall(self, requests) -> None:
+        if requests:  # pragma: no cover
+            raise ParallelError("a single rank waits for nobody")
+
+    def allgather(self, obj):
+        return [obj]
+
+    def bcast(self, obj, root=0):
+        return obj
+
+    def barrier(self) -> None:
+        pass
+
+    def abort(self, message: str) -> None:
+        raise ParallelError(f"rank 0 failed: {message}")
+
+
+def launched_under_mpi() -> bool:
+    """True when this process was started by an MPI launcher with more than one rank."""
+    import os
+    keys = ("PMI_SIZE", "PMIX_RANK", "OMPI_COMM_WORLD_SIZE", "MPI_LOCALNRANKS", "PMI_RANK")
+    if not any(k in os.environ for k in keys):
+        return False
+    try:
+        from mpi4py import MPI
+    except ImportError:
+        return False
+    return MPI.COMM_WORLD.Get_size() > 1
+
+
+def world() -> Comm:
+    """The communicator of this run: MPI's world under a launcher, else a single rank."""
+    return MPIComm() if launched_under_mpi() else SelfComm()
+

@@ -1,0 +1,26 @@
+"""Serial gather: every rank sends what it drew to the display rank, which
+composites all of it in visibility order (the reference; ≈ (N−1) images to one rank)."""
+
+from __future__ import annotations
+
+from .plan import EMPTY, Layout, Plan, Round, Transfer, is_empty
+
+NAME = "serial"
+
+
+def plan(rects, order, size, root: int = 0, **_) -> Plan:
+    lay = Layout(rects, order, size)
+    rnd = Round()
+    rnd.expect[root] = []
+    for p, r in enumerate(lay.order):
+        if r == root:
+            continue
+        rnd.expect[root].append((r, (p, p + 1)))
+        if not is_empty(lay.rects[r]):
+            rnd.transfers.append(Transfer(r, root, lay.rects[r], (p, p + 1)))
+    for r in lay.order:
+        rnd.keep[r] = lay.union if r == root else EMPTY
+        rnd.span[r] = (0, lay.n) if r == root else (lay.position(r), lay.position(r) + 1)
+    return lay.plan(NAME, [rnd] if lay.n > 1 else [], {r: (lay.union if r == root else EMPTY) for r in lay.order},
+                    root=root)
+
