@@ -141,6 +141,15 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--background", default=None, help="black, white, #rrggbb or R,G,B in [0, 1]")
     g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
     g.add_argument("--tile", type=_size, default=(16, 16), metavar="WxH", help="task shape in pixels")
+    g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
+    g.add_argument("--parallel", choices=("sort-last",), default=None,
+                   help="sort-last: every rank renders its brick, partial images are composited")
+    g.add_argument("--composite", default="auto", metavar="STRATEGY",
+                   help="serial, direct-send, binary-swap, radix-k, tree or auto (default)")
+    g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
+    g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
+    g.add_argument("--ranks", type=_positive_int, default=1,
+                   help="without mpiexec: run this many ranks as threads of one process")
 
 
 # -- building what the options describe ---------------------------------------
@@ -264,9 +273,82 @@ def _check_output(path: str, args: argparse.Namespace) -> str:
 
 # -- commands ------------------------------------------------------------------
 
+class _Domain:
+    """What the scene needs of a volume that no rank holds whole: bounds and the
+    global value range (reduced across the ranks)."""
+
+    def __init__(self, renderer) -> None:
+        import math as _m
+        lo = tuple(renderer.origin)
+        hi = tuple(o + (n - 1) * s for o, n, s in zip(renderer.origin, renderer.dims, renderer.spacing))
+        self.bounds = (lo, hi)
+        self.center = tuple(0.5 * (a + b) for a, b in zip(lo, hi))
+        self.diagonal = _m.dist(lo, hi)
+        self.value_range = renderer.value_range()
+        self.dims, self.spacing, self.origin = renderer.dims, renderer.spacing, renderer.origin
+
+    def __repr__(self) -> str:
+        return f"<volume dims={self.dims} in bricks>"
+
+
+def load_source(args: argparse.Namespace):
+    """The volume as a source each rank reads its brick from (a demo volume is
+    generated on every rank)."""
+    from . import datasets
+    from .io import open_source
+    if args.demo and args.input:
+        raise SceneError("give either INPUT or --demo, not both")
+    if args.demo:
+        return datasets.demo(args.demo, args.demo_size)
+    if not args.input:
+        raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
+    options: dict[str, Any] = {}
+    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
+        v = getattr(args, key, None)
+        if v is not None:
+            options[key] = v
+    if args.dataset:
+        options["dataset"] = args.dataset
+    return open_source(args.input, format=args.format, **options)
+
+
+def _sort_last_rank(comm, args: argparse.Namespace, out: str) -> int:
+    from .parallel.sortlast import SortLastRenderer
+    t0 = time.perf_counter()
+    renderer = SortLastRenderer(comm, load_source(args), split=args.split, t=args.time_step)
+    domain = _Domain(renderer)
+    scene = build_scene(args, domain)
+    options = {"k": args.radix_k} if args.radix_k else {}
+    img = renderer.render(scene.camera, scene.transfer_function, scene.width, scene.height,
+                          strategy=args.composite, method=scene.method, step=scene.step, shading=scene.shading,
+                          early_termination=scene.early_termination, crop=scene.crop, crop_space=scene.crop_space,
+                          threads=args.threads, options=options)
+    if img is not None:
+        img.save(out, background=scene.background)
+        if args.save_scene:
+            scene.save(args.save_scene)
+        if not args.quiet:
+            rec = img.stats["sort_last"]
+            print(f"{out}: {img.width}x{img.height} {scene.method} of {domain!r} on {comm.size} ranks "
+                  f"({img.stats['strategy']}) in {(time.perf_counter() - t0) * 1e3:.0f} ms "
+                  f"(rank 0: render {rec['render'] * 1e3:.0f} ms, composite {rec['composite'] * 1e3:.0f} ms, "
+                  f"gather {rec['gather'] * 1e3:.0f} ms)")
+    return 0
+
+
+def render_parallel(args: argparse.Namespace, out: str) -> int:
+    from .parallel.comm import guarded, run_threads, world
+    comm = world()
+    if comm.size == 1 and args.ranks > 1:
+        run_threads(args.ranks, _sort_last_rank, args, out)
+        return 0
+    return guarded(comm, _sort_last_rank, comm, args, out)
+
+
 def cmd_render(args: argparse.Namespace) -> int:
-    from .image import Image  # noqa: F401  (documents the result type)
     out = _check_output(args.output, args)
+    if args.parallel:
+        return render_parallel(args, out)
     volume = load_volume(args)
     scene = build_scene(args, volume)
     bar = Progress("rendering", not args.quiet)

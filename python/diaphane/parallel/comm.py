@@ -23,7 +23,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from ..errors import ParallelError
+from ..errors import DiaphaneError, ParallelError
 
 
 @dataclass
@@ -68,7 +68,10 @@ class _World:
         self.size = size
         self.timeout = timeout
         self.cond = threading.Condition()
+        # one condition per rank on the same lock: a message wakes its receiver only
+        self.conds = [threading.Condition(self.cond) for _ in range(size)]
         self.boxes: dict[tuple[int, int, int], deque] = defaultdict(deque)
+        self.arrived: list[deque] = [deque() for _ in range(size)]
         self.failed: tuple[int, str] | None = None
         self.gen: dict[str, int] = defaultdict(int)
         self.slots: dict[tuple[str, int], dict[int, Any]] = defaultdict(dict)
@@ -78,6 +81,10 @@ class _World:
             rank, msg = self.failed
             raise ParallelError(f"rank {rank} failed: {msg}")
 
+    def notify_everyone(self) -> None:
+        for c in self.conds:
+            c.notify_all()
+
     def wait_for(self, ready: Callable[[], bool], what: str, rank: int) -> None:
         deadline = time.monotonic() + self.timeout
         while not ready():
@@ -85,9 +92,9 @@ class _World:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.failed = self.failed or (rank, f"timed out after {self.timeout:g} s waiting for {what}")
-                self.cond.notify_all()
+                self.notify_everyone()
                 self.check()
-            self.cond.wait(min(left, 0.25))
+            self.conds[rank].wait(min(left, 0.25))
         self.check()
 
 
@@ -104,20 +111,15 @@ class _ThreadRecv:
         self.comm, self.buf, self.key = comm, buf, (source, comm.rank, tag)
         self.n: int | None = None
 
-    def _try(self) -> bool:
-        """Complete if a message is there (call with the world's lock held)."""
-        box = self.comm.world.boxes.get(self.key)
-        if self.n is None and box:
-            data = box.popleft()
-            if len(data) > self.buf.nbytes:
-                raise ParallelError(f"rank {self.comm.rank}: message of {len(data)} bytes from rank "
-                                    f"{self.key[0]} does not fit a {self.buf.nbytes}-byte buffer")
-            self.buf.view(np.uint8).reshape(-1)[:len(data)] = np.frombuffer(data, np.uint8)
-            self.n = len(data)
-            c = self.comm.counters
-            c.bytes_recv += self.n
-            c.messages_recv += 1
-        return self.n is not None
+    def _fill(self, data: bytes) -> None:
+        if len(data) > self.buf.nbytes:
+            raise ParallelError(f"rank {self.comm.rank}: message of {len(data)} bytes from rank "
+                                f"{self.key[0]} does not fit a {self.buf.nbytes}-byte buffer")
+        self.buf.view(np.uint8).reshape(-1)[:len(data)] = np.frombuffer(data, np.uint8)
+        self.n = len(data)
+        c = self.comm.counters
+        c.bytes_recv += self.n
+        c.messages_recv += 1
 
     def wait(self) -> int:
         self.comm.waitall([self])
@@ -125,44 +127,73 @@ class _ThreadRecv:
 
 
 class ThreadComm:
-    """One rank of an in-process world (see :func:`run_threads`)."""
+    """One rank of an in-process world (see :func:`run_threads`).
+
+    Messages go to per-(source, destination, tag) mailboxes; the receiver is
+    told which mailbox got a message, so matching costs O(1) per message even
+    with hundreds of ranks.
+    """
 
     def __init__(self, world: _World, rank: int) -> None:
         self.world = world
         self.rank = rank
         self.size = world.size
         self.counters = Counters()
+        self._posted: dict[tuple[int, int, int], deque] = defaultdict(deque)
+        self._done: list[_ThreadRecv] = []
 
     def isend(self, buf: np.ndarray, dest: int, tag: int) -> _Done:
         data = np.ascontiguousarray(buf).view(np.uint8).reshape(-1).tobytes()
+        key = (self.rank, dest, tag)
         with self.world.cond:
             self.world.check()
-            self.world.boxes[(self.rank, dest, tag)].append(data)
+            self.world.boxes[key].append(data)
+            self.world.arrived[dest].append(key)
             self.counters.bytes_sent += len(data)
             self.counters.messages_sent += 1
-            self.world.cond.notify_all()
+            self.world.conds[dest].notify_all()
         return _Done(len(data))
 
     def irecv(self, buf: np.ndarray, source: int, tag: int) -> _ThreadRecv:
-        return _ThreadRecv(self, buf, source, tag)
+        r = _ThreadRecv(self, buf, source, tag)
+        with self.world.cond:
+            box = self.world.boxes.get(r.key)
+            if box:
+                r._fill(box.popleft())
+                self._done.append(r)
+            else:
+                self._posted[r.key].append(r)
+        return r
+
+    def _deliver(self) -> None:
+        """Match arrived messages to posted receives (call with the world's lock held)."""
+        arrived = self.world.arrived[self.rank]
+        while arrived:
+            key = arrived.popleft()
+            posted = self._posted.get(key)
+            if posted:
+                r = posted.popleft()
+                r._fill(self.world.boxes[key].popleft())
+                self._done.append(r)
 
     def waitany(self, requests: Sequence[Any]) -> tuple[int, int]:
+        for i, r in enumerate(requests):
+            if isinstance(r, _Done):
+                return i, r.n
         t0 = time.perf_counter()
+        index = {id(r): i for i, r in enumerate(requests)}
         found: list[tuple[int, int]] = []
-        pending = [(i, r) for i, r in enumerate(requests) if isinstance(r, _ThreadRecv)]
 
         def ready() -> bool:
-            # the caller drops each request waitany returns, so a request completed
-            # by an earlier waitall/_try but not yet returned is returned now
-            for i, r in pending:
-                if r.n is not None or r._try():
+            self._deliver()
+            for j, r in enumerate(self._done):
+                i = index.get(id(r))
+                if i is not None:
+                    del self._done[j]
                     found.append((i, r.n))
                     return True
             return False
 
-        for i, r in enumerate(requests):
-            if isinstance(r, _Done):
-                return i, r.n
         with self.world.cond:
             self.world.wait_for(ready, "a message", self.rank)
         self.counters.wait_seconds += time.perf_counter() - t0
@@ -171,8 +202,15 @@ class ThreadComm:
     def waitall(self, requests: Sequence[Any]) -> None:
         t0 = time.perf_counter()
         recvs = [r for r in requests if isinstance(r, _ThreadRecv)]
+
+        def ready() -> bool:
+            self._deliver()
+            return all(r.n is not None for r in recvs)
+
         with self.world.cond:
-            self.world.wait_for(lambda: all(r.n is not None or r._try() for r in recvs), "messages", self.rank)
+            self.world.wait_for(ready, "messages", self.rank)
+            done = {id(r) for r in recvs}
+            self._done = [r for r in self._done if id(r) not in done]
         self.counters.wait_seconds += time.perf_counter() - t0
 
     def _collective(self, kind: str, value: Any) -> dict[int, Any]:
@@ -183,7 +221,8 @@ class ThreadComm:
             w.gen[(kind, self.rank)] = g + 1
             slot = w.slots[(kind, g)]
             slot[self.rank] = value
-            w.cond.notify_all()
+            if len(slot) == w.size:
+                w.notify_everyone()
             w.wait_for(lambda: len(slot) == w.size, f"the other ranks in {kind}", self.rank)
             return dict(slot)
 
@@ -200,7 +239,7 @@ class ThreadComm:
     def abort(self, message: str) -> None:
         with self.world.cond:
             self.world.failed = self.world.failed or (self.rank, message)
-            self.world.cond.notify_all()
+            self.world.notify_everyone()
 
 
 def run_threads(size: int, fn: Callable[..., Any], *args: Any, timeout: float = 120.0, **kwargs: Any) -> list:
@@ -344,6 +383,20 @@ class SelfComm:
 
     def abort(self, message: str) -> None:
         raise ParallelError(f"rank 0 failed: {message}")
+
+
+def guarded(comm: Comm, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """Run ``fn`` on this rank; on an exception, end the whole run with one line
+    naming this rank and the cause (MPI: ``Abort``, so no rank is left waiting)."""
+    try:
+        return fn(*args, **kwargs)
+    except KeyboardInterrupt:
+        comm.abort("interrupted")
+        raise
+    except Exception as exc:  # noqa: BLE001 - every failure ends the run, named
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        comm.abort(msg if isinstance(exc, DiaphaneError) else f"{type(exc).__name__}: {msg}")
+        raise
 
 
 def launched_under_mpi() -> bool:

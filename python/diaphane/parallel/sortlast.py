@@ -166,6 +166,7 @@ class SortLastRenderer:
             order = self.tree.visibility_order(camera, self.origin)
             plan = strat.plan(rects, order, (int(width), int(height)), root=root, **(options or {}))
             piece = execute(comm, plan, part, self.scratch)
+        counters_c = comm.counters.snapshot()
         with tl.stage("gather"):
             final = gather(comm, plan, piece, info["name"], root, self.scratch)
         image = None
@@ -182,6 +183,9 @@ class SortLastRenderer:
             "bytes_sent": c1["bytes_sent"] - counters0["bytes_sent"],
             "bytes_recv": c1["bytes_recv"] - counters0["bytes_recv"],
             "messages": c1["messages_sent"] - counters0["messages_sent"],
+            # of which the compositing itself (before the pieces are gathered)
+            "composite_bytes_sent": counters_c["bytes_sent"] - counters0["bytes_sent"],
+            "composite_bytes_recv": counters_c["bytes_recv"] - counters0["bytes_recv"],
             "samples": int((part.stats or {}).get("samples", 0)), "active_pixels": int(_active(part)),
             "rounds": len(plan.rounds), "timeline": list(tl.events), "width": int(width), "height": int(height),
         }

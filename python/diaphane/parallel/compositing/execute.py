@@ -179,8 +179,8 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None) 
             blend_into(cur, partial, src_in_front=True)
     for ri, rnd in enumerate(plan.rounds):
         tag = TAG_ROUND + ri
-        incoming = [t for t in rnd.transfers if t.dst == me]
-        outgoing = [t for t in rnd.transfers if t.src == me]
+        incoming = rnd.receives(me)
+        outgoing = rnd.sends(me)
         recv_reqs, recv_bufs = [], []
         for i, t in enumerate(incoming):
             buf = scratch.get(("recv", ri, i), max_message_bytes(t.rect, partial.kind))

@@ -76,6 +76,26 @@ class Round:
     #: per rank: span after the round
     span: dict[int, tuple[int, int]] = field(default_factory=dict)
 
+    def _index(self) -> tuple[dict, dict]:
+        idx = self.__dict__.get("_idx")
+        if idx is None or idx[2] != len(self.transfers):
+            by_src: dict[int, list[Transfer]] = {}
+            by_dst: dict[int, list[Transfer]] = {}
+            for t in self.transfers:
+                by_src.setdefault(t.src, []).append(t)
+                by_dst.setdefault(t.dst, []).append(t)
+            idx = (by_src, by_dst, len(self.transfers))
+            self.__dict__["_idx"] = idx
+        return idx[0], idx[1]
+
+    def sends(self, rank: int) -> list[Transfer]:
+        """Transfers ``rank`` sends this round."""
+        return self._index()[0].get(rank, [])
+
+    def receives(self, rank: int) -> list[Transfer]:
+        """Transfers ``rank`` receives this round."""
+        return self._index()[1].get(rank, [])
+
 
 @dataclass
 class Plan:

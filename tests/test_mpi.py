@@ -1,0 +1,130 @@
+"""Sort-last under a real ``mpiexec``: parallel equals serial for N = 2, 3, 4;
+a rank that raises or is killed ends the run with a clear error within 30 s;
+ranks that disagree on the scene are named; the CLI renders in parallel."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+
+pytestmark = pytest.mark.mpi
+
+
+def _have_mpi() -> str | None:
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        return "mpi4py is not installed (pip install mpi4py mpich)"
+    if not os.path.exists(MPIEXEC) and not shutil.which("mpiexec"):
+        return "no mpiexec next to the interpreter (pip install mpich)"
+    return None
+
+
+skip = _have_mpi()
+if skip:
+    pytestmark = [pytestmark, pytest.mark.skip(reason=skip)]
+
+
+def mpirun(n, *args, timeout=240):
+    exe = MPIEXEC if os.path.exists(MPIEXEC) else shutil.which("mpiexec")
+    env = dict(os.environ, RAYON_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    t0 = time.perf_counter()
+    r = subprocess.run([exe, "-n", str(n), sys.executable, *map(str, args)], capture_output=True, text=True,
+                       timeout=timeout, env=env)
+    return r.returncode, r.stdout, r.stderr, time.perf_counter() - t0
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_parallel_equals_serial_under_mpiexec(n):
+    rc, out, err, _ = mpirun(n, os.path.join(HERE, "mpi", "sortlast_check.py"))
+    assert rc == 0, out[-2000:] + err[-2000:]
+    lines = [l for l in out.splitlines() if f"N={n}" in l]
+    assert len(lines) == 5 * 9 * 2 and all(l.endswith("ok") for l in lines)
+
+
+@pytest.mark.parametrize("mode", ["raise", "kill"])
+def test_a_failing_rank_ends_the_run(mode):
+    rc, out, err, seconds = mpirun(3, os.path.join(HERE, "mpi", "sortlast_check.py"), "--fail", mode, 1,
+                                   timeout=60)
+    assert rc != 0
+    assert seconds < 30
+    text = out + err
+    if mode == "raise":
+        assert "rank 1: RuntimeError: injected failure" in text
+    else:
+        assert "Killed" in text or "signal 9" in text or "BAD TERMINATION" in text
+
+
+def test_disagreeing_ranks_are_named():
+    rc, out, err, seconds = mpirun(3, os.path.join(HERE, "mpi", "sortlast_check.py"), "--disagree", 2,
+                                   timeout=60)
+    assert rc != 0 and seconds < 30
+    assert "rank 2 disagrees with rank 0 on camera" in err
+
+
+def test_cli_renders_sort_last(tmp_path):
+    out = tmp_path / "sl.png"
+    rc, so, se, _ = mpirun(3, "-m", "diaphane", "render", "--demo", "marschner-lobb", "--demo-size", 40,
+                           "--size", "64x48", "--parallel", "sort-last", "--composite", "binary-swap",
+                           "--early-termination", "off", "-o", out)
+    assert rc == 0, se
+    assert out.exists()
+    ref = tmp_path / "ref.png"
+    r = subprocess.run([sys.executable, "-m", "diaphane", "render", "--demo", "marschner-lobb", "--demo-size", "40",
+                        "--size", "64x48", "--early-termination", "off", "-o", str(ref)], capture_output=True)
+    assert r.returncode == 0
+    from diaphane import _native  # noqa: F401  (PNG bytes equal up to rounding: compare decoded)
+    assert _png_pixels(out).shape == (48, 64, 3)
+    assert np.abs(_png_pixels(out).astype(int) - _png_pixels(ref).astype(int)).max() <= 1
+
+
+def _png_pixels(path):
+    """Decode our own 8-bit RGB PNGs (zlib, filter bytes per row)."""
+    import struct
+    import zlib
+    data = open(path, "rb").read()
+    pos, idat, w, h = 8, b"", 0, 0
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + n]
+        if kind == b"IHDR":
+            w, h = struct.unpack(">II", body[:8])
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + n
+    raw = zlib.decompress(idat)
+    stride = w * 3
+    out = np.zeros((h, stride), np.int32)
+    prev = np.zeros(stride, np.int32)
+    for y in range(h):
+        f = raw[y * (stride + 1)]
+        line = np.frombuffer(raw[y * (stride + 1) + 1:(y + 1) * (stride + 1)], np.uint8).astype(np.int32)
+        cur = np.zeros(stride, np.int32)
+        for x in range(stride):
+            a = cur[x - 3] if x >= 3 else 0
+            b = prev[x]
+            c = prev[x - 3] if x >= 3 else 0
+            if f == 0:
+                p = 0
+            elif f == 1:
+                p = a
+            elif f == 2:
+                p = b
+            elif f == 3:
+                p = (a + b) // 2
+            else:
+                pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
+                p = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
+            cur[x] = (line[x] + p) & 255
+        out[y] = cur
+        prev = cur
+    return out.reshape(h, w, 3).astype(np.uint8)

@@ -1,0 +1,247 @@
+"""Sort-last rendering with in-process ranks: every strategy at every rank count
+equals the single-process render; traffic matches the textbook; empty ranks
+cost nothing; failures and disagreements end the run with the rank named.
+
+Tolerance 1e-5 as in test_split.py: only the order of float32 operations differs.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import diaphane
+from diaphane.errors import ParallelError
+from diaphane.parallel.comm import run_threads
+from diaphane.parallel.compositing import NAMES, STRATEGIES, choose, resolve
+from diaphane.parallel.sortlast import SortLastRenderer, render_sort_last
+from diaphane.parallel.traffic import simulate, textbook
+
+from conftest import save_comparison, smooth_field
+
+W, H = 37, 29
+RANKS = [1, 2, 3, 4, 5, 7, 8]
+
+
+def make_volume():
+    return diaphane.Volume(smooth_field((17, 15, 13), seed=8), spacing=(0.9, 1.0, 1.2), origin=(-3, 1, 2))
+
+
+def tf_for(vol):
+    lo, hi = vol.value_range
+    w = hi - lo
+    return diaphane.TransferFunction(
+        colors=[(lo, 0.1, 0.3, 0.9), (lo + 0.5 * w, 0.9, 0.9, 0.2), (hi, 0.9, 0.1, 0.1)],
+        opacities=[(lo, 0.0), (lo + 0.3 * w, 0.05), (lo + 0.6 * w, 0.35), (hi, 0.15)], domain=(lo, hi))
+
+
+def cameras(vol):
+    c = np.array(vol.center)
+    d = vol.diagonal
+    cams = {}
+    for name, v in {"front": (0.2, -1, 0.3), "back": (-0.3, 1, -0.2), "left": (-1, 0.2, 0.4),
+                    "right": (1, -0.1, -0.3), "top": (0.1, 0.2, 1), "below": (0.3, -0.2, -1)}.items():
+        v = np.array(v, float) / np.linalg.norm(v)
+        up = (0, 1, 0) if name in ("top", "below") else (0, 0, 1)
+        cams[name] = diaphane.Camera(tuple(c + 1.7 * d * v), tuple(c), up, fov=35.0)
+    cams["inside"] = diaphane.Camera(tuple(c + np.array([0.7, -0.9, 0.3])), tuple(c + np.array([-3, 2, -1])),
+                                     (0, 0, 1), fov=80.0)
+    lo, hi = vol.bounds
+    cams["ortho-z"] = diaphane.Camera((c[0], c[1], hi[2] + 3), tuple(c), (0, 1, 0), projection="orthographic",
+                                      view_height=1.2 * (hi[1] - lo[1]))
+    cams["ortho-oblique"] = diaphane.Camera(tuple(c + d * np.array([0.6, -0.6, 0.5])), tuple(c), (0, 0, 1),
+                                            projection="orthographic", view_height=1.1 * d)
+    return cams
+
+
+@pytest.fixture(scope="module")
+def scene():
+    vol = make_volume()
+    tf = tf_for(vol)
+    cams = cameras(vol)
+    refs = {(cn, m): diaphane.render(vol, cam, tf, W, H, method=m, early_termination=None)
+            for cn, cam in cams.items() for m in ("composite", "mip")}
+    return vol, tf, cams, refs
+
+
+@pytest.mark.parametrize("n", RANKS)
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_parallel_equals_serial(strategy, n, scene, artifacts):
+    vol, tf, cams, refs = scene
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        out = {}
+        for cn, cam in cams.items():
+            for m in ("composite", "mip"):
+                out[(cn, m)] = r.render(cam, tf, W, H, strategy=strategy, method=m, early_termination=None)
+        return out
+
+    images = run_threads(n, body)[0]
+    for key, img in images.items():
+        ref = refs[key]
+        err = float(np.abs(img.rgba - ref.rgba).max())
+        if err > 1e-5:
+            folder = save_comparison(artifacts, f"{strategy}-{n}-{key[0]}-{key[1]}", img.rgba, ref.rgba)
+            raise AssertionError(f"{strategy} N={n} {key}: max difference {err:.3g} (images in {folder})")
+        if key[1] == "mip":
+            assert np.array_equal(np.isnan(img.scalar), np.isnan(ref.scalar))
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_every_method_and_the_grid_split(strategy, scene):
+    vol, tf, cams, _ = scene
+    cam = cams["front"]
+    for method in diaphane.method_names():
+        ref = diaphane.render(vol, cam, tf, W, H, method=method, shading=True, early_termination=None)
+        for split in ("kd", "grid"):
+            img = run_threads(6, lambda c: render_sort_last(c, vol, cam, tf, W, H, strategy=strategy,
+                                                            method=method, shading=True, early_termination=None,
+                                                            split=split))[0]
+            assert np.abs(img.rgba - ref.rgba).max() <= 1e-5, (method, split)
+
+
+def test_weighted_split_and_non_zero_root(scene):
+    vol, tf, cams, refs = scene
+    for root in (0, 2):
+        imgs = run_threads(4, lambda c: render_sort_last(c, vol, cams["left"], tf, W, H, strategy="radix-k",
+                                                         early_termination=None, weights=[1, 3, 1, 2], root=root))
+        assert all(img is None for r, img in enumerate(imgs) if r != root)
+        assert np.abs(imgs[root].rgba - refs[("left", "composite")].rgba).max() <= 1e-5
+
+
+def test_default_transfer_function_is_global(scene):
+    vol, _, cams, _ = scene
+    ref = diaphane.render(vol, cams["front"], None, W, H, early_termination=None)
+    img = run_threads(5, lambda c: render_sort_last(c, vol, cams["front"], None, W, H, early_termination=None))[0]
+    assert np.abs(img.rgba - ref.rgba).max() <= 1e-5
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_traffic_matches_the_textbook(strategy):
+    """Deterministic counts from the in-process communicator (dense transfers of a
+    32×512 image; payload bytes of the busiest rank, messages, rounds)."""
+    for n in (2, 3, 4, 5, 7, 8, 16, 64, 256):
+        got = simulate(strategy, n)
+        want = textbook(strategy, n)
+        assert got["busiest_recv_bytes"] / got["image_bytes"] == pytest.approx(want["busiest_images"], rel=0.02), n
+        assert got["messages"] == want["messages"], n
+        assert got["rounds"] == want["rounds"], n
+        if strategy == "binary-swap":
+            assert got["idle_ranks"] == n - (1 << (n.bit_length() - 1))
+        else:
+            assert got["idle_ranks"] == 0
+
+
+def test_empty_ranks_send_nothing_and_nobody_waits(scene):
+    """Zoomed into one corner, most bricks project outside the image: their ranks
+    send no byte in any strategy, and the result is still exact."""
+    vol, tf, _, _ = scene
+    lo, hi = vol.bounds
+    corner = np.array(lo) + 0.15 * (np.array(hi) - np.array(lo))
+    cam = diaphane.Camera(tuple(corner + np.array([0, -6, 0])), tuple(corner), (0, 0, 1), fov=12.0)
+    ref = diaphane.render(vol, cam, tf, W, H, early_termination=None)
+    for strategy in STRATEGIES:
+        def body(comm):
+            r = SortLastRenderer(comm, vol)
+            img = r.render(cam, tf, W, H, strategy=strategy, early_termination=None)
+            return img, r.records[-1]
+
+        out = run_threads(8, body)
+        img = out[0][0]
+        assert np.abs(img.rgba - ref.rgba).max() <= 1e-5
+        empty = [rec for _, rec in out if rec["active_pixels"] == 0 and rec["rank"] != 0]
+        assert empty, "the scene must leave some ranks empty"
+        for rec in empty:
+            # nothing of its own to send: an empty rank only forwards what it received
+            # (binary swap and tree pass accumulated images on); with nothing received it sends nothing
+            assert rec["composite_bytes_sent"] <= rec["composite_bytes_recv"], (strategy, rec["rank"])
+            if rec["composite_bytes_recv"] == 0:
+                assert rec["composite_bytes_sent"] == 0, (strategy, rec["rank"])
+    # and no plan has a transfer of nothing: nobody waits for an empty rank
+    rects = [(0, 0, 10, 10), (0, 0, 0, 0), (5, 5, 20, 20), (0, 0, 0, 0), (30, 0, 40, 5)]
+    for strategy in STRATEGIES:
+        plan = STRATEGIES[strategy].plan(rects, [3, 1, 4, 0, 2], (40, 30))
+        for rnd in plan.rounds:
+            for t in rnd.transfers:
+                assert t.rect[2] > t.rect[0] and t.rect[3] > t.rect[1]
+                assert t.src not in (1, 3) or t.span != (plan.position(t.src), plan.position(t.src) + 1)
+
+
+def test_sparse_partials_travel_run_length_coded(scene):
+    vol, tf, cams, _ = scene
+    cam = cams["front"]
+
+    def body(comm, strategy):
+        r = SortLastRenderer(comm, vol)
+        r.render(cam, tf, 200, 160, strategy=strategy, early_termination=None)
+        return r.records[-1]
+
+    for strategy in ("serial", "direct-send"):
+        recs = run_threads(4, body, strategy)
+        sent = sum(r["bytes_sent"] for r in recs)
+        dense = sum(r["active_pixels"] for r in recs) * 16
+        assert sent < 3 * dense, "sparse partials must not travel as full dense rectangles"
+        assert all(r["bytes_sent"] < 200 * 160 * 16 for r in recs)
+
+
+def test_a_failing_rank_ends_the_run_with_its_name(scene):
+    vol, tf, cams, _ = scene
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        if comm.rank == 2:
+            raise RuntimeError("disk on fire")
+        return r.render(cams["front"], tf, W, H, strategy="binary-swap")
+
+    t0 = time.perf_counter()
+    with pytest.raises(ParallelError, match="rank 2.*disk on fire"):
+        run_threads(4, body)
+    assert time.perf_counter() - t0 < 10
+
+
+def test_ranks_that_disagree_are_named_before_rendering(scene):
+    vol, tf, cams, _ = scene
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        cam = cams["front"].orbit(5, 0) if comm.rank == 3 else cams["front"]
+        return r.render(cam, tf, W, H)
+
+    with pytest.raises(ParallelError, match="rank 3 disagrees with rank 0 on camera"):
+        run_threads(4, body)
+
+    def body2(comm):
+        r = SortLastRenderer(comm, vol)
+        return r.render(cams["front"], tf, W, H, strategy="tree" if comm.rank == 1 else "serial")
+
+    with pytest.raises(ParallelError, match="rank 1 disagrees with rank 0 on strategy"):
+        run_threads(3, body2)
+
+
+def test_auto_choice_and_unknown_strategy():
+    assert choose(1, 512 * 512) == "serial"
+    assert choose(2, 512 * 512) == "direct-send"
+    assert choose(4, 512 * 512) in STRATEGIES
+    assert "auto" in NAMES
+    with pytest.raises(diaphane.SceneError, match="compositing strategy"):
+        resolve("bogus", 4, 100)
+
+
+def test_telemetry_records(scene):
+    vol, tf, cams, _ = scene
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        r.render(cams["front"], tf, W, H, strategy="radix-k")
+        return r.records[-1]
+
+    recs = run_threads(3, body)
+    for rec in recs:
+        for key in ("frame", "rank", "read", "render", "composite", "wait", "total", "bytes_sent", "bytes_recv",
+                    "samples", "active_pixels", "timeline"):
+            assert key in rec
+        assert rec["total"] >= rec["render"] >= 0
+        assert {name for name, _, _ in rec["timeline"]} >= {"render", "composite", "gather"}
