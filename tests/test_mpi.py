@@ -128,3 +128,26 @@ def _png_pixels(path):
         out[y] = cur
         prev = cur
     return out.reshape(h, w, 3).astype(np.uint8)
+
+
+@pytest.mark.slow
+def test_each_rank_holds_about_its_brick(tmp_path):
+    """N = 4, a 512³ uint16 volume stored as .npy: each rank's peak memory minus its
+    memory before opening the volume stays under 40% of the volume's size."""
+    n = 512
+    path = tmp_path / "big.npy"
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint16, shape=(n, n, n))
+    c = np.linspace(-1, 1, n, dtype=np.float32)
+    yy, xx = np.meshgrid(c, c, indexing="ij")
+    for k in range(n):
+        r = np.sqrt(xx * xx + yy * yy + c[k] * c[k])
+        arr[k] = (np.clip(1 - np.abs(r - 0.6) * 6, 0, 1) * 50000).astype(np.uint16)
+    arr.flush()
+    del arr
+    rc, out, err, _ = mpirun(4, os.path.join(HERE, "mpi", "memory_check.py"), path, timeout=600)
+    assert rc == 0, err[-2000:]
+    rows = [l for l in out.splitlines() if l.startswith("rank ")]
+    assert len(rows) == 4
+    for line in rows:
+        added, total = float(line.split()[3]), float(line.split()[-3])
+        assert added < 0.4 * total, line

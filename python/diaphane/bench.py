@@ -97,3 +97,54 @@ def print_table(records: list[dict]) -> None:
     for r in records:
         print(f"{r['scene']:<20} {str(r['width']) + 'x' + str(r['height']):>10} {r['median_s'] * 1e3:>10.1f} "
               f"{r['min_s'] * 1e3:>8.1f} {r['samples'] / 1e6:>10.2f} {r['samples_per_s_per_core'] / 1e6:>17.1f}")
+
+
+def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),), reps: int = 5,
+                        volume_size: int = 256, threads: int | None = None) -> list[dict] | None:
+    """Sort-last frames of the Marschner–Lobb scene per strategy and image size.
+
+    Every rank takes its brick of the volume; per frame the records of all ranks
+    are gathered, and the frame's stage times are the slowest rank's.  Returns
+    the rows (on rank 0; None elsewhere): medians over ``reps`` frames after one
+    warm-up frame, and the per-rank records of the last frame (for the Gantt chart).
+    """
+    from .parallel.compositing import STRATEGIES, resolve
+    from .parallel.sortlast import SortLastRenderer
+    from .telemetry import frame_summary
+    names = list(STRATEGIES) if not strategies else [s.strip() for s in strategies.split(",")]
+    vol = datasets.marschner_lobb(volume_size)
+    renderer = SortLastRenderer(comm, vol)
+    cam, tf = ml_camera(), ml_bands_tf()
+    rows = []
+    for name in names:
+        for (w, h) in sizes:
+            strat = resolve(name, comm.size, w * h).name
+            renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
+            frames, last = [], None
+            for _ in range(reps):
+                comm.barrier()
+                renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
+                recs = comm.allgather(renderer.records[-1])
+                frames.append(frame_summary(recs))
+                last = recs
+            if comm.rank == 0:
+                rows.append({
+                    "strategy": strat, "asked": name, "ranks": comm.size, "width": w, "height": h, "reps": reps,
+                    "frame_s": statistics.median(f["total"] for f in frames),
+                    "render_s": statistics.median(f["render"] for f in frames),
+                    "composite_s": statistics.median(f["composite"] + f["gather"] for f in frames),
+                    "exchange_s": statistics.median(f["composite"] for f in frames),
+                    "gather_s": statistics.median(f["gather"] for f in frames),
+                    "bytes": statistics.median(f["bytes"] for f in frames),
+                    "records": last,
+                })
+    return rows if comm.rank == 0 else None
+
+
+def print_sort_last_table(rows: list[dict]) -> None:
+    print(f"{'strategy':<12} {'N':>3} {'size':>10} {'frame ms':>9} {'render ms':>10} {'composite ms':>13} "
+          f"{'(exchange':>10} {'gather)':>8} {'MB sent':>8}")
+    for r in rows:
+        print(f"{r['strategy']:<12} {r['ranks']:>3} {str(r['width']) + 'x' + str(r['height']):>10} "
+              f"{r['frame_s'] * 1e3:>9.1f} {r['render_s'] * 1e3:>10.1f} {r['composite_s'] * 1e3:>13.1f} "
+              f"{r['exchange_s'] * 1e3:>10.1f} {r['gather_s'] * 1e3:>8.1f} {r['bytes'] / 1e6:>8.2f}")

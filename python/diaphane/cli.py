@@ -412,7 +412,42 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_sort_last(comm, args: argparse.Namespace) -> int:
+    from .bench import print_sort_last_table, run_sort_last_bench
+    rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads)
+    if rows is None:
+        return 0
+    print_sort_last_table(rows)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"kind": "sort-last", "rows": rows}, fh, indent=2)
+        print(f"wrote {args.json}")
+    if args.plot:
+        from .telemetry import gantt_svg
+        from .parallel.compositing import choose
+        largest = max(r["width"] * r["height"] for r in rows)
+        at_largest = [r for r in rows if r["width"] * r["height"] == largest]
+        pick = choose(at_largest[0]["ranks"], largest)
+        big = next((r for r in at_largest if r["strategy"] == pick), at_largest[0])
+        size = (big["width"], big["height"])
+        table = [["strategy", "N", "size", "frame ms", "composite ms"]] + [
+            [r["strategy"], str(r["ranks"]), f"{r['width']}x{r['height']}", f"{r['frame_s'] * 1e3:.1f}",
+             f"{r['composite_s'] * 1e3:.1f}"] for r in rows]
+        with open(args.plot, "w") as fh:
+            fh.write(gantt_svg(big["records"], f"sort-last {big['strategy']}, {big['ranks']} ranks, "
+                               f"{size[0]}x{size[1]}: one frame per rank", table))
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.parallel == "sort-last":
+        from .parallel.comm import guarded, run_threads, world
+        comm = world()
+        if comm.size == 1 and args.ranks > 1:
+            run_threads(args.ranks, _bench_sort_last, args)
+            return 0
+        return guarded(comm, _bench_sort_last, comm, args)
     from .bench import run_bench, print_table
     records = run_bench(sizes=args.sizes, reps=args.reps, threads=args.threads, scenes=args.scenes,
                         volume_size=args.volume_size)
@@ -451,6 +486,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")
+    b.add_argument("--parallel", choices=("sort-last",), default=None,
+                   help="benchmark sort-last compositing (run under mpiexec, or with --ranks)")
+    b.add_argument("--strategies", default=None, help="comma-separated compositing strategies (default: all)")
+    b.add_argument("--ranks", type=_positive_int, default=1, help="without mpiexec: in-process ranks")
+    b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
     return p
 
 

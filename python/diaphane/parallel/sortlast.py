@@ -135,8 +135,13 @@ class SortLastRenderer:
     def render(self, camera: Camera, tf: TransferFunction | None, width: int, height: int, *,
                strategy: str = "auto", method: str = "composite", step: float = 0.5, shading: Any = False,
                early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world", root: int = 0,
-               threads: int | None = None, options: dict | None = None) -> Image | None:
-        """Render one frame; returns the image on ``root`` and None on the other ranks."""
+               threads: int | None = None, options: dict | None = None, sync: bool = False) -> Image | None:
+        """Render one frame; returns the image on ``root`` and None on the other ranks.
+
+        ``sync`` puts a barrier between rendering and compositing, so that the
+        composite time measures compositing alone, not waiting for slower
+        renderers (for benchmarks; a frame is faster without it).
+        """
         comm = self.comm
         tl = Timeline()
         if tf is None:
@@ -160,6 +165,9 @@ class SortLastRenderer:
             else:
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), (int(width), int(height)), None,
                                stats={"samples": 0, "seconds": 0.0})
+        if sync:
+            with tl.stage("wait"):
+                comm.barrier()
         with tl.stage("composite"):
             gathered = comm.allgather((part.bbox, int(_active(part))))
             rects = [g[0] if g[0] is not None else (0, 0, 0, 0) for g in gathered]
@@ -177,7 +185,7 @@ class SortLastRenderer:
         record = {
             "frame": self.frame, "rank": comm.rank, "ranks": comm.size, "strategy": strat.name,
             "read": self.read_seconds if self.frame == 0 else 0.0,
-            "render": tl.seconds("render"), "composite": tl.seconds("composite"),
+            "render": tl.seconds("render"), "composite": tl.seconds("composite"), "sync": tl.seconds("wait"),
             "gather": tl.seconds("gather"), "wait": c1["wait_seconds"] - counters0["wait_seconds"],
             "total": time.perf_counter() - tl.t0,
             "bytes_sent": c1["bytes_sent"] - counters0["bytes_sent"],
