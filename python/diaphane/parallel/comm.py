@@ -51,7 +51,7 @@ class Comm(Protocol):
 
     def isend(self, buf: np.ndarray, dest: int, tag: int) -> Request: ...
     def irecv(self, buf: np.ndarray, source: int, tag: int) -> Request: ...
-    def waitany(self, requests: Sequence[Request]) -> tuple[int, int]: ...
+    def waitany(self, requests: Sequence[Request], timeout: float | None = None) -> tuple[int, int] | None: ...
     def waitall(self, requests: Sequence[Request]) -> None: ...
     def allgather(self, obj: Any) -> list: ...
     def bcast(self, obj: Any, root: int = 0) -> Any: ...
@@ -64,14 +64,20 @@ class Comm(Protocol):
 class _World:
     """Shared state of N thread ranks: mailboxes, collectives and the failure flag."""
 
-    def __init__(self, size: int, timeout: float) -> None:
+    def __init__(self, size: int, timeout: float, latency: float = 0.0) -> None:
         self.size = size
         self.timeout = timeout
+        #: seconds a message takes to arrive (stands in for a real network)
+        self.latency = latency
         self.cond = threading.Condition()
         # one condition per rank on the same lock: a message wakes its receiver only
         self.conds = [threading.Condition(self.cond) for _ in range(size)]
         self.boxes: dict[tuple[int, int, int], deque] = defaultdict(deque)
         self.arrived: list[deque] = [deque() for _ in range(size)]
+        self.in_transit: list = []
+        self.seq = 0
+        self.courier: threading.Thread | None = None
+        self.courier_wake = threading.Condition(self.cond)
         self.failed: tuple[int, str] | None = None
         self.gen: dict[str, int] = defaultdict(int)
         self.slots: dict[tuple[str, int], dict[int, Any]] = defaultdict(dict)
@@ -80,6 +86,38 @@ class _World:
         if self.failed is not None:
             rank, msg = self.failed
             raise ParallelError(f"rank {rank} failed: {msg}")
+
+    def post(self, key: tuple[int, int, int], data: bytes) -> None:
+        """Deliver a message (call with the lock held)."""
+        self.boxes[key].append(data)
+        self.arrived[key[1]].append(key)
+        self.conds[key[1]].notify_all()
+
+    def delay(self, key: tuple[int, int, int], data: bytes) -> None:
+        """Deliver after ``latency`` seconds, in sending order, from one courier thread."""
+        import heapq
+        with self.cond:
+            self.seq += 1
+            heapq.heappush(self.in_transit, (time.monotonic() + self.latency, self.seq, key, data))
+            if self.courier is None:
+                self.courier = threading.Thread(target=self._courier, name="courier", daemon=True)
+                self.courier.start()
+            self.courier_wake.notify()
+
+    def _courier(self) -> None:
+        import heapq
+        with self.cond:
+            while True:
+                if not self.in_transit:
+                    self.courier_wake.wait(0.5)
+                    continue
+                due = self.in_transit[0][0]
+                now = time.monotonic()
+                if due > now:
+                    self.courier_wake.wait(due - now)
+                    continue
+                _, _, key, data = heapq.heappop(self.in_transit)
+                self.post(key, data)
 
     def notify_everyone(self) -> None:
         for c in self.conds:
@@ -145,13 +183,16 @@ class ThreadComm:
     def isend(self, buf: np.ndarray, dest: int, tag: int) -> _Done:
         data = np.ascontiguousarray(buf).view(np.uint8).reshape(-1).tobytes()
         key = (self.rank, dest, tag)
-        with self.world.cond:
-            self.world.check()
-            self.world.boxes[key].append(data)
-            self.world.arrived[dest].append(key)
+        w = self.world
+        with w.cond:
+            w.check()
             self.counters.bytes_sent += len(data)
             self.counters.messages_sent += 1
-            self.world.conds[dest].notify_all()
+        if w.latency > 0:
+            w.delay(key, data)
+        else:
+            with w.cond:
+                w.post(key, data)
         return _Done(len(data))
 
     def irecv(self, buf: np.ndarray, source: int, tag: int) -> _ThreadRecv:
@@ -176,7 +217,8 @@ class ThreadComm:
                 r._fill(self.world.boxes[key].popleft())
                 self._done.append(r)
 
-    def waitany(self, requests: Sequence[Any]) -> tuple[int, int]:
+    def waitany(self, requests: Sequence[Any], timeout: float | None = None) -> tuple[int, int] | None:
+        """Complete one request; ``(index, bytes)``, or None after ``timeout`` seconds."""
         for i, r in enumerate(requests):
             if isinstance(r, _Done):
                 return i, r.n
@@ -195,9 +237,18 @@ class ThreadComm:
             return False
 
         with self.world.cond:
-            self.world.wait_for(ready, "a message", self.rank)
+            if timeout is None:
+                self.world.wait_for(ready, "a message", self.rank)
+            else:
+                deadline = time.monotonic() + timeout
+                while not ready():
+                    self.world.check()
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.world.conds[self.rank].wait(min(left, 0.25))
         self.counters.wait_seconds += time.perf_counter() - t0
-        return found[0]
+        return found[0] if found else None
 
     def waitall(self, requests: Sequence[Any]) -> None:
         t0 = time.perf_counter()
@@ -242,15 +293,18 @@ class ThreadComm:
             self.world.notify_everyone()
 
 
-def run_threads(size: int, fn: Callable[..., Any], *args: Any, timeout: float = 120.0, **kwargs: Any) -> list:
+def run_threads(size: int, fn: Callable[..., Any], *args: Any, timeout: float = 120.0, latency: float = 0.0,
+                **kwargs: Any) -> list:
     """Run ``fn(comm, *args, **kwargs)`` on ``size`` thread ranks; returns their results.
+
+    ``latency`` delays every message by that many seconds (a stand-in network).
 
     If a rank raises, the others are released from their waits and a
     :class:`ParallelError` naming the first failing rank and its cause is raised.
     """
     if int(size) < 1:
         raise ParallelError(f"need at least one rank, got {size}")
-    world = _World(int(size), timeout)
+    world = _World(int(size), timeout, latency)
     results: list[Any] = [None] * world.size
     errors: dict[int, BaseException] = {}
 
@@ -313,10 +367,22 @@ class MPIComm:
         b = buf.view(np.uint8).reshape(-1)
         return _MPIRequest(self.comm.Irecv([b, self.MPI.BYTE], source=source, tag=tag), None, self)
 
-    def waitany(self, requests: Sequence[_MPIRequest]) -> tuple[int, int]:
+    def waitany(self, requests: Sequence[_MPIRequest], timeout: float | None = None) -> tuple[int, int] | None:
         st = self.MPI.Status()
         t0 = time.perf_counter()
-        i = self.MPI.Request.Waitany([r.req for r in requests], st)
+        reqs = [r.req for r in requests]
+        if timeout is None:
+            i = self.MPI.Request.Waitany(reqs, st)
+        else:
+            deadline = time.monotonic() + timeout
+            while True:
+                i, flag = self.MPI.Request.Testany(reqs, st)
+                if flag:
+                    break
+                if time.monotonic() > deadline:
+                    self.counters.wait_seconds += time.perf_counter() - t0
+                    return None
+                time.sleep(0.0005)
         self.counters.wait_seconds += time.perf_counter() - t0
         r = requests[i]
         n = r.nbytes if r.nbytes is not None else st.Get_count(self.MPI.BYTE)

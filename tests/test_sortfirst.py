@@ -1,0 +1,158 @@
+"""Sort-first (image-parallel) rendering with in-process ranks: every scheme and
+work division gives exactly the single-process frames, in order; the balancer
+gives a slowed worker its share; frames in flight hide network latency; a
+worker that stops answering is replaced."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+import diaphane
+from diaphane.parallel import sortfirst as sf
+from diaphane.parallel.balance import Balancer, equal_strips
+from diaphane.parallel.comm import run_threads
+
+from conftest import smooth_field
+
+
+def scene():
+    vol = diaphane.Volume(smooth_field((40, 34, 28), seed=6), spacing=(1, 1, 1.3))
+    tf = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.3)
+    cams = sf.orbit(diaphane.Camera.fit(vol, 20, 25), 5)
+    return vol, tf, cams
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+@pytest.mark.parametrize("mode", sf.MODES)
+@pytest.mark.parametrize("scheme", list(sf.SCHEMES))
+def test_frames_equal_the_single_process_render(scheme, mode, n):
+    vol, tf, cams = scene()
+    for method in ("composite", "mip"):
+        jobs = [sf.Job(c, tf, 61, 47, method=method, shading=method == "composite") for c in cams]
+        refs = [diaphane.render(vol, j.camera, tf, 61, 47, method=method, shading=j.shading) for j in jobs]
+        imgs = run_threads(n, sf.render_sort_first, vol, jobs, scheme=scheme, mode=mode, tile=(16, 12))[0]
+        assert len(imgs) == len(jobs)
+        for i, (a, b) in enumerate(zip(imgs, refs)):
+            assert np.array_equal(a.rgba, b.rgba), (scheme, mode, n, method, i)
+            assert a.stats["sort_first"]["frame"] == i
+
+
+def test_one_rank_renders_locally():
+    vol, tf, cams = scene()
+    jobs = [sf.Job(c, tf, 32, 24) for c in cams[:2]]
+    imgs = run_threads(1, sf.render_sort_first, vol, jobs)[0]
+    assert np.array_equal(imgs[1].rgba, diaphane.render(vol, cams[1], tf, 32, 24).rgba)
+
+
+def uniform_scene(size):
+    """Rows of equal cost: an orthographic view of a constant slab filling the image."""
+    vol = diaphane.Volume(np.full((40, 40, 40), 0.5, np.float32))
+    tf = diaphane.TransferFunction(colors=[(0, 1, 1, 1), (1, 1, 1, 1)], opacities=[(0, 0.01), (1, 0.01)])
+    c = vol.center
+    cam = diaphane.Camera((c[0], c[1] - 100, c[2]), c, (0, 0, 1), projection="orthographic", view_height=38)
+    return vol, [sf.Job(cam, tf, size, size, early_termination=None, step=0.5) for _ in range(26)]
+
+
+def shares(console, slow_rank):
+    out = []
+    for rec in console.records:
+        sp = rec["share_pixels"]
+        normal = np.mean([v for k, v in sp.items() if k != slow_rank])
+        out.append(sp[slow_rank] / normal)
+    return out
+
+
+@pytest.mark.parametrize("alpha, frames", [(0.9, 25), (0.7, 10)])
+def test_a_slowed_worker_gets_a_third_of_a_normal_share(alpha, frames):
+    """Worker rank 2 is 3× slower (a cost model of 2e-7 s per sample dominates the
+    real render, so the 2-core test machine's noise does not decide the result):
+    its share must come within 20% of 1/3 of a normal worker's, and stay there.
+    160 rows: one row is about 6% of the slowed worker's share."""
+    vol, jobs = uniform_scene(160)
+    run_threads(4, sf.render_sort_first, vol, jobs, scheme="preassign", mode="strips", slow={2: 3.0},
+                threads=1, alpha=alpha, sleep_per_sample=2e-7)
+    ratio = shares(sf.render_sort_first.last_console, 2)
+    assert ratio[0] == pytest.approx(1.0, abs=0.05)
+    within = [abs(r / (1 / 3) - 1) <= 0.2 for r in ratio]
+    assert all(within[frames:]), (frames, " ".join(f"{r:.3f}" for r in ratio))
+    assert within[frames - 1] or within[frames - 2], [round(r, 3) for r in ratio]
+
+
+def test_balancing_beats_static_equal_strips():
+    vol, jobs = uniform_scene(96)
+    times = {}
+    for balance in (True, False):
+        t0 = time.perf_counter()
+        run_threads(4, sf.render_sort_first, vol, jobs[:16], scheme="pipelined", mode="strips", slow={2: 3.0},
+                    threads=1, alpha=0.7, balance=balance, sleep_per_sample=1e-7)
+        times[balance] = time.perf_counter() - t0
+        con = sf.render_sort_first.last_console
+        # the last frames: time from a frame's completion to the next one's
+        done = [r["finished"] for r in con.records]
+        times[(balance, "frame")] = np.median(np.diff(done[-6:]))
+    assert times[(True, "frame")] < 0.75 * times[(False, "frame")], times
+
+
+def test_pipelining_hides_latency_and_keeps_order():
+    """A 36-frame orbit with a 20 ms delay on every message: all frames arrive
+    complete and in order, and k = 3 frames in flight beat the simple scheme."""
+    vol = diaphane.datasets.marschner_lobb(48)
+    tf = diaphane.TransferFunction.preset("magma", vol.value_range, "bands", 0.6)
+    jobs = [sf.Job(c, tf, 64, 64) for c in sf.orbit(diaphane.Camera.fit(vol), 36)]
+    refs = {0: diaphane.render(vol, jobs[0].camera, tf, 64, 64), 35: diaphane.render(vol, jobs[35].camera, tf, 64, 64)}
+    runs = {}
+    for scheme, k in (("simple", 1), ("pipelined", 3)):
+        delivered = []
+        t0 = time.perf_counter()
+        out = run_threads(3, sf.render_sort_first, vol, jobs, scheme=scheme, mode="strips", frames_in_flight=k,
+                          threads=1, latency=0.02)
+        runs[scheme] = (time.perf_counter() - t0, out)
+        imgs = out[0]
+        delivered = [img.stats["sort_first"]["frame"] for img in imgs]
+        assert delivered == list(range(36))
+        for i, ref in refs.items():
+            assert np.array_equal(imgs[i].rgba, ref.rgba)
+    t_simple, t_pipe = runs["simple"][0], runs["pipelined"][0]
+    assert t_pipe < 0.7 * t_simple, (t_simple, t_pipe)
+    idle_simple = np.mean([runs["simple"][1][w]["idle"] for w in (1, 2)])
+    idle_pipe = np.mean([runs["pipelined"][1][w]["idle"] for w in (1, 2)])
+    assert idle_pipe < 0.6 * idle_simple, (idle_simple, idle_pipe)
+
+
+@pytest.mark.parametrize("mode", sf.MODES)
+def test_a_worker_that_stops_answering_is_replaced(mode):
+    vol, tf, cams = scene()
+    jobs = [sf.Job(c, tf, 48, 40) for c in sf.orbit(cams[0], 8)]
+    refs = [diaphane.render(vol, j.camera, tf, 48, 40) for j in jobs]
+    t0 = time.perf_counter()
+    out = run_threads(4, sf.render_sort_first, vol, jobs, scheme="preassign", mode=mode, die_after={2: 3},
+                      worker_timeout=1.0, tile=(16, 16))
+    assert time.perf_counter() - t0 < 30
+    imgs = out[0]
+    assert len(imgs) == len(jobs)
+    for a, b in zip(imgs, refs):
+        assert np.array_equal(a.rgba, b.rgba)
+    events = sf.render_sort_first.last_console.events
+    assert any("worker rank 2" in e and "reassigned" in e for e in events), events
+
+
+def test_balancer_math():
+    b = Balancer(3, alpha=0.5)
+    assert np.allclose(b.p, 1 / 3)
+    b.update([100, 100, 100], [1.0, 3.0, 1.0])  # rank in the middle is 3x slower
+    r = np.array([1, 1 / 3, 1]) / (7 / 3)
+    assert np.allclose(b.p, 0.5 / 3 + 0.5 * r)
+    strips = b.cut(70)
+    assert strips[0][0] == 0 and strips[-1][1] == 70
+    sizes = [y1 - y0 for y0, y1 in strips]
+    assert sizes[1] < sizes[0] and abs(sum(sizes) - 70) == 0
+    # a costly band of rows gets fewer rows
+    cost = np.ones(60)
+    cost[:20] = 5.0
+    b2 = Balancer(2)
+    (a0, a1), (b0, b1) = b2.cut(60, cost)
+    assert a1 - a0 < b1 - b0
+    assert equal_strips(10, 3) == [(0, 3), (3, 6), (6, 10)]
