@@ -151,3 +151,29 @@ def test_each_rank_holds_about_its_brick(tmp_path):
     for line in rows:
         added, total = float(line.split()[3]), float(line.split()[-3])
         assert added < 0.4 * total, line
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_sort_first_equals_serial_under_mpiexec(n):
+    rc, out, err, _ = mpirun(n, os.path.join(HERE, "mpi", "sortfirst_check.py"))
+    assert rc == 0, out[-2000:] + err[-2000:]
+    lines = [l for l in out.splitlines() if f"N={n}" in l]
+    assert len(lines) == 6 and all(l.endswith("ok") for l in lines)
+
+
+def test_a_killed_sort_first_worker_ends_the_run():
+    rc, out, err, seconds = mpirun(3, os.path.join(HERE, "mpi", "sortfirst_check.py"), "--kill", 2, timeout=60)
+    assert rc != 0 and seconds < 30
+    assert "Killed" in out + err or "BAD TERMINATION" in out + err
+
+
+def test_cli_renders_sort_first(tmp_path):
+    out = tmp_path / "sf.png"
+    rc, so, se, _ = mpirun(3, "-m", "diaphane", "render", "--demo", "marschner-lobb", "--demo-size", 40,
+                           "--size", "64x48", "--parallel", "sort-first", "--scheme", "pipelined", "-o", out)
+    assert rc == 0, se
+    ref = tmp_path / "ref.png"
+    r = subprocess.run([sys.executable, "-m", "diaphane", "render", "--demo", "marschner-lobb", "--demo-size", "40",
+                        "--size", "64x48", "-o", str(ref)], capture_output=True)
+    assert r.returncode == 0
+    assert out.read_bytes() == ref.read_bytes(), "sort-first frames are exact: the PNGs are identical"

@@ -148,3 +148,108 @@ def print_sort_last_table(rows: list[dict]) -> None:
         print(f"{r['strategy']:<12} {r['ranks']:>3} {str(r['width']) + 'x' + str(r['height']):>10} "
               f"{r['frame_s'] * 1e3:>9.1f} {r['render_s'] * 1e3:>10.1f} {r['composite_s'] * 1e3:>13.1f} "
               f"{r['exchange_s'] * 1e3:>10.1f} {r['gather_s'] * 1e3:>8.1f} {r['bytes'] / 1e6:>8.2f}")
+
+
+def run_profile(sizes=((512, 512),), threads: int | None = None, volume_size: int = 256, reps: int = 3) -> list[dict]:
+    """The ML scene with each task shape (tile, scanline, pixel): frame time and
+    the execution profile of the render workers (median frame of ``reps``)."""
+    from .render import TASK_SHAPES, render, task_shape
+    vol = datasets.marschner_lobb(volume_size)
+    cam, tf = ml_camera(), ml_bands_tf()
+    rows = []
+    for (w, h) in sizes:
+        render(vol, cam, tf, w, h, threads=threads)
+        for shape in TASK_SHAPES:
+            imgs = [render(vol, cam, tf, w, h, threads=threads, tile=task_shape(shape, w)) for _ in range(reps)]
+            img = sorted(imgs, key=lambda i: i.stats["seconds"])[len(imgs) // 2]
+            p = img.stats["profile"]
+            rows.append({"shape": shape, "width": w, "height": h, "seconds": img.stats["seconds"],
+                         "imbalance": p["imbalance"], "workers": p["workers"], "wall": p["wall"]})
+    return rows
+
+
+def print_profile(rows: list[dict]) -> None:
+    print(f"{'task':<9} {'size':>10} {'frame ms':>9} {'imbalance':>10}   per worker: tasks, render / overhead / "
+          f"waiting ms")
+    for r in rows:
+        per = "  ".join(f"{w['tasks']}: {w['render'] * 1e3:.1f}/{w['overhead'] * 1e3:.1f}/{w['waiting'] * 1e3:.1f}"
+                        for w in r["workers"])
+        print(f"{r['shape']:<9} {str(r['width']) + 'x' + str(r['height']):>10} {r['seconds'] * 1e3:>9.1f} "
+              f"{r['imbalance'] * 100:>9.1f}%   {per}")
+
+
+def run_sort_first_bench(comm, schemes: str | None = None, size=(512, 512), frames: int = 24,
+                         volume_size: int = 256, mode: str = "strips", slow: dict | None = None,
+                         threads: int | None = None, tile=(64, 64)) -> list[dict] | None:
+    """An orbit of ``frames`` frames of the ML scene per sort-first scheme on this
+    communicator; rows on rank 0 (None on the workers)."""
+    from .parallel import sortfirst as sf
+    names = list(sf.SCHEMES) if not schemes else [s.strip() for s in schemes.split(",")]
+    vol = datasets.marschner_lobb(volume_size)
+    tf = ml_bands_tf()
+    w, h = size
+    jobs = [sf.Job(c, tf, w, h) for c in sf.orbit(ml_camera(), frames)]
+    rows = []
+    sf.render_sort_first(comm, vol, jobs[:2], threads=threads, **({} if comm.size == 1 else {"mode": mode}))
+    for name in names:
+        comm.barrier()
+        t0 = time.perf_counter()
+        opts = {} if comm.size == 1 else dict(scheme=name, mode=mode, tile=tile, frames_in_flight=2)
+        out = sf.render_sort_first(comm, vol, jobs, slow=slow, threads=threads, **opts)
+        seconds = time.perf_counter() - t0
+        if comm.rank != 0:
+            continue
+        row = {"scheme": name, "ranks": comm.size, "workers": max(1, comm.size - 1), "mode": mode,
+               "width": w, "height": h, "frames": frames, "seconds": seconds, "fps": frames / seconds,
+               "slow": slow or {}}
+        if comm.size > 1:
+            con = sf.render_sort_first.last_console
+            resp = [r["response"] for r in con.records]
+            row["response_s"] = statistics.median(resp)
+            workers = con.workers
+            row["shares"] = {str(wk): statistics.mean(r["share_pixels"][wk] for r in con.records) for wk in workers}
+            row["idle_s"] = {str(wk): con.worker_stats.get(wk, {}).get("idle", float("nan")) for wk in workers}
+            row["busy_s"] = {str(wk): con.worker_stats.get(wk, {}).get("busy", float("nan")) for wk in workers}
+        else:
+            row["response_s"] = seconds / frames
+            row["shares"] = {"0": 1.0}
+        rows.append(row)
+        del out
+    return rows if comm.rank == 0 else None
+
+
+def _with_speedup(rows: list[dict]) -> list[dict]:
+    """Speedup against one process rendering alone (the N = 1 rows, averaged),
+    efficiency = speedup / rendering workers."""
+    ones = [r["fps"] for r in rows if r["ranks"] == 1]
+    base = statistics.mean(ones) if ones else min(r["fps"] for r in rows)
+    out = []
+    for r in rows:
+        r = dict(r)
+        r["speedup"] = r["fps"] / base
+        r["efficiency"] = r["speedup"] / r["workers"]
+        out.append(r)
+    return out
+
+
+def print_sort_first_table(rows: list[dict]) -> None:
+    rows = _with_speedup(rows)
+    print(f"{'scheme':<10} {'N':>2} {'workers':>7} {'fps':>7} {'speedup':>8} {'efficiency':>10} {'response ms':>11}"
+          f"  share per worker")
+    for r in rows:
+        shares = " ".join(f"{k}:{v:.2f}" for k, v in r["shares"].items())
+        print(f"{r['scheme']:<10} {r['ranks']:>2} {r['workers']:>7} {r['fps']:>7.2f} {r['speedup']:>8.2f} "
+              f"{r['efficiency']:>10.2f} {r['response_s'] * 1e3:>11.1f}  {shares}")
+
+
+def sort_first_curves(rows: list[dict]) -> str:
+    """Frame rate, speedup and efficiency against the number of ranks, one line per scheme (SVG)."""
+    from .telemetry import curves_svg, stack_svg
+    rows = _with_speedup(rows)
+    charts = []
+    for key, label in (("fps", "frames per second"), ("speedup", "speedup"), ("efficiency", "efficiency")):
+        series: dict[str, list] = {}
+        for r in rows:
+            series.setdefault(r["scheme"], []).append((r["ranks"], r[key]))
+        charts.append(curves_svg(series, "ranks (N; rank 0 is the console)", label, f"sort-first: {label}"))
+    return stack_svg(charts)

@@ -142,14 +142,21 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
     g.add_argument("--tile", type=_size, default=(16, 16), metavar="WxH", help="task shape in pixels")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
-    g.add_argument("--parallel", choices=("sort-last",), default=None,
-                   help="sort-last: every rank renders its brick, partial images are composited")
+    g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
+                   help="sort-last: every rank renders its brick, partial images are composited; "
+                        "sort-first: every worker holds the volume, rank 0 hands out strips or tiles")
     g.add_argument("--composite", default="auto", metavar="STRATEGY",
                    help="serial, direct-send, binary-swap, radix-k, tree or auto (default)")
     g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
     g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
     g.add_argument("--ranks", type=_positive_int, default=1,
                    help="without mpiexec: run this many ranks as threads of one process")
+    g.add_argument("--scheme", choices=("simple", "preassign", "pipelined"), default="pipelined",
+                   help="sort-first assignment: simple, pre-assignment, or pipelined (frames in flight)")
+    g.add_argument("--frames-in-flight", type=_positive_int, default=2, help="sort-first pipelined: k")
+    g.add_argument("--mode", choices=("strips", "tiles"), default="strips", help="sort-first work division")
+    g.add_argument("--subtask", type=_size, default=(64, 64), metavar="WxH", help="sort-first tile size")
+    g.add_argument("--alpha", type=float, default=0.9, help="sort-first balancing: forgetting factor")
 
 
 # -- building what the options describe ---------------------------------------
@@ -336,13 +343,37 @@ def _sort_last_rank(comm, args: argparse.Namespace, out: str) -> int:
     return 0
 
 
+def _sort_first_rank(comm, args: argparse.Namespace, out: str) -> int:
+    from .parallel import sortfirst as sf
+    t0 = time.perf_counter()
+    volume = load_volume(args)  # every worker holds the whole volume
+    scene = build_scene(args, volume)
+    job = sf.Job(scene.camera, scene.transfer_function, scene.width, scene.height, method=scene.method,
+                 step=scene.step, shading=scene.shading, early_termination=scene.early_termination,
+                 crop=scene.crop, crop_space=scene.crop_space)
+    result = sf.render_sort_first(comm, volume, [job], threads=args.threads, render_tile=args.tile,
+                                  **({} if comm.size == 1 else dict(
+                                      scheme=args.scheme, frames_in_flight=args.frames_in_flight, mode=args.mode,
+                                      tile=args.subtask, alpha=args.alpha)))
+    if comm.rank == 0:
+        img = result[0]
+        img.save(out, background=scene.background)
+        if args.save_scene:
+            scene.save(args.save_scene)
+        if not args.quiet:
+            print(f"{out}: {img.width}x{img.height} {scene.method} of {volume!r} on {comm.size} ranks "
+                  f"(sort-first, {args.scheme}, {args.mode}) in {(time.perf_counter() - t0) * 1e3:.0f} ms")
+    return 0
+
+
 def render_parallel(args: argparse.Namespace, out: str) -> int:
     from .parallel.comm import guarded, run_threads, world
+    body = _sort_last_rank if args.parallel == "sort-last" else _sort_first_rank
     comm = world()
     if comm.size == 1 and args.ranks > 1:
-        run_threads(args.ranks, _sort_last_rank, args, out)
+        run_threads(args.ranks, body, args, out)
         return 0
-    return guarded(comm, _sort_last_rank, comm, args, out)
+    return guarded(comm, body, comm, args, out)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -440,12 +471,68 @@ def _bench_sort_last(comm, args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_sort_first(comm, args: argparse.Namespace, latency: float = 0.0) -> list | None:
+    from .bench import run_sort_first_bench
+    slow = None
+    if args.slow:
+        r, f = args.slow.split(":")
+        slow = {int(r): float(f)}
+    return run_sort_first_bench(comm, args.schemes, args.sizes[0], args.frames, args.volume_size, args.mode,
+                                slow, args.threads)
+
+
+def _bench_sort_first_local(args: argparse.Namespace) -> int:
+    """The sort-first curves: every rank count of --ranks as in-process ranks."""
+    from .bench import print_sort_first_table, sort_first_curves
+    from .parallel.comm import run_threads
+    rows = []
+    for n in [int(x) for x in args.ranks.split(",")]:
+        if n == 1:
+            from .parallel.comm import SelfComm
+            rows += _bench_sort_first(SelfComm(), args) or []
+        else:
+            rows += run_threads(n, _bench_sort_first, args, latency=args.latency)[0] or []
+    _finish_sort_first(args, rows)
+    return 0
+
+
+def _finish_sort_first(args: argparse.Namespace, rows: list) -> None:
+    from .bench import print_sort_first_table, sort_first_curves
+    print_sort_first_table(rows)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"kind": "sort-first", "rows": rows}, fh, indent=2)
+        print(f"wrote {args.json}")
+    if args.plot:
+        with open(args.plot, "w") as fh:
+            fh.write(sort_first_curves(rows))
+        print(f"wrote {args.plot}")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.profile:
+        from .bench import print_profile, run_profile
+        rows = run_profile(args.sizes, args.threads, args.volume_size, args.reps)
+        print_profile(rows)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"kind": "profile", "rows": rows}, fh, indent=2)
+        return 0
+    if args.parallel == "sort-first":
+        from .parallel.comm import guarded, run_threads, world
+        comm = world()
+        if comm.size == 1:
+            return _bench_sort_first_local(args)
+        rows = guarded(comm, _bench_sort_first, comm, args)
+        if comm.rank == 0:
+            _finish_sort_first(args, rows)
+        return 0
     if args.parallel == "sort-last":
         from .parallel.comm import guarded, run_threads, world
         comm = world()
-        if comm.size == 1 and args.ranks > 1:
-            run_threads(args.ranks, _bench_sort_last, args)
+        ranks = int(args.ranks.split(",")[0])
+        if comm.size == 1 and ranks > 1:
+            run_threads(ranks, _bench_sort_last, args)
             return 0
         return guarded(comm, _bench_sort_last, comm, args)
     from .bench import run_bench, print_table
@@ -486,10 +573,18 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")
-    b.add_argument("--parallel", choices=("sort-last",), default=None,
-                   help="benchmark sort-last compositing (run under mpiexec, or with --ranks)")
+    b.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
+                   help="benchmark sort-last compositing or sort-first schemes (under mpiexec, or with --ranks)")
+    b.add_argument("--profile", action="store_true",
+                   help="execution profile of the render workers for each task shape (tile, scanline, pixel)")
+    b.add_argument("--frames", type=_positive_int, default=24, help="sort-first: frames of the orbit")
+    b.add_argument("--schemes", default=None, help="sort-first: comma-separated schemes (default: all)")
+    b.add_argument("--mode", choices=("strips", "tiles"), default="strips", help="sort-first work division")
+    b.add_argument("--slow", default=None, metavar="RANK:FACTOR", help="sort-first: slow one worker down")
+    b.add_argument("--latency", type=float, default=0.0, help="sort-first with --ranks: seconds per message")
     b.add_argument("--strategies", default=None, help="comma-separated compositing strategies (default: all)")
-    b.add_argument("--ranks", type=_positive_int, default=1, help="without mpiexec: in-process ranks")
+    b.add_argument("--ranks", default="1",
+                   help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
     b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
     return p
 

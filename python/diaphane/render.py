@@ -99,6 +99,36 @@ def crop_arg(volume: Any, crop: Any, space: str) -> tuple | None:
     return lo, hi
 
 
+#: Task shapes of the renderer: tiles by default; scanlines and single pixels
+#: exist to measure what the task size costs (``task_shape(name, width)``).
+TASK_SHAPES = ("tile", "scanline", "pixel")
+
+
+def task_shape(name: str, width: int, tile: Sequence[int] = (16, 16)) -> tuple[int, int]:
+    if name == "tile":
+        return (int(tile[0]), int(tile[1]))
+    if name == "scanline":
+        return (int(width), 1)
+    if name == "pixel":
+        return (1, 1)
+    raise SceneError(f"unknown task shape {name!r}; choose one of {', '.join(TASK_SHAPES)}")
+
+
+def execution_profile(workers: Sequence[tuple], wall: float) -> dict:
+    """Per render worker: seconds rendering, in task overhead (between its first
+    and last task, not rendering) and waiting (before its first and after its
+    last task); the load imbalance is the spread of the workers' finishing
+    times over the frame's duration."""
+    rows = []
+    for tasks, busy, first, last in workers:
+        span = (last - first) if tasks else 0.0
+        rows.append({"tasks": int(tasks), "render": busy, "overhead": max(span - busy, 0.0),
+                     "waiting": max(wall - span, 0.0)})
+    ends = [w[3] for w in workers if w[0]]
+    imbalance = (max(ends) - min(ends)) / wall if ends and wall > 0 else 0.0
+    return {"wall": wall, "workers": rows, "imbalance": imbalance}
+
+
 def _size(width: Any, height: Any) -> tuple[int, int]:
     try:
         w, h = int(width), int(height)
@@ -163,6 +193,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
                          crop=crop_arg(volume, crop, crop_space), tile=tuple(int(t) for t in tile),
                          threads=threads, skipping=bool(skipping), progress=progress)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
+    stats["profile"] = execution_profile(out["workers"], out["loop_seconds"])
     return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=(w, h),
                    bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
                    stats=stats)

@@ -109,3 +109,18 @@ def frame_summary(records: Iterable[dict]) -> dict:
 
 def median_of(frames: Sequence[dict], key: str) -> float:
     return statistics.median(f[key] for f in frames)
+
+
+def stack_svg(svgs: Sequence[str]) -> str:
+    """Several SVG charts one below the other in one SVG."""
+    import re
+    parts, y, width = [], 0.0, 0.0
+    for s in svgs:
+        m = re.search(r'width="(\d+(?:\.\d+)?)" height="(\d+(?:\.\d+)?)"', s)
+        w, h = (float(m.group(1)), float(m.group(2))) if m else (600.0, 400.0)
+        inner = s[s.index(">", s.index("<svg")) + 1:s.rindex("</svg>")]
+        parts.append(f'<g transform="translate(0 {y:.0f})">{inner}</g>')
+        y += h
+        width = max(width, w)
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{y:.0f}" '
+            f'font-family="sans-serif" font-size="12">\n' + "\n".join(parts) + "\n</svg>\n")

@@ -226,9 +226,11 @@ impl VolumeHandle {
     }
 }
 
-fn pools() -> &'static Mutex<HashMap<usize, Arc<rayon::ThreadPool>>> {
-    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
-    POOLS.get_or_init(|| Mutex::new(HashMap::new()))
+thread_local! {
+    /// Render pools by thread count, per calling thread: ranks run as threads of
+    /// one process (the in-process communicator) must not queue on one pool.
+    static POOLS: std::cell::RefCell<HashMap<usize, Arc<rayon::ThreadPool>>> =
+        std::cell::RefCell::new(HashMap::new());
 }
 
 fn pool(threads: Option<usize>) -> PyResult<Option<Arc<rayon::ThreadPool>>> {
@@ -236,19 +238,21 @@ fn pool(threads: Option<usize>) -> PyResult<Option<Arc<rayon::ThreadPool>>> {
     if n == 0 {
         return Err(SceneError::new_err("threads must be at least 1"));
     }
-    let mut map = pools().lock().unwrap_or_else(|p| p.into_inner());
-    if let Some(p) = map.get(&n) {
-        return Ok(Some(p.clone()));
-    }
-    let p = Arc::new(
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|i| format!("diaphane-{i}"))
-            .build()
-            .map_err(|e| DiaphaneError::new_err(format!("cannot start {n} render threads: {e}")))?,
-    );
-    map.insert(n, p.clone());
-    Ok(Some(p))
+    POOLS.with(|pools| {
+        let mut map = pools.borrow_mut();
+        if let Some(p) = map.get(&n) {
+            return Ok(Some(p.clone()));
+        }
+        let p = Arc::new(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .thread_name(|i| format!("diaphane-{i}"))
+                .build()
+                .map_err(|e| DiaphaneError::new_err(format!("cannot start {n} render threads: {e}")))?,
+        );
+        map.insert(n, p.clone());
+        Ok(Some(p))
+    })
 }
 
 /// Run `work` on a helper thread (inside `pool` if given) while this thread,
@@ -422,6 +426,13 @@ fn render<'py>(
     d.set_item("samples", stats.samples)?;
     d.set_item("rays", stats.rays)?;
     d.set_item("tiles", stats.tiles)?;
+    let prof: Vec<(u64, f64, f64, f64)> = stats
+        .workers
+        .iter()
+        .map(|w| (w.tasks, w.busy_ns as f64 * 1e-9, w.first_ns as f64 * 1e-9, w.last_ns as f64 * 1e-9))
+        .collect();
+    d.set_item("workers", prof)?;
+    d.set_item("loop_seconds", stats.wall_ns as f64 * 1e-9)?;
     d.set_item("seconds", seconds)?;
     d.set_item("built_macrocells", !cells_ready)?;
     d.set_item("classified", classified)?;

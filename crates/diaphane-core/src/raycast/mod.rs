@@ -94,13 +94,29 @@ pub struct Control {
     pub tiles_total: AtomicUsize,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RenderStats {
     /// Samples interpolated (including transparent ones, excluding skipped space).
     pub samples: u64,
     /// Rays that intersected the owned region.
     pub rays: u64,
     pub tiles: u64,
+    /// Wall time of the tile loop, nanoseconds.
+    pub wall_ns: u64,
+    /// Execution profile, one entry per render worker.
+    pub workers: Vec<WorkerProfile>,
+}
+
+/// What one render worker did during a frame (times in nanoseconds from the
+/// start of the tile loop).  Between its first and last task a worker is either
+/// rendering (`busy_ns`) or fetching its next task; before the first and after
+/// the last it waits.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkerProfile {
+    pub tasks: u64,
+    pub busy_ns: u64,
+    pub first_ns: u64,
+    pub last_ns: u64,
 }
 
 /// Per-brick state that does not depend on the camera: the macrocell grid and
@@ -527,7 +543,7 @@ pub fn render<T: Voxel>(
     control.tiles_total.store(tiles.len(), Ordering::Relaxed);
     control.tiles_done.store(0, Ordering::Relaxed);
     if region.is_empty() || r.is_empty() {
-        return Ok((image, RenderStats { samples: 0, rays: 0, tiles: tiles.len() as u64 }));
+        return Ok((image, RenderStats { tiles: tiles.len() as u64, ..Default::default() }));
     }
 
     let s = brick.data.shape();
@@ -576,16 +592,33 @@ pub fn render<T: Voxel>(
     // does, sends the threads to distant parts of the volume).
     let next = AtomicUsize::new(0);
     let workers = rayon::current_num_threads().min(tiles.len()).max(1);
-    (0..workers).into_par_iter().for_each(|_| loop {
-        let i = next.fetch_add(1, Ordering::Relaxed);
-        if i >= tiles.len() || control.cancel.load(Ordering::Relaxed) {
-            break;
-        }
-        let (samples, rays) = job.run(&tiles[i], isa);
-        stats_samples.fetch_add(samples, Ordering::Relaxed);
-        stats_rays.fetch_add(rays, Ordering::Relaxed);
-        control.tiles_done.fetch_add(1, Ordering::Relaxed);
-    });
+    let t0 = std::time::Instant::now();
+    let profiles: Vec<WorkerProfile> = (0..workers)
+        .into_par_iter()
+        .map(|_| {
+            let mut p = WorkerProfile::default();
+            loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= tiles.len() || control.cancel.load(Ordering::Relaxed) {
+                    break;
+                }
+                let start = t0.elapsed().as_nanos() as u64;
+                let (samples, rays) = job.run(&tiles[i], isa);
+                let end = t0.elapsed().as_nanos() as u64;
+                if p.tasks == 0 {
+                    p.first_ns = start;
+                }
+                p.tasks += 1;
+                p.busy_ns += end - start;
+                p.last_ns = end;
+                stats_samples.fetch_add(samples, Ordering::Relaxed);
+                stats_rays.fetch_add(rays, Ordering::Relaxed);
+                control.tiles_done.fetch_add(1, Ordering::Relaxed);
+            }
+            p
+        })
+        .collect();
+    let wall_ns = t0.elapsed().as_nanos() as u64;
     if control.cancel.load(Ordering::Relaxed) {
         return Err(Error::Cancelled);
     }
@@ -596,6 +629,8 @@ pub fn render<T: Voxel>(
             samples: stats_samples.into_inner(),
             rays: stats_rays.into_inner(),
             tiles: tiles.len() as u64,
+            wall_ns,
+            workers: profiles,
         },
     ))
 }
