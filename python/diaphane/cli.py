@@ -93,9 +93,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def add_input_options(p: argparse.ArgumentParser) -> None:
+def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     """Where the volume comes from: a file or a built-in demo (shared by every command)."""
-    p.add_argument("input", nargs="?", help="volume file or folder (raw, npy, nrrd, nii, h5, zarr, DICOM, ...)")
+    if series:
+        p.add_argument("input", nargs="*", help="a 4D file, or the files of the steps (or a glob pattern)")
+    else:
+        p.add_argument("input", nargs="?", help="volume file or folder (raw, npy, nrrd, nii, h5, zarr, DICOM, ...)")
     p.add_argument("--demo", metavar="NAME", help="a built-in volume instead of INPUT "
                    "(marschner-lobb, ct-phantom, time-varying)")
     p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
@@ -546,10 +549,160 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_series(args: argparse.Namespace):
+    from . import datasets
+    from .io.series import ArraySeries, open_series
+    if args.demo and args.input:
+        raise SceneError("give either INPUT or --demo, not both")
+    if args.demo:
+        if args.demo not in ("time-varying", "blobs"):
+            raise SceneError(f"animate needs a time series; the built-in one is --demo time-varying, not {args.demo!r}")
+        n = args.demo_size or 64
+        arr = datasets.time_varying_array(n, args.demo_steps)
+        s = 2.0 / (n - 1)
+        return ArraySeries(arr, (s, s, s), (-1.0, -1.0, -1.0), name=f"time-varying-{n}x{args.demo_steps}")
+    if not args.input:
+        raise SceneError("no input: give a 4D file, files of the steps (or a glob pattern), or --demo time-varying")
+    options: dict[str, Any] = {}
+    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
+        v = getattr(args, key, None)
+        if v is not None:
+            options[key] = v
+    if args.dataset:
+        options["dataset"] = args.dataset
+    inputs = args.input if len(args.input) > 1 else args.input[0]
+    return open_series(inputs, format=args.format, **options)
+
+
+class _SeriesDomain:
+    def __init__(self, series) -> None:
+        lo = tuple(series.origin)
+        hi = tuple(o + (n - 1) * s for o, n, s in zip(series.origin, series.dims, series.spacing))
+        self.bounds = (lo, hi)
+        self.center = tuple(0.5 * (a + b) for a, b in zip(lo, hi))
+        self.diagonal = math.dist(lo, hi)
+        self.value_range = series.value_range()
+        self.series = series
+
+    def __repr__(self) -> str:
+        return repr(self.series)
+
+
+def _animate_rank(comm, args: argparse.Namespace) -> int:
+    from .parallel import timeseries as ts
+    series = load_series(args)
+    domain = _SeriesDomain(series)
+    scene = build_scene(args, domain)
+    steps = list(range(series.n_steps))
+    if args.steps:
+        a, _, b = args.steps.partition(":")
+        steps = steps[int(a or 0):int(b) if b else None]
+    if not steps:
+        raise SceneError(f"--steps {args.steps!r} selects no step of the {series.n_steps} there are")
+    cam0 = scene.camera
+    camera = (lambda t: cam0.orbit(args.orbit * (steps.index(t) / len(steps)), 0.0)) if args.orbit else cam0
+    opts = dict(method=scene.method, step=scene.step, shading=scene.shading,
+                early_termination=scene.early_termination, crop=scene.crop, crop_space=scene.crop_space)
+    out = args.output
+    video = out.lower().endswith((".mp4", ".mkv", ".mov", ".webm"))
+    write, close = None, None
+    bar = Progress("animating", not args.quiet and comm.rank == 0)
+    if comm.rank == 0:
+        if video:
+            write, close = _video_writer(out, scene.width, scene.height, args.fps)
+        else:
+            write = ts.frames_writer(out)
+        count = [0]
+        t_begin = time.perf_counter()
+
+        def write_and_report(t, data, inner=write):
+            inner(t, data)
+            count[0] += 1
+            if bar.enabled:
+                el = time.perf_counter() - t_begin
+                rate = count[0] / el if el > 0 else 0.0
+                left = (len(steps) - count[0]) / rate if rate > 0 else float("nan")
+                sys.stderr.write(f"\ranimating [{'#' * int(30 * count[0] / len(steps)):<30}] {count[0]}/{len(steps)} "
+                                 f"steps, {rate:.1f} steps/s, {left:.0f} s left")
+                sys.stderr.flush()
+        write = write_and_report
+    groups = args.groups
+    probe = None
+    if groups == "auto":
+        probe = ts.choose_groups(comm, series, camera, scene.transfer_function, scene.width, scene.height,
+                                 parallel=args.parallel or "sort-last", **opts)
+        groups = probe["choice"]
+        if comm.rank == 0 and not args.quiet:
+            best = next(c for c in probe["candidates"] if c["groups"] == groups)
+            print(f"--groups auto: L = {groups} (probe: one step read in {probe['probe_read_step'] * 1e3:.0f} ms, "
+                  f"rendered in {probe['probe_render_one_rank'] * 1e3:.0f} ms by one rank and "
+                  f"{probe['probe_render_all_ranks'] * 1e3:.0f} ms by {comm.size}; predicted overall "
+                  f"{best['predicted_overall']:.2f} s, start-up {best['predicted_startup']:.2f} s, "
+                  f"inter-frame {best['predicted_delay'] * 1e3:.0f} ms)")
+    result = ts.render_series(comm, series, camera, scene.transfer_function, scene.width, scene.height,
+                              groups=int(groups), parallel=args.parallel or "sort-last", steps=steps,
+                              budget=int(args.budget * 2**20), write=write,
+                              frame_format="rgb" if video else "png", background=scene.background,
+                              threads=args.threads, **opts)
+    if comm.rank == 0:
+        if close is not None:
+            close()
+        if bar.enabled:
+            sys.stderr.write("\n")
+        if not args.quiet:
+            sm = result.summary()
+            if probe is not None:
+                best = next(c for c in probe["candidates"] if c["groups"] == int(groups))
+                print(f"predicted overall {best['predicted_overall']:.2f} s, start-up {best['predicted_startup']:.2f} s; "
+                      f"measured overall {sm['overall']:.2f} s, start-up {sm['startup_latency']:.2f} s")
+            print(f"{out}: {sm['frames']} frames with {comm.size} ranks in {sm['groups']} group(s): overall "
+                  f"{sm['overall']:.2f} s, start-up latency {sm['startup_latency']:.2f} s, inter-frame delay "
+                  f"mean {sm['mean_delay'] * 1e3:.0f} ms, worst {sm['worst_delay'] * 1e3:.0f} ms")
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"summary": result.summary(), "probe": probe, "records": result.records,
+                           "budget_peak": result.budget_peak}, fh, indent=2)
+    return 0
+
+
+def _video_writer(path: str, width: int, height: int, fps: float):
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise SceneError(f"{path}: writing video needs imageio-ffmpeg (pip install imageio-ffmpeg); "
+                         "or give a folder for a PNG sequence") from None
+    import numpy as np
+    gen = imageio_ffmpeg.write_frames(path, (width, height), fps=fps, macro_block_size=1)
+    gen.send(None)
+
+    def write(t: int, data: bytes) -> None:
+        gen.send(np.frombuffer(data, np.uint8).reshape(height, width, 3))
+
+    return write, gen.close
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    from .parallel.comm import guarded, run_threads, world
+    out = args.output
+    if not out.lower().endswith((".mp4", ".mkv", ".mov", ".webm")):
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise SceneError(f"{out}: exists and is not a folder; give a folder for the PNG frames or a video file")
+        if os.path.isdir(out) and any(n.startswith("frame_") for n in os.listdir(out)) and not args.overwrite:
+            raise SceneError(f"{out}: already holds frame_*.png files; pass --overwrite to replace them")
+    elif os.path.exists(out) and not args.overwrite:
+        raise SceneError(f"{out}: exists; pass --overwrite to replace it")
+    comm = world()
+    if comm.size == 1 and args.ranks > 1:
+        run_threads(args.ranks, _animate_rank, args)
+        return 0
+    return guarded(comm, _animate_rank, comm, args)
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
     "info": (cmd_info, "describe a volume: dims, dtype, spacing, value range, histogram"),
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
+    "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
 }
 
 
@@ -565,6 +718,19 @@ def make_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help=COMMANDS["info"][1], description=COMMANDS["info"][1])
     add_input_options(i)
     i.add_argument("--json", action="store_true", help="machine-readable output")
+    a = sub.add_parser("animate", help=COMMANDS["animate"][1], description=COMMANDS["animate"][1])
+    add_input_options(a, series=True)
+    a.add_argument("-o", "--output", required=True, help="folder for frame_00000.png, ... or a video file (.mp4)")
+    a.add_argument("-q", "--quiet", action="store_true")
+    a.add_argument("--groups", default="1", help="processor groups L (1..N) or auto")
+    a.add_argument("--orbit", type=float, default=0.0, metavar="DEGREES", help="turn the camera over the series")
+    a.add_argument("--steps", default=None, metavar="A:B", help="a range of time steps")
+    a.add_argument("--budget", type=float, default=1024.0, metavar="MiB", help="prefetch memory per rank")
+    a.add_argument("--fps", type=float, default=24.0, help="video frame rate")
+    a.add_argument("--demo-steps", type=_positive_int, default=16, help="steps of --demo time-varying")
+    a.add_argument("--overwrite", action="store_true", help="replace existing frames or video")
+    a.add_argument("--json", metavar="FILE", help="write the metrics and per-step records")
+    add_render_options(a)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")

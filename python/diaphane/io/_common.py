@@ -564,7 +564,10 @@ class MappedSource(ReaderSource):
         instead of through the map: pages of the file outside the box (a brick
         split along x shares every page with its neighbours) never enter this
         process's memory."""
-        data_path, dt, offset, shape, time_axis, order = self._map_args
+        args = getattr(self, "_map_args", None)
+        if args is None:  # not mapped (compressed data): reads go through the reader
+            return super().read_brick(box, t)
+        data_path, dt, offset, shape, time_axis, order = args
         if order != "C" or not (len(shape) == 3 or time_axis == 0):
             return super().read_brick(box, t)
         b = check_box(box, self.dims, self.path)

@@ -64,7 +64,9 @@ class Comm(Protocol):
 class _World:
     """Shared state of N thread ranks: mailboxes, collectives and the failure flag."""
 
-    def __init__(self, size: int, timeout: float, latency: float = 0.0) -> None:
+    def __init__(self, size: int, timeout: float, latency: float = 0.0, parent: "_World | None" = None) -> None:
+        self.parent = parent
+        self.subworlds: dict[tuple[int, Any], "_World"] = {}
         self.size = size
         self.timeout = timeout
         #: seconds a message takes to arrive (stands in for a real network)
@@ -83,6 +85,8 @@ class _World:
         self.slots: dict[tuple[str, int], dict[int, Any]] = defaultdict(dict)
 
     def check(self) -> None:
+        if self.failed is None and self.parent is not None and self.parent.failed is not None:
+            self.failed = self.parent.failed
         if self.failed is not None:
             rank, msg = self.failed
             raise ParallelError(f"rank {rank} failed: {msg}")
@@ -287,10 +291,34 @@ class ThreadComm:
     def barrier(self) -> None:
         self._collective("barrier", None)
 
+    def split(self, color: int, key: int | None = None) -> "ThreadComm":
+        """Sub-communicators of the ranks with the same ``color`` (ordered by ``key``)."""
+        key = self.rank if key is None else key
+        everyone = self.allgather((color, key))
+        members = sorted((r for r in range(self.size) if everyone[r][0] == color),
+                         key=lambda r: (everyone[r][1], r))
+        w = self.world
+        with w.cond:
+            self._splits = getattr(self, "_splits", 0) + 1
+            sid = (self._splits, color)
+            if sid not in w.subworlds:
+                w.subworlds[sid] = _World(len(members), w.timeout, w.latency, parent=w)
+            sub = w.subworlds[sid]
+        c = ThreadComm(sub, members.index(self.rank))
+        c.world_rank = getattr(self, "world_rank", self.rank)
+        return c
+
     def abort(self, message: str) -> None:
-        with self.world.cond:
-            self.world.failed = self.world.failed or (self.rank, message)
-            self.world.notify_everyone()
+        w = self.world
+        with w.cond:
+            w.failed = w.failed or (self.rank, message)
+            w.notify_everyone()
+        top = w.parent
+        while top is not None:
+            with top.cond:
+                top.failed = top.failed or (getattr(self, "world_rank", self.rank), message)
+                top.notify_everyone()
+            top = top.parent
 
 
 def run_threads(size: int, fn: Callable[..., Any], *args: Any, timeout: float = 120.0, latency: float = 0.0,
@@ -410,6 +438,11 @@ class MPIComm:
     def barrier(self) -> None:
         self.comm.Barrier()
 
+    def split(self, color: int, key: int | None = None) -> "MPIComm":
+        c = MPIComm(self.comm.Split(color, self.rank if key is None else key))
+        c.world_rank = getattr(self, "world_rank", self.rank)
+        return c
+
     def abort(self, message: str) -> None:
         import sys
         sys.stderr.write(f"diaphane: error: rank {self.rank}: {message}\n")
@@ -446,6 +479,9 @@ class SelfComm:
 
     def barrier(self) -> None:
         pass
+
+    def split(self, color: int, key: int | None = None) -> "SelfComm":
+        return self
 
     def abort(self, message: str) -> None:
         raise ParallelError(f"rank 0 failed: {message}")
