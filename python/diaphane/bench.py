@@ -253,3 +253,72 @@ def sort_first_curves(rows: list[dict]) -> str:
             series.setdefault(r["scheme"], []).append((r["ranks"], r[key]))
         charts.append(curves_svg(series, "ranks (N; rank 0 is the console)", label, f"sort-first: {label}"))
     return stack_svg(charts)
+
+
+def run_series_bench(comm, steps: int = 32, volume_size: int = 96, size=(256, 256), parallel: str = "sort-last",
+                     folder: str | None = None, threads: int | None = None) -> list[dict] | None:
+    """A time series stored as one .npy file per step, rendered with every group
+    count L that divides N, then with ``--groups auto``; rows on rank 0."""
+    import tempfile
+    import numpy as np
+    from .io.series import open_series
+    from .parallel import timeseries as ts
+    own = None
+    if comm.rank == 0:
+        own = folder or tempfile.mkdtemp(prefix="diaphane-series-")
+        arr = datasets.time_varying_array(volume_size, steps)
+        for t in range(steps):
+            np.save(os.path.join(own, f"step_{t:04d}.npy"), arr[t])
+        del arr
+    folder = comm.bcast(own, 0)
+    series = open_series(os.path.join(folder, "step_*.npy"))
+    tf = TransferFunction.preset("inferno", series.value_range(), "ramp", 0.25)
+    s = 2.0 / (volume_size - 1)
+    cam = Camera.fit(type("D", (), {"bounds": ((0.0,) * 3, tuple((n - 1) * 1.0 for n in series.dims))})(), 30, 20)
+    w, h = size
+    rows = []
+    ts.render_series(comm, series, cam, tf, w, h, groups=1, parallel=parallel, steps=[0, 1], threads=threads)
+    for L in [g for g in range(1, comm.size + 1) if comm.size % g == 0]:
+        comm.barrier()
+        res = ts.render_series(comm, series, cam, tf, w, h, groups=L, parallel=parallel, threads=threads)
+        if comm.rank == 0:
+            rows.append(dict(res.summary(), chosen=False, parallel=parallel, ranks=comm.size))
+    probe = ts.choose_groups(comm, series, cam, tf, w, h, parallel=parallel)
+    comm.barrier()
+    res = ts.render_series(comm, series, cam, tf, w, h, groups=probe["choice"], parallel=parallel, threads=threads)
+    if comm.rank == 0:
+        best = next(c for c in probe["candidates"] if c["groups"] == probe["choice"])
+        rows.append(dict(res.summary(), chosen=True, parallel=parallel, ranks=comm.size,
+                         predicted_overall=best["predicted_overall"], predicted_startup=best["predicted_startup"],
+                         probe={k: v for k, v in probe.items() if k != "candidates"},
+                         candidates=probe["candidates"]))
+        import shutil
+        if own is not None and own != folder:
+            shutil.rmtree(own, ignore_errors=True)
+    _ = s
+    return rows if comm.rank == 0 else None
+
+
+def print_series_table(rows: list[dict]) -> None:
+    print(f"{'L':>3} {'overall s':>10} {'start-up s':>11} {'mean delay ms':>14} {'worst delay ms':>15}")
+    for r in rows:
+        tag = "  <- --groups auto" if r["chosen"] else ""
+        print(f"{r['groups']:>3} {r['overall']:>10.2f} {r['startup_latency']:>11.3f} {r['mean_delay'] * 1e3:>14.1f} "
+              f"{r['worst_delay'] * 1e3:>15.1f}{tag}")
+    for r in rows:
+        if r["chosen"]:
+            print(f"auto chose L = {r['groups']}: predicted overall {r['predicted_overall']:.2f} s, start-up "
+                  f"{r['predicted_startup']:.3f} s; measured {r['overall']:.2f} s, {r['startup_latency']:.3f} s")
+
+
+def series_curves(rows: list[dict]) -> str:
+    from .telemetry import curves_svg, stack_svg
+    plain = [r for r in rows if not r["chosen"]]
+    charts = []
+    for key, label, scale in (("overall", "overall time (s)", 1.0), ("startup_latency", "start-up latency (s)", 1.0),
+                              ("mean_delay", "inter-frame delay (ms)", 1e3)):
+        series = {"measured": [(r["groups"], r[key] * scale) for r in plain]}
+        if key == "mean_delay":
+            series["worst"] = [(r["groups"], r["worst_delay"] * scale) for r in plain]
+        charts.append(curves_svg(series, "processor groups L", label, f"time series: {label}"))
+    return stack_svg(charts)

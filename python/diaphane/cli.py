@@ -512,7 +512,33 @@ def _finish_sort_first(args: argparse.Namespace, rows: list) -> None:
         print(f"wrote {args.plot}")
 
 
+def _bench_series(comm, args: argparse.Namespace) -> int:
+    from .bench import print_series_table, run_series_bench, series_curves
+    rows = run_series_bench(comm, args.frames, args.volume_size, args.sizes[0],
+                            args.parallel if args.parallel else "sort-last", None, args.threads)
+    if rows is None:
+        return 0
+    print_series_table(rows)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"kind": "series", "rows": rows}, fh, indent=2)
+        print(f"wrote {args.json}")
+    if args.plot:
+        with open(args.plot, "w") as fh:
+            fh.write(series_curves(rows))
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.series:
+        from .parallel.comm import guarded, run_threads, world
+        comm = world()
+        ranks = int(args.ranks.split(",")[0])
+        if comm.size == 1 and ranks > 1:
+            run_threads(ranks, _bench_series, args)
+            return 0
+        return guarded(comm, _bench_series, comm, args)
     if args.profile:
         from .bench import print_profile, run_profile
         rows = run_profile(args.sizes, args.threads, args.volume_size, args.reps)
@@ -741,6 +767,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")
     b.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="benchmark sort-last compositing or sort-first schemes (under mpiexec, or with --ranks)")
+    b.add_argument("--series", action="store_true",
+                   help="time series: overall time, start-up latency and inter-frame delay against the groups L "
+                        "(--frames steps; with --parallel the strategy inside a group)")
     b.add_argument("--profile", action="store_true",
                    help="execution profile of the render workers for each task shape (tile, scanline, pixel)")
     b.add_argument("--frames", type=_positive_int, default=24, help="sort-first: frames of the orbit")
