@@ -177,3 +177,58 @@ def test_cli_renders_sort_first(tmp_path):
                         "--size", "64x48", "-o", str(ref)], capture_output=True)
     assert r.returncode == 0
     assert out.read_bytes() == ref.read_bytes(), "sort-first frames are exact: the PNGs are identical"
+
+
+@pytest.mark.parametrize("mode", ["sort-last", "sort-first"])
+def test_serve_under_mpiexec(mode):
+    """Rank 0 serves, every rank renders; sort-last frames arrive as one piece per
+    rank (16-row aligned strips each rank compressed), assembled by the client."""
+    websockets = pytest.importorskip("websockets")
+    pytest.importorskip("aiohttp")
+    import asyncio
+    import json as _json
+
+    from diaphane.server import protocol
+    exe = MPIEXEC if os.path.exists(MPIEXEC) else shutil.which("mpiexec")
+    p = subprocess.Popen([exe, "-n", "3", sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb",
+                          "--demo-size", "40", "--port", "0", "--parallel", mode, "--size", "96x80",
+                          "--early-termination", "off"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, RAYON_NUM_THREADS="1"))
+    try:
+        line = p.stdout.readline()
+        url = line.split()[2]
+        port, token = url.split(":")[2].split("/")[0], url.split("token=")[1]
+
+        async def body():
+            async with websockets.connect(f"ws://127.0.0.1:{port}/ws?token={token}", max_size=None) as ws:
+                info = _json.loads(await ws.recv())
+                await ws.send(_json.dumps({"type": "settings", "codec": "raw", "seq": 1}))
+                pieces = []
+                while True:
+                    m = await asyncio.wait_for(ws.recv(), 60)
+                    if isinstance(m, str):
+                        continue
+                    f = protocol.unpack_frame(m)
+                    if f["seq"] >= 1 and f["level"] == 1:
+                        pieces.append(f)
+                        if len(pieces) == f["pieces"]:
+                            return info, pieces
+
+        info, pieces = asyncio.run(body())
+    finally:
+        p.terminate()
+        p.wait(10)
+    if mode == "sort-last":
+        assert len(pieces) == 3 and all(f["y"] % 16 == 0 for f in pieces)
+    img = np.zeros((80, 96, 3), np.uint8)
+    for f in pieces:
+        img[f["y"]:f["y"] + f["h"], f["x"]:f["x"] + f["w"]] = np.frombuffer(f["payload"], np.uint8).reshape(
+            f["h"], f["w"], 3)
+    import diaphane
+    from diaphane.camera import Camera
+    from diaphane.server.app import initial_state
+    vol = diaphane.datasets.marschner_lobb(40)
+    s0 = initial_state(vol, (96, 80))
+    ref = diaphane.render(vol, Camera.from_dict(info["state"]["camera"]), s0.transfer_function(), 96, 80,
+                          early_termination=None).to_uint8(s0.background)
+    assert np.abs(img.astype(int) - ref.astype(int)).max() <= 1

@@ -180,7 +180,12 @@ def load_volume(args: argparse.Namespace):
             options[key] = v
     if args.dataset:
         options["dataset"] = args.dataset
-    return open_volume(args.input, format=args.format, t=args.time_step, **options)
+    path = args.input
+    if isinstance(path, list):
+        if len(path) != 1:
+            raise SceneError(f"expected one volume, got {len(path)} files (a time series needs --series)")
+        path = path[0]
+    return open_volume(path, format=args.format, t=args.time_step, **options)
 
 
 def build_scene(args: argparse.Namespace, volume):
@@ -724,11 +729,48 @@ def cmd_animate(args: argparse.Namespace) -> int:
     return guarded(comm, _animate_rank, comm, args)
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+    from .server.app import Server, apply_render_args, initial_state, make_token, volume_info
+    from .server.engine import LocalEngine
+    from .parallel.comm import world
+    comm = world()
+    if comm.size > 1 or args.parallel:
+        from .server.mpi import serve_parallel
+        return serve_parallel(comm, args)
+    if args.series or (args.demo in ("time-varying", "blobs")):
+        series = load_series(args)
+        domain = _SeriesDomain(series)
+        engine = LocalEngine(series=series, threads=args.threads)
+        vol0 = engine.volume_at(0)
+        hist = vol0.native().histogram(*domain.value_range, 64)
+        like = domain
+        like.dims, like.spacing, like.origin, like.name = series.dims, series.spacing, series.origin, str(series.path)
+    else:
+        vol = load_volume(args)
+        engine = LocalEngine(volume=vol, threads=args.threads)
+        lo, hi = vol.value_range
+        hist = vol.native().histogram(lo, hi if hi > lo else lo + 1, 64)
+        like = vol
+    state = initial_state(like, args.size)
+    apply_render_args(state, args)
+    token = None if args.no_token else make_token()
+    server = Server(engine, state, volume_info(like, hist), host=args.host, port=args.port, token=token)
+    if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        print("diaphane: warning: serving without a token on a public address", file=sys.stderr)
+    try:
+        asyncio.run(server.run(announce=lambda m: print(m, flush=True)))
+    except OSError as exc:
+        raise SceneError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    return 0
+
+
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
     "info": (cmd_info, "describe a volume: dims, dtype, spacing, value range, histogram"),
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
+    "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
 }
 
 
@@ -757,6 +799,15 @@ def make_parser() -> argparse.ArgumentParser:
     a.add_argument("--overwrite", action="store_true", help="replace existing frames or video")
     a.add_argument("--json", metavar="FILE", help="write the metrics and per-step records")
     add_render_options(a)
+    v = sub.add_parser("serve", help=COMMANDS["serve"][1], description=COMMANDS["serve"][1])
+    add_input_options(v, series=True)
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    v.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
+    v.add_argument("--no-token", action="store_true", help="do not require the access token (trusted networks only)")
+    v.add_argument("--series", action="store_true", help="INPUT is a time series (several files, a glob, 4D)")
+    v.add_argument("--demo-steps", type=_positive_int, default=16, help="steps of --demo time-varying")
+    v.add_argument("-q", "--quiet", action="store_true")
+    add_render_options(v)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")

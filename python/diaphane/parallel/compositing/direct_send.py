@@ -10,10 +10,15 @@ from .plan import Layout, Plan, Round, exchange, split_rows
 NAME = "direct-send"
 
 
-def plan(rects, order, size, **_) -> Plan:
+def plan(rects, order, size, align: int = 1, full: bool = False, **_) -> Plan:
+    """``full`` cuts the whole image (not just the union of the rectangles) so that
+    the pieces tile the frame; ``align`` puts strip boundaries on multiples of
+    that many rows (16 keeps JPEG blocks inside one piece)."""
     lay = Layout(rects, order, size)
+    if full:
+        lay.union = (0, 0, size[0], size[1])
     positions = list(range(lay.n))
-    parts = split_rows(lay.union, lay.n)
+    parts = split_rows(lay.union, lay.n, align)
     rnd = Round()
     exchange(lay, rnd, positions, {p: (p, p + 1) for p in positions}, {p: lay.union for p in positions}, parts)
     pieces = {lay.rank(p): parts[p] for p in positions}

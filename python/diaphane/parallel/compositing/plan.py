@@ -41,15 +41,19 @@ def area(r: Rect) -> int:
     return 0 if is_empty(r) else (r[2] - r[0]) * (r[3] - r[1])
 
 
-def split_rows(r: Rect, k: int) -> list[Rect]:
-    """``k`` horizontal strips of ``r`` with row counts differing by at most one."""
+def split_rows(r: Rect, k: int, align: int = 1) -> list[Rect]:
+    """``k`` horizontal strips of ``r`` with row counts differing by at most one
+    (or, with ``align``, inner boundaries on multiples of ``align`` rows)."""
     if is_empty(r):
         return [EMPTY] * k
     x0, y0, x1, y1 = r
     h = y1 - y0
+    edges = [y0 + (h * i) // k for i in range(k)] + [y1]
+    if align > 1:
+        edges = [y0] + [min(y1, max(y0, int(round(e / align)) * align)) for e in edges[1:-1]] + [y1]
     out = []
     for i in range(k):
-        a, b = y0 + (h * i) // k, y0 + (h * (i + 1)) // k
+        a, b = edges[i], edges[i + 1]
         out.append((x0, a, x1, b) if b > a else EMPTY)
     return out
 

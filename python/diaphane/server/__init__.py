@@ -1,0 +1,1 @@
+"""The interactive server: a WebSocket protocol, a render loop and the browser viewer."""
