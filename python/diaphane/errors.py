@@ -45,3 +45,7 @@ class DataWarning(UserWarning):
     Raised for NaN voxels, grid axes that are not aligned with the world axes
     (the rotation is ignored), and ignored sidecar keys.
     """
+
+
+class GpuUnavailable(DiaphaneError, RuntimeError):
+    """No GPU adapter (or device) could be opened; the message says why."""

@@ -163,7 +163,8 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
                    rect: Sequence[int] | None = None, threads: int | None = None,
                    tile: Sequence[int] = (16, 16), skipping: bool = True,
-                   progress: Callable[[int, int], Any] | None = None) -> Partial:
+                   progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
+                   gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
 
     No transfer function default here: for bricks it must come from the whole
@@ -187,16 +188,60 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
         raise SceneError(f"step must be positive (in units of the smallest voxel spacing), got {step!r}")
     handle = volume.native()
     owned = volume.owned if isinstance(volume, Brick) else None
+    backend = resolve_renderer(renderer)
     out = _native_render(handle, camera, w, h, tf, rect=rect, owned=owned, step=step_f,
                          method=info["name"], shading=shading_arg(shading) if info["uses_opacity"] else None,
                          early_termination=early_termination_arg(early_termination),
                          crop=crop_arg(volume, crop, crop_space), tile=tuple(int(t) for t in tile),
-                         threads=threads, skipping=bool(skipping), progress=progress)
+                         threads=threads, skipping=bool(skipping), progress=progress, renderer=backend,
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
+    stats["renderer"] = backend
+    if "gpu" in out:
+        stats["gpu"] = out["gpu"]
     stats["profile"] = execution_profile(out["workers"], out["loop_seconds"])
     return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=(w, h),
                    bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
                    stats=stats)
+
+
+RENDERERS = ("cpu", "gpu", "auto")
+
+
+def gpu_info() -> dict | None:
+    """The GPU adapter's description, or None when there is none (the reason is in
+    :func:`gpu_unavailable_reason`)."""
+    from . import _native
+    from .errors import GpuUnavailable
+    try:
+        return _native.gpu_info()
+    except GpuUnavailable:
+        return None
+
+
+def gpu_unavailable_reason() -> str | None:
+    from . import _native
+    from .errors import GpuUnavailable
+    try:
+        _native.gpu_info()
+        return None
+    except GpuUnavailable as exc:
+        return str(exc)
+
+
+def resolve_renderer(name: str) -> str:
+    """``cpu``, ``gpu`` or ``auto`` (the GPU when an adapter exists, else the CPU)."""
+    key = str(name).strip().lower()
+    if key not in RENDERERS:
+        raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {name!r}")
+    if key == "auto":
+        return "gpu" if gpu_info() is not None else "cpu"
+    if key == "gpu":
+        reason = gpu_unavailable_reason()
+        if reason is not None:
+            from .errors import GpuUnavailable
+            raise GpuUnavailable(f"--renderer gpu: {reason}")
+    return key
 
 
 def _native_render(handle, camera, w, h, tf, **kw):
@@ -232,7 +277,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            shading: Any = False, early_termination: Any = 0.99, *, crop: Any = None,
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] = (16, 16), skipping: bool = True,
-           progress: Callable[[int, int], Any] | None = None) -> Image:
+           progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
+           gpu_budget: int | None = None, gpu_format: str | None = None) -> Image:
     """Render a volume.
 
     Parameters
@@ -266,6 +312,14 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
+    renderer : ``"cpu"``, ``"gpu"`` or ``"auto"``
+        The backend (``auto``: a GPU adapter when one exists).  The GPU renders
+        the same image within the tolerance stated in ``docs/gpu.md``.
+    gpu_budget : int, optional
+        Bytes of GPU memory the volume may use; a larger volume is rendered in
+        bricks that are uploaded, rendered and evicted as needed.
+    gpu_format : str, optional
+        Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
 
     Returns
     -------
@@ -292,5 +346,6 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
                       "transparent", DataWarning, stacklevel=2)
     part = render_partial(volume, camera, tf, w, h, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space,
-                          rect=rect, threads=threads, tile=tile, skipping=skipping, progress=progress)
+                          rect=rect, threads=threads, tile=tile, skipping=skipping, progress=progress,
+                          renderer=renderer, gpu_budget=gpu_budget, gpu_format=gpu_format)
     return finish(part, tf)

@@ -157,6 +157,21 @@ impl<'a, T: Voxel> StridedView<'a, T> {
     pub fn shape(&self) -> [usize; 3] {
         self.shape
     }
+
+    /// The sub-view of `shape` voxels starting at voxel `lo` (no copy).
+    pub fn sub(&self, lo: [usize; 3], shape: [usize; 3]) -> Result<Self> {
+        for a in 0..3 {
+            if lo[a] + shape[a] > self.shape[a] || shape[a] == 0 {
+                return Err(Error::Shape(format!(
+                    "sub-view at {lo:?} of {shape:?} voxels does not fit in {:?}",
+                    self.shape
+                )));
+            }
+        }
+        let off = self.offset(lo[0], lo[1], lo[2]);
+        // SAFETY: the sub-box lies inside this view, checked above.
+        Ok(Self { ptr: unsafe { self.ptr.offset(off) }, shape, strides: self.strides, _life: PhantomData })
+    }
     pub fn strides(&self) -> [isize; 3] {
         self.strides
     }
@@ -173,6 +188,13 @@ impl<'a, T: Voxel> StridedView<'a, T> {
     #[inline(always)]
     pub unsafe fn at_offset(&self, off: isize) -> f32 {
         (*self.ptr.offset(off)).to_f32()
+    }
+
+    /// # Safety
+    /// As [`Self::at_offset`]; the voxel itself, not converted.
+    #[inline(always)]
+    pub unsafe fn raw(&self, off: isize) -> T {
+        *self.ptr.offset(off)
     }
 
     #[inline]

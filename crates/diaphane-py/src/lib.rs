@@ -30,6 +30,7 @@ pyo3::import_exception!(diaphane.errors, SceneError);
 pyo3::import_exception!(diaphane.errors, ShapeError);
 pyo3::import_exception!(diaphane.errors, RenderCancelled);
 pyo3::import_exception!(diaphane.errors, DiaphaneError);
+pyo3::import_exception!(diaphane.errors, GpuUnavailable);
 
 fn to_py(e: Error) -> PyErr {
     match e {
@@ -73,6 +74,8 @@ struct VolumeHandle {
     stored_lo: [usize; 3],
     cells: OnceLock<MacrocellGrid>,
     classes: Mutex<Option<(u64, Arc<Classification>)>>,
+    /// GPU bricks and residency, planned for one (budget, format) choice.
+    gpu: Mutex<Option<((Option<u64>, Option<diaphane_gpu::Format>), diaphane_gpu::GpuVolume)>>,
 }
 
 macro_rules! with_view {
@@ -188,6 +191,7 @@ impl VolumeHandle {
             stored_lo: lo,
             cells: OnceLock::new(),
             classes: Mutex::new(None),
+            gpu: Mutex::new(None),
         })
     }
 
@@ -308,6 +312,75 @@ fn run_interruptible<R: Send>(
     })
 }
 
+static GPU: OnceLock<Mutex<std::result::Result<diaphane_gpu::Gpu, String>>> = OnceLock::new();
+
+fn gpu() -> &'static Mutex<std::result::Result<diaphane_gpu::Gpu, String>> {
+    GPU.get_or_init(|| Mutex::new(diaphane_gpu::Gpu::new().map_err(|e| e.to_string())))
+}
+
+fn gpu_err(e: diaphane_gpu::GpuError) -> PyErr {
+    match e {
+        diaphane_gpu::GpuError::NoAdapter(m) | diaphane_gpu::GpuError::Device(m) => GpuUnavailable::new_err(m),
+        other => DiaphaneError::new_err(other.to_string()),
+    }
+}
+
+/// The GPU adapter (name, backend, device type, capabilities), or raise
+/// GpuUnavailable with the reason.
+#[pyfunction]
+fn gpu_info<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+    let g = py.detach(|| gpu().lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|g| g.summary.clone()).map_err(|e| e.clone()));
+    let s = g.map_err(GpuUnavailable::new_err)?;
+    let d = PyDict::new(py);
+    d.set_item("name", s.name)?;
+    d.set_item("backend", s.backend)?;
+    d.set_item("device_type", s.device_type)?;
+    d.set_item("is_cpu", s.is_cpu)?;
+    d.set_item("max_texture_3d", s.max_texture_3d)?;
+    d.set_item("float32_filterable", s.float32_filterable)?;
+    d.set_item("norm16_filterable", s.norm16_filterable)?;
+    d.set_item("timestamps", s.timestamps)?;
+    Ok(d)
+}
+
+fn format_of(name: Option<&str>) -> PyResult<Option<diaphane_gpu::Format>> {
+    use diaphane_gpu::Format::*;
+    Ok(match name {
+        None => None,
+        Some("r8unorm") => Some(R8Unorm),
+        Some("r16unorm") => Some(R16Unorm),
+        Some("r16snorm") => Some(R16Snorm),
+        Some("r32float") => Some(R32Float),
+        Some(other) => {
+            return Err(SceneError::new_err(format!(
+                "unknown GPU texture format {other:?} (r8unorm, r16unorm, r16snorm, r32float)"
+            )))
+        }
+    })
+}
+
+fn gpu_render<T: diaphane_gpu::GpuVoxel>(
+    volume: &VolumeHandle,
+    view: StridedView<'_, T>,
+    owned: IndexBox,
+    table: &Table,
+    params: &RenderParams,
+    opts: &diaphane_gpu::GpuOptions,
+) -> std::result::Result<(dimage::PartialImage, diaphane_gpu::GpuStats), diaphane_gpu::GpuError> {
+    let brick = Brick::new(view, volume.grid, volume.stored_lo, owned)
+        .map_err(|e| diaphane_gpu::GpuError::Invalid(e.to_string()))?;
+    let guard = gpu().lock().unwrap_or_else(|p| p.into_inner());
+    let g = guard.as_ref().map_err(|e| diaphane_gpu::GpuError::NoAdapter(e.clone()))?;
+    let key = (opts.budget, opts.format);
+    let mut slot = volume.gpu.lock().unwrap_or_else(|p| p.into_inner());
+    let fresh = !matches!(slot.as_ref(), Some((k, _)) if *k == key);
+    if fresh {
+        *slot = Some((key, diaphane_gpu::GpuVolume::new(g, &brick, opts)?));
+    }
+    let (_, gv) = slot.as_mut().expect("just set");
+    gv.render(g, &brick, table, params)
+}
+
 type CameraArg = ((f64, f64, f64), (f64, f64, f64), (f64, f64, f64), String, f64);
 
 fn camera_of(c: &CameraArg) -> PyResult<Camera> {
@@ -348,7 +421,7 @@ fn method_of(name: &str) -> PyResult<Method> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=(16, 16),
-    threads=None, table_size=1024, skipping=true, progress=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
 #[allow(clippy::too_many_arguments)]
 fn render<'py>(
     py: Python<'py>,
@@ -369,6 +442,9 @@ fn render<'py>(
     table_size: usize,
     skipping: bool,
     progress: Option<Bound<'py, PyAny>>,
+    renderer: &str,
+    gpu_budget: Option<u64>,
+    gpu_format: Option<&str>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cam = camera_of(&camera)?;
     let method = method_of(method)?;
@@ -392,6 +468,37 @@ fn render<'py>(
             IndexBox::new(s, [s[0] + volume.shape[0], s[1] + volume.shape[1], s[2] + volume.shape[2]])
         }
     };
+    if renderer == "gpu" {
+        let opts = diaphane_gpu::GpuOptions { budget: gpu_budget, format: format_of(gpu_format)? };
+        let start = Instant::now();
+        let res = py.detach(|| with_view!(volume, v => gpu_render(volume, v, owned_box, &table, &params, &opts)));
+        let (image, st) = res.map_err(gpu_err)?;
+        let d = partial_dict(py, image)?;
+        d.set_item("samples", 0u64)?;
+        d.set_item("rays", 0u64)?;
+        d.set_item("tiles", 0u64)?;
+        d.set_item("workers", Vec::<(u64, f64, f64, f64)>::new())?;
+        d.set_item("loop_seconds", st.gpu_seconds)?;
+        d.set_item("seconds", start.elapsed().as_secs_f64())?;
+        d.set_item("built_macrocells", st.uploads > 0)?;
+        d.set_item("classified", st.uploads > 0)?;
+        let g = PyDict::new(py);
+        g.set_item("gpu_seconds", st.gpu_seconds)?;
+        g.set_item("timed_with", st.timed_with)?;
+        g.set_item("upload_seconds", st.upload_seconds)?;
+        g.set_item("uploads", st.uploads)?;
+        g.set_item("evictions", st.evictions)?;
+        g.set_item("bricks", st.bricks)?;
+        g.set_item("passes", st.passes)?;
+        g.set_item("format", st.format)?;
+        g.set_item("manual_filtering", st.manual_filtering)?;
+        g.set_item("bytes_in_use", st.bytes_in_use)?;
+        g.set_item("peak_bytes", st.peak_bytes)?;
+        d.set_item("gpu", g)?;
+        return Ok(d);
+    } else if renderer != "cpu" {
+        return Err(SceneError::new_err(format!("renderer must be cpu or gpu, got {renderer:?}")));
+    }
     let pool = pool(threads)?;
     let control = Control::default();
     let start = Instant::now();
@@ -407,6 +514,24 @@ fn render<'py>(
     let result = run_interruptible(py, &control, progress.as_ref(), pool.as_deref(), work)?;
     let seconds = start.elapsed().as_secs_f64();
     let ((image, stats), classified) = result.map_err(to_py)?;
+    let d = partial_dict(py, image)?;
+    d.set_item("samples", stats.samples)?;
+    d.set_item("rays", stats.rays)?;
+    d.set_item("tiles", stats.tiles)?;
+    let prof: Vec<(u64, f64, f64, f64)> = stats
+        .workers
+        .iter()
+        .map(|w| (w.tasks, w.busy_ns as f64 * 1e-9, w.first_ns as f64 * 1e-9, w.last_ns as f64 * 1e-9))
+        .collect();
+    d.set_item("workers", prof)?;
+    d.set_item("loop_seconds", stats.wall_ns as f64 * 1e-9)?;
+    d.set_item("seconds", seconds)?;
+    d.set_item("built_macrocells", !cells_ready)?;
+    d.set_item("classified", classified)?;
+    Ok(d)
+}
+
+fn partial_dict<'py>(py: Python<'py>, image: dimage::PartialImage) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let r = image.rect;
     let (h, w) = (r.height() as usize, r.width() as usize);
@@ -423,19 +548,6 @@ fn render<'py>(
             d.set_item("count", count.into_pyarray(py).reshape([h, w])?)?;
         }
     }
-    d.set_item("samples", stats.samples)?;
-    d.set_item("rays", stats.rays)?;
-    d.set_item("tiles", stats.tiles)?;
-    let prof: Vec<(u64, f64, f64, f64)> = stats
-        .workers
-        .iter()
-        .map(|w| (w.tasks, w.busy_ns as f64 * 1e-9, w.first_ns as f64 * 1e-9, w.last_ns as f64 * 1e-9))
-        .collect();
-    d.set_item("workers", prof)?;
-    d.set_item("loop_seconds", stats.wall_ns as f64 * 1e-9)?;
-    d.set_item("seconds", seconds)?;
-    d.set_item("built_macrocells", !cells_ready)?;
-    d.set_item("classified", classified)?;
     Ok(d)
 }
 
@@ -684,5 +796,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(threads_default, m)?)?;
     m.add("TABLE_SIZE", diaphane_core::transfer::DEFAULT_TABLE_SIZE)?;
     m.add_function(wrap_pyfunction!(isa, m)?)?;
+    m.add_function(wrap_pyfunction!(gpu_info, m)?)?;
     Ok(())
 }
