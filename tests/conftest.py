@@ -7,6 +7,13 @@ import os
 import numpy as np
 import pytest
 
+# Mesa's software Vulkan driver warns without a runtime folder; give it a private one
+if "XDG_RUNTIME_DIR" not in os.environ:
+    import tempfile
+    _xdg = tempfile.mkdtemp(prefix="diaphane-xdg-")
+    os.chmod(_xdg, 0o700)
+    os.environ["XDG_RUNTIME_DIR"] = _xdg
+
 
 def smooth_field(dims, seed=0, dtype=np.float32):
     """A smooth analytic field with some noise, indexed [z, y, x], scaled to [0, 1]

@@ -144,6 +144,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--background", default=None, help="black, white, #rrggbb or R,G,B in [0, 1]")
     g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
     g.add_argument("--tile", type=_size, default=(16, 16), metavar="WxH", help="task shape in pixels")
+    g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
+                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
+    g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="sort-last: every rank renders its brick, partial images are composited; "
@@ -330,7 +333,10 @@ def load_source(args: argparse.Namespace):
 def _sort_last_rank(comm, args: argparse.Namespace, out: str) -> int:
     from .parallel.sortlast import SortLastRenderer
     t0 = time.perf_counter()
-    renderer = SortLastRenderer(comm, load_source(args), split=args.split, t=args.time_step)
+    from .render import resolve_renderer
+    renderer = SortLastRenderer(comm, load_source(args), split=args.split, t=args.time_step,
+                                renderer=resolve_renderer(args.renderer),
+                                gpu_budget=None if args.gpu_budget is None else int(args.gpu_budget * 2**20))
     domain = _Domain(renderer)
     scene = build_scene(args, domain)
     options = {"k": args.radix_k} if args.radix_k else {}
@@ -359,7 +365,9 @@ def _sort_first_rank(comm, args: argparse.Namespace, out: str) -> int:
     job = sf.Job(scene.camera, scene.transfer_function, scene.width, scene.height, method=scene.method,
                  step=scene.step, shading=scene.shading, early_termination=scene.early_termination,
                  crop=scene.crop, crop_space=scene.crop_space)
+    from .render import resolve_renderer
     result = sf.render_sort_first(comm, volume, [job], threads=args.threads, render_tile=args.tile,
+                                  renderer=resolve_renderer(args.renderer) if comm.rank else "cpu",
                                   **({} if comm.size == 1 else dict(
                                       scheme=args.scheme, frames_in_flight=args.frames_in_flight, mode=args.mode,
                                       tile=args.subtask, alpha=args.alpha)))
@@ -391,9 +399,16 @@ def cmd_render(args: argparse.Namespace) -> int:
     volume = load_volume(args)
     scene = build_scene(args, volume)
     bar = Progress("rendering", not args.quiet)
+    from .render import gpu_info, resolve_renderer
+    backend = resolve_renderer(args.renderer)
+    if args.renderer == "auto" and not args.quiet:
+        g = gpu_info()
+        print(f"renderer: {'gpu: ' + g['name'] + ' (' + g['backend'] + ', ' + g['device_type'] + ')' if g else 'cpu'}")
+    budget = None if args.gpu_budget is None else int(args.gpu_budget * 2**20)
     t0 = time.perf_counter()
     try:
-        img = scene.render(volume, threads=args.threads, tile=args.tile, progress=bar)
+        img = scene.render(volume, threads=args.threads, tile=args.tile, progress=bar, renderer=backend,
+                           gpu_budget=budget)
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
@@ -403,6 +418,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     if not args.quiet:
         st = img.stats
         rate = st["samples"] / st["seconds"] / 1e6 if st["seconds"] > 0 else float("nan")
+        if "gpu" in st:
+            print(f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
+                  f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}")
         print(f"{out}: {img.width}x{img.height} {scene.method} of {volume!r} in "
               f"{elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, {st['samples'] / 1e6:.1f} M samples, "
               f"{rate:.0f} M samples/s)")

@@ -251,6 +251,7 @@ impl Gpu {
                 storage(4, true),
                 storage(5, true),
                 storage(6, false),
+                storage(7, false),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -339,6 +340,8 @@ pub struct GpuOptions {
 
 #[derive(Debug, Clone, Default)]
 pub struct GpuStats {
+    /// Samples interpolated (as the CPU counts them).
+    pub samples: u64,
     /// GPU execution time of the passes (timestamp queries) or, without them, the
     /// time until the GPU finished (completed fence).
     pub gpu_seconds: f64,
@@ -670,7 +673,7 @@ impl GpuVolume {
         }
         // per-frame buffers, counted against the budget
         let acc_bytes = (npix * 16) as u64;
-        let frame_bytes = acc_bytes * 2 + (table.len() * 16) as u64 + 256;
+        let frame_bytes = acc_bytes * 2 + (npix * 8) as u64 + (table.len() * 16) as u64 + UNIFORM_BYTES as u64;
         self.evict_for(gpu, frame_bytes, usize::MAX)?;
         self.account(frame_bytes)?;
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
@@ -682,7 +685,9 @@ impl GpuVolume {
             return Err(GpuError::Backend(e.to_string()));
         }
         let (acc, gpu_seconds, timed_with, passes) = result?;
+        let samples = self.stats.samples;
         self.stats.gpu_seconds = gpu_seconds;
+        self.stats.samples = samples;
         self.stats.timed_with = timed_with;
         self.stats.passes = passes;
         self.stats.bytes_in_use = self.used;
@@ -727,6 +732,19 @@ impl GpuVolume {
         });
         let init: Vec<u8> = (0..npix).flat_map(|_| ident.iter().flat_map(|v| v.to_le_bytes())).collect();
         gpu.queue.write_buffer(&acc, 0, &init);
+        let taken = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("samples"),
+            size: (npix * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        gpu.queue.write_buffer(&taken, 0, &vec![0u8; npix * 4]);
+        let taken_read = dev.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("samples read"),
+            size: (npix * 4) as u64,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
         let readback = dev.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: acc_bytes,
@@ -798,6 +816,7 @@ impl GpuVolume {
                     wgpu::BindGroupEntry { binding: 4, resource: res.clear.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 5, resource: res.minmax.as_entire_binding() },
                     wgpu::BindGroupEntry { binding: 6, resource: acc.as_entire_binding() },
+                    wgpu::BindGroupEntry { binding: 7, resource: taken.as_entire_binding() },
                 ],
             });
             let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("pass") });
@@ -831,9 +850,14 @@ impl GpuVolume {
         }
         let mut enc = dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
         enc.copy_buffer_to_buffer(&acc, 0, &readback, 0, acc_bytes);
+        enc.copy_buffer_to_buffer(&taken, 0, &taken_read, 0, (npix * 4) as u64);
         gpu.queue.submit([enc.finish()]);
         let bytes = map_read(gpu, &readback, acc_bytes as usize)?;
         let out: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        let counts = map_read(gpu, &taken_read, npix * 4)?;
+        self.stats.samples = counts.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as u64).sum();
+        taken.destroy();
+        taken_read.destroy();
         acc.destroy();
         readback.destroy();
         tfbuf.destroy();

@@ -33,6 +33,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read> clear_cells: array<u32>;
 @group(0) @binding(5) var<storage, read> minmax: array<vec2<f32>>;
 @group(0) @binding(6) var<storage, read_write> acc: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read_write> taken: array<u32>;  // samples interpolated, per pixel
 
 const BIG: f32 = 3.0e38;
 
@@ -198,6 +199,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let shift = P.mcells.w;
     let cells = vec3<i32>(P.tex_size.xyz) - vec3<i32>(2);
     var k = k0;
+    var n = 0u;
     loop {
         if (k > k1) { break; }
         let u = point(u0, du, k);
@@ -240,6 +242,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (v != v) {
             continue; // NaN: transparent
         }
+        n = n + 1u;
         if (method == 0u) {
             let e = lookup(v);
             if (e.w > 0.0) {
@@ -260,4 +263,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     acc[idx] = s;
+    taken[idx] = taken[idx] + n;
 }

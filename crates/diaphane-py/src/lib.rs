@@ -474,7 +474,7 @@ fn render<'py>(
         let res = py.detach(|| with_view!(volume, v => gpu_render(volume, v, owned_box, &table, &params, &opts)));
         let (image, st) = res.map_err(gpu_err)?;
         let d = partial_dict(py, image)?;
-        d.set_item("samples", 0u64)?;
+        d.set_item("samples", st.samples)?;
         d.set_item("rays", 0u64)?;
         d.set_item("tiles", 0u64)?;
         d.set_item("workers", Vec::<(u64, f64, f64, f64)>::new())?;
@@ -484,6 +484,7 @@ fn render<'py>(
         d.set_item("classified", st.uploads > 0)?;
         let g = PyDict::new(py);
         g.set_item("gpu_seconds", st.gpu_seconds)?;
+        g.set_item("samples", st.samples)?;
         g.set_item("timed_with", st.timed_with)?;
         g.set_item("upload_seconds", st.upload_seconds)?;
         g.set_item("uploads", st.uploads)?;

@@ -447,6 +447,8 @@ class MPIComm:
         import sys
         sys.stderr.write(f"diaphane: error: rank {self.rank}: {message}\n")
         sys.stderr.flush()
+        # give the launcher a moment to forward the line before the job is torn down
+        time.sleep(0.3)
         self.comm.Abort(1)
 
 

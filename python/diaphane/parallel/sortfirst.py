@@ -105,7 +105,7 @@ def _control(comm, dest: int, msg: dict) -> Any:
 
 def worker(comm, volume: Volume, *, slowdown: float = 1.0, threads: int | None = None,
            tile: Sequence[int] = (16, 16), die_after: int | None = None,
-           sleep_per_sample: float | None = None) -> dict:
+           sleep_per_sample: float | None = None, renderer: str = "cpu") -> dict:
     """Serve the console until it says stop; returns this worker's statistics.
 
     Test hooks standing in for unequal machines: ``slowdown`` > 1 sleeps
@@ -138,7 +138,7 @@ def worker(comm, volume: Volume, *, slowdown: float = 1.0, threads: int | None =
             job = jobs[msg["frame"]]
             t1 = time.perf_counter()
             part = render_partial(volume, job.camera, job.tf, job.width, job.height, rect=msg["rect"],
-                                  threads=threads, tile=tile, **job.render_kwargs())
+                                  threads=threads, tile=tile, renderer=renderer, **job.render_kwargs())
             secs = time.perf_counter() - t1
             samples = int(part.stats["samples"])
             if sleep_per_sample:
@@ -424,22 +424,23 @@ class Console:
 def render_sort_first(comm, volume: Volume, jobs: Iterable[Job], *, slow: dict[int, float] | None = None,
                       threads: int | None = None, render_tile: Sequence[int] = (16, 16),
                       die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
-                      **console_options) -> list[Image] | dict:
+                      renderer: str | dict[int, str] = "cpu", **console_options) -> list[Image] | dict:
     """Every rank calls this: rank 0 runs the console and returns the frames in
     order; workers serve and return their statistics.  With one rank, the frames
     are rendered locally.  ``console_options`` go to :class:`Console` (``tile``
     is the subtask size there); ``render_tile`` is the renderer's task shape."""
     jobs = list(jobs)
+    mine = renderer.get(comm.rank, "cpu") if isinstance(renderer, dict) else renderer
     if comm.size == 1:
         return [render(volume, j.camera, j.tf, j.width, j.height, threads=threads, tile=render_tile,
-                       **j.render_kwargs()) for j in jobs]
+                       renderer=mine, **j.render_kwargs()) for j in jobs]
     if comm.rank == 0:
         console = Console(comm, **console_options)
         images = console.run(jobs)
         render_sort_first.last_console = console  # type: ignore[attr-defined]
         return images
     return worker(comm, volume, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads, tile=render_tile,
-                  die_after=(die_after or {}).get(comm.rank), sleep_per_sample=sleep_per_sample)
+                  die_after=(die_after or {}).get(comm.rank), sleep_per_sample=sleep_per_sample, renderer=mine)
 
 
 def orbit(camera: Camera, frames: int, degrees: float = 360.0) -> list[Camera]:

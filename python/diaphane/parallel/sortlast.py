@@ -77,8 +77,11 @@ class SortLastRenderer:
     """
 
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
-                 t: int = 0) -> None:
+                 t: int = 0, renderer: str = "cpu", gpu_budget: int | None = None) -> None:
         self.comm = comm
+        self.source, self.split, self.t = source, split, t
+        #: this rank's backend: ranks of one run may differ (a mixed CPU/GPU cluster)
+        self.renderer, self.gpu_budget = renderer, gpu_budget
         self.dims, self.dtype, self.spacing, self.origin = _meta(source)
         if split == "kd":
             self.tree = KdTree(self.dims, comm.size, weights, self.spacing)
@@ -88,19 +91,46 @@ class SortLastRenderer:
             self.tree = grid_split(self.dims, comm.size, self.spacing)
         else:
             raise SceneError(f"unknown split {split!r} (kd, grid)")
-        self.owned = self.tree.leaves[comm.rank]
-        self.stored = grow_box(self.owned, self.dims, shading=True)
-        t0 = time.perf_counter()
-        if isinstance(source, Volume):
-            self.brick = Brick.of(source, self.owned, shading=True)
-        else:
-            self.brick = Brick(source.read_brick(self.stored, t), self.stored, self.owned, self.dims,
-                               self.spacing, self.origin)
-        self.read_seconds = time.perf_counter() - t0
+        self.weights = None if weights is None else list(weights)
+        self._read_brick()
         self.scratch = Scratch()
         self.frame = 0
         self._range: tuple[float, float] | None = None
         self.records: list[dict] = []
+
+    def _read_brick(self) -> None:
+        self.owned = self.tree.leaves[self.comm.rank]
+        self.stored = grow_box(self.owned, self.dims, shading=True)
+        t0 = time.perf_counter()
+        if isinstance(self.source, Volume):
+            self.brick = Brick.of(self.source, self.owned, shading=True)
+        else:
+            self.brick = Brick(self.source.read_brick(self.stored, self.t), self.stored, self.owned, self.dims,
+                               self.spacing, self.origin)
+        self.read_seconds = time.perf_counter() - t0
+
+    def rebalance(self, frames: int = 3) -> list[float]:
+        """Give faster ranks larger bricks: weights in proportion to each rank's
+        measured speed (voxels of its brick per second of rendering, median of
+        the last ``frames`` frames), a new kd-tree, and each rank reads its new
+        brick.  Every rank calls this together; returns the weights."""
+        import statistics
+        recent = [r["render"] for r in self.records[-frames:] if r["render"] > 0]
+        secs = statistics.median(recent) if recent else 0.0
+        vox = float(np.prod([hi - lo for lo, hi in self.owned]))
+        speeds = self.comm.allgather(vox / secs if secs > 0 else 0.0)
+        known = [s for s in speeds if s > 0]
+        if not known:
+            return list(self.weights or [1.0] * self.comm.size)
+        fill = statistics.median(known)
+        w = [s if s > 0 else fill for s in speeds]
+        total = sum(w)
+        self.weights = [x / total for x in w]
+        if self.split != "kd":
+            raise SceneError("rebalancing needs the kd-tree split")
+        self.tree = KdTree(self.dims, self.comm.size, self.weights, self.spacing)
+        self._read_brick()
+        return self.weights
 
     # -- data-wide quantities -----------------------------------------------------
     def value_range(self) -> tuple[float, float]:
@@ -161,7 +191,8 @@ class SortLastRenderer:
             if rect[2] > rect[0] and rect[3] > rect[1]:
                 part = render_partial(self.brick, camera, tf, width, height, step=step, method=info["name"],
                                       shading=shading, early_termination=early_termination, crop=crop,
-                                      crop_space=crop_space, rect=rect, threads=threads)
+                                      crop_space=crop_space, rect=rect, threads=threads, renderer=self.renderer,
+                                      gpu_budget=self.gpu_budget)
             else:
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), (int(width), int(height)), None,
                                stats={"samples": 0, "seconds": 0.0})
@@ -196,6 +227,8 @@ class SortLastRenderer:
             "composite_bytes_recv": counters_c["bytes_recv"] - counters0["bytes_recv"],
             "samples": int((part.stats or {}).get("samples", 0)), "active_pixels": int(_active(part)),
             "rounds": len(plan.rounds), "timeline": list(tl.events), "width": int(width), "height": int(height),
+            "renderer": (part.stats or {}).get("renderer", self.renderer),
+            "brick_voxels": int(np.prod([hi - lo for lo, hi in self.owned])),
         }
         self.records.append(record)
         self.frame += 1
@@ -218,7 +251,11 @@ def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunct
     split = kwargs.pop("split", "kd")
     weights = kwargs.pop("weights", None)
     t = kwargs.pop("t", 0)
-    r = SortLastRenderer(comm, source, split=split, weights=weights, t=t)
+    renderer = kwargs.pop("renderer", "cpu")
+    if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
+        renderer = renderer.get(comm.rank, "cpu")
+    r = SortLastRenderer(comm, source, split=split, weights=weights, t=t, renderer=renderer,
+                         gpu_budget=kwargs.pop("gpu_budget", None))
     if camera is None:
         if isinstance(source, Volume):
             camera = Camera.fit(source, aspect=width / height)

@@ -1,0 +1,203 @@
+"""The GPU backend (wgpu) against the CPU renderer, on whatever adapter there is
+(Mesa's lavapipe in CI: a Vulkan device that runs on the CPU).
+
+Mixed CPU/GPU sort-last runs: the GPU decides which brick owns a lattice point in
+float32, the CPU in float64, so a point within float32 rounding of a brick face
+(about 1e-6 voxel) may be taken by both bricks or by neither: a handful of pixels
+may differ by up to one sample's contribution.  Those runs allow 0.1% of the
+pixels over the tolerance, all within 2e-2.
+
+Tolerances, and why: the GPU computes rays and lattice points in float32 (the
+CPU in float64) and filters through the texture unit, so values differ by a few
+float32 ulps: max |difference| <= 2e-4 on premultiplied RGBA for 16- and 32-bit
+texels, mean <= 2e-5.  llvmpipe filters r8unorm with 8-bit weights and returns an
+8-bit result (within two levels of the uint8 data; up to
+1/512 of the value step between texels), so r8unorm gets max <= 1e-2, mean <= 1e-3
+(projections colour every pixel by its value, so they show it most).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import diaphane
+from diaphane.parallel.comm import run_threads
+from diaphane.parallel.sortlast import render_sort_last
+from diaphane.render import gpu_info, gpu_unavailable_reason
+
+from conftest import smooth_field
+
+if gpu_info() is None:
+    pytest.skip(f"no GPU adapter: {gpu_unavailable_reason()}", allow_module_level=True)
+
+W, H = 61, 47
+FORMATS = {np.uint8: ["r8unorm", "r32float"], np.uint16: ["r16unorm", "r32float"],
+           np.int16: ["r16snorm", "r32float"], np.float32: ["r32float"]}
+
+
+def tolerance(fmt):
+    return (1e-2, 1e-3) if fmt == "r8unorm" else (2e-4, 2e-5)
+
+
+def volume(dtype, dims=(40, 36, 30)):
+    return diaphane.Volume(smooth_field(dims, seed=4, dtype=dtype), spacing=(1.0, 1.2, 0.9), origin=(1, -2, 3))
+
+
+def tf_for(vol):
+    lo, hi = vol.value_range
+    w = hi - lo
+    return diaphane.TransferFunction(colors=[(lo, 0.1, 0.2, 0.9), (lo + 0.5 * w, 0.9, 0.8, 0.2), (hi, 0.9, 0.1, 0.1)],
+                                     opacities=[(lo, 0.0), (lo + 0.3 * w, 0.05), (lo + 0.7 * w, 0.35), (hi, 0.2)],
+                                     domain=(lo, hi))
+
+
+def compare(a, b, fmt, what, bad_pixels=0):
+    """Within the tolerance everywhere but ``bad_pixels`` pixels (mixed runs), which
+    stay within 2e-2."""
+    d = np.abs(a - b)
+    mx, mean = tolerance(fmt)
+    per_pixel = d.reshape(-1, d.shape[-1]).max(axis=1) if d.ndim == 3 else d.reshape(-1)
+    bad = int(np.count_nonzero(per_pixel > mx))
+    assert bad <= bad_pixels and d.max() <= (2e-2 if bad_pixels else mx) and d.mean() <= mean, (
+        f"{what}: max {d.max():.3g} mean {d.mean():.3g}, {bad} pixels over {mx:g} ({fmt})")
+
+
+@pytest.mark.parametrize("dtype", list(FORMATS))
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_every_method_format_and_projection_matches_the_cpu(dtype, projection):
+    vol = volume(dtype)
+    tf = tf_for(vol)
+    cam = diaphane.Camera.fit(vol, 35, 25, projection=projection)
+    for fmt in FORMATS[dtype]:
+        for method in diaphane.method_names():
+            for shading in ((False, True) if method == "composite" else (False,)):
+                kw = dict(method=method, shading=shading, early_termination=None)
+                a = diaphane.render(vol, cam, tf, W, H, **kw)
+                b = diaphane.render(vol, cam, tf, W, H, renderer="gpu", gpu_format=fmt, **kw)
+                assert b.stats["renderer"] == "gpu" and b.stats["gpu"]["format"] == fmt
+                compare(a.rgba, b.rgba, fmt, f"{method} shading={shading} {projection}")
+                if a.scalar is not None:
+                    assert np.array_equal(np.isnan(a.scalar), np.isnan(b.scalar))
+                    m = ~np.isnan(a.scalar)
+                    # llvmpipe filters r8unorm in 8 bits: within two levels of the uint8 data
+                    atol = 2.0 if fmt == "r8unorm" else 2e-4 * abs(vol.value_range[1])
+                    assert np.allclose(a.scalar[m], b.scalar[m], rtol=2e-4, atol=atol), (fmt, method)
+
+
+def test_eye_inside_rectangles_crop_and_early_termination():
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    c = np.array(vol.center)
+    inside = diaphane.Camera(tuple(c + [1.5, -2, 0.5]), tuple(c + [-5, 3, -1]), (0, 0, 1), fov=80)
+    for cam in (inside, diaphane.Camera.fit(vol, -40, 10)):
+        for kw in (dict(early_termination=None), dict(early_termination=0.9, shading=True),
+                   dict(rect=(7, 5, 50, 40), early_termination=None),
+                   dict(crop=((5, 4, 3), (30, 25, 20)), crop_space="voxel", early_termination=None)):
+            a = diaphane.render(vol, cam, tf, W, H, **kw)
+            b = diaphane.render(vol, cam, tf, W, H, renderer="gpu", **kw)
+            assert a.rgba.shape == b.rgba.shape
+            compare(a.rgba, b.rgba, "r32float", str(kw))
+
+
+def test_bricks_within_a_quarter_of_the_volume():
+    """GPU memory budget = a quarter of the volume's texture bytes: the volume is
+    rendered in bricks uploaded and evicted as needed, the image is still right
+    and the tracked allocations never exceed the budget."""
+    vol = volume(np.float32, dims=(96, 90, 84))
+    tf = tf_for(vol)
+    budget = vol.array.nbytes // 4
+    for cam in (diaphane.Camera.fit(vol, 30, 20), diaphane.Camera.fit(vol, 200, -30, projection="orthographic")):
+        for method in ("composite", "mip"):
+            a = diaphane.render(vol, cam, tf, 64, 48, method=method, early_termination=None)
+            b = diaphane.render(vol, cam, tf, 64, 48, method=method, early_termination=None, renderer="gpu",
+                                gpu_budget=budget)
+            g = b.stats["gpu"]
+            assert g["bricks"] > 4 and g["evictions"] > 0, g
+            assert g["peak_bytes"] <= budget, g
+            compare(a.rgba, b.rgba, "r32float", f"bricked {method}")
+    with pytest.raises(diaphane.DiaphaneError, match="budget"):
+        diaphane.render(vol, cam, tf, 512, 512, renderer="gpu", gpu_budget=200_000)
+
+
+def test_gpu_timing_is_honest_and_auto_says_which():
+    vol = volume(np.uint16)
+    b = diaphane.render(vol, width=32, height=32, renderer="auto")
+    assert b.stats["renderer"] == "gpu"
+    g = b.stats["gpu"]
+    assert g["timed_with"] in ("timestamp queries", "completed fence") and g["gpu_seconds"] > 0
+    assert g["samples"] > 0 and b.stats["samples"] == g["samples"]
+    with pytest.raises(diaphane.SceneError, match="renderer"):
+        diaphane.render(vol, width=8, height=8, renderer="tpu")
+    with pytest.raises(diaphane.DiaphaneError, match="cannot use the r16unorm"):
+        diaphane.render(volume(np.uint8), width=8, height=8, renderer="gpu", gpu_format="r16unorm")
+
+
+def test_a_sort_last_run_mixing_a_cpu_rank_and_a_gpu_rank():
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    cam = diaphane.Camera.fit(vol, 25, 30)
+    ref = diaphane.render(vol, cam, tf, W, H, early_termination=None)
+    for strategy in ("serial", "radix-k"):
+        imgs = run_threads(2, lambda c: render_sort_last(c, vol, cam, tf, W, H, strategy=strategy,
+                                                         early_termination=None, renderer={0: "gpu", 1: "cpu"}))
+        compare(imgs[0].rgba, ref.rgba, "r32float", f"mixed sort-last {strategy}", bad_pixels=W * H // 1000)
+        assert imgs[0].stats["sort_last"]["renderer"] == "gpu"
+
+
+def test_a_sort_first_run_mixing_cpu_and_gpu_workers():
+    from diaphane.parallel import sortfirst as sf
+    vol = volume(np.uint16)
+    tf = tf_for(vol)
+    jobs = [sf.Job(c, tf, W, H, early_termination=None) for c in sf.orbit(diaphane.Camera.fit(vol), 3)]
+    out = run_threads(3, sf.render_sort_first, vol, jobs, renderer={1: "gpu", 2: "cpu"}, mode="tiles",
+                      tile=(16, 16))
+    for img, j in zip(out[0], jobs):
+        ref = diaphane.render(vol, j.camera, tf, W, H, early_termination=None)
+        compare(img.rgba, ref.rgba, "r16unorm", "mixed sort-first")
+    assert out[1]["tasks"] > 0 and out[2]["tasks"] > 0
+
+
+def test_no_adapter_gives_a_clear_message(tmp_path):
+    env = dict(os.environ, VK_ICD_FILENAMES=str(tmp_path / "none.json"), VK_DRIVER_FILES=str(tmp_path / "none.json"),
+               WGPU_BACKEND="vulkan")
+    code = ("from diaphane.render import gpu_info, gpu_unavailable_reason; print(gpu_info() is None); "
+            "print(gpu_unavailable_reason())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert p.returncode == 0, p.stderr
+    first, reason = p.stdout.splitlines()[:2]
+    assert first == "True" and "adapter" in reason
+    p = subprocess.run([sys.executable, "-m", "diaphane", "render", "--demo", "ml", "--demo-size", "16", "-o",
+                        str(tmp_path / "x.png"), "--renderer", "gpu"], capture_output=True, text=True, env=env,
+                       timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "adapter" in p.stderr, p.stderr
+
+
+def test_sort_last_weights_follow_the_measured_speed_of_each_rank():
+    """After a few frames, rebalance() gives each rank a brick in proportion to
+    its speed: here the software GPU is the slower rank, so it gets less."""
+    from diaphane.parallel.sortlast import SortLastRenderer
+    vol = volume(np.float32, dims=(64, 60, 56))
+    tf = tf_for(vol)
+    cam = diaphane.Camera.fit(vol, 25, 30)
+    ref = diaphane.render(vol, cam, tf, 96, 80, early_termination=None)
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol, renderer="gpu" if comm.rank == 0 else "cpu")
+        for _ in range(3):
+            r.render(cam, tf, 96, 80, early_termination=None)
+        speeds = comm.allgather(r.records[-1]["brick_voxels"] / r.records[-1]["render"])
+        weights = r.rebalance()
+        img = r.render(cam, tf, 96, 80, early_termination=None)
+        return speeds, weights, img, r.records[-1]["brick_voxels"]
+
+    out = run_threads(2, body)
+    speeds, weights, img, _ = out[0]
+    slow, fast = (0, 1) if speeds[0] < speeds[1] else (1, 0)
+    assert weights[slow] < weights[fast]
+    assert out[slow][3] < out[fast][3], "the faster rank holds the larger brick"
+    compare(img.rgba, ref.rgba, "r32float", "after rebalancing", bad_pixels=96 * 80 // 1000)
