@@ -98,6 +98,31 @@ class SortLastRenderer:
         self._range: tuple[float, float] | None = None
         self.records: list[dict] = []
 
+    @classmethod
+    def over_brick(cls, comm, series: Any, arr: np.ndarray, owned, stored, *, renderer: str = "cpu",
+                   gpu_budget: int | None = None) -> "SortLastRenderer":
+        """A renderer over a brick someone already read (the time-series
+        prefetcher reads ahead, so the renderer must not read again).  The split
+        is the unweighted kd-tree, which is what the reader used."""
+        r = cls.__new__(cls)
+        r.comm, r.source, r.split, r.t = comm, series, "kd", 0
+        r.renderer, r.gpu_budget = renderer, gpu_budget
+        r.dims, r.dtype = tuple(series.dims), np.dtype(series.dtype)
+        r.spacing, r.origin = tuple(series.spacing), tuple(series.origin)
+        r.tree = KdTree(r.dims, comm.size, None, r.spacing)
+        if tuple(map(tuple, r.tree.leaves[comm.rank])) != tuple(map(tuple, owned)):
+            raise SceneError(f"rank {comm.rank}: the brick given owns {owned}, the kd-tree gives it "
+                             f"{r.tree.leaves[comm.rank]}")
+        r.weights = None
+        r.owned, r.stored = owned, stored
+        r.brick = Brick(arr, stored, owned, r.dims, r.spacing, r.origin)
+        r.read_seconds = 0.0
+        r.scratch = Scratch()
+        r.frame = 0
+        r._range = None
+        r.records = []
+        return r
+
     def _read_brick(self) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True)

@@ -26,12 +26,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .. import _native
 from ..camera import Camera
 from ..errors import ParallelError, SceneError
 from ..image import Image
 from ..transfer import TransferFunction
-from ..volume import Brick, Volume, grow_box
+from ..volume import Volume, grow_box
 from .decompose import KdTree
 
 TAG_FRAME = 21
@@ -280,8 +279,7 @@ def _render_step(group, parallel, arr, series, t, cam, tf, width, height, thread
     from ..render import render
     if parallel == "sort-last":
         from .sortlast import SortLastRenderer
-        r = SortLastRenderer.__new__(SortLastRenderer)
-        _init_sortlast(r, group, series, arr, owned, stored)
+        r = SortLastRenderer.over_brick(group, series, arr, owned, stored)
         return r.render(cam, tf, width, height, threads=threads, **opts)
     from . import sortfirst as sf
     vol = Volume(arr, series.spacing, series.origin)
@@ -295,22 +293,6 @@ def _render_step(group, parallel, arr, series, t, cam, tf, width, height, thread
 def _render_kwargs(opts: dict) -> dict:
     keep = ("method", "step", "shading", "early_termination", "crop", "crop_space")
     return {k: v for k, v in opts.items() if k in keep}
-
-
-def _init_sortlast(r, group, series, arr, owned, stored) -> None:
-    """A SortLastRenderer over a brick already read (the prefetcher read it)."""
-    from .compositing import Scratch
-    r.comm = group
-    r.dims, r.dtype, r.spacing, r.origin = tuple(series.dims), np.dtype(series.dtype), tuple(series.spacing), \
-        tuple(series.origin)
-    r.tree = KdTree(r.dims, group.size, None, r.spacing)
-    r.owned, r.stored = owned, stored
-    r.brick = Brick(arr, stored, owned, r.dims, r.spacing, r.origin)
-    r.read_seconds = 0.0
-    r.scratch = Scratch()
-    r.frame = 0
-    r._range = None
-    r.records = []
 
 
 def _collect(comm, steps, L, reorder, write, result, width, height, fmt, local_frames, local_cond, keep) -> None:
@@ -397,8 +379,8 @@ def choose_groups(comm, series, camera, tf, width, height, parallel="sort-last",
             from .sortlast import SortLastRenderer
             tree = KdTree(series.dims, n, spacing=series.spacing)
             stored = grow_box(tree.leaves[comm.rank], series.dims, True)
-            r = SortLastRenderer.__new__(SortLastRenderer)
-            _init_sortlast(r, comm, series, series.read_brick(stored, 0), tree.leaves[comm.rank], stored)
+            r = SortLastRenderer.over_brick(comm, series, series.read_brick(stored, 0), tree.leaves[comm.rank],
+                                            stored)
             r.render(cam0, tf, 16, 16, **opts)
             comm.barrier()
             t2 = time.perf_counter()
