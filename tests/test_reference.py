@@ -44,7 +44,6 @@ and the assertion message names the folder.
 from __future__ import annotations
 
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 

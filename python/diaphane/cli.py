@@ -509,7 +509,6 @@ def _bench_sort_first(comm, args: argparse.Namespace, latency: float = 0.0) -> l
 
 def _bench_sort_first_local(args: argparse.Namespace) -> int:
     """The sort-first curves: every rank count of --ranks as in-process ranks."""
-    from .bench import print_sort_first_table, sort_first_curves
     from .parallel.comm import run_threads
     rows = []
     for n in [int(x) for x in args.ranks.split(",")]:

@@ -23,7 +23,6 @@ from diaphane.parallel.comm import MPIComm, guarded  # noqa: E402
 from diaphane.parallel.compositing import STRATEGIES  # noqa: E402
 from diaphane.parallel.sortlast import SortLastRenderer  # noqa: E402
 
-from conftest import smooth_field  # noqa: E402
 from test_sortlast import cameras, make_volume, tf_for  # noqa: E402
 
 

@@ -29,7 +29,6 @@ killed process ends the whole job (the launcher's doing), with its message.
 
 from __future__ import annotations
 
-import math
 import pickle
 import time
 from collections import deque

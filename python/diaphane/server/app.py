@@ -24,7 +24,6 @@ import secrets
 import threading
 import time
 from dataclasses import replace
-from typing import Any
 
 from ..camera import Camera
 from ..errors import DiaphaneError, SceneError

@@ -120,7 +120,7 @@ class SortFirstEngine:
 
 def serve_parallel(comm, args) -> int:
     """Rank 0 serves and drives; the others render on command until stopped."""
-    from ..cli import build_scene, load_source, load_volume, _Domain
+    from ..cli import load_source, load_volume, _Domain
     from ..parallel.comm import guarded
     from .app import Server, apply_render_args, initial_state, make_token, volume_info
 
