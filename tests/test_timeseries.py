@@ -74,27 +74,34 @@ def test_order_and_budget_under_random_delays(series_setup):
 
 
 def test_prefetch_hides_the_read_time(tmp_path):
-    """64 steps stored as files, 4 ms of latency on every read: with the reads
-    overlapped the render loop no longer waits for data.  (How much wall time
-    that saves is measured by ``diaphane bench --series``, not asserted here:
-    on a loaded machine the reader thread competes with the render threads.)"""
+    """64 steps stored as files, 6 ms of latency on every read: with the reads
+    overlapped the run is faster by most of the total read time (shown per
+    stage: the render loop no longer waits for data).  The renders use one
+    thread so that the reader has a core of its own, and each setting runs
+    twice, interleaved, its best run counting: a loaded machine slows single
+    runs, not the best of two."""
     arr = diaphane.datasets.time_varying_array(40, 64)
     for t in range(64):
         np.save(tmp_path / f"s{t:03d}.npy", arr[t])
     ser = open_series(str(tmp_path / "s*.npy"))
     tf = diaphane.TransferFunction.preset("viridis", ser.value_range(), "flat", 0.05)
     cam = diaphane.Camera.fit(diaphane.Volume(arr[0]))
-    read_latency = 0.004
-    runs = {}
-    for prefetch in (True, False):
-        res = run_threads(1, ts.render_series, ser, cam, tf, 112, 112, write=None, prefetch=prefetch,
-                          read_delay=lambda t: read_latency, early_termination=None, step=0.25)[0]
-        runs[prefetch] = res
-    total_read = sum(r["read"] for r in runs[True].records)
-    render = sum(r["render"] for r in runs[True].records)
+    read_latency = 0.006
+    runs: dict[bool, list] = {True: [], False: []}
+    for _ in range(2):
+        for prefetch in (True, False):
+            res = run_threads(1, ts.render_series, ser, cam, tf, 112, 112, write=None, prefetch=prefetch,
+                              read_delay=lambda t: read_latency, early_termination=None, step=0.25,
+                              threads=1)[0]
+            runs[prefetch].append(res)
+    best = {p: min(rs, key=lambda r: r.overall) for p, rs in runs.items()}
+    saved = best[False].overall - best[True].overall
+    total_read = sum(r["read"] for r in best[True].records)
+    render = sum(r["render"] for r in best[True].records)
     assert render > total_read, "the scene must be render-bound for reads to hide completely"
-    waited_with = sum(r["read_wait"] for r in runs[True].records)
-    waited_without = sum(r["read_wait"] for r in runs[False].records)
+    assert saved > 0.5 * total_read, (saved, total_read)
+    waited_with = sum(r["read_wait"] for r in best[True].records)
+    waited_without = sum(r["read_wait"] for r in best[False].records)
     assert waited_with < 0.3 * waited_without, (waited_with, waited_without)
 
 
