@@ -167,13 +167,14 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
 
 # -- building what the options describe ---------------------------------------
 
-def load_volume(args: argparse.Namespace):
+def _input_request(args: argparse.Namespace) -> tuple[Any, str | None, dict]:
+    """What the options ask to load: ``(demo volume, None, {})`` or ``(None,
+    path, reader options)``."""
     from . import datasets
-    from .io import open_volume
     if args.demo and args.input:
         raise SceneError("give either INPUT or --demo, not both")
     if args.demo:
-        return datasets.demo(args.demo, args.demo_size)
+        return datasets.demo(args.demo, args.demo_size), None, {}
     if not args.input:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     options: dict[str, Any] = {}
@@ -188,6 +189,14 @@ def load_volume(args: argparse.Namespace):
         if len(path) != 1:
             raise SceneError(f"expected one volume, got {len(path)} files (a time series needs --series)")
         path = path[0]
+    return None, path, options
+
+
+def load_volume(args: argparse.Namespace):
+    from .io import open_volume
+    demo, path, options = _input_request(args)
+    if demo is not None:
+        return demo
     return open_volume(path, format=args.format, t=args.time_step, **options)
 
 
@@ -312,22 +321,11 @@ class _Domain:
 def load_source(args: argparse.Namespace):
     """The volume as a source each rank reads its brick from (a demo volume is
     generated on every rank)."""
-    from . import datasets
     from .io import open_source
-    if args.demo and args.input:
-        raise SceneError("give either INPUT or --demo, not both")
-    if args.demo:
-        return datasets.demo(args.demo, args.demo_size)
-    if not args.input:
-        raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
-    options: dict[str, Any] = {}
-    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
-        v = getattr(args, key, None)
-        if v is not None:
-            options[key] = v
-    if args.dataset:
-        options["dataset"] = args.dataset
-    return open_source(args.input, format=args.format, **options)
+    demo, path, options = _input_request(args)
+    if demo is not None:
+        return demo
+    return open_source(path, format=args.format, **options)
 
 
 def _sort_last_rank(comm, args: argparse.Namespace, out: str) -> int:

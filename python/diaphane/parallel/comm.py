@@ -15,6 +15,7 @@ spent blocked in waits.  A failure on one rank ends every rank's waits with a
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import defaultdict, deque
@@ -35,8 +36,7 @@ class Counters:
     wait_seconds: float = 0.0
 
     def snapshot(self) -> dict:
-        return dict(bytes_sent=self.bytes_sent, bytes_recv=self.bytes_recv, messages_sent=self.messages_sent,
-                    messages_recv=self.messages_recv, wait_seconds=self.wait_seconds)
+        return dataclasses.asdict(self)
 
 
 class Request(Protocol):

@@ -74,10 +74,13 @@ class SortLastRenderer:
     split : ``"kd"`` (kd-tree, any N) or ``"grid"`` (px·py·pz factorisation)
     weights : per-rank shares of the voxels (e.g. measured speeds)
     t : time step of the source
+    brick : this rank's stored voxels, already read (the time-series prefetcher
+        reads ahead); the renderer then reads nothing at start
     """
 
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
-                 t: int = 0, renderer: str = "cpu", gpu_budget: int | None = None) -> None:
+                 t: int = 0, renderer: str = "cpu", gpu_budget: int | None = None,
+                 brick: np.ndarray | None = None) -> None:
         self.comm = comm
         self.source, self.split, self.t = source, split, t
         #: this rank's backend: ranks of one run may differ (a mixed CPU/GPU cluster)
@@ -92,42 +95,19 @@ class SortLastRenderer:
         else:
             raise SceneError(f"unknown split {split!r} (kd, grid)")
         self.weights = None if weights is None else list(weights)
-        self._read_brick()
+        self._read_brick(brick)
         self.scratch = Scratch()
         self.frame = 0
         self._range: tuple[float, float] | None = None
         self.records: list[dict] = []
 
-    @classmethod
-    def over_brick(cls, comm, series: Any, arr: np.ndarray, owned, stored, *, renderer: str = "cpu",
-                   gpu_budget: int | None = None) -> "SortLastRenderer":
-        """A renderer over a brick someone already read (the time-series
-        prefetcher reads ahead, so the renderer must not read again).  The split
-        is the unweighted kd-tree, which is what the reader used."""
-        r = cls.__new__(cls)
-        r.comm, r.source, r.split, r.t = comm, series, "kd", 0
-        r.renderer, r.gpu_budget = renderer, gpu_budget
-        r.dims, r.dtype = tuple(series.dims), np.dtype(series.dtype)
-        r.spacing, r.origin = tuple(series.spacing), tuple(series.origin)
-        r.tree = KdTree(r.dims, comm.size, None, r.spacing)
-        if tuple(map(tuple, r.tree.leaves[comm.rank])) != tuple(map(tuple, owned)):
-            raise SceneError(f"rank {comm.rank}: the brick given owns {owned}, the kd-tree gives it "
-                             f"{r.tree.leaves[comm.rank]}")
-        r.weights = None
-        r.owned, r.stored = owned, stored
-        r.brick = Brick(arr, stored, owned, r.dims, r.spacing, r.origin)
-        r.read_seconds = 0.0
-        r.scratch = Scratch()
-        r.frame = 0
-        r._range = None
-        r.records = []
-        return r
-
-    def _read_brick(self) -> None:
+    def _read_brick(self, prefetched: np.ndarray | None = None) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True)
         t0 = time.perf_counter()
-        if isinstance(self.source, Volume):
+        if prefetched is not None:  # Brick checks that it is this stored box
+            self.brick = Brick(prefetched, self.stored, self.owned, self.dims, self.spacing, self.origin)
+        elif isinstance(self.source, Volume):
             self.brick = Brick.of(self.source, self.owned, shading=True)
         else:
             self.brick = Brick(self.source.read_brick(self.stored, self.t), self.stored, self.owned, self.dims,

@@ -182,11 +182,10 @@ def render_series(comm, series, camera: Camera | Callable[[int], Camera], tf: Tr
     tracked = Budget(budget)
     records: list[dict] = []
     # what this rank reads per step: its brick (sort-last) or the whole step (sort-first)
-    owned = stored = None
-    if parallel == "sort-last":
+    stored = None
+    if parallel == "sort-last":  # the box SortLastRenderer gives this rank
         tree = KdTree(series.dims, group.size, spacing=series.spacing)
-        owned = tree.leaves[group.rank]
-        stored = grow_box(owned, series.dims, shading=True)
+        stored = grow_box(tree.leaves[group.rank], series.dims, shading=True)
     box = stored if stored is not None else tuple((0, d) for d in series.dims)
     nbytes = int(np.prod([hi - lo for lo, hi in box])) * np.dtype(series.dtype).itemsize
 
@@ -248,7 +247,7 @@ def render_series(comm, series, camera: Camera | Callable[[int], Camera], tf: Tr
             rec["read"], rec["read_wait"] = rsecs, waited
             t1 = time.perf_counter()
             img = _render_step(group, parallel, arr, series, t, cam_of(t), tf, width, height, threads,
-                               owned, stored, render_options)
+                               render_options)
             rec["render"] = time.perf_counter() - t1
             tracked.release(nbytes)
             del arr
@@ -275,11 +274,11 @@ def render_series(comm, series, camera: Camera | Callable[[int], Camera], tf: Tr
     return None
 
 
-def _render_step(group, parallel, arr, series, t, cam, tf, width, height, threads, owned, stored, opts):
+def _render_step(group, parallel, arr, series, t, cam, tf, width, height, threads, opts):
     from ..render import render
     if parallel == "sort-last":
         from .sortlast import SortLastRenderer
-        r = SortLastRenderer.over_brick(group, series, arr, owned, stored)
+        r = SortLastRenderer(group, series, t=t, brick=arr)
         return r.render(cam, tf, width, height, threads=threads, **opts)
     from . import sortfirst as sf
     vol = Volume(arr, series.spacing, series.origin)
@@ -379,8 +378,7 @@ def choose_groups(comm, series, camera, tf, width, height, parallel="sort-last",
             from .sortlast import SortLastRenderer
             tree = KdTree(series.dims, n, spacing=series.spacing)
             stored = grow_box(tree.leaves[comm.rank], series.dims, True)
-            r = SortLastRenderer.over_brick(comm, series, series.read_brick(stored, 0), tree.leaves[comm.rank],
-                                            stored)
+            r = SortLastRenderer(comm, series, brick=series.read_brick(stored, 0))
             r.render(cam0, tf, 16, 16, **opts)
             comm.barrier()
             t2 = time.perf_counter()

@@ -359,6 +359,17 @@ impl<T: Voxel> Ctx<'_, T> {
         t_exit
     }
 
+    /// [`Self::walk`] with empty-space skipping on or off (a run-time choice
+    /// turned into the compile-time one the loop is specialised for).
+    #[inline(always)]
+    fn walk_with<A: Accumulate, const SHADE: bool>(&self, skip: bool, s: Vec3, d: Vec3, acc: &mut A) -> (u64, bool) {
+        if skip {
+            self.walk::<A, SHADE, true>(s, d, acc)
+        } else {
+            self.walk::<A, SHADE, false>(s, d, acc)
+        }
+    }
+
     /// March one ray.  Macrocells are looked up when the walk enters one: a cell
     /// the method may skip is jumped over (to the first lattice point at or after
     /// its exit, a hair short so the landing point is classified by itself); in
@@ -696,75 +707,62 @@ impl<T: Voxel> TileJob<'_, T> {
 
     #[inline(always)]
     fn tile(&self, tile: &Rect) -> (u64, u64) {
-            let (ctx, params, r, out) = (self.ctx, self.params, self.rect, self.out);
-            let (shade, threshold, shading) = (self.shade, self.threshold, self.shading);
-            let rw = r.width() as usize;
-            let (mut samples, mut rays) = (0u64, 0u64);
-            for py in tile.y0..tile.y1 {
-                for px in tile.x0..tile.x1 {
-                    let idx = (py - r.y0) as usize * rw + (px - r.x0) as usize;
-                    let (st, d) = ctx.frame.ray(px, py);
-                    let (n, hit) = match params.method {
-                        Method::Composite => {
-                            let light = [-d.x as f32, -d.y as f32, -d.z as f32];
-                            let mut acc = Composite {
-                                table: self.table,
-                                shading: shade.then_some((shading, light)),
-                                threshold,
-                                rgb: [0.0; 3],
-                                alpha: 0.0,
-                            };
-                            let res = match (shade, params.skipping) {
-                                (true, true) => ctx.walk::<_, true, true>(st, d, &mut acc),
-                                (true, false) => ctx.walk::<_, true, false>(st, d, &mut acc),
-                                (false, true) => ctx.walk::<_, false, true>(st, d, &mut acc),
-                                (false, false) => ctx.walk::<_, false, false>(st, d, &mut acc),
-                            };
-                            // SAFETY: idx is inside this tile's pixels of the rect.
-                            unsafe {
-                                let c = out.color.add(idx * 4);
-                                *c = acc.rgb[0];
-                                *c.add(1) = acc.rgb[1];
-                                *c.add(2) = acc.rgb[2];
-                                *c.add(3) = acc.alpha;
-                            }
-                            res
+        let (ctx, params, r, out) = (self.ctx, self.params, self.rect, self.out);
+        let (shade, threshold, shading, skip) = (self.shade, self.threshold, self.shading, params.skipping);
+        let rw = r.width() as usize;
+        let (mut samples, mut rays) = (0u64, 0u64);
+        for py in tile.y0..tile.y1 {
+            for px in tile.x0..tile.x1 {
+                let idx = (py - r.y0) as usize * rw + (px - r.x0) as usize;
+                let (st, d) = ctx.frame.ray(px, py);
+                // SAFETY (stores): idx is inside this tile's pixels of the rect.
+                let (n, hit) = match params.method {
+                    Method::Composite => {
+                        let light = [-d.x as f32, -d.y as f32, -d.z as f32];
+                        let mut acc = Composite {
+                            table: self.table,
+                            shading: shade.then_some((shading, light)),
+                            threshold,
+                            rgb: [0.0; 3],
+                            alpha: 0.0,
+                        };
+                        let res = if shade {
+                            ctx.walk_with::<_, true>(skip, st, d, &mut acc)
+                        } else {
+                            ctx.walk_with::<_, false>(skip, st, d, &mut acc)
+                        };
+                        unsafe {
+                            let c = out.color.add(idx * 4);
+                            *c = acc.rgb[0];
+                            *c.add(1) = acc.rgb[1];
+                            *c.add(2) = acc.rgb[2];
+                            *c.add(3) = acc.alpha;
                         }
-                        Method::Maximum => {
-                            let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
-                            let res = if params.skipping {
-                                ctx.walk::<_, false, true>(st, d, &mut acc)
-                            } else {
-                                ctx.walk::<_, false, false>(st, d, &mut acc)
-                            };
-                            unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                            res
-                        }
-                        Method::Minimum => {
-                            let mut acc = Minimum { value: f32::INFINITY, count: 0 };
-                            let res = if params.skipping {
-                                ctx.walk::<_, false, true>(st, d, &mut acc)
-                            } else {
-                                ctx.walk::<_, false, false>(st, d, &mut acc)
-                            };
-                            unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                            res
-                        }
-                        Method::Average => {
-                            let mut acc = Average { sum: 0.0, count: 0 };
-                            let res = if params.skipping {
-                                ctx.walk::<_, false, true>(st, d, &mut acc)
-                            } else {
-                                ctx.walk::<_, false, false>(st, d, &mut acc)
-                            };
-                            unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
-                            res
-                        }
-                    };
-                    samples += n;
-                    rays += hit as u64;
-                }
+                        res
+                    }
+                    Method::Maximum => {
+                        let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
+                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
+                        res
+                    }
+                    Method::Minimum => {
+                        let mut acc = Minimum { value: f32::INFINITY, count: 0 };
+                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
+                        res
+                    }
+                    Method::Average => {
+                        let mut acc = Average { sum: 0.0, count: 0 };
+                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
+                        res
+                    }
+                };
+                samples += n;
+                rays += hit as u64;
             }
+        }
         (samples, rays)
     }
 }
