@@ -167,6 +167,12 @@ impl Table {
         (i, x - i as f32)
     }
 
+    /// `(lo, scale, last, alpha column)`: what [`Self::coord`] and
+    /// [`Self::alpha_at`] use, for a vectorised copy of the two.
+    pub(crate) fn simd_parts(&self) -> (f32, f32, f32, &[f32]) {
+        (self.lo32, self.scale, self.last, &self.alpha)
+    }
+
     /// Step-corrected opacity at a table coordinate.
     #[inline(always)]
     pub fn alpha_at(&self, (i, f): (usize, f32)) -> f32 {

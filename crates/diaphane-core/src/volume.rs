@@ -14,6 +14,8 @@ use crate::geom::Vec3;
 /// A voxel type the renderer samples natively.
 pub trait Voxel: Copy + Send + Sync + 'static {
     const NAME: &'static str;
+    /// The type is `f32` (its voxels can be loaded as they are stored).
+    const IS_F32: bool = false;
     fn to_f32(self) -> f32;
 }
 
@@ -31,7 +33,14 @@ macro_rules! voxel {
 voxel!(u8);
 voxel!(u16);
 voxel!(i16);
-voxel!(f32);
+impl Voxel for f32 {
+    const NAME: &'static str = "f32";
+    const IS_F32: bool = true;
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
 
 /// Half-open voxel index box, per axis in (x, y, z) order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -174,6 +183,11 @@ impl<'a, T: Voxel> StridedView<'a, T> {
     }
     pub fn strides(&self) -> [isize; 3] {
         self.strides
+    }
+
+    /// The voxel at index (0, 0, 0).
+    pub fn as_ptr(&self) -> *const T {
+        self.ptr
     }
 
     /// Element offset of voxel `(i, j, k)`.

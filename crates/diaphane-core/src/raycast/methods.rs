@@ -111,6 +111,11 @@ pub(crate) trait Accumulate {
     /// Take one (non-NaN) sample; `gradient` yields the world-space gradient
     /// (only called when shading).  Returns true when the ray is finished.
     fn sample(&mut self, v: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool;
+    /// The table whose zero-opacity samples [`Self::sample`] ignores, if any:
+    /// a batch may then leave those samples out before calling it.
+    fn opacity_table(&self) -> Option<&Table> {
+        None
+    }
 }
 
 pub(crate) struct Composite<'t> {
@@ -125,6 +130,11 @@ impl Accumulate for Composite<'_> {
     #[inline(always)]
     fn skip(&self, cell: Cell) -> bool {
         cell.transparent
+    }
+
+    #[inline(always)]
+    fn opacity_table(&self) -> Option<&Table> {
+        Some(self.table)
     }
 
     #[inline(always)]

@@ -24,6 +24,8 @@
 
 mod methods;
 mod shading;
+#[cfg(target_arch = "x86_64")]
+mod simd;
 
 pub use methods::{Blend, Method, MethodInfo, METHODS};
 pub use shading::Shading;
@@ -150,6 +152,10 @@ struct Ctx<'a, T> {
     upper_transparent: &'a [Vec<u8>],
     strides: [isize; 3],
     grad_scale: [f32; 3],
+    /// Lane constants of the eight-wide AVX2 batch (float32 bricks whose
+    /// offsets fit in i32).
+    #[cfg(target_arch = "x86_64")]
+    batch8: Option<simd::Batch8>,
 }
 
 /// A ray in continuous voxel coordinates: the lattice point `k` is
@@ -362,11 +368,17 @@ impl<T: Voxel> Ctx<'_, T> {
     /// [`Self::walk`] with empty-space skipping on or off (a run-time choice
     /// turned into the compile-time one the loop is specialised for).
     #[inline(always)]
-    fn walk_with<A: Accumulate, const SHADE: bool>(&self, skip: bool, s: Vec3, d: Vec3, acc: &mut A) -> (u64, bool) {
+    fn walk_with<A: Accumulate, const SHADE: bool, const V: bool>(
+        &self,
+        skip: bool,
+        s: Vec3,
+        d: Vec3,
+        acc: &mut A,
+    ) -> (u64, bool) {
         if skip {
-            self.walk::<A, SHADE, true>(s, d, acc)
+            self.walk::<A, SHADE, true, V>(s, d, acc)
         } else {
-            self.walk::<A, SHADE, false>(s, d, acc)
+            self.walk::<A, SHADE, false, V>(s, d, acc)
         }
     }
 
@@ -374,8 +386,10 @@ impl<T: Voxel> Ctx<'_, T> {
     /// the method may skip is jumped over (to the first lattice point at or after
     /// its exit, a hair short so the landing point is classified by itself); in
     /// any other cell one batch of samples is taken, and the walk looks again.
+    /// `V`: the caller runs with AVX2 (float32 batches are then computed eight
+    /// lanes wide, to the same bits).
     #[inline(always)]
-    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool>(
+    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(
         &self,
         s: Vec3,
         d: Vec3,
@@ -427,10 +441,47 @@ impl<T: Voxel> Ctx<'_, T> {
             // overlap), then the method's sequential pass over them
             let mut vals = [0.0f32; BATCH];
             let mut locs = [loc; BATCH];
+            // `loc` is point k's until the first batch is done
+            let mut fresh = true;
             loop {
                 let todo = ((k_end - k + 1) as usize).min(BATCH);
+                #[cfg(target_arch = "x86_64")]
+                if V && T::IS_F32 && todo == BATCH {
+                    if let Some(b) = &self.batch8 {
+                        // SAFETY: V is set only in the AVX2 tile loop; T is f32;
+                        // points k..k+8 lie in the region, so in stored cells.
+                        let (vals, finite) =
+                            unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
+                        let mut todo_mask = match acc.opacity_table() {
+                            // SAFETY: as above, AVX2 is present.
+                            Some(t) => unsafe { simd::opaque8(t, &vals) },
+                            None => finite,
+                        };
+                        while todo_mask != 0 {
+                            let i = todo_mask.trailing_zeros() as usize;
+                            todo_mask &= todo_mask - 1;
+                            let done = if SHADE {
+                                let l = self.locate(self.point(&r, k + i as u64));
+                                acc.sample(vals[i], || self.gradient(self.global(l.l), self.local_offset(l.l), l.f))
+                            } else {
+                                acc.sample(vals[i], || [0.0; 3])
+                            };
+                            if done {
+                                samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
+                                return (samples, true);
+                            }
+                        }
+                        samples += finite.count_ones() as u64;
+                        k += BATCH as u64;
+                        fresh = false;
+                        if k > k_end {
+                            break;
+                        }
+                        continue;
+                    }
+                }
                 for i in 0..todo {
-                    if i > 0 {
+                    if i > 0 || !fresh {
                         loc = self.locate(self.point(&r, k + i as u64));
                     }
                     locs[i] = loc;
@@ -453,10 +504,10 @@ impl<T: Voxel> Ctx<'_, T> {
                     }
                 }
                 k += todo as u64;
+                fresh = false;
                 if k > k_end {
                     break;
                 }
-                loc = self.locate(self.point(&r, k));
             }
         }
         (samples, true)
@@ -590,6 +641,17 @@ pub fn render<T: Voxel>(
             (0.5 / g.spacing[1]) as f32,
             (0.5 / g.spacing[2]) as f32,
         ],
+        #[cfg(target_arch = "x86_64")]
+        batch8: None,
+    };
+    #[cfg(target_arch = "x86_64")]
+    let ctx = Ctx {
+        batch8: if T::IS_F32 {
+            simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides)
+        } else {
+            None
+        },
+        ..ctx
     };
     let out = image.out_ptrs();
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);
@@ -692,7 +754,7 @@ unsafe impl<T: Sync> Sync for TileJob<'_, T> {}
 impl<T: Voxel> TileJob<'_, T> {
     fn run(&self, tile: &Rect, isa: Isa) -> (u64, u64) {
         match isa {
-            Isa::Baseline => self.tile(tile),
+            Isa::Baseline => self.tile::<false>(tile),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: isa() returns Avx2 only when the CPU has the features.
             Isa::Avx2 => unsafe { self.tile_avx2(tile) },
@@ -702,11 +764,12 @@ impl<T: Voxel> TileJob<'_, T> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
     unsafe fn tile_avx2(&self, tile: &Rect) -> (u64, u64) {
-        self.tile(tile)
+        self.tile::<true>(tile)
     }
 
+    /// One tile; `V`: compiled for AVX2 (see [`Ctx::walk`]).
     #[inline(always)]
-    fn tile(&self, tile: &Rect) -> (u64, u64) {
+    fn tile<const V: bool>(&self, tile: &Rect) -> (u64, u64) {
         let (ctx, params, r, out) = (self.ctx, self.params, self.rect, self.out);
         let (shade, threshold, shading, skip) = (self.shade, self.threshold, self.shading, params.skipping);
         let rw = r.width() as usize;
@@ -727,9 +790,9 @@ impl<T: Voxel> TileJob<'_, T> {
                             alpha: 0.0,
                         };
                         let res = if shade {
-                            ctx.walk_with::<_, true>(skip, st, d, &mut acc)
+                            ctx.walk_with::<_, true, V>(skip, st, d, &mut acc)
                         } else {
-                            ctx.walk_with::<_, false>(skip, st, d, &mut acc)
+                            ctx.walk_with::<_, false, V>(skip, st, d, &mut acc)
                         };
                         unsafe {
                             let c = out.color.add(idx * 4);
@@ -742,19 +805,19 @@ impl<T: Voxel> TileJob<'_, T> {
                     }
                     Method::Maximum => {
                         let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
-                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
                         unsafe { store_scalar(out, idx, acc.value, acc.count) };
                         res
                     }
                     Method::Minimum => {
                         let mut acc = Minimum { value: f32::INFINITY, count: 0 };
-                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
                         unsafe { store_scalar(out, idx, acc.value, acc.count) };
                         res
                     }
                     Method::Average => {
                         let mut acc = Average { sum: 0.0, count: 0 };
-                        let res = ctx.walk_with::<_, false>(skip, st, d, &mut acc);
+                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
                         unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
                         res
                     }

@@ -1,0 +1,149 @@
+//! Eight lattice samples of a ray at once, with AVX2.
+//!
+//! The scalar walk spends most of its ~110 instructions per sample on placing
+//! the sample (three f64 coordinates, their cells and fractions, the offset) and
+//! on the trilinear blend; done eight lanes wide the same work takes a fraction
+//! of the instructions.  Every operation is the IEEE operation the scalar path
+//! performs, in the same order (no fused multiply-add, truncating conversions,
+//! round-to-nearest narrowing), so both give the same value bit for bit — the
+//! tests compare `DIAPHANE_ISA=baseline` with the default.
+//!
+//! Only float32 bricks take this path (their corners are gathered directly);
+//! element offsets must fit in i32, which [`Batch8::new`] checks.
+
+use std::arch::x86_64::*;
+
+use crate::transfer::Table;
+
+/// What the eight-lane batch needs from the render context, as lane constants.
+#[derive(Clone, Copy)]
+pub(super) struct Batch8 {
+    pub dt: f64,
+    pub cell_hi: [i32; 3],
+    pub stored_lo: [i32; 3],
+    pub strides: [i32; 3],
+}
+
+impl Batch8 {
+    /// `None` when some offset in a brick of `shape` with `strides` would not fit
+    /// in an i32 lane (bricks of over 2^31 elements take the scalar path).
+    pub fn new(dt: f64, cell_hi: [i64; 3], stored_lo: [i64; 3], shape: [usize; 3], strides: [isize; 3]) -> Option<Self> {
+        let mut reach: i128 = 0;
+        for a in 0..3 {
+            reach += (strides[a].unsigned_abs() as i128) * (shape[a] as i128);
+        }
+        let fits = |v: i64| v >= i32::MIN as i64 && v <= i32::MAX as i64;
+        if reach >= i32::MAX as i128 || !(0..3).all(|a| fits(cell_hi[a]) && fits(stored_lo[a])) {
+            return None;
+        }
+        Some(Batch8 {
+            dt,
+            cell_hi: cell_hi.map(|v| v as i32),
+            stored_lo: stored_lo.map(|v| v as i32),
+            strides: strides.map(|v| v as i32),
+        })
+    }
+}
+
+/// The values of lattice points `k .. k + 8` of the ray `u = u0 + (k dt) du`
+/// (every point already known to lie in the region), and which of them are not
+/// NaN (bit i for point k + i).
+///
+/// # Safety
+/// The CPU must have AVX2; `data` must be the brick's float32 voxels such that
+/// every stored cell's eight corners are readable at the offsets `Batch8` gives.
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> ([f32; 8], u32) {
+    let dt = _mm256_set1_pd(b.dt);
+    // (k + i) as f64 exactly, as the scalar path's i64 -> f64 conversion gives
+    let kf = _mm256_set1_pd((k as i64) as f64);
+    let t_lo = _mm256_mul_pd(_mm256_add_pd(kf, _mm256_setr_pd(0.0, 1.0, 2.0, 3.0)), dt);
+    let t_hi = _mm256_mul_pd(_mm256_add_pd(kf, _mm256_setr_pd(4.0, 5.0, 6.0, 7.0)), dt);
+    let mut off = _mm256_setzero_si256();
+    let mut f = [_mm256_setzero_ps(); 3];
+    for a in 0..3 {
+        let (o, d) = (_mm256_set1_pd(u0[a]), _mm256_set1_pd(du[a]));
+        let u_lo = _mm256_add_pd(o, _mm256_mul_pd(t_lo, d));
+        let u_hi = _mm256_add_pd(o, _mm256_mul_pd(t_hi, d));
+        let hi = _mm_set1_epi32(b.cell_hi[a]);
+        // truncation is floor here (points of the region are >= 0), clamped to the last cell
+        let g_lo = _mm_min_epi32(_mm256_cvttpd_epi32(u_lo), hi);
+        let g_hi = _mm_min_epi32(_mm256_cvttpd_epi32(u_hi), hi);
+        let f_lo = _mm256_cvtpd_ps(_mm256_sub_pd(u_lo, _mm256_cvtepi32_pd(g_lo)));
+        let f_hi = _mm256_cvtpd_ps(_mm256_sub_pd(u_hi, _mm256_cvtepi32_pd(g_hi)));
+        f[a] = _mm256_set_m128(f_hi, f_lo);
+        let l = _mm256_sub_epi32(_mm256_set_m128i(g_hi, g_lo), _mm256_set1_epi32(b.stored_lo[a]));
+        off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
+    }
+    let [sx, sy, sz] = b.strides;
+    let c = if sx == 1 {
+        // x neighbours are adjacent: four 8-byte loads per lane beat eight
+        // gathers (slow on some CPUs, microcoded on others)
+        let mut o = [0i32; 8];
+        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
+        let (c0, c1) = pairs8(data, &o, 0);
+        let (c2, c3) = pairs8(data, &o, sy as isize);
+        let (c4, c5) = pairs8(data, &o, sz as isize);
+        let (c6, c7) = pairs8(data, &o, (sy + sz) as isize);
+        [c0, c1, c2, c3, c4, c5, c6, c7]
+    } else {
+        let at = |d: i32| _mm256_i32gather_ps::<4>(data, _mm256_add_epi32(off, _mm256_set1_epi32(d)));
+        [at(0), at(sx), at(sy), at(sx + sy), at(sz), at(sx + sz), at(sy + sz), at(sx + sy + sz)]
+    };
+    let one = _mm256_set1_ps(1.0);
+    let lerp = |a: __m256, b: __m256, f: __m256| {
+        _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f))
+    };
+    let x00 = lerp(c[0], c[1], f[0]);
+    let x10 = lerp(c[2], c[3], f[0]);
+    let x01 = lerp(c[4], c[5], f[0]);
+    let x11 = lerp(c[6], c[7], f[0]);
+    let v = lerp(lerp(x00, x10, f[1]), lerp(x01, x11, f[1]), f[2]);
+    let mut out = [0.0f32; 8];
+    _mm256_storeu_ps(out.as_mut_ptr(), v);
+    let finite = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_ORD_Q>(v, v)) as u32;
+    (out, finite)
+}
+
+/// Which of eight values have a positive step-corrected opacity in `table`
+/// (bit i for `v[i]`; NaN values never), computed as [`Table::coord`] and
+/// [`Table::alpha_at`] compute it.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> u32 {
+    let (lo, scale, last, alpha) = table.simd_parts();
+    let v = _mm256_loadu_ps(v.as_ptr());
+    let zero = _mm256_setzero_ps();
+    // max returns its second operand for a NaN first: NaN lanes land on entry 0
+    let x = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(v, _mm256_set1_ps(lo)), _mm256_set1_ps(scale)), zero), _mm256_set1_ps(last));
+    let i = _mm256_min_epi32(_mm256_cvttps_epi32(x), _mm256_set1_epi32(alpha.len() as i32 - 2));
+    let f = _mm256_sub_ps(x, _mm256_cvtepi32_ps(i));
+    let mut o = [0i32; 8];
+    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, i);
+    // SAFETY: i <= n - 2, so entries i and i + 1 exist
+    let (a0, a1) = pairs8(alpha.as_ptr(), &o, 0);
+    let a = _mm256_add_ps(_mm256_mul_ps(a0, _mm256_sub_ps(_mm256_set1_ps(1.0), f)), _mm256_mul_ps(a1, f));
+    let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(a, zero), _mm256_cmp_ps::<_CMP_ORD_Q>(v, v));
+    _mm256_movemask_ps(keep) as u32
+}
+
+/// Lane i gets `(p[o[i] + d], p[o[i] + d + 1])`: the two elements of an 8-byte
+/// load per lane, transposed into a vector of first and one of second elements.
+///
+/// # Safety
+/// AVX2; both elements of every lane must be readable.
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+unsafe fn pairs8(p: *const f32, o: &[i32; 8], d: isize) -> (__m256, __m256) {
+    let pair = |i: usize| _mm_castsi128_ps(_mm_loadl_epi64(p.offset(o[i] as isize + d) as *const __m128i));
+    let two = |i: usize, j: usize| _mm_movelh_ps(pair(i), pair(j));
+    // a = lanes (0, 1 | 4, 5), b = lanes (2, 3 | 6, 7): the in-lane shuffles
+    // below then give lanes 0..8 in order
+    let a = _mm256_set_m128(two(4, 5), two(0, 1));
+    let b = _mm256_set_m128(two(6, 7), two(2, 3));
+    (_mm256_shuffle_ps::<0b10_00_10_00>(a, b), _mm256_shuffle_ps::<0b11_01_11_01>(a, b))
+}
