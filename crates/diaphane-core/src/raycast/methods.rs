@@ -112,9 +112,16 @@ pub(crate) trait Accumulate {
     /// (only called when shading).  Returns true when the ray is finished.
     fn sample(&mut self, v: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool;
     /// The table whose zero-opacity samples [`Self::sample`] ignores, if any:
-    /// a batch may then leave those samples out before calling it.
+    /// a batch may then classify its samples itself and pass the ones with
+    /// opacity to [`Self::blend`].
     fn opacity_table(&self) -> Option<&Table> {
         None
+    }
+    /// Take a sample already classified against [`Self::opacity_table`]: its
+    /// table coordinate and (positive) step-corrected opacity `a`.  Only called
+    /// for methods that have a table.
+    fn blend(&mut self, _coord: (usize, f32), _a: f32, _gradient: impl FnOnce() -> [f32; 3]) -> bool {
+        unreachable!("blend is only called for methods with an opacity table")
     }
 }
 
@@ -145,6 +152,11 @@ impl Accumulate for Composite<'_> {
             // adds exactly zero: skipping it changes no bit
             return false;
         }
+        self.blend(x, a, gradient)
+    }
+
+    #[inline(always)]
+    fn blend(&mut self, x: (usize, f32), a: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
         let mut c = self.table.rgb_at(x);
         if let Some((sh, light)) = &self.shading {
             sh.apply(&mut c, gradient(), *light);

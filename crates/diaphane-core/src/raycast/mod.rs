@@ -452,19 +452,22 @@ impl<T: Voxel> Ctx<'_, T> {
                         // points k..k+8 lie in the region, so in stored cells.
                         let (vals, finite) =
                             unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
-                        let mut todo_mask = match acc.opacity_table() {
+                        let classified = acc.opacity_table().map(|t| {
                             // SAFETY: as above, AVX2 is present.
-                            Some(t) => unsafe { simd::opaque8(t, &vals) },
-                            None => finite,
-                        };
+                            unsafe { simd::opaque8(t, &vals) }
+                        });
+                        let mut todo_mask = classified.as_ref().map_or(finite, |c| c.0);
                         while todo_mask != 0 {
                             let i = todo_mask.trailing_zeros() as usize;
                             todo_mask &= todo_mask - 1;
-                            let done = if SHADE {
+                            let gradient = || {
                                 let l = self.locate(self.point(&r, k + i as u64));
-                                acc.sample(vals[i], || self.gradient(self.global(l.l), self.local_offset(l.l), l.f))
-                            } else {
-                                acc.sample(vals[i], || [0.0; 3])
+                                self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
+                            };
+                            let done = match &classified {
+                                Some((_, e, f, a)) if SHADE => acc.blend((e[i] as usize, f[i]), a[i], gradient),
+                                Some((_, e, f, a)) => acc.blend((e[i] as usize, f[i]), a[i], || [0.0; 3]),
+                                None => acc.sample(vals[i], || [0.0; 3]),
                             };
                             if done {
                                 samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;

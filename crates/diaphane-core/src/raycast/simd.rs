@@ -106,15 +106,16 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
     (out, finite)
 }
 
-/// Which of eight values have a positive step-corrected opacity in `table`
-/// (bit i for `v[i]`; NaN values never), computed as [`Table::coord`] and
-/// [`Table::alpha_at`] compute it.
+/// Eight values classified against `table` as [`Table::coord`] and
+/// [`Table::alpha_at`] do it: which have a positive step-corrected opacity (bit
+/// i for `v[i]`; NaN values never), and per lane the table entry, the fraction
+/// and the opacity.
 ///
 /// # Safety
 /// The CPU must have AVX2.
 #[target_feature(enable = "avx,avx2")]
 #[inline]
-pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> u32 {
+pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> (u32, [i32; 8], [f32; 8], [f32; 8]) {
     let (lo, scale, last, alpha) = table.simd_parts();
     let v = _mm256_loadu_ps(v.as_ptr());
     let zero = _mm256_setzero_ps();
@@ -128,7 +129,10 @@ pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> u32 {
     let (a0, a1) = pairs8(alpha.as_ptr(), &o, 0);
     let a = _mm256_add_ps(_mm256_mul_ps(a0, _mm256_sub_ps(_mm256_set1_ps(1.0), f)), _mm256_mul_ps(a1, f));
     let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(a, zero), _mm256_cmp_ps::<_CMP_ORD_Q>(v, v));
-    _mm256_movemask_ps(keep) as u32
+    let (mut fs, mut als) = ([0.0f32; 8], [0.0f32; 8]);
+    _mm256_storeu_ps(fs.as_mut_ptr(), f);
+    _mm256_storeu_ps(als.as_mut_ptr(), a);
+    (_mm256_movemask_ps(keep) as u32, o, fs, als)
 }
 
 /// Lane i gets `(p[o[i] + d], p[o[i] + d + 1])`: the two elements of an 8-byte
