@@ -115,6 +115,8 @@ impl RayFrame {
     /// Start and unit direction of the ray through the centre of pixel `(px, py)`.
     #[inline]
     pub fn ray(&self, px: u32, py: u32) -> (Vec3, Vec3) {
+        // divisions, not reciprocal multiplies: pixel centres that should fall
+        // on voxel planes do so exactly this way (tests/test_oracles.py)
         let sx = ((px as f64 + 0.5) / self.width as f64) * 2.0 - 1.0;
         let sy = 1.0 - ((py as f64 + 0.5) / self.height as f64) * 2.0;
         let offset = self.right * (sx * self.half_w) + self.up * (sy * self.half_h);

@@ -34,8 +34,8 @@ impl Vec3 {
         self.dot(self).sqrt()
     }
     pub fn normalized(self) -> Self {
-        let n = self.norm();
-        Self::new(self.x / n, self.y / n, self.z / n)
+        let inv = 1.0 / self.norm();
+        Self::new(self.x * inv, self.y * inv, self.z * inv)
     }
     pub fn is_finite(self) -> bool {
         self.x.is_finite() && self.y.is_finite() && self.z.is_finite()

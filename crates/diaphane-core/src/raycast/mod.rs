@@ -365,156 +365,160 @@ impl<T: Voxel> Ctx<'_, T> {
         t_exit
     }
 
-    /// [`Self::walk`] with empty-space skipping on or off (a run-time choice
-    /// turned into the compile-time one the loop is specialised for).
+    /// Start marching a ray: its lattice range in the region, or the
+    /// accumulator back untouched when no lattice point lies in it.
     #[inline(always)]
-    fn walk_with<A: Accumulate, const SHADE: bool, const V: bool>(
-        &self,
-        skip: bool,
-        s: Vec3,
-        d: Vec3,
-        acc: &mut A,
-    ) -> (u64, bool) {
-        if skip {
-            self.walk::<A, SHADE, true, V>(s, d, acc)
-        } else {
-            self.walk::<A, SHADE, false, V>(s, d, acc)
+    fn start<A>(&self, s: Vec3, d: Vec3, acc: A) -> std::result::Result<March<A>, A> {
+        let r = self.voxel_ray(s, d);
+        match self.k_range(&r) {
+            Some((k0, k1)) => Ok(March { r, k: k0, k1, samples: 0, acc }),
+            None => Err(acc),
         }
     }
 
-    /// March one ray.  Macrocells are looked up when the walk enters one: a cell
-    /// the method may skip is jumped over (to the first lattice point at or after
-    /// its exit, a hair short so the landing point is classified by itself); in
-    /// any other cell one batch of samples is taken, and the walk looks again.
-    /// `V`: the caller runs with AVX2 (float32 batches are then computed eight
-    /// lanes wide, to the same bits).
+    /// One step of a march; true when the ray is finished.  With skipping, the
+    /// macrocell holding point `k` is looked up: a cell the method may skip is
+    /// jumped over (to the first lattice point at or after its exit, a hair
+    /// short so the landing point is classified by itself), otherwise one batch
+    /// of samples is taken.  `V`: the caller runs with AVX2 (float32 batches are
+    /// then computed eight lanes wide, to the same bits).
     #[inline(always)]
-    fn walk<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(
-        &self,
-        s: Vec3,
-        d: Vec3,
-        acc: &mut A,
-    ) -> (u64, bool) {
-        let r = self.voxel_ray(s, d);
-        let Some((k0, k1)) = self.k_range(&r) else {
-            return (0, false);
-        };
-        let mut samples = 0u64;
-        let mut k = k0;
-        while k <= k1 {
-            let mut loc = self.locate(self.point(&r, k));
-            let mut k_end = k1;
-            if SKIP {
-                let m = [loc.l[0] >> self.shift, loc.l[1] >> self.shift, loc.l[2] >> self.shift];
-                let mi = m[0] + self.mdims[0] * (m[1] + self.mdims[1] * m[2]);
-                // SAFETY: stored cells map to macrocells < dims, so mi is in range.
-                let (mm, tr) = unsafe { (*self.cells.minmax.get_unchecked(mi), *self.transparent.get_unchecked(mi)) };
-                if acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
-                    // climb the pyramid while the enclosing cell is skippable too
-                    let mut level = 0usize;
-                    while level < self.cells.upper.len() {
-                        let l = &self.cells.upper[level];
-                        let s1 = level as u32 + 1;
-                        let ui = (m[0] >> s1) + l.dims[0] * ((m[1] >> s1) + l.dims[1] * (m[2] >> s1));
-                        let (mm, tr) = (l.minmax[ui], self.upper_transparent[level][ui]);
-                        if !acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
-                            break;
-                        }
-                        level += 1;
+    fn step<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(&self, m: &mut March<A>) -> bool {
+        let r = &m.r;
+        let k = m.k;
+        let acc = &mut m.acc;
+        let loc = self.locate(self.point(r, k));
+        if SKIP {
+            let c = [loc.l[0] >> self.shift, loc.l[1] >> self.shift, loc.l[2] >> self.shift];
+            let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
+            // SAFETY: stored cells map to macrocells < dims, so mi is in range.
+            let (mm, tr) = unsafe { (*self.cells.minmax.get_unchecked(mi), *self.transparent.get_unchecked(mi)) };
+            if acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
+                // climb the pyramid while the enclosing cell is skippable too
+                let mut level = 0usize;
+                while level < self.cells.upper.len() {
+                    let l = &self.cells.upper[level];
+                    let s1 = level as u32 + 1;
+                    let ui = (c[0] >> s1) + l.dims[0] * ((c[1] >> s1) + l.dims[1] * (c[2] >> s1));
+                    let (mm, tr) = (l.minmax[ui], self.upper_transparent[level][ui]);
+                    if !acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
+                        break;
                     }
-                    let x_exit = self.cell_exit(&r, m, level as u32) * self.inv_dt;
-                    // first lattice point at or after the exit, a hair short of it
-                    let c = x_exit - 1e-6;
-                    let f = floor_steps(c);
-                    let kn = f + (((f as i64) as f64) < c) as u64;
-                    k = kn.max(k + 1);
-                    continue;
+                    level += 1;
                 }
-                // one fixed batch from here, even past the cell's exit: sampling a
-                // cell the method could have skipped changes nothing (its samples
-                // are transparent, not above the max, ...), and a fixed-length
-                // batch without the exit computation renders ~8% faster than
-                // stopping at the exit (benches/bench_vtk.py scene, one thread)
-                k_end = (k + BATCH as u64 - 1).min(k1);
-            }
-            // values of a batch first (independent, branch-free work the CPU can
-            // overlap), then the method's sequential pass over them
-            let mut vals = [0.0f32; BATCH];
-            let mut locs = [loc; BATCH];
-            // `loc` is point k's until the first batch is done
-            let mut fresh = true;
-            loop {
-                let todo = ((k_end - k + 1) as usize).min(BATCH);
-                #[cfg(target_arch = "x86_64")]
-                if V && T::IS_F32 && todo == BATCH {
-                    if let Some(b) = &self.batch8 {
-                        // SAFETY: V is set only in the AVX2 tile loop; T is f32;
-                        // points k..k+8 lie in the region, so in stored cells.
-                        let (vals, finite) =
-                            unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
-                        let classified = acc.opacity_table().map(|t| {
-                            // SAFETY: as above, AVX2 is present.
-                            unsafe { simd::opaque8(t, &vals) }
-                        });
-                        let mut todo_mask = classified.as_ref().map_or(finite, |c| c.0);
-                        while todo_mask != 0 {
-                            let i = todo_mask.trailing_zeros() as usize;
-                            todo_mask &= todo_mask - 1;
-                            let gradient = || {
-                                let l = self.locate(self.point(&r, k + i as u64));
-                                self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                            };
-                            let done = match &classified {
-                                Some((_, e, f, a)) if SHADE => acc.blend((e[i] as usize, f[i]), a[i], gradient),
-                                Some((_, e, f, a)) => acc.blend((e[i] as usize, f[i]), a[i], || [0.0; 3]),
-                                None => acc.sample(vals[i], || [0.0; 3]),
-                            };
-                            if done {
-                                samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
-                                return (samples, true);
-                            }
-                        }
-                        samples += finite.count_ones() as u64;
-                        k += BATCH as u64;
-                        fresh = false;
-                        if k > k_end {
-                            break;
-                        }
-                        continue;
-                    }
-                }
-                for i in 0..todo {
-                    if i > 0 || !fresh {
-                        loc = self.locate(self.point(&r, k + i as u64));
-                    }
-                    locs[i] = loc;
-                    vals[i] = self.value_at(self.local_offset(loc.l), loc.f);
-                }
-                for i in 0..todo {
-                    let v = vals[i];
-                    if v.is_nan() {
-                        continue;
-                    }
-                    samples += 1;
-                    let done = if SHADE {
-                        let l = locs[i];
-                        acc.sample(v, || self.gradient(self.global(l.l), self.local_offset(l.l), l.f))
-                    } else {
-                        acc.sample(v, || [0.0; 3])
-                    };
-                    if done {
-                        return (samples, true);
-                    }
-                }
-                k += todo as u64;
-                fresh = false;
-                if k > k_end {
-                    break;
-                }
+                let x_exit = self.cell_exit(r, c, level as u32) * self.inv_dt;
+                // first lattice point at or after the exit, a hair short of it
+                let x = x_exit - 1e-6;
+                let f = floor_steps(x);
+                let kn = f + (((f as i64) as f64) < x) as u64;
+                m.k = kn.max(k + 1);
+                return m.k > m.k1;
             }
         }
-        (samples, true)
+        // One fixed batch from here, even past the cell's exit: sampling a cell
+        // the method could have skipped changes nothing (its samples are
+        // transparent, not above the max, ...), and a fixed-length batch
+        // without the exit computation renders ~8% faster than stopping at the
+        // exit (benches/bench_vtk.py scene, one thread).
+        let k_end = (k + BATCH as u64 - 1).min(m.k1);
+        let todo = (k_end - k + 1) as usize;
+        m.k = k_end + 1;
+        #[cfg(target_arch = "x86_64")]
+        if V && T::IS_F32 && todo == BATCH {
+            if let Some(b) = &self.batch8 {
+                // SAFETY: V is set only in the AVX2 tile loop; T is f32;
+                // points k..k+8 lie in the region, so in stored cells.
+                let (vals, finite) = unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
+                let classified = acc.opacity_table().map(|t| {
+                    // SAFETY: as above, AVX2 is present.
+                    unsafe { simd::opaque8(t, &vals) }
+                });
+                let mut todo_mask = classified.as_ref().map_or(finite, |c| c.0);
+                while todo_mask != 0 {
+                    let i = todo_mask.trailing_zeros() as usize;
+                    todo_mask &= todo_mask - 1;
+                    let gradient = || {
+                        let l = self.locate(self.point(r, k + i as u64));
+                        self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
+                    };
+                    let done = match &classified {
+                        Some((_, e, f, a)) if SHADE => acc.blend((e[i] as usize, f[i]), a[i], gradient),
+                        Some((_, e, f, a)) => acc.blend((e[i] as usize, f[i]), a[i], || [0.0; 3]),
+                        None => acc.sample(vals[i], || [0.0; 3]),
+                    };
+                    if done {
+                        m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
+                        return true;
+                    }
+                }
+                m.samples += finite.count_ones() as u64;
+                return m.k > m.k1;
+            }
+        }
+        // values of a batch first (independent, branch-free work the CPU can
+        // overlap), then the method's sequential pass over them
+        let mut vals = [0.0f32; BATCH];
+        let mut locs = [loc; BATCH];
+        for i in 0..todo {
+            let l = if i == 0 { loc } else { self.locate(self.point(r, k + i as u64)) };
+            locs[i] = l;
+            vals[i] = self.value_at(self.local_offset(l.l), l.f);
+        }
+        for i in 0..todo {
+            let v = vals[i];
+            if v.is_nan() {
+                continue;
+            }
+            m.samples += 1;
+            let done = if SHADE {
+                let l = locs[i];
+                acc.sample(v, || self.gradient(self.global(l.l), self.local_offset(l.l), l.f))
+            } else {
+                acc.sample(v, || [0.0; 3])
+            };
+            if done {
+                return true;
+            }
+        }
+        m.k > m.k1
     }
+}
+
+/// A ray being marched: its lattice, the next lattice index to look at, the
+/// last one in the region, and what it has taken so far.
+struct March<A> {
+    r: VoxelRay,
+    k: u64,
+    k1: u64,
+    samples: u64,
+    acc: A,
+}
+
+/// The pixels of `rect` whose rays can reach `region` (voxel coordinates of
+/// `grid`): the bounding rectangle of the region box's projected corners, two
+/// pixels wider on each side.  The projection of a box seen from outside is the
+/// convex hull of its projected corners, so a pixel centre outside that
+/// rectangle sees no point of the box; when the eye is not clearly outside (a
+/// corner not in front of it), every pixel is kept.
+fn ray_bounds(frame: &RayFrame, region: &Region, grid: &crate::volume::Grid, rect: Rect) -> Rect {
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+    for n in 0..8 {
+        let c = [0, 1, 2].map(|a| {
+            let u = if n >> a & 1 == 0 { region.lo[a] } else { region.hi[a] };
+            grid.origin[a] + u * grid.spacing[a]
+        });
+        let Some((px, py)) = frame.project(Vec3::new(c[0], c[1], c[2])) else {
+            return rect;
+        };
+        if !(px.is_finite() && py.is_finite()) {
+            return rect;
+        }
+        (x0, y0, x1, y1) = (x0.min(px), y0.min(py), x1.max(px), y1.max(py));
+    }
+    let clamp = |v: f64, lo: u32, hi: u32| v.max(lo as f64).min(hi as f64) as u32;
+    let (cx0, cx1) = (clamp((x0 - 2.0).floor(), rect.x0, rect.x1), clamp((x1 + 2.0).ceil(), rect.x0, rect.x1));
+    let (cy0, cy1) = (clamp((y0 - 2.0).floor(), rect.y0, rect.y1), clamp((y1 + 2.0).ceil(), rect.y0, rect.y1));
+    Rect::new(cx0, cy0, cx1.max(cx0), cy1.max(cy0))
 }
 
 /// `floor(x)` as a lattice index for `x >= 0` (0 below), through i64: one
@@ -660,7 +664,8 @@ pub fn render<T: Voxel>(
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);
     let shading = params.shading.unwrap_or_default();
 
-    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, shade, threshold, shading };
+    let cull = ray_bounds(&ctx.frame, &region, g, r);
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, shade, threshold, shading };
     let isa = isa();
     // Tiles are taken in scan order from one shared counter, so the tiles being
     // rendered at any moment are neighbours and share the voxels they touch in
@@ -746,6 +751,8 @@ struct TileJob<'a, T> {
     table: &'a Table,
     out: Out,
     rect: Rect,
+    /// Pixels outside this rectangle miss the region (see [`ray_bounds`]).
+    cull: Rect,
     shade: bool,
     threshold: f32,
     shading: Shading,
@@ -770,63 +777,96 @@ impl<T: Voxel> TileJob<'_, T> {
         self.tile::<true>(tile)
     }
 
-    /// One tile; `V`: compiled for AVX2 (see [`Ctx::walk`]).
+    /// One tile; `V`: compiled for AVX2 (see [`Ctx::step`]).
     #[inline(always)]
     fn tile<const V: bool>(&self, tile: &Rect) -> (u64, u64) {
-        let (ctx, params, r, out) = (self.ctx, self.params, self.rect, self.out);
-        let (shade, threshold, shading, skip) = (self.shade, self.threshold, self.shading, params.skipping);
+        let out = self.out;
+        let (shade, threshold, shading) = (self.shade, self.threshold, self.shading);
+        // SAFETY (stores): every index passed to a store is a pixel of this
+        // tile inside the rect, written by this thread only.
+        match self.params.method {
+            Method::Composite => {
+                let make = |d: Vec3| Composite {
+                    table: self.table,
+                    shading: shade.then(|| (shading, [-d.x as f32, -d.y as f32, -d.z as f32])),
+                    threshold,
+                    rgb: [0.0; 3],
+                    alpha: 0.0,
+                };
+                let store = |idx: usize, acc: &Composite| unsafe {
+                    let c = out.color.add(idx * 4);
+                    *c = acc.rgb[0];
+                    *c.add(1) = acc.rgb[1];
+                    *c.add(2) = acc.rgb[2];
+                    *c.add(3) = acc.alpha;
+                };
+                if shade {
+                    self.rays::<_, true, V>(tile, make, store)
+                } else {
+                    self.rays::<_, false, V>(tile, make, store)
+                }
+            }
+            Method::Maximum => self.rays::<_, false, V>(
+                tile,
+                |_| Maximum { value: f32::NEG_INFINITY, count: 0 },
+                |idx, acc: &Maximum| unsafe { store_scalar(out, idx, acc.value, acc.count) },
+            ),
+            Method::Minimum => self.rays::<_, false, V>(
+                tile,
+                |_| Minimum { value: f32::INFINITY, count: 0 },
+                |idx, acc: &Minimum| unsafe { store_scalar(out, idx, acc.value, acc.count) },
+            ),
+            Method::Average => self.rays::<_, false, V>(
+                tile,
+                |_| Average { sum: 0.0, count: 0 },
+                |idx, acc: &Average| unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) },
+            ),
+        }
+    }
+
+    /// March the rays of a tile; `make` gives a ray's
+    /// fresh accumulator from its direction, `store` writes a finished one.
+    #[inline(always)]
+    fn rays<A: Accumulate, const SHADE: bool, const V: bool>(
+        &self,
+        tile: &Rect,
+        make: impl Fn(Vec3) -> A,
+        store: impl Fn(usize, &A),
+    ) -> (u64, u64) {
+        if self.params.skipping {
+            self.rays_with::<A, SHADE, true, V>(tile, make, store)
+        } else {
+            self.rays_with::<A, SHADE, false, V>(tile, make, store)
+        }
+    }
+
+    #[inline(always)]
+    fn rays_with<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(
+        &self,
+        tile: &Rect,
+        make: impl Fn(Vec3) -> A,
+        store: impl Fn(usize, &A),
+    ) -> (u64, u64) {
+        let (ctx, r, cull) = (self.ctx, self.rect, self.cull);
         let rw = r.width() as usize;
         let (mut samples, mut rays) = (0u64, 0u64);
         for py in tile.y0..tile.y1 {
             for px in tile.x0..tile.x1 {
                 let idx = (py - r.y0) as usize * rw + (px - r.x0) as usize;
+                if px < cull.x0 || px >= cull.x1 || py < cull.y0 || py >= cull.y1 {
+                    store(idx, &make(ctx.frame.forward));
+                    continue;
+                }
                 let (st, d) = ctx.frame.ray(px, py);
-                // SAFETY (stores): idx is inside this tile's pixels of the rect.
-                let (n, hit) = match params.method {
-                    Method::Composite => {
-                        let light = [-d.x as f32, -d.y as f32, -d.z as f32];
-                        let mut acc = Composite {
-                            table: self.table,
-                            shading: shade.then_some((shading, light)),
-                            threshold,
-                            rgb: [0.0; 3],
-                            alpha: 0.0,
-                        };
-                        let res = if shade {
-                            ctx.walk_with::<_, true, V>(skip, st, d, &mut acc)
-                        } else {
-                            ctx.walk_with::<_, false, V>(skip, st, d, &mut acc)
-                        };
-                        unsafe {
-                            let c = out.color.add(idx * 4);
-                            *c = acc.rgb[0];
-                            *c.add(1) = acc.rgb[1];
-                            *c.add(2) = acc.rgb[2];
-                            *c.add(3) = acc.alpha;
-                        }
-                        res
+                match ctx.start(st, d, make(d)) {
+                    Ok(mut m) => {
+                        while !ctx.step::<A, SHADE, SKIP, V>(&mut m) {}
+                        samples += m.samples;
+                        rays += 1;
+                        store(idx, &m.acc);
                     }
-                    Method::Maximum => {
-                        let mut acc = Maximum { value: f32::NEG_INFINITY, count: 0 };
-                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
-                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                        res
-                    }
-                    Method::Minimum => {
-                        let mut acc = Minimum { value: f32::INFINITY, count: 0 };
-                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
-                        unsafe { store_scalar(out, idx, acc.value, acc.count) };
-                        res
-                    }
-                    Method::Average => {
-                        let mut acc = Average { sum: 0.0, count: 0 };
-                        let res = ctx.walk_with::<_, false, V>(skip, st, d, &mut acc);
-                        unsafe { store_scalar(out, idx, acc.sum as f32, acc.count) };
-                        res
-                    }
-                };
-                samples += n;
-                rays += hit as u64;
+                    Err(acc) => store(idx, &acc),
+                }
             }
         }
         (samples, rays)
@@ -855,5 +895,69 @@ impl PartialImage {
                 count: count.as_mut_ptr(),
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Projection;
+    use crate::volume::Grid;
+
+    /// Whether the ray `s + t d`, t >= 0, meets the closed world box [lo, hi].
+    fn meets(s: Vec3, d: Vec3, lo: [f64; 3], hi: [f64; 3]) -> bool {
+        let (s, d) = (s.to_array(), d.to_array());
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for a in 0..3 {
+            if d[a] == 0.0 {
+                if s[a] < lo[a] || s[a] > hi[a] {
+                    return false;
+                }
+                continue;
+            }
+            let (ta, tb) = ((lo[a] - s[a]) / d[a], (hi[a] - s[a]) / d[a]);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+        t0 <= t1
+    }
+
+    #[test]
+    fn culled_pixels_never_meet_the_region() {
+        let grid = Grid { dims: [40, 30, 20], spacing: [0.5, 1.0, 2.0], origin: [-3.0, 1.0, 0.5] };
+        let region = Region { lo: [4.0, 0.0, 3.0], hi: [30.0, 29.0, 19.0], hi_closed: [false, true, true] };
+        let lo = [0, 1, 2].map(|a| grid.origin[a] + region.lo[a] * grid.spacing[a]);
+        let hi = [0, 1, 2].map(|a| grid.origin[a] + region.hi[a] * grid.spacing[a]);
+        let centre = Vec3::new((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0);
+        let (w, h) = (61, 47);
+        let mut culled_some = false;
+        for (i, eye) in [(-60.0, 10.0, 30.0), (5.0, -80.0, -20.0), (0.0, 15.0, 20.0), (40.0, 40.0, 90.0)]
+            .into_iter()
+            .enumerate()
+        {
+            for projection in [Projection::Perspective { fov_deg: 25.0 + 10.0 * i as f64 }, Projection::Orthographic { view_height: 30.0 }] {
+                let camera = Camera {
+                    position: Vec3::new(eye.0, eye.1, eye.2),
+                    focal_point: centre,
+                    view_up: Vec3::new(0.0, 0.0, 1.0),
+                    projection,
+                };
+                let frame = camera.frame(w, h).unwrap();
+                let rect = Rect::new(3, 2, w - 1, h);
+                let cull = ray_bounds(&frame, &region, &grid, rect);
+                assert!(cull.x0 >= rect.x0 && cull.x1 <= rect.x1 && cull.y0 >= rect.y0 && cull.y1 <= rect.y1);
+                for py in rect.y0..rect.y1 {
+                    for px in rect.x0..rect.x1 {
+                        let inside = px >= cull.x0 && px < cull.x1 && py >= cull.y0 && py < cull.y1;
+                        let (s, d) = frame.ray(px, py);
+                        if !inside {
+                            culled_some = true;
+                            assert!(!meets(s, d, lo, hi), "pixel ({px}, {py}) culled but its ray meets the region");
+                        }
+                    }
+                }
+            }
+        }
+        assert!(culled_some, "the views were chosen so that some pixels miss the region");
     }
 }
