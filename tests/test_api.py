@@ -186,28 +186,51 @@ def test_threads_and_task_shapes_change_no_bit():
     for threads, tile in [(2, (16, 16)), (3, (8, 4)), (2, (50, 1)), (1, (1, 1))]:
         img = diaphane.render(vol, cam, tf, 50, 40, shading=True, threads=threads, tile=tile)
         assert np.array_equal(img.rgba, ref.rgba)
+    # the default shape follows the view: with the volume's x axis up the
+    # screen, tall tiles walked column by column
+    for up, tiles in [((0, 0, 1), 40 // 4), ((1, 0, 0), -(-50 // 4))]:  # 50x4 rows, 4x40 columns
+        turned = diaphane.Camera(cam.position, cam.focal_point, up, fov=cam.fov)
+        auto = diaphane.render(vol, turned, tf, 50, 40, threads=2)
+        assert np.array_equal(auto.rgba, diaphane.render(vol, turned, tf, 50, 40, tile=(16, 16)).rgba)
+        assert auto.stats["tiles"] == tiles
 
 
 def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
-    """The tile loop compiled for AVX2 and the baseline one are bit-identical."""
+    """The tile loop compiled for AVX2 (float32 bricks sampled eight lanes at a
+    time) and the baseline one are bit-identical: every method, shading, early
+    termination on and off, skipping off, NaN voxels, and a transposed array
+    (strided x axis, gathered corners)."""
     code = (
-        "import numpy as np, diaphane, sys\n"
+        "import numpy as np, diaphane, sys, warnings\n"
         "sys.path.insert(0, %r)\n"
         "from conftest import smooth_field\n"
-        "vol = diaphane.Volume(smooth_field((30, 26, 22), seed=4))\n"
-        "tf = diaphane.TransferFunction.preset('viridis', vol.value_range, 'bands', 0.6)\n"
-        "img = diaphane.render(vol, diaphane.Camera.fit(vol), tf, 40, 30, shading=True)\n"
-        "np.save(sys.argv[1], img.rgba)\n"
+        "warnings.simplefilter('ignore')\n"
+        "a = smooth_field((30, 26, 22), seed=4).astype(np.float32)\n"
+        "holes = a.copy(); holes[5:9, 4:12, 6:10] = np.nan\n"
+        "out = {}\n"
+        "for name, arr in [('plain', a), ('nan', holes), ('strided', np.ascontiguousarray(a.transpose(2, 1, 0)).transpose(2, 1, 0))]:\n"
+        "    vol = diaphane.Volume(arr)\n"
+        "    tf = diaphane.TransferFunction.preset('viridis', (float(np.nanmin(a)), float(np.nanmax(a))), 'bands', 0.6)\n"
+        "    cam = diaphane.Camera.fit(vol, azimuth=30, elevation=20)\n"
+        "    for method in ['composite', 'mip', 'minip', 'average']:\n"
+        "        for kw in [{}, {'early_termination': None}, {'skipping': False}, {'shading': True}]:\n"
+        "            img = diaphane.render(vol, cam, tf, 40, 30, method=method, **kw)\n"
+        "            out[f'{name}-{method}-{sorted(kw)}'] = img.rgba\n"
+        "np.savez(sys.argv[1], **out)\n"
         "print(diaphane._native.isa())\n" % os.path.dirname(__file__))
     outs = {}
     for isa in ("auto", "baseline"):
         env = dict(os.environ, DIAPHANE_ISA=isa)
-        path = tmp_path / f"{isa}.npy"
+        path = tmp_path / f"{isa}.npz"
         r = subprocess.run([sys.executable, "-c", code, str(path)], env=env, capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
-        outs[isa] = (r.stdout.strip(), np.load(path))
+        outs[isa] = (r.stdout.strip(), dict(np.load(path)))
     assert outs["baseline"][0] == "baseline"
-    assert np.array_equal(outs["auto"][1], outs["baseline"][1]), f"paths differ ({outs['auto'][0]})"
+    auto, base = outs["auto"][1], outs["baseline"][1]
+    assert auto.keys() == base.keys() and len(auto) == 48
+    for key in auto:
+        assert np.array_equal(auto[key], base[key], equal_nan=True), f"{key}: paths differ ({outs['auto'][0]})"
+    assert np.isfinite(auto["nan-composite-[]"]).all() and auto["nan-composite-[]"][..., 3].max() > 0.1
 
 
 def test_early_termination_is_close_and_cheaper():

@@ -143,7 +143,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--crop-space", choices=("world", "voxel"), default="world", help="units of --crop")
     g.add_argument("--background", default=None, help="black, white, #rrggbb or R,G,B in [0, 1]")
     g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
-    g.add_argument("--tile", type=_size, default=(16, 16), metavar="WxH", help="task shape in pixels")
+    g.add_argument("--tile", type=_size, default=None, metavar="WxH",
+                   help="task shape in pixels (default: chosen per view, long thin tiles along the "
+                        "screen direction nearest in memory)")
     g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
                    help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")

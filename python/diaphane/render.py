@@ -99,12 +99,16 @@ def crop_arg(volume: Any, crop: Any, space: str) -> tuple | None:
     return lo, hi
 
 
-#: Task shapes of the renderer: tiles by default; scanlines and single pixels
-#: exist to measure what the task size costs (``task_shape(name, width)``).
-TASK_SHAPES = ("tile", "scanline", "pixel")
+#: Task shapes of the renderer: "auto" (the default: long thin tiles along the
+#: screen direction that is nearest in memory), square tiles; scanlines and
+#: single pixels exist to measure what the task size costs
+#: (``task_shape(name, width)``).
+TASK_SHAPES = ("auto", "tile", "scanline", "pixel")
 
 
-def task_shape(name: str, width: int, tile: Sequence[int] = (16, 16)) -> tuple[int, int]:
+def task_shape(name: str, width: int, tile: Sequence[int] = (16, 16)) -> tuple[int, int] | None:
+    if name == "auto":
+        return None
     if name == "tile":
         return (int(tile[0]), int(tile[1]))
     if name == "scanline":
@@ -162,7 +166,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
                    rect: Sequence[int] | None = None, threads: int | None = None,
-                   tile: Sequence[int] = (16, 16), skipping: bool = True,
+                   tile: Sequence[int] | None = None, skipping: bool = True,
                    progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
                    gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
@@ -192,7 +196,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     out = _native_render(handle, camera, w, h, tf, rect=rect, owned=owned, step=step_f,
                          method=info["name"], shading=shading_arg(shading) if info["uses_opacity"] else None,
                          early_termination=early_termination_arg(early_termination),
-                         crop=crop_arg(volume, crop, crop_space), tile=tuple(int(t) for t in tile),
+                         crop=crop_arg(volume, crop, crop_space), tile=None if tile is None else tuple(int(t) for t in tile),
                          threads=threads, skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
@@ -276,7 +280,7 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            width: int = 512, height: int = 512, step: float = 0.5, method: str = "composite",
            shading: Any = False, early_termination: Any = 0.99, *, crop: Any = None,
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
-           tile: Sequence[int] = (16, 16), skipping: bool = True,
+           tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
            gpu_budget: int | None = None, gpu_format: str | None = None) -> Image:
     """Render a volume.
@@ -305,8 +309,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         Render only this rectangle of the image (the result covers just it).
     threads : int, optional
         Render threads (default: all cores).
-    tile : (w, h)
-        Task shape; ``(width, 1)`` scanlines and ``(1, 1)`` pixels exist for measuring.
+    tile : (w, h), optional
+        Task shape; by default one chosen per view (long thin tiles along the
+        screen direction nearest in memory). ``(width, 1)`` scanlines and
+        ``(1, 1)`` pixels exist for measuring.
     skipping : bool
         Empty-space skipping (on by default; it never changes the image, and
         turning it off exists to measure its gain).

@@ -62,7 +62,7 @@ fn main() {
     params.shading = std::env::var("SHADE").is_ok().then(Default::default);
     if let Ok(t) = std::env::var("TILE") {
         let t: u32 = t.parse().expect("TILE is a number");
-        params.tile = [t, t];
+        params.tile = Some([t, t]);
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let prep = Prepared { cells: &cells, table: &table, classes: &classes };

@@ -420,7 +420,7 @@ fn method_of(name: &str) -> PyResult<Method> {
 /// non-empty pixels (or None), `samples`, `rays` and `seconds`.
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
-    method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=(16, 16),
+    method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
     threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
 #[allow(clippy::too_many_arguments)]
 fn render<'py>(
@@ -437,7 +437,7 @@ fn render<'py>(
     shading: Option<(f32, f32, f32, f32)>,
     early_termination: Option<f32>,
     crop: Option<((f64, f64, f64), (f64, f64, f64))>,
-    tile: (u32, u32),
+    tile: Option<(u32, u32)>,
     threads: Option<usize>,
     table_size: usize,
     skipping: bool,
@@ -459,7 +459,7 @@ fn render<'py>(
     params.shading = shading.map(|s| Shading { ambient: s.0, diffuse: s.1, specular: s.2, shininess: s.3 });
     params.early_termination = early_termination;
     params.crop = crop.map(|(lo, hi)| ([lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]));
-    params.tile = [tile.0, tile.1];
+    params.tile = tile.map(|t| [t.0, t.1]);
     params.skipping = skipping;
     let owned_box = match owned {
         Some(((x0, x1), (y0, y1), (z0, z1))) => IndexBox::new([x0, y0, z0], [x1, y1, z1]),

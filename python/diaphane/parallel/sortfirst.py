@@ -103,7 +103,7 @@ def _control(comm, dest: int, msg: dict) -> Any:
 # -- worker ------------------------------------------------------------------------
 
 def worker(comm, volume: Volume, *, slowdown: float = 1.0, threads: int | None = None,
-           tile: Sequence[int] = (16, 16), die_after: int | None = None,
+           tile: Sequence[int] | None = None, die_after: int | None = None,
            sleep_per_sample: float | None = None, renderer: str = "cpu") -> dict:
     """Serve the console until it says stop; returns this worker's statistics.
 
@@ -421,7 +421,7 @@ class Console:
 
 
 def render_sort_first(comm, volume: Volume, jobs: Iterable[Job], *, slow: dict[int, float] | None = None,
-                      threads: int | None = None, render_tile: Sequence[int] = (16, 16),
+                      threads: int | None = None, render_tile: Sequence[int] | None = None,
                       die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                       renderer: str | dict[int, str] = "cpu", **console_options) -> list[Image] | dict:
     """Every rank calls this: rank 0 runs the console and returns the frames in
