@@ -152,7 +152,28 @@ impl MacrocellGrid {
             .iter()
             .map(|l| l.minmax.iter().map(|c| table.transparent_over(c[0], c[1]) as u8).collect())
             .collect();
-        Classification { transparent, upper }
+        let [d0, d1, _] = self.dims;
+        let climb = (0..transparent.len())
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|mi| {
+                if transparent[mi] == 0 {
+                    return 0;
+                }
+                let m = [mi % d0, (mi / d0) % d1, mi / (d0 * d1)];
+                let mut level = 0;
+                while level < self.upper.len() {
+                    let (l, s1) = (&self.upper[level], level + 1);
+                    let ui = (m[0] >> s1) + l.dims[0] * ((m[1] >> s1) + l.dims[1] * (m[2] >> s1));
+                    if upper[level][ui] == 0 {
+                        break;
+                    }
+                    level += 1;
+                }
+                (level + 1) as u8
+            })
+            .collect();
+        Classification { transparent, upper, climb }
     }
 }
 
@@ -164,6 +185,10 @@ pub struct Classification {
     pub transparent: Vec<u8>,
     /// The same per level of [`MacrocellGrid::upper`].
     pub upper: Vec<Vec<u8>>,
+    /// Per macrocell, 0 where it is not transparent, else 1 + the number of
+    /// pyramid levels above it whose cell holding it is transparent too: the
+    /// level a composite ray jumps from, read with one load.
+    pub climb: Vec<u8>,
 }
 
 /// Finite min, max and the number of NaN voxels (None for the range if all are non-finite).

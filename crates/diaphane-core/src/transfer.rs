@@ -123,6 +123,43 @@ pub struct Table {
     alpha: Vec<f32>,
     /// `nonzero[j]` = number of entries `< j` with non-zero opacity (prefix count).
     nonzero: Vec<u32>,
+    /// Up to four closed value intervals outside which the opacity is exactly
+    /// zero (padding intervals are empty); `None` when there are more.
+    ranges: Option<[[f32; 2]; 4]>,
+}
+
+/// The value intervals of [`Table::opaque_ranges`].  A run of entries
+/// `j0..=j1` with opacity gives non-zero opacity only at table coordinates in
+/// `(j0 - 1, j1 + 1)`; the interval is widened by one more entry each side (so
+/// the f32 rounding of value -> coordinate cannot step outside it), and made
+/// unbounded where the run reaches an end of the table (values beyond the
+/// domain clamp to the end entry).
+fn opaque_ranges(alpha: &[f32], lo: f64, hi: f64) -> Option<[[f32; 2]; 4]> {
+    let n = alpha.len();
+    let width = (hi - lo) / (n - 1) as f64;
+    let mut out = [[f32::INFINITY, f32::NEG_INFINITY]; 4];
+    let mut count = 0;
+    let mut j = 0;
+    while j < n {
+        if alpha[j] <= 0.0 {
+            j += 1;
+            continue;
+        }
+        let j0 = j;
+        while j + 1 < n && alpha[j + 1] > 0.0 {
+            j += 1;
+        }
+        let j1 = j;
+        if count == out.len() {
+            return None;
+        }
+        let a = if j0 == 0 { f32::NEG_INFINITY } else { (lo + (j0 as f64 - 2.0) * width) as f32 };
+        let b = if j1 == n - 1 { f32::INFINITY } else { (lo + (j1 as f64 + 2.0) * width) as f32 };
+        out[count] = [a, b];
+        count += 1;
+        j += 1;
+    }
+    Some(out)
 }
 
 impl Table {
@@ -135,8 +172,10 @@ impl Table {
             count += (e[3] > 0.0) as u32;
             nonzero.push(count);
         }
-        let alpha = rgba.iter().map(|e| e[3]).collect();
+        let alpha: Vec<f32> = rgba.iter().map(|e| e[3]).collect();
+        let ranges = opaque_ranges(&alpha, lo, hi);
         Table {
+            ranges,
             scale: ((n - 1) as f64 / (hi - lo)) as f32,
             lo32: lo as f32,
             last: (n - 1) as f32,
@@ -171,6 +210,13 @@ impl Table {
     /// [`Self::alpha_at`] use, for a vectorised copy of the two.
     pub(crate) fn simd_parts(&self) -> (f32, f32, f32, &[f32]) {
         (self.lo32, self.scale, self.last, &self.alpha)
+    }
+
+    /// Closed value intervals (at most four, padded with empty ones) outside
+    /// which [`Self::coord`] + [`Self::alpha_at`] give exactly zero; `None` when
+    /// the opacity has more separate runs than that.
+    pub(crate) fn opaque_ranges(&self) -> Option<&[[f32; 2]; 4]> {
+        self.ranges.as_ref()
     }
 
     /// Step-corrected opacity at a table coordinate.
@@ -268,6 +314,45 @@ mod tests {
         assert!(!t.transparent_over(0.0, 4.05));
         assert!(!t.transparent_over(5.0, 5.0));
         assert!(t.transparent_over(f32::INFINITY, f32::NEG_INFINITY));
+    }
+
+    #[test]
+    fn opaque_ranges_hold_every_value_with_opacity() {
+        let bands = |pts: Vec<(f64, f32)>| TransferFunction { opacities: pts, ..tf() };
+        let cases = [
+            (bands(vec![(0.0, 0.0), (4.0, 0.0), (6.0, 0.5), (10.0, 0.0)]), 1),
+            // opaque at both ends of the domain: the intervals are unbounded there
+            (bands(vec![(0.0, 0.3), (1.0, 0.0), (8.0, 0.0), (10.0, 0.7)]), 2),
+            (
+                bands(vec![
+                    (0.0, 0.0), (1.0, 0.4), (1.5, 0.0), (2.5, 0.0), (3.0, 0.4), (3.5, 0.0), (4.5, 0.0), (5.0, 0.4),
+                    (5.5, 0.0),
+                ]),
+                3,
+            ),
+            (bands(vec![(0.0, 0.0), (10.0, 0.0)]), 0),
+        ];
+        for (tf, runs) in cases {
+            for n in [11, 256, 1024] {
+                let t = tf.bake(n, 0.5).unwrap();
+                let r = t.opaque_ranges().expect("at most four runs");
+                assert_eq!(r.iter().filter(|r| r[0] <= r[1]).count(), runs, "{n} entries: {r:?}");
+                let mut v = -3.0f32;
+                while v < 13.0 {
+                    if t.lookup(v)[3] > 0.0 {
+                        assert!(r.iter().any(|r| v >= r[0] && v <= r[1]), "{v} has opacity outside {r:?}");
+                    }
+                    v += 0.001;
+                }
+                for v in [f32::NEG_INFINITY, f32::INFINITY] {
+                    if t.lookup(v)[3] > 0.0 {
+                        assert!(r.iter().any(|r| v >= r[0] && v <= r[1]), "{v} has opacity outside {r:?}");
+                    }
+                }
+            }
+        }
+        let many: Vec<(f64, f32)> = (0..=20).map(|i| (i as f64 * 0.5, (i % 2) as f32 * 0.5)).collect();
+        assert!(bands(many).bake(256, 0.5).unwrap().opaque_ranges().is_none());
     }
 
     #[test]

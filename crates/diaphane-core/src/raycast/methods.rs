@@ -106,6 +106,9 @@ pub(crate) struct Cell {
 
 /// The per-ray accumulator of a method.
 pub(crate) trait Accumulate {
+    /// [`Self::skip`] looks at the cell's transparency alone (the walk may then
+    /// use [`crate::macrocell::Classification::climb`]).
+    const SKIPS_TRANSPARENT: bool = false;
     /// May the walk skip every sample of this macrocell?
     fn skip(&self, cell: Cell) -> bool;
     /// Take one (non-NaN) sample; `gradient` yields the world-space gradient
@@ -134,6 +137,8 @@ pub(crate) struct Composite<'t> {
 }
 
 impl Accumulate for Composite<'_> {
+    const SKIPS_TRANSPARENT: bool = true;
+
     #[inline(always)]
     fn skip(&self, cell: Cell) -> bool {
         cell.transparent

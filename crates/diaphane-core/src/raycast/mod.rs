@@ -151,6 +151,7 @@ struct Ctx<'a, T> {
     cells: &'a MacrocellGrid,
     transparent: &'a [u8],
     upper_transparent: &'a [Vec<u8>],
+    climb: &'a [u8],
     strides: [isize; 3],
     grad_scale: [f32; 3],
     /// Lane constants of the eight-wide AVX2 batch (float32 bricks whose
@@ -366,6 +367,26 @@ impl<T: Voxel> Ctx<'_, T> {
         t_exit
     }
 
+    /// Macrocell `mi` as the methods see it.
+    #[inline(always)]
+    fn cell(&self, mi: usize) -> Cell {
+        // SAFETY: callers pass the index of a stored cell's macrocell (< dims).
+        let (mm, tr) = unsafe { (*self.cells.minmax.get_unchecked(mi), *self.transparent.get_unchecked(mi)) };
+        Cell { min: mm[0], max: mm[1], transparent: tr != 0 }
+    }
+
+    /// The lattice index to go on from after skipping the pyramid cell of
+    /// `level` that holds macrocell `c`, from index `k` inside it: the first
+    /// lattice point at or after the cell's exit, a hair short of it (the point
+    /// landed on is classified by itself), and never `k` again.
+    #[inline(always)]
+    fn jump_from(&self, r: &VoxelRay, c: [usize; 3], level: u32, k: u64) -> u64 {
+        let x = self.cell_exit(r, c, level) * self.inv_dt - 1e-6;
+        let f = floor_steps(x);
+        let kn = f + (((f as i64) as f64) < x) as u64;
+        kn.max(k + 1)
+    }
+
     /// Start marching a ray: its lattice range in the region, or the
     /// accumulator back untouched when no lattice point lies in it.
     #[inline(always)]
@@ -392,9 +413,15 @@ impl<T: Voxel> Ctx<'_, T> {
         if SKIP {
             let c = [loc.l[0] >> self.shift, loc.l[1] >> self.shift, loc.l[2] >> self.shift];
             let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
-            // SAFETY: stored cells map to macrocells < dims, so mi is in range.
-            let (mm, tr) = unsafe { (*self.cells.minmax.get_unchecked(mi), *self.transparent.get_unchecked(mi)) };
-            if acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
+            if A::SKIPS_TRANSPARENT {
+                // the level to jump from, precomputed per classification
+                // SAFETY: stored cells map to macrocells < dims, so mi is in range.
+                let lv = unsafe { *self.climb.get_unchecked(mi) };
+                if lv > 0 {
+                    m.k = self.jump_from(r, c, lv as u32 - 1, k);
+                    return m.k > m.k1;
+                }
+            } else if acc.skip(self.cell(mi)) {
                 // climb the pyramid while the enclosing cell is skippable too
                 let mut level = 0usize;
                 while level < self.cells.upper.len() {
@@ -407,12 +434,7 @@ impl<T: Voxel> Ctx<'_, T> {
                     }
                     level += 1;
                 }
-                let x_exit = self.cell_exit(r, c, level as u32) * self.inv_dt;
-                // first lattice point at or after the exit, a hair short of it
-                let x = x_exit - 1e-6;
-                let f = floor_steps(x);
-                let kn = f + (((f as i64) as f64) < x) as u64;
-                m.k = kn.max(k + 1);
+                m.k = self.jump_from(r, c, level as u32, k);
                 return m.k > m.k1;
             }
         }
@@ -430,6 +452,26 @@ impl<T: Voxel> Ctx<'_, T> {
                 // SAFETY: V is set only in the AVX2 tile loop; T is f32;
                 // points k..k+8 lie in the region, so in stored cells.
                 let (vals, finite) = unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
+                if let Some(ranges) = acc.opacity_table().and_then(|t| t.opaque_ranges()) {
+                    // few opaque intervals: compare the values against them, and
+                    // let the method classify the few samples inside exactly
+                    // SAFETY: as above, AVX2 is present.
+                    let mut todo_mask = unsafe { simd::within8(ranges, &vals) };
+                    while todo_mask != 0 {
+                        let i = todo_mask.trailing_zeros() as usize;
+                        todo_mask &= todo_mask - 1;
+                        let gradient = || {
+                            let l = self.locate(self.point(r, k + i as u64));
+                            self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
+                        };
+                        if acc.sample(vals[i], gradient) {
+                            m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
+                            return true;
+                        }
+                    }
+                    m.samples += finite.count_ones() as u64;
+                    return m.k > m.k1;
+                }
                 let classified = acc.opacity_table().map(|t| {
                     // SAFETY: as above, AVX2 is present.
                     unsafe { simd::opaque8(t, &vals) }
@@ -608,6 +650,7 @@ pub fn render<T: Voxel>(
     let cl = prepared.classes;
     if prepared.cells.dims != cells_expected
         || cl.transparent.len() != prepared.cells.len()
+        || cl.climb.len() != prepared.cells.len()
         || cl.upper.len() != prepared.cells.upper.len()
     {
         return Err(Error::Shape("macrocell grid does not belong to this brick".into()));
@@ -669,6 +712,7 @@ pub fn render<T: Voxel>(
         cells: prepared.cells,
         transparent: &prepared.classes.transparent,
         upper_transparent: &prepared.classes.upper,
+        climb: &prepared.classes.climb,
         strides: brick.data.strides(),
         grad_scale: [
             (0.5 / g.spacing[0]) as f32,

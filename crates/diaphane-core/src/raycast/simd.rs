@@ -135,6 +135,27 @@ pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> (u32, [i32; 8], [f3
     (_mm256_movemask_ps(keep) as u32, o, fs, als)
 }
 
+/// Which of eight values lie in one of the closed intervals `ranges` (bit i
+/// for `v[i]`; NaN never): the samples that can have opacity, found without a
+/// table lookup.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+pub(super) unsafe fn within8(ranges: &[[f32; 2]; 4], v: &[f32; 8]) -> u32 {
+    let v = _mm256_loadu_ps(v.as_ptr());
+    let mut m = _mm256_setzero_ps();
+    for r in ranges {
+        let inside = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GE_OQ>(v, _mm256_set1_ps(r[0])),
+            _mm256_cmp_ps::<_CMP_LE_OQ>(v, _mm256_set1_ps(r[1])),
+        );
+        m = _mm256_or_ps(m, inside);
+    }
+    _mm256_movemask_ps(m) as u32
+}
+
 /// Lane i gets `(p[o[i] + d], p[o[i] + d + 1])`: the two elements of an 8-byte
 /// load per lane, transposed into a vector of first and one of second elements.
 ///
