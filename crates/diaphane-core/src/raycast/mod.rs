@@ -387,6 +387,60 @@ impl<T: Voxel> Ctx<'_, T> {
         kn.max(k + 1)
     }
 
+    /// From transparent macrocell `c` (index `mi`) with no transparent pyramid
+    /// cell above it, follow the ray from macrocell to macrocell (a 3D-DDA:
+    /// next exit plane per axis, one add per cell) while the cells are alike;
+    /// then land as [`Self::jump_from`] does at the entry of the first cell
+    /// that is not (opaque somewhere, or the start of a longer jump, or past
+    /// the stored box).  Near surfaces most jumps are such single cells, and a
+    /// run of them costs a few adds each instead of a full jump each.  Every
+    /// lattice point skipped lies in the closed box of a transparent cell the
+    /// run crossed (a point on a face or edge between two is in both), so
+    /// skipping it changes nothing.
+    #[inline(always)]
+    fn run_cells(&self, r: &VoxelRay, mut c: [usize; 3], mut mi: usize, k: u64) -> u64 {
+        let cell = 1i64 << self.shift;
+        let mstride = [1isize, self.mdims[0] as isize, (self.mdims[0] * self.mdims[1]) as isize];
+        let mut t_next = [f64::INFINITY; 3];
+        let mut t_step = [0.0f64; 3];
+        let mut dir = [0isize; 3];
+        for a in 0..3 {
+            let da = r.du[a];
+            if da == 0.0 {
+                continue;
+            }
+            let lo_plane = self.stored_lo[a] + c[a] as i64 * cell;
+            // (the last cell may be partial: its far plane is the stored box's)
+            let plane = if da > 0.0 { (lo_plane + cell).min(self.plane_hi[a]) } else { lo_plane };
+            t_next[a] = (plane as f64 - r.u0[a]) * r.inv_du[a];
+            t_step[a] = cell as f64 * r.inv_du[a].abs();
+            dir[a] = if da > 0.0 { 1 } else { -1 };
+        }
+        loop {
+            let a = if t_next[0] <= t_next[1] {
+                if t_next[0] <= t_next[2] { 0 } else { 2 }
+            } else if t_next[1] <= t_next[2] {
+                1
+            } else {
+                2
+            };
+            let t_exit = t_next[a];
+            let n = c[a] as isize + dir[a];
+            // SAFETY (climb): n in 0..mdims on every axis, so mi is a macrocell.
+            if n < 0 || n >= self.mdims[a] as isize || {
+                c[a] = n as usize;
+                mi = (mi as isize + dir[a] * mstride[a]) as usize;
+                unsafe { *self.climb.get_unchecked(mi) != 1 }
+            } {
+                let x = t_exit * self.inv_dt - 1e-6;
+                let f = floor_steps(x);
+                let kn = f + (((f as i64) as f64) < x) as u64;
+                return kn.max(k + 1);
+            }
+            t_next[a] += t_step[a];
+        }
+    }
+
     /// Start marching a ray: its lattice range in the region, or the
     /// accumulator back untouched when no lattice point lies in it.
     #[inline(always)]
@@ -418,7 +472,7 @@ impl<T: Voxel> Ctx<'_, T> {
                 // SAFETY: stored cells map to macrocells < dims, so mi is in range.
                 let lv = unsafe { *self.climb.get_unchecked(mi) };
                 if lv > 0 {
-                    m.k = self.jump_from(r, c, lv as u32 - 1, k);
+                    m.k = if lv == 1 { self.run_cells(r, c, mi, k) } else { self.jump_from(r, c, lv as u32 - 1, k) };
                     return m.k > m.k1;
                 }
             } else if acc.skip(self.cell(mi)) {
