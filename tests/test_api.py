@@ -196,8 +196,8 @@ def test_threads_and_task_shapes_change_no_bit():
 
 
 def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
-    """The tile loop compiled for AVX2 (float32 bricks sampled eight lanes at a
-    time) and the baseline one are bit-identical: every method, shading, early
+    """The tile loops compiled for AVX-512 and AVX2 (float32 bricks sampled
+    eight lanes at a time) and the baseline one are bit-identical: every method, shading, early
     termination on and off, skipping off, NaN voxels, and a transposed array
     (strided x axis, gathered corners)."""
     code = (
@@ -219,18 +219,21 @@ def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
         "np.savez(sys.argv[1], **out)\n"
         "print(diaphane._native.isa())\n" % os.path.dirname(__file__))
     outs = {}
-    for isa in ("auto", "baseline"):
+    for isa in ("auto", "avx2", "baseline"):
         env = dict(os.environ, DIAPHANE_ISA=isa)
         path = tmp_path / f"{isa}.npz"
         r = subprocess.run([sys.executable, "-c", code, str(path)], env=env, capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
         outs[isa] = (r.stdout.strip(), dict(np.load(path)))
     assert outs["baseline"][0] == "baseline"
-    auto, base = outs["auto"][1], outs["baseline"][1]
-    assert auto.keys() == base.keys() and len(auto) == 48
-    for key in auto:
-        assert np.array_equal(auto[key], base[key], equal_nan=True), f"{key}: paths differ ({outs['auto'][0]})"
-    assert np.isfinite(auto["nan-composite-[]"]).all() and auto["nan-composite-[]"][..., 3].max() > 0.1
+    base = outs["baseline"][1]
+    assert len(base) == 48
+    for isa in ("auto", "avx2"):
+        name, imgs = outs[isa]
+        assert imgs.keys() == base.keys()
+        for key in imgs:
+            assert np.array_equal(imgs[key], base[key], equal_nan=True), f"{key}: {name} and baseline differ"
+    assert np.isfinite(base["nan-composite-[]"]).all() and base["nan-composite-[]"][..., 3].max() > 0.1
 
 
 def test_early_termination_is_close_and_cheaper():

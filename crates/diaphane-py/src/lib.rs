@@ -764,14 +764,17 @@ fn bake_table<'py>(py: Python<'py>, tf: TfArg, step: f64, table_size: usize) -> 
     Ok(flat.into_pyarray(py).reshape([table_size, 4])?.into_any())
 }
 
-/// The instruction set the ray caster runs ("avx2" or "baseline"; the
-/// environment variable DIAPHANE_ISA=baseline forces the portable path).
+/// The instruction set the ray caster runs ("avx512", "avx2" or "baseline"; the
+/// environment variable DIAPHANE_ISA=baseline forces the portable path, =avx2
+/// the AVX2 one).
 #[pyfunction]
 fn isa() -> &'static str {
     match raycast::isa() {
         raycast::Isa::Baseline => "baseline",
         #[cfg(target_arch = "x86_64")]
         raycast::Isa::Avx2 => "avx2",
+        #[cfg(target_arch = "x86_64")]
+        raycast::Isa::Avx512 => "avx512",
     }
 }
 

@@ -456,10 +456,10 @@ impl<T: Voxel> Ctx<'_, T> {
     /// macrocell holding point `k` is looked up: a cell the method may skip is
     /// jumped over (to the first lattice point at or after its exit, a hair
     /// short so the landing point is classified by itself), otherwise one batch
-    /// of samples is taken.  `V`: the caller runs with AVX2 (float32 batches are
-    /// then computed eight lanes wide, to the same bits).
+    /// of samples is taken.  `V`: the caller runs with AVX2 (1) or AVX-512 (2);
+    /// float32 batches are then computed eight lanes wide, to the same bits.
     #[inline(always)]
-    fn step<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(&self, m: &mut March<A>) -> bool {
+    fn step<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<A>) -> bool {
         let r = &m.r;
         let k = m.k;
         let acc = &mut m.acc;
@@ -501,11 +501,19 @@ impl<T: Voxel> Ctx<'_, T> {
         let todo = (k_end - k + 1) as usize;
         m.k = k_end + 1;
         #[cfg(target_arch = "x86_64")]
-        if V && T::IS_F32 && todo == BATCH {
+        if V >= 1 && T::IS_F32 && todo == BATCH {
             if let Some(b) = &self.batch8 {
-                // SAFETY: V is set only in the AVX2 tile loop; T is f32;
-                // points k..k+8 lie in the region, so in stored cells.
-                let (vals, finite) = unsafe { simd::values8(b, self.data.as_ptr() as *const f32, r.u0, r.du, k) };
+                // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
+                // AVX-512 one; T is f32; points k..k+8 lie in the region, so in
+                // stored cells.
+                let data = self.data.as_ptr() as *const f32;
+                let (vals, finite) = unsafe {
+                    if V == 2 {
+                        simd::values8_512(b, data, r.u0, r.du, k)
+                    } else {
+                        simd::values8(b, data, r.u0, r.du, k)
+                    }
+                };
                 if let Some(ranges) = acc.opacity_table().and_then(|t| t.opaque_ranges()) {
                     // few opaque intervals: compare the values against them, and
                     // let the method classify the few samples inside exactly
@@ -849,19 +857,27 @@ pub enum Isa {
     Baseline,
     #[cfg(target_arch = "x86_64")]
     Avx2,
+    /// AVX2 plus 512-bit double-precision lanes for placing a batch's points.
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
 }
 
-/// The instruction set in use: AVX2 where the CPU has it, unless the
-/// environment variable `DIAPHANE_ISA=baseline` asks for the portable path.
+/// The instruction set in use: the widest the CPU has, unless the environment
+/// variable `DIAPHANE_ISA` asks for `baseline` (the portable path) or `avx2`.
 pub fn isa() -> Isa {
     static ISA: std::sync::OnceLock<Isa> = std::sync::OnceLock::new();
     *ISA.get_or_init(|| {
-        if std::env::var("DIAPHANE_ISA").map(|v| v == "baseline").unwrap_or(false) {
+        let asked = std::env::var("DIAPHANE_ISA").unwrap_or_default();
+        if asked == "baseline" {
             return Isa::Baseline;
         }
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("bmi2") {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("bmi2") {
+                if asked != "avx2" && has!("avx512f") && has!("avx512vl") && has!("avx512dq") {
+                    return Isa::Avx512;
+                }
                 return Isa::Avx2;
             }
         }
@@ -891,22 +907,31 @@ unsafe impl<T: Sync> Sync for TileJob<'_, T> {}
 impl<T: Voxel> TileJob<'_, T> {
     fn run(&self, tile: &Rect, isa: Isa) -> (u64, u64) {
         match isa {
-            Isa::Baseline => self.tile::<false>(tile),
+            Isa::Baseline => self.tile::<0>(tile),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: isa() returns Avx2 only when the CPU has the features.
             Isa::Avx2 => unsafe { self.tile_avx2(tile) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: isa() returns Avx512 only when the CPU has the features.
+            Isa::Avx512 => unsafe { self.tile_avx512(tile) },
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
     unsafe fn tile_avx2(&self, tile: &Rect) -> (u64, u64) {
-        self.tile::<true>(tile)
+        self.tile::<1>(tile)
     }
 
-    /// One tile; `V`: compiled for AVX2 (see [`Ctx::step`]).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt,avx512f,avx512vl,avx512dq")]
+    unsafe fn tile_avx512(&self, tile: &Rect) -> (u64, u64) {
+        self.tile::<2>(tile)
+    }
+
+    /// One tile; `V`: compiled for 0 the baseline, 1 AVX2, 2 AVX-512 (see [`Ctx::step`]).
     #[inline(always)]
-    fn tile<const V: bool>(&self, tile: &Rect) -> (u64, u64) {
+    fn tile<const V: u8>(&self, tile: &Rect) -> (u64, u64) {
         let out = self.out;
         let (shade, threshold, shading) = (self.shade, self.threshold, self.shading);
         // SAFETY (stores): every index passed to a store is a pixel of this
@@ -954,7 +979,7 @@ impl<T: Voxel> TileJob<'_, T> {
     /// March the rays of a tile; `make` gives a ray's
     /// fresh accumulator from its direction, `store` writes a finished one.
     #[inline(always)]
-    fn rays<A: Accumulate, const SHADE: bool, const V: bool>(
+    fn rays<A: Accumulate, const SHADE: bool, const V: u8>(
         &self,
         tile: &Rect,
         make: impl Fn(Vec3) -> A,
@@ -968,7 +993,7 @@ impl<T: Voxel> TileJob<'_, T> {
     }
 
     #[inline(always)]
-    fn rays_with<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: bool>(
+    fn rays_with<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: u8>(
         &self,
         tile: &Rect,
         make: impl Fn(Vec3) -> A,

@@ -76,6 +76,40 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
         let l = _mm256_sub_epi32(_mm256_set_m128i(g_hi, g_lo), _mm256_set1_epi32(b.stored_lo[a]));
         off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
     }
+    corners8(b, data, off, f)
+}
+
+/// [`values8`] with the points placed in 512-bit lanes (one register of eight
+/// doubles per axis instead of two of four: fewer instructions in flight per
+/// batch); the same operations, so the same bits.
+///
+/// # Safety
+/// As [`values8`], and the CPU must have AVX-512 F, VL and DQ.
+#[target_feature(enable = "avx,avx2,avx512f,avx512vl,avx512dq")]
+#[inline]
+pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> ([f32; 8], u32) {
+    let kf = _mm512_set1_pd((k as i64) as f64);
+    let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
+    let mut off = _mm256_setzero_si256();
+    let mut f = [_mm256_setzero_ps(); 3];
+    for a in 0..3 {
+        let u = _mm512_add_pd(_mm512_set1_pd(u0[a]), _mm512_mul_pd(t, _mm512_set1_pd(du[a])));
+        let g = _mm256_min_epi32(_mm512_cvttpd_epi32(u), _mm256_set1_epi32(b.cell_hi[a]));
+        f[a] = _mm512_cvtpd_ps(_mm512_sub_pd(u, _mm512_cvtepi32_pd(g)));
+        let l = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
+        off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
+    }
+    corners8(b, data, off, f)
+}
+
+/// The trilinear values at cell offsets `off` (elements) with fractions `f`
+/// per axis, and which are not NaN.
+///
+/// # Safety
+/// As [`values8`].
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3]) -> ([f32; 8], u32) {
     let [sx, sy, sz] = b.strides;
     let c = if sx == 1 {
         // x neighbours are adjacent: four 8-byte loads per lane beat eight
