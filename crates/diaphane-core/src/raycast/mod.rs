@@ -463,9 +463,10 @@ impl<T: Voxel> Ctx<'_, T> {
         let r = &m.r;
         let k = m.k;
         let acc = &mut m.acc;
-        let loc = self.locate(self.point(r, k));
         if SKIP {
-            let c = [loc.l[0] >> self.shift, loc.l[1] >> self.shift, loc.l[2] >> self.shift];
+            // the cell of point k alone (its fraction is only for the scalar batch)
+            let l = self.cell_of(self.point(r, k));
+            let c = [l[0] >> self.shift, l[1] >> self.shift, l[2] >> self.shift];
             let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
             if A::SKIPS_TRANSPARENT {
                 // the level to jump from, precomputed per classification
@@ -563,9 +564,9 @@ impl<T: Voxel> Ctx<'_, T> {
         // values of a batch first (independent, branch-free work the CPU can
         // overlap), then the method's sequential pass over them
         let mut vals = [0.0f32; BATCH];
-        let mut locs = [loc; BATCH];
+        let mut locs = [Loc { l: [0; 3], f: [0.0; 3] }; BATCH];
         for i in 0..todo {
-            let l = if i == 0 { loc } else { self.locate(self.point(r, k + i as u64)) };
+            let l = self.locate(self.point(r, k + i as u64));
             locs[i] = l;
             vals[i] = self.value_at(self.local_offset(l.l), l.f);
         }
