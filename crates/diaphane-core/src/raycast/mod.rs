@@ -497,7 +497,18 @@ impl<T: Voxel> Ctx<'_, T> {
         // the method could have skipped changes nothing (its samples are
         // transparent, not above the max, ...), and a fixed-length batch
         // without the exit computation renders ~8% faster than stopping at the
-        // exit (benches/bench_vtk.py scene, one thread).
+        // exit (benches/bench_vtk.py scene, one thread; two batches per step
+        // are no faster).
+        self.batch::<A, SHADE, V>(m)
+    }
+
+    /// One batch of up to [`BATCH`] samples from `m.k`; true when the ray is
+    /// finished.
+    #[inline(always)]
+    fn batch<A: Accumulate, const SHADE: bool, const V: u8>(&self, m: &mut March<A>) -> bool {
+        let r = &m.r;
+        let k = m.k;
+        let acc = &mut m.acc;
         let k_end = (k + BATCH as u64 - 1).min(m.k1);
         let todo = (k_end - k + 1) as usize;
         m.k = k_end + 1;
