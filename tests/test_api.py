@@ -188,7 +188,7 @@ def test_threads_and_task_shapes_change_no_bit():
         assert np.array_equal(img.rgba, ref.rgba)
     # the default shape follows the view: with the volume's x axis up the
     # screen, tall tiles walked column by column
-    for up, tiles in [((0, 0, 1), 40 // 4), ((1, 0, 0), -(-50 // 4))]:  # 50x4 rows, 4x40 columns
+    for up, tiles in [((0, 0, 1), 40 // 2), ((1, 0, 0), 50 // 2)]:  # 50x2 rows, 2x40 columns
         turned = diaphane.Camera(cam.position, cam.focal_point, up, fov=cam.fov)
         auto = diaphane.render(vol, turned, tf, 50, 40, threads=2)
         assert np.array_equal(auto.rgba, diaphane.render(vol, turned, tf, 50, 40, tile=(16, 16)).rgba)

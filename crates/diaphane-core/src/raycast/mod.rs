@@ -614,15 +614,17 @@ struct March<A> {
 /// The task shape for a view, and whether to walk its pixels column-major.
 ///
 /// Neighbouring rays read the same cache lines when the step between them is
-/// short in memory; tiles are therefore long and thin along the screen
-/// direction whose pixel step moves least through the voxel array (`right` or
-/// `up`, weighted by the strides), and walked along that direction.  On the
-/// benches/bench_vtk.py scene (one thread, 512x512) 256x4 tiles render 10% faster
-/// than 16x16 ones, and 4x256 ones 20% faster when the view is turned so that
-/// the volume's x axis runs up the screen.
+/// short in memory; tasks are therefore strips two pixels thick across the
+/// whole rectangle along the screen direction whose pixel step moves least
+/// through the voxel array (`right` or `up`, weighted by the strides), walked
+/// along that direction, and the workers take neighbouring strips.  On the
+/// benches/bench_vtk.py scene such strips render 10% faster than 16x16 tiles
+/// (one thread, 512x512; 8% more than 256x4 tiles with two threads at
+/// 1024x1024), and 20% faster when the view is turned so that the volume's x
+/// axis runs up the screen.
 fn auto_tile(frame: &RayFrame, spacing: &[f64; 3], strides: &[isize; 3], rect: Rect) -> ([u32; 2], bool) {
-    const LONG: u32 = 256;
-    const SHORT: u32 = 4;
+    const LONG: u32 = 4096;
+    const SHORT: u32 = 2;
     let reach = |v: Vec3| {
         let v = v.to_array();
         (0..3).map(|a| (v[a] / spacing[a]).abs() * strides[a].unsigned_abs() as f64).sum::<f64>()
