@@ -1,15 +1,17 @@
-//! Eight lattice samples of a ray at once, with AVX2.
+//! Eight lattice samples of a ray at once, with AVX2 (and AVX-512 for placing
+//! the points).
 //!
 //! The scalar walk spends most of its ~110 instructions per sample on placing
 //! the sample (three f64 coordinates, their cells and fractions, the offset) and
 //! on the trilinear blend; done eight lanes wide the same work takes a fraction
 //! of the instructions.  Every operation is the IEEE operation the scalar path
 //! performs, in the same order (no fused multiply-add, truncating conversions,
-//! round-to-nearest narrowing), so both give the same value bit for bit — the
-//! tests compare `DIAPHANE_ISA=baseline` with the default.
+//! round-to-nearest narrowing), so all paths give the same value bit for bit —
+//! the tests compare `DIAPHANE_ISA=baseline` and `=avx2` with the default.
 //!
-//! Only float32 bricks take this path (their corners are gathered directly);
-//! element offsets must fit in i32, which [`Batch8::new`] checks.
+//! Only float32 bricks take this path (their corners are loaded as stored: two
+//! x neighbours per 8-byte load when x is the contiguous axis, gathers
+//! otherwise); element offsets must fit in i32, which [`Batch8::new`] checks.
 
 use std::arch::x86_64::*;
 
