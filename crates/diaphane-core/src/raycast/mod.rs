@@ -62,8 +62,8 @@ pub struct RenderParams {
     pub early_termination: Option<f32>,
     /// Closed world-space crop box `(lo, hi)`.
     pub crop: Option<([f64; 3], [f64; 3])>,
-    /// Task shape in pixels (width, height); `None` picks one per view (see
-    /// [`auto_tile`]).  `[width, 1]` gives scanlines and `[1, 1]` single pixels,
+    /// Task shape in pixels (width, height); `None` picks one per view: strips
+    /// two pixels thick along the screen direction nearest in memory.  `[width, 1]` gives scanlines and `[1, 1]` single pixels,
     /// for measuring their cost.
     pub tile: Option<[u32; 2]>,
     /// Empty-space skipping through the macrocell grid (off only to measure it
