@@ -469,6 +469,18 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_json(path: str, payload: dict) -> None:
+    with open(path, "w") as fh:
+        json.dump(payload, fh, indent=2)
+    print(f"wrote {path}")
+
+
+def _write_text(path: str, text: str) -> None:
+    with open(path, "w") as fh:
+        fh.write(text)
+    print(f"wrote {path}")
+
+
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
     from .bench import print_sort_last_table, run_sort_last_bench
     rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads)
@@ -476,9 +488,7 @@ def _bench_sort_last(comm, args: argparse.Namespace) -> int:
         return 0
     print_sort_last_table(rows)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"kind": "sort-last", "rows": rows}, fh, indent=2)
-        print(f"wrote {args.json}")
+        _write_json(args.json, {"kind": "sort-last", "rows": rows})
     if args.plot:
         from .telemetry import gantt_svg
         from .parallel.compositing import choose
@@ -490,10 +500,8 @@ def _bench_sort_last(comm, args: argparse.Namespace) -> int:
         table = [["strategy", "N", "size", "frame ms", "composite ms"]] + [
             [r["strategy"], str(r["ranks"]), f"{r['width']}x{r['height']}", f"{r['frame_s'] * 1e3:.1f}",
              f"{r['composite_s'] * 1e3:.1f}"] for r in rows]
-        with open(args.plot, "w") as fh:
-            fh.write(gantt_svg(big["records"], f"sort-last {big['strategy']}, {big['ranks']} ranks, "
-                               f"{size[0]}x{size[1]}: one frame per rank", table))
-        print(f"wrote {args.plot}")
+        _write_text(args.plot, gantt_svg(big["records"], f"sort-last {big['strategy']}, {big['ranks']} ranks, "
+                                         f"{size[0]}x{size[1]}: one frame per rank", table))
     return 0
 
 
@@ -525,13 +533,9 @@ def _finish_sort_first(args: argparse.Namespace, rows: list) -> None:
     from .bench import print_sort_first_table, sort_first_curves
     print_sort_first_table(rows)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"kind": "sort-first", "rows": rows}, fh, indent=2)
-        print(f"wrote {args.json}")
+        _write_json(args.json, {"kind": "sort-first", "rows": rows})
     if args.plot:
-        with open(args.plot, "w") as fh:
-            fh.write(sort_first_curves(rows))
-        print(f"wrote {args.plot}")
+        _write_text(args.plot, sort_first_curves(rows))
 
 
 def _bench_series(comm, args: argparse.Namespace) -> int:
@@ -542,13 +546,9 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
         return 0
     print_series_table(rows)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"kind": "series", "rows": rows}, fh, indent=2)
-        print(f"wrote {args.json}")
+        _write_json(args.json, {"kind": "series", "rows": rows})
     if args.plot:
-        with open(args.plot, "w") as fh:
-            fh.write(series_curves(rows))
-        print(f"wrote {args.plot}")
+        _write_text(args.plot, series_curves(rows))
     return 0
 
 
@@ -591,9 +591,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                         volume_size=args.volume_size)
     print_table(records)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"records": records}, fh, indent=2)
-        print(f"wrote {args.json}")
+        _write_json(args.json, {"records": records})
     return 0
 
 

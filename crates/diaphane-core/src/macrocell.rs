@@ -50,6 +50,16 @@ pub struct Level {
     pub minmax: Vec<[f32; 2]>,
 }
 
+impl Level {
+    /// Index of the cell holding base macrocell `m`, this being level `n` of
+    /// [`MacrocellGrid::upper`] (cells of 2^(n+1) macrocells per axis).
+    #[inline(always)]
+    pub fn index_of(&self, n: usize, m: [usize; 3]) -> usize {
+        let s = n + 1;
+        (m[0] >> s) + self.dims[0] * ((m[1] >> s) + self.dims[1] * (m[2] >> s))
+    }
+}
+
 /// Levels above the base grid (each halves the dims, rounding up).
 pub const MAX_UPPER_LEVELS: usize = 5;
 
@@ -165,9 +175,7 @@ impl MacrocellGrid {
                 let m = [mi % d0, (mi / d0) % d1, mi / (d0 * d1)];
                 let mut level = 0;
                 while level < self.upper.len() {
-                    let (l, s1) = (&self.upper[level], level + 1);
-                    let ui = (m[0] >> s1) + l.dims[0] * ((m[1] >> s1) + l.dims[1] * (m[2] >> s1));
-                    if upper[level][ui] == 0 {
+                    if upper[level][self.upper[level].index_of(level, m)] == 0 {
                         break;
                     }
                     level += 1;

@@ -381,7 +381,14 @@ impl<T: Voxel> Ctx<'_, T> {
     /// landed on is classified by itself), and never `k` again.
     #[inline(always)]
     fn jump_from(&self, r: &VoxelRay, c: [usize; 3], level: u32, k: u64) -> u64 {
-        let x = self.cell_exit(r, c, level) * self.inv_dt - 1e-6;
+        self.land(self.cell_exit(r, c, level), k)
+    }
+
+    /// The first lattice index at or after ray parameter `t_exit`, a hair
+    /// short of it, and never `k` (where the jump started) again.
+    #[inline(always)]
+    fn land(&self, t_exit: f64, k: u64) -> u64 {
+        let x = t_exit * self.inv_dt - 1e-6;
         let f = floor_steps(x);
         let kn = f + (((f as i64) as f64) < x) as u64;
         kn.max(k + 1)
@@ -432,10 +439,7 @@ impl<T: Voxel> Ctx<'_, T> {
                 mi = (mi as isize + dir[a] * mstride[a]) as usize;
                 unsafe { *self.climb.get_unchecked(mi) != 1 }
             } {
-                let x = t_exit * self.inv_dt - 1e-6;
-                let f = floor_steps(x);
-                let kn = f + (((f as i64) as f64) < x) as u64;
-                return kn.max(k + 1);
+                return self.land(t_exit, k);
             }
             t_next[a] += t_step[a];
         }
@@ -481,8 +485,7 @@ impl<T: Voxel> Ctx<'_, T> {
                 let mut level = 0usize;
                 while level < self.cells.upper.len() {
                     let l = &self.cells.upper[level];
-                    let s1 = level as u32 + 1;
-                    let ui = (c[0] >> s1) + l.dims[0] * ((c[1] >> s1) + l.dims[1] * (c[2] >> s1));
+                    let ui = l.index_of(level, c);
                     let (mm, tr) = (l.minmax[ui], self.upper_transparent[level][ui]);
                     if !acc.skip(Cell { min: mm[0], max: mm[1], transparent: tr != 0 }) {
                         break;
@@ -526,6 +529,8 @@ impl<T: Voxel> Ctx<'_, T> {
                         simd::values8(b, data, r.u0, r.du, k)
                     }
                 };
+                // Two loops over the lanes, each kept tight: merged into one (a
+                // match per lane) the bench scene rendered ~3% slower.
                 if let Some(ranges) = acc.opacity_table().and_then(|t| t.opaque_ranges()) {
                     // few opaque intervals: compare the values against them, and
                     // let the method classify the few samples inside exactly
@@ -763,7 +768,8 @@ pub fn render<T: Voxel>(
 
     let s = brick.data.shape();
     let inv_spacing = [1.0 / g.spacing[0], 1.0 / g.spacing[1], 1.0 / g.spacing[2]];
-    let ctx = Ctx {
+    #[allow(unused_mut)] // set below on x86-64 only
+    let mut ctx = Ctx {
         data: brick.data,
         region,
         frame,
@@ -799,14 +805,9 @@ pub fn render<T: Voxel>(
         batch8: None,
     };
     #[cfg(target_arch = "x86_64")]
-    let ctx = Ctx {
-        batch8: if T::IS_F32 {
-            simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides)
-        } else {
-            None
-        },
-        ..ctx
-    };
+    if T::IS_F32 {
+        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides);
+    }
     let out = image.out_ptrs();
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);
     let shading = params.shading.unwrap_or_default();
