@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
 import os
 import statistics
@@ -30,9 +31,11 @@ import websockets  # noqa: E402
 
 import diaphane  # noqa: E402
 from diaphane.bench import ml_bands_tf  # noqa: E402
-from diaphane.server import protocol  # noqa: E402
-from diaphane.server.app import Server, initial_state, volume_info  # noqa: E402
-from diaphane.server.engine import LocalEngine  # noqa: E402
+from diaphane.drivers import open_driver  # noqa: E402
+from diaphane.transport import SelfComm  # noqa: E402
+from diaphane.view import protocol  # noqa: E402
+from diaphane.view.server import Server  # noqa: E402
+from diaphane.view.state import domain_info, initial_state, viewer_tf  # noqa: E402
 
 
 def main() -> int:
@@ -43,12 +46,11 @@ def main() -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     vol = diaphane.datasets.marschner_lobb(args.volume_size)
-    state = initial_state(vol, (args.size, args.size))
     tf = ml_bands_tf()
-    state.opacities = [list(p) for p in tf.opacities]
-    state.domain = tf.domain
-    state.colormap = "cool-warm"
-    srv = Server(LocalEngine(volume=vol), state, volume_info(vol), port=0, token="bench")
+    state = initial_state(vol, (args.size, args.size))
+    state = dataclasses.replace(state, scene=state.scene.replace(
+        transfer_function=viewer_tf("cool-warm", tf.opacities, tf.domain)))
+    srv = Server(open_driver(SelfComm(), vol), state, domain_info(vol), port=0, token="bench")
     ready = threading.Event()
     threading.Thread(target=lambda: asyncio.run(srv.run(ready, announce=lambda m: None)), daemon=True).start()
     ready.wait()

@@ -16,7 +16,7 @@ import pytest
 import diaphane
 from diaphane import _native
 from diaphane.errors import DataError, SceneError
-from diaphane.transfer import DEFAULT_MAX_OPACITY
+from diaphane.model.transfer import DEFAULT_MAX_OPACITY
 
 from conftest import smooth_field
 

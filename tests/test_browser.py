@@ -22,8 +22,10 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 if CHROMIUM is None:
     pytest.skip("no chromium on PATH (apt-get install chromium)", allow_module_level=True)
 
-from diaphane.server.app import Server, initial_state, volume_info  # noqa: E402
-from diaphane.server.engine import LocalEngine  # noqa: E402
+from diaphane.view.server import Server
+from diaphane.view.state import domain_info as volume_info, initial_state  # noqa: E402
+from diaphane.drivers import open_driver  # noqa: E402
+from diaphane.transport import SelfComm  # noqa: E402
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
@@ -35,7 +37,7 @@ def server():
     vol = diaphane.datasets.ct_phantom(64)
     lo, hi = vol.value_range
     state = initial_state(vol, (384, 384))
-    srv = Server(LocalEngine(volume=vol), state, volume_info(vol, vol.native().histogram(lo, hi, 64)), port=0,
+    srv = Server(open_driver(SelfComm(), vol), state, volume_info(vol, vol.native().histogram(lo, hi, 64)), port=0,
                  token="t0ken")
     ready = threading.Event()
     t = threading.Thread(target=lambda: asyncio.run(srv.run(ready, announce=lambda m: None)), daemon=True)

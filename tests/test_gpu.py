@@ -150,10 +150,10 @@ def test_a_sort_last_run_mixing_a_cpu_rank_and_a_gpu_rank():
 
 
 def test_a_sort_first_run_mixing_cpu_and_gpu_workers():
-    from diaphane.parallel import sortfirst as sf
+    from diaphane.drivers import sortfirst as sf
     vol = volume(np.uint16)
     tf = tf_for(vol)
-    jobs = [sf.Job(c, tf, W, H, early_termination=None) for c in sf.orbit(diaphane.Camera.fit(vol), 3)]
+    jobs = [diaphane.Scene(c, tf, W, H, early_termination=None) for c in sf.orbit(diaphane.Camera.fit(vol), 3)]
     out = run_threads(3, sf.render_sort_first, vol, jobs, renderer={1: "gpu", 2: "cpu"}, mode="tiles",
                       tile=(16, 16))
     for img, j in zip(out[0], jobs):

@@ -42,7 +42,7 @@ from diaphane.errors import DataError, DataFileNotFound
 from diaphane.io import (FORMATS, DataWarning, Source, detect_format, open_source,
                          open_volume)
 from diaphane.io import _common
-from diaphane.volume import Volume
+from diaphane.model.volume import Volume
 from io_helpers import (BOX, DIMS, ORIGIN, SHAPE, SPACING, backed_by_mmap, ramp, sub,
                         write_den, write_dicom_series, write_inv3, write_nifti,
                         write_nifti_header, write_npy_header, write_nrrd, write_raw,

@@ -188,7 +188,7 @@ def test_serve_under_mpiexec(mode):
     import asyncio
     import json as _json
 
-    from diaphane.server import protocol
+    from diaphane.view import protocol
     exe = MPIEXEC if os.path.exists(MPIEXEC) else shutil.which("mpiexec")
     p = subprocess.Popen([exe, "-n", "3", sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb",
                           "--demo-size", "40", "--port", "0", "--parallel", mode, "--size", "96x80",
@@ -225,8 +225,8 @@ def test_serve_under_mpiexec(mode):
         img[f["y"]:f["y"] + f["h"], f["x"]:f["x"] + f["w"]] = np.frombuffer(f["payload"], np.uint8).reshape(
             f["h"], f["w"], 3)
     import diaphane
-    from diaphane.camera import Camera
-    from diaphane.server.app import initial_state
+    from diaphane.model.camera import Camera
+    from diaphane.view.state import initial_state
     vol = diaphane.datasets.marschner_lobb(40)
     s0 = initial_state(vol, (96, 80))
     ref = diaphane.render(vol, Camera.from_dict(info["state"]["camera"]), s0.transfer_function(), 96, 80,

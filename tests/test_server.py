@@ -21,9 +21,11 @@ websockets = pytest.importorskip("websockets", reason="pip install websockets fo
 pytest.importorskip("aiohttp", reason="pip install aiohttp to run the server")
 
 from diaphane.io.series import ArraySeries  # noqa: E402
-from diaphane.server import protocol  # noqa: E402
-from diaphane.server.app import Server, initial_state, volume_info  # noqa: E402
-from diaphane.server.engine import LocalEngine  # noqa: E402
+from diaphane.view import protocol  # noqa: E402
+from diaphane.view.server import Server
+from diaphane.view.state import domain_info as volume_info, initial_state  # noqa: E402
+from diaphane.drivers import open_driver  # noqa: E402
+from diaphane.transport import SelfComm  # noqa: E402
 
 
 class Running:
@@ -46,7 +48,7 @@ class Running:
 @pytest.fixture
 def running():
     vol = diaphane.datasets.marschner_lobb(48)
-    r = Running(LocalEngine(volume=vol), vol)
+    r = Running(open_driver(SelfComm(), vol), vol)
     r.volume = vol
     yield r
     r.stop()
@@ -223,7 +225,7 @@ def test_time_steps_and_playback():
     ser = ArraySeries(arr)
     like = type("D", (), {"bounds": ((0, 0, 0), (23, 23, 23)), "value_range": ser.value_range(), "dims": ser.dims,
                           "spacing": ser.spacing, "origin": ser.origin, "name": "series"})()
-    r = Running(LocalEngine(series=ser), like, size=(64, 64))
+    r = Running(open_driver(SelfComm(), ser), like, size=(64, 64))
     try:
         async def body():
             ws, info = await connect(r)

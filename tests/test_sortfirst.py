@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import diaphane
-from diaphane.parallel import sortfirst as sf
-from diaphane.parallel.balance import Balancer, equal_strips
+from diaphane.drivers import sortfirst as sf
+from diaphane.decompose.balance import Balancer, equal_strips
 from diaphane.parallel.comm import run_threads
 
 from conftest import smooth_field
@@ -31,7 +31,7 @@ def scene():
 def test_frames_equal_the_single_process_render(scheme, mode, n):
     vol, tf, cams = scene()
     for method in ("composite", "mip"):
-        jobs = [sf.Job(c, tf, 61, 47, method=method, shading=method == "composite") for c in cams]
+        jobs = [diaphane.Scene(c, tf, 61, 47, method=method, shading=method == "composite") for c in cams]
         refs = [diaphane.render(vol, j.camera, tf, 61, 47, method=method, shading=j.shading) for j in jobs]
         imgs = run_threads(n, sf.render_sort_first, vol, jobs, scheme=scheme, mode=mode, tile=(16, 12))[0]
         assert len(imgs) == len(jobs)
@@ -42,7 +42,7 @@ def test_frames_equal_the_single_process_render(scheme, mode, n):
 
 def test_one_rank_renders_locally():
     vol, tf, cams = scene()
-    jobs = [sf.Job(c, tf, 32, 24) for c in cams[:2]]
+    jobs = [diaphane.Scene(c, tf, 32, 24) for c in cams[:2]]
     imgs = run_threads(1, sf.render_sort_first, vol, jobs)[0]
     assert np.array_equal(imgs[1].rgba, diaphane.render(vol, cams[1], tf, 32, 24).rgba)
 
@@ -53,7 +53,7 @@ def uniform_scene(size):
     tf = diaphane.TransferFunction(colors=[(0, 1, 1, 1), (1, 1, 1, 1)], opacities=[(0, 0.01), (1, 0.01)])
     c = vol.center
     cam = diaphane.Camera((c[0], c[1] - 100, c[2]), c, (0, 0, 1), projection="orthographic", view_height=38)
-    return vol, [sf.Job(cam, tf, size, size, early_termination=None, step=0.5) for _ in range(26)]
+    return vol, [diaphane.Scene(cam, tf, size, size, early_termination=None, step=0.5) for _ in range(26)]
 
 
 def shares(console, slow_rank):
@@ -101,7 +101,7 @@ def test_pipelining_hides_latency_and_keeps_order():
     complete and in order, and k = 3 frames in flight beat the simple scheme."""
     vol = diaphane.datasets.marschner_lobb(48)
     tf = diaphane.TransferFunction.preset("magma", vol.value_range, "bands", 0.6)
-    jobs = [sf.Job(c, tf, 64, 64) for c in sf.orbit(diaphane.Camera.fit(vol), 36)]
+    jobs = [diaphane.Scene(c, tf, 64, 64) for c in sf.orbit(diaphane.Camera.fit(vol), 36)]
     refs = {0: diaphane.render(vol, jobs[0].camera, tf, 64, 64), 35: diaphane.render(vol, jobs[35].camera, tf, 64, 64)}
     runs = {}
     for scheme, k in (("simple", 1), ("pipelined", 3)):
@@ -125,7 +125,7 @@ def test_pipelining_hides_latency_and_keeps_order():
 @pytest.mark.parametrize("mode", sf.MODES)
 def test_a_worker_that_stops_answering_is_replaced(mode):
     vol, tf, cams = scene()
-    jobs = [sf.Job(c, tf, 48, 40) for c in sf.orbit(cams[0], 8)]
+    jobs = [diaphane.Scene(c, tf, 48, 40) for c in sf.orbit(cams[0], 8)]
     refs = [diaphane.render(vol, j.camera, tf, 48, 40) for j in jobs]
     t0 = time.perf_counter()
     out = run_threads(4, sf.render_sort_first, vol, jobs, scheme="preassign", mode=mode, die_after={2: 3},

@@ -15,9 +15,9 @@ import pytest
 import diaphane
 from diaphane.errors import ParallelError
 from diaphane.parallel.comm import run_threads
-from diaphane.parallel.compositing import NAMES, STRATEGIES, choose, resolve
+from diaphane.composite import NAMES, STRATEGIES, choose, resolve
 from diaphane.parallel.sortlast import SortLastRenderer, render_sort_last
-from diaphane.parallel.traffic import simulate, textbook
+from diaphane.composite.traffic import simulate, textbook
 
 from conftest import save_comparison, smooth_field
 

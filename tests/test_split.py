@@ -17,8 +17,8 @@ import pytest
 
 import diaphane
 from diaphane import _native
-from diaphane.parallel.blend import composite_in_order
-from diaphane.parallel.decompose import KdTree, grid_split
+from diaphane.composite.blend import composite_in_order
+from diaphane.decompose.kdtree import KdTree, grid_split
 from diaphane.render import finish, render_partial
 
 from conftest import save_comparison, smooth_field

@@ -13,7 +13,7 @@ import pytest
 
 import diaphane
 from diaphane.io.series import ArraySeries, open_series
-from diaphane.parallel import timeseries as ts
+from diaphane.drivers import series as ts
 from diaphane.parallel.comm import run_threads
 
 STEPS = 6

@@ -11,19 +11,15 @@
 from __future__ import annotations
 
 from . import datasets
-from .camera import Camera
 from .errors import DataError, DiaphaneError, SceneError
-from .image import Image
 from .io import open_volume
-from .render import Shading, method_names, render, render_partial
-from .scene import Scene
-from .transfer import TransferFunction
-from .volume import Brick, Volume
+from .model import Brick, Camera, Domain, Image, Scene, Shading, TransferFunction, Volume, method_names
+from .render import render, render_partial
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Brick", "Camera", "DataError", "DiaphaneError", "Image", "Scene", "SceneError", "Shading",
+    "Brick", "Camera", "DataError", "DiaphaneError", "Domain", "Image", "Scene", "SceneError", "Shading",
     "TransferFunction", "Volume", "datasets", "method_names", "open_volume", "render",
     "render_partial",
 ]

@@ -15,8 +15,8 @@ import time
 from typing import Any, Callable
 
 from . import datasets
-from .camera import Camera
-from .transfer import TransferFunction
+from .model.camera import Camera
+from .model.transfer import TransferFunction
 
 
 def ml_bands_tf() -> TransferFunction:
@@ -63,7 +63,9 @@ def _scenes(volume_size: int) -> dict[str, Callable[[], tuple]]:
 
 def run_bench(sizes=((512, 512),), reps: int = 5, threads: int | None = None, scenes: str | None = None,
               volume_size: int = 256) -> list[dict]:
-    from .render import render
+    from .drivers import SingleDriver
+    from .model.scene import Scene
+    from .transport import SelfComm
     table = _scenes(volume_size)
     names = list(table) if not scenes else [s.strip() for s in scenes.split(",")]
     for n in names:
@@ -74,21 +76,23 @@ def run_bench(sizes=((512, 512),), reps: int = 5, threads: int | None = None, sc
     records = []
     for name in names:
         vol, cam, tf, kw = table[name]()
-        for (w, h) in sizes:
-            render(vol, cam, tf, w, h, threads=threads, **kw)  # warm-up, builds macrocells
-            times, samples = [], 0
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                img = render(vol, cam, tf, w, h, threads=threads, **kw)
-                times.append(time.perf_counter() - t0)
-                samples = img.stats["samples"]
-            med = statistics.median(times)
-            records.append({
-                "scene": name, "volume": repr(vol), "width": w, "height": h, "threads": cores,
-                "reps": reps, "median_s": med, "min_s": min(times), "times_s": times,
-                "samples": samples, "samples_per_s": samples / med,
-                "samples_per_s_per_core": samples / med / cores, "method": kw.get("method"),
-            })
+        with SingleDriver(SelfComm(), vol, threads=threads) as driver:
+            for (w, h) in sizes:
+                scene = Scene(cam, tf, w, h, **kw)
+                driver.frame(scene)  # warm-up, builds macrocells
+                times, samples = [], 0
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    img = driver.frame(scene)
+                    times.append(time.perf_counter() - t0)
+                    samples = img.stats["samples"]
+                med = statistics.median(times)
+                records.append({
+                    "scene": name, "volume": repr(vol), "width": w, "height": h, "threads": cores,
+                    "reps": reps, "median_s": med, "min_s": min(times), "times_s": times,
+                    "samples": samples, "samples_per_s": samples / med,
+                    "samples_per_s_per_core": samples / med / cores, "method": kw.get("method"),
+                })
     return records
 
 
@@ -108,8 +112,8 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
     the rows (on rank 0; None elsewhere): medians over ``reps`` frames after one
     warm-up frame, and the per-rank records of the last frame (for the Gantt chart).
     """
-    from .parallel.compositing import STRATEGIES, resolve
-    from .parallel.sortlast import SortLastRenderer
+    from .composite import STRATEGIES, resolve
+    from .drivers.sortlast import SortLastRenderer
     from .telemetry import frame_summary
     names = list(STRATEGIES) if not strategies else [s.strip() for s in strategies.split(",")]
     vol = datasets.marschner_lobb(volume_size)
@@ -153,18 +157,24 @@ def print_sort_last_table(rows: list[dict]) -> None:
 def run_profile(sizes=((512, 512),), threads: int | None = None, volume_size: int = 256, reps: int = 3) -> list[dict]:
     """The ML scene with each task shape (tile, scanline, pixel): frame time and
     the execution profile of the render workers (median frame of ``reps``)."""
-    from .render import TASK_SHAPES, render, task_shape
+    from .drivers import SingleDriver
+    from .model.scene import Scene
+    from .render import TASK_SHAPES, task_shape
+    from .transport import SelfComm
     vol = datasets.marschner_lobb(volume_size)
     cam, tf = ml_camera(), ml_bands_tf()
     rows = []
-    for (w, h) in sizes:
-        render(vol, cam, tf, w, h, threads=threads)
-        for shape in TASK_SHAPES:
-            imgs = [render(vol, cam, tf, w, h, threads=threads, tile=task_shape(shape, w)) for _ in range(reps)]
-            img = sorted(imgs, key=lambda i: i.stats["seconds"])[len(imgs) // 2]
-            p = img.stats["profile"]
-            rows.append({"shape": shape, "width": w, "height": h, "seconds": img.stats["seconds"],
-                         "imbalance": p["imbalance"], "workers": p["workers"], "wall": p["wall"]})
+    with SingleDriver(SelfComm(), vol, threads=threads) as driver:
+        for (w, h) in sizes:
+            scene = Scene(cam, tf, w, h)
+            driver.frame(scene)
+            for shape in TASK_SHAPES:
+                driver.tile = task_shape(shape, w)
+                imgs = [driver.frame(scene) for _ in range(reps)]
+                img = sorted(imgs, key=lambda i: i.stats["seconds"])[len(imgs) // 2]
+                p = img.stats["profile"]
+                rows.append({"shape": shape, "width": w, "height": h, "seconds": img.stats["seconds"],
+                             "imbalance": p["imbalance"], "workers": p["workers"], "wall": p["wall"]})
     return rows
 
 
@@ -183,12 +193,13 @@ def run_sort_first_bench(comm, schemes: str | None = None, size=(512, 512), fram
                          threads: int | None = None, tile=(64, 64)) -> list[dict] | None:
     """An orbit of ``frames`` frames of the ML scene per sort-first scheme on this
     communicator; rows on rank 0 (None on the workers)."""
-    from .parallel import sortfirst as sf
+    from .drivers import sortfirst as sf
+    from .model.scene import Scene
     names = list(sf.SCHEMES) if not schemes else [s.strip() for s in schemes.split(",")]
     vol = datasets.marschner_lobb(volume_size)
     tf = ml_bands_tf()
     w, h = size
-    jobs = [sf.Job(c, tf, w, h) for c in sf.orbit(ml_camera(), frames)]
+    jobs = [Scene(c, tf, w, h) for c in sf.orbit(ml_camera(), frames)]
     rows = []
     sf.render_sort_first(comm, vol, jobs[:2], threads=threads, **({} if comm.size == 1 else {"mode": mode}))
     for name in names:
@@ -262,7 +273,7 @@ def run_series_bench(comm, steps: int = 32, volume_size: int = 96, size=(256, 25
     import tempfile
     import numpy as np
     from .io.series import open_series
-    from .parallel import timeseries as ts
+    from .drivers import series as ts
     own = None
     if comm.rank == 0:
         own = folder or tempfile.mkdtemp(prefix="diaphane-series-")

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import SceneError
-from .volume import Volume
+from .model.volume import Volume
 
 
 def marschner_lobb_function(x, y, z, fm: float = 6.0, alpha: float = 0.25):

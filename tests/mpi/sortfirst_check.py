@@ -19,7 +19,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
 
 import diaphane  # noqa: E402
-from diaphane.parallel import sortfirst as sf  # noqa: E402
+from diaphane.drivers import sortfirst as sf  # noqa: E402
 from diaphane.parallel.comm import MPIComm, guarded  # noqa: E402
 
 from test_sortfirst import scene  # noqa: E402
@@ -31,7 +31,7 @@ def main() -> int:
     args = ap.parse_args()
     comm = MPIComm()
     vol, tf, cams = scene()
-    jobs = [sf.Job(c, tf, 61, 47) for c in cams]
+    jobs = [diaphane.Scene(c, tf, 61, 47) for c in cams]
     bad = 0
     for scheme in sf.SCHEMES:
         for mode in sf.MODES:

@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 import diaphane  # noqa: E402
 from diaphane.parallel.comm import MPIComm, guarded  # noqa: E402
-from diaphane.parallel.compositing import STRATEGIES  # noqa: E402
+from diaphane.composite import STRATEGIES  # noqa: E402
 from diaphane.parallel.sortlast import SortLastRenderer  # noqa: E402
 
 from test_sortlast import cameras, make_volume, tf_for  # noqa: E402

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from ..errors import DataError, DataFileNotFound
-from ..volume import Volume
+from ..model.volume import Volume
 from ._common import DataWarning
 from .base import Box, Source, check_box, full_box
 from .den import DenSource

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import DataError
-from ..volume import Volume
+from ..model.volume import Volume
 
 Box = tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
 

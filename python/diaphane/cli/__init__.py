@@ -1,0 +1,126 @@
+"""The ``diaphane`` command line: ``render``, ``info``, ``bench``, ``animate`` and
+``serve``, one module per command; every command that renders goes through
+a driver (:mod:`diaphane.drivers`).
+
+Errors a user can cause end the command with one line on stderr naming the
+problem and exit status 2; no traceback (``--debug`` shows one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from typing import Callable, Sequence
+
+from ..errors import DiaphaneError
+from .animate import cmd_animate
+from .bench import cmd_bench
+from .info import cmd_info
+from .render import cmd_render
+from .serve import cmd_serve
+
+COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
+    "render": (cmd_render, "render a volume to a PNG image"),
+    "info": (cmd_info, "describe a volume: dims, dtype, spacing, value range, histogram"),
+    "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
+    "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
+    "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+}
+
+
+def make_parser() -> argparse.ArgumentParser:
+    from .options import _Parser, _positive_int, _size, add_input_options, add_render_options, add_series_options
+    p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    r = sub.add_parser("render", help=COMMANDS["render"][1], description=COMMANDS["render"][1])
+    add_input_options(r)
+    r.add_argument("-o", "--output", required=True, help="output PNG file")
+    r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    add_render_options(r)
+    i = sub.add_parser("info", help=COMMANDS["info"][1], description=COMMANDS["info"][1])
+    add_input_options(i)
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    a = sub.add_parser("animate", help=COMMANDS["animate"][1], description=COMMANDS["animate"][1])
+    add_input_options(a, series=True)
+    a.add_argument("-o", "--output", required=True, help="folder for frame_00000.png, ... or a video file (.mp4)")
+    a.add_argument("-q", "--quiet", action="store_true")
+    a.add_argument("--orbit", type=float, default=0.0, metavar="DEGREES", help="turn the camera over the series")
+    a.add_argument("--camera-path", default=None, metavar="PATH",
+                   help="orbit, zoom-in, zoom-out, or a JSON file of cameras (one per frame)")
+    a.add_argument("--steps", default=None, metavar="A:B",
+                   help="a range of time steps (default: from the scene's time step to the end)")
+    a.add_argument("--fps", type=float, default=24.0, help="video frame rate")
+    a.add_argument("--overwrite", action="store_true", help="replace existing frames or video")
+    a.add_argument("--json", metavar="FILE", help="write the metrics and per-step records")
+    add_render_options(a)
+    add_series_options(a)
+    v = sub.add_parser("serve", help=COMMANDS["serve"][1], description=COMMANDS["serve"][1])
+    add_input_options(v, series=True)
+    v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    v.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
+    v.add_argument("--no-token", action="store_true", help="do not require the access token (trusted networks only)")
+    v.add_argument("--series", action="store_true",
+                   help="accepted for older scripts: several files, a glob pattern or a 4D file are a series anyway")
+    v.add_argument("-q", "--quiet", action="store_true")
+    add_render_options(v)
+    add_series_options(v)
+    b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
+    b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
+                   help="image sizes, e.g. 512x512,1024x1024")
+    b.add_argument("--reps", type=_positive_int, default=5, help="timed renders per scene")
+    b.add_argument("--threads", type=_positive_int, default=None)
+    b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
+    b.add_argument("--json", metavar="FILE", help="write the records as JSON")
+    b.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
+                   help="benchmark sort-last compositing or sort-first schemes (under mpiexec, or with --ranks)")
+    b.add_argument("--series", action="store_true",
+                   help="time series: overall time, start-up latency and inter-frame delay against the groups L "
+                        "(--frames steps; with --parallel the strategy inside a group)")
+    b.add_argument("--profile", action="store_true",
+                   help="execution profile of the render workers for each task shape (tile, scanline, pixel)")
+    b.add_argument("--frames", type=_positive_int, default=24, help="sort-first: frames of the orbit")
+    b.add_argument("--schemes", default=None, help="sort-first: comma-separated schemes (default: all)")
+    b.add_argument("--mode", choices=("strips", "tiles"), default="strips", help="sort-first work division")
+    b.add_argument("--slow", default=None, metavar="RANK:FACTOR", help="sort-first: slow one worker down")
+    b.add_argument("--latency", type=float, default=0.0, help="sort-first with --ranks: seconds per message")
+    b.add_argument("--strategies", default=None, help="comma-separated compositing strategies (default: all)")
+    b.add_argument("--ranks", default="1",
+                   help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
+    b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
+    b.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    func = COMMANDS[args.command][0]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            warnings.formatwarning = lambda m, c, f, l, line=None: f"diaphane: warning: {m}\n"
+            return func(args)
+    except KeyboardInterrupt:
+        print("diaphane: interrupted", file=sys.stderr)
+        return 130
+    except (DiaphaneError, OSError, ValueError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"diaphane: error: {msg}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        if args.debug:
+            raise
+        print(f"diaphane: error: {exc} (an optional dependency is missing)", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""``diaphane bench``: the standard scenes, and the parallel modes' benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+
+from .options import write_json, write_text
+
+
+def _bench_sort_last(comm, args: argparse.Namespace) -> int:
+    from ..bench import print_sort_last_table, run_sort_last_bench
+    rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads)
+    if rows is None:
+        return 0
+    print_sort_last_table(rows)
+    if args.json:
+        write_json(args.json, {"kind": "sort-last", "rows": rows})
+    if args.plot:
+        from ..telemetry import gantt_svg
+        from ..composite import choose
+        largest = max(r["width"] * r["height"] for r in rows)
+        at_largest = [r for r in rows if r["width"] * r["height"] == largest]
+        pick = choose(at_largest[0]["ranks"], largest)
+        big = next((r for r in at_largest if r["strategy"] == pick), at_largest[0])
+        size = (big["width"], big["height"])
+        table = [["strategy", "N", "size", "frame ms", "composite ms"]] + [
+            [r["strategy"], str(r["ranks"]), f"{r['width']}x{r['height']}", f"{r['frame_s'] * 1e3:.1f}",
+             f"{r['composite_s'] * 1e3:.1f}"] for r in rows]
+        write_text(args.plot, gantt_svg(big["records"], f"sort-last {big['strategy']}, {big['ranks']} ranks, "
+                                         f"{size[0]}x{size[1]}: one frame per rank", table))
+    return 0
+
+
+def _bench_sort_first(comm, args: argparse.Namespace, latency: float = 0.0) -> list | None:
+    from ..bench import run_sort_first_bench
+    slow = None
+    if args.slow:
+        r, f = args.slow.split(":")
+        slow = {int(r): float(f)}
+    return run_sort_first_bench(comm, args.schemes, args.sizes[0], args.frames, args.volume_size, args.mode,
+                                slow, args.threads)
+
+
+def _bench_sort_first_local(args: argparse.Namespace) -> int:
+    """The sort-first curves: every rank count of --ranks as in-process ranks."""
+    from ..transport import run_threads
+    rows = []
+    for n in [int(x) for x in args.ranks.split(",")]:
+        if n == 1:
+            from ..transport import SelfComm
+            rows += _bench_sort_first(SelfComm(), args) or []
+        else:
+            rows += run_threads(n, _bench_sort_first, args, latency=args.latency)[0] or []
+    _finish_sort_first(args, rows)
+    return 0
+
+
+def _finish_sort_first(args: argparse.Namespace, rows: list) -> None:
+    from ..bench import print_sort_first_table, sort_first_curves
+    print_sort_first_table(rows)
+    if args.json:
+        write_json(args.json, {"kind": "sort-first", "rows": rows})
+    if args.plot:
+        write_text(args.plot, sort_first_curves(rows))
+
+
+def _bench_series(comm, args: argparse.Namespace) -> int:
+    from ..bench import print_series_table, run_series_bench, series_curves
+    rows = run_series_bench(comm, args.frames, args.volume_size, args.sizes[0],
+                            args.parallel if args.parallel else "sort-last", None, args.threads)
+    if rows is None:
+        return 0
+    print_series_table(rows)
+    if args.json:
+        write_json(args.json, {"kind": "series", "rows": rows})
+    if args.plot:
+        write_text(args.plot, series_curves(rows))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.series:
+        from ..transport import guarded, run_threads, world
+        comm = world()
+        ranks = int(args.ranks.split(",")[0])
+        if comm.size == 1 and ranks > 1:
+            run_threads(ranks, _bench_series, args)
+            return 0
+        return guarded(comm, _bench_series, comm, args)
+    if args.profile:
+        from ..bench import print_profile, run_profile
+        rows = run_profile(args.sizes, args.threads, args.volume_size, args.reps)
+        print_profile(rows)
+        if args.json:
+            write_json(args.json, {"kind": "profile", "rows": rows})
+        return 0
+    if args.parallel == "sort-first":
+        from ..transport import guarded, run_threads, world
+        comm = world()
+        if comm.size == 1:
+            return _bench_sort_first_local(args)
+        rows = guarded(comm, _bench_sort_first, comm, args)
+        if comm.rank == 0:
+            _finish_sort_first(args, rows)
+        return 0
+    if args.parallel == "sort-last":
+        from ..transport import guarded, run_threads, world
+        comm = world()
+        ranks = int(args.ranks.split(",")[0])
+        if comm.size == 1 and ranks > 1:
+            run_threads(ranks, _bench_sort_last, args)
+            return 0
+        return guarded(comm, _bench_sort_last, comm, args)
+    from ..bench import run_bench, print_table
+    records = run_bench(sizes=args.sizes, reps=args.reps, threads=args.threads, scenes=args.scenes,
+                        volume_size=args.volume_size)
+    print_table(records)
+    if args.json:
+        write_json(args.json, {"records": records})
+    return 0

@@ -1,0 +1,69 @@
+"""``diaphane render``: one frame to a PNG, in any mode."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from .options import build_scene, check_output, load_input, open_for, run_ranks
+from .progress import Progress
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    out = check_output(args.output, args)
+    run_ranks(args, _render_rank, out)
+    return 0
+
+
+def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
+    t0 = time.perf_counter()
+    source = load_input(args)
+    driver = open_for(args, comm, source)
+    bar = Progress("rendering", not args.quiet and driver.mode == "single")
+    if driver.mode == "single":
+        driver.progress = bar
+    try:
+        scene = build_scene(args, driver.domain)
+        if args.renderer == "auto" and not args.quiet and comm.rank == 0:
+            _say_renderer(scene.renderer)
+        try:
+            img = driver.frame(scene)
+        finally:
+            bar.close()
+    finally:
+        driver.close()
+        if driver.telemetry is not None:
+            driver.telemetry.close()
+    if img is None:
+        return 0
+    img.save(out, background=scene.background)
+    if args.save_scene:
+        scene.save(args.save_scene)
+    if not args.quiet:
+        print(_summary(out, img, scene, driver, time.perf_counter() - t0, args))
+    return 0
+
+
+def _say_renderer(name: str) -> None:
+    from ..render import gpu_info
+    g = gpu_info() if name == "gpu" else None
+    print(f"renderer: {'gpu: ' + g['name'] + ' (' + g['backend'] + ', ' + g['device_type'] + ')' if g else 'cpu'}")
+
+
+def _summary(out: str, img, scene, driver, elapsed: float, args) -> str:
+    what = f"{out}: {img.width}x{img.height} {scene.method} of {driver.domain.name or 'the volume'}"
+    st = img.stats
+    if driver.mode == "sort-last":
+        rec = st["sort_last"]
+        return (f"{what} on {driver.comm.size} ranks ({st['strategy']}) in {elapsed * 1e3:.0f} ms "
+                f"(rank 0: render {rec['render'] * 1e3:.0f} ms, composite {rec['composite'] * 1e3:.0f} ms, "
+                f"gather {rec['gather'] * 1e3:.0f} ms)")
+    if driver.mode == "sort-first":
+        return f"{what} on {driver.comm.size} ranks (sort-first, {args.scheme}, {args.mode}) in {elapsed * 1e3:.0f} ms"
+    rate = st["samples"] / st["seconds"] / 1e6 if st.get("seconds") else float("nan")
+    gpu = ""
+    if "gpu" in st:
+        gpu = (f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
+               f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}\n")
+    return (f"{gpu}{what} in {elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, "
+            f"{st['samples'] / 1e6:.1f} M samples, {rate:.0f} M samples/s)")

@@ -1,0 +1,61 @@
+"""``diaphane serve``: the browser viewer over any driver, on one process or
+every rank of an MPI run (rank 0 serves; every rank renders)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from ..errors import DiaphaneError, SceneError
+from .options import build_scene, load_input, open_for, run_ranks
+
+#: options that say the user chose the transfer function (else the viewer's default)
+_TF_OPTIONS = ("scene", "preset", "domain", "max_opacity")
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    return run_ranks(args, _serve_rank)
+
+
+def _serve_rank(comm, args: argparse.Namespace) -> int:
+    from ..view.frames import encode_piece
+    source = load_input(args)
+    driver = open_for(args, comm, source)
+    try:
+        histogram = driver.histogram(64)  # every rank counts its part
+        if comm.rank != 0:
+            while True:
+                try:
+                    driver.follow(None, None, encode=encode_piece)
+                    return 0
+                except DiaphaneError:
+                    continue  # rank 0 reports it to the viewer; the next change renders again
+        return _serve(comm, args, driver, histogram)
+    finally:
+        driver.close()
+        if driver.telemetry is not None:
+            driver.telemetry.close()
+
+
+def _serve(comm, args: argparse.Namespace, driver, histogram) -> int:
+    from ..view.server import Server, make_token
+    from ..view.state import default_view, domain_info, initial_state
+    domain = driver.domain
+    scene = build_scene(args, domain)
+    if not any(getattr(args, k, None) for k in _TF_OPTIONS) and args.opacity == "ramp":
+        base = default_view(domain, args.size)
+        scene = scene.replace(transfer_function=base.transfer_function,
+                              background=base.background if args.background is None else scene.background)
+    state = initial_state(domain, args.size, scene)
+    token = None if args.no_token else make_token()
+    server = Server(driver, state, domain_info(domain, histogram), host=args.host, port=args.port,
+                    token=token)
+    if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        print("diaphane: warning: serving without a token on a public address", file=sys.stderr)
+    where = f"  ({comm.size} ranks, {driver.mode})" if comm.size > 1 else ""
+    try:
+        asyncio.run(server.run(announce=lambda m: print(m + where, flush=True)))
+    except OSError as exc:
+        raise SceneError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}") from None
+    return 0

@@ -1,0 +1,156 @@
+"""Carry out a compositing plan on one rank, then gather the pieces.
+
+Receives are posted before anything is sent and blended as they arrive (the
+Rust blend kernels release the GIL, so the transport keeps moving): a piece is
+merged as soon as its span is adjacent to what the rank already holds, in front
+or behind, and pieces that arrive early wait for the gap to fill.  Pixels
+travel in the wire format of :mod:`diaphane.transport.wire`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ParallelError
+from ..model.image import Partial
+from ..transport.wire import Scratch, decode, encode, max_message_bytes
+from .blend import blend_into, empty_partial
+from .plan import EMPTY, Plan, is_empty
+
+TAG_ROUND = 100
+TAG_GATHER = 99
+
+
+class OrderedMerge:
+    """Merges pieces into ``image`` in visibility order as they arrive."""
+
+    def __init__(self, image: Partial | None, span: tuple[int, int]) -> None:
+        self.image = image
+        self.lo, self.hi = span
+        self.pending: list[tuple[tuple[int, int], Partial | None]] = []
+
+    def add(self, piece: Partial | None, span: tuple[int, int]) -> None:
+        self.pending.append((span, piece))
+        merged = True
+        while merged:
+            merged = False
+            for i, (sp, pc) in enumerate(self.pending):
+                if sp[1] == self.lo or sp[0] == self.hi:
+                    front = sp[1] == self.lo
+                    if pc is not None and self.image is not None:
+                        blend_into(self.image, pc, src_in_front=front)
+                    self.lo, self.hi = (sp[0], self.hi) if front else (self.lo, sp[1])
+                    del self.pending[i]
+                    merged = True
+                    break
+
+    @property
+    def span(self) -> tuple[int, int]:
+        return (self.lo, self.hi)
+
+
+def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None) -> Partial | None:
+    """Run this rank's part of ``plan`` starting from its rendered ``partial``;
+    returns its piece of the final image (None where it holds none)."""
+    scratch = scratch or Scratch()
+    me = comm.rank
+    method, size = partial.method, plan.size
+    pos = plan.position(me)
+    span = (pos, pos + 1)
+    cur: Partial | None = None
+    if not is_empty(plan.start):
+        cur = empty_partial(method, size, plan.start)
+        if partial.bbox is not None:
+            blend_into(cur, partial, src_in_front=True)
+    for ri, rnd in enumerate(plan.rounds):
+        tag = TAG_ROUND + ri
+        incoming = rnd.receives(me)
+        outgoing = rnd.sends(me)
+        recv_reqs, recv_bufs = [], []
+        for i, t in enumerate(incoming):
+            buf = scratch.get(("recv", ri, i), max_message_bytes(t.rect, partial.kind))
+            recv_reqs.append(comm.irecv(buf, t.src, tag))
+            recv_bufs.append(buf)
+        send_reqs = []
+        for i, t in enumerate(outgoing):
+            if cur is None:
+                raise ParallelError(f"rank {me}: plan {plan.strategy} sends from an empty image")
+            msg = encode(cur, t.rect, t.span, scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)))
+            send_reqs.append(comm.isend(msg, t.dst, tag))
+        keep = rnd.keep.get(me, EMPTY)
+        if is_empty(keep):
+            new = None
+        elif cur is not None and tuple(cur.rect) == tuple(keep):
+            new = cur
+        else:
+            new = empty_partial(method, size, keep)
+            if cur is not None:
+                blend_into(new, cur, src_in_front=True)
+        merge = OrderedMerge(new, span)
+        senders = {t.src for t in incoming}
+        for src, sp in rnd.expect.get(me, []):
+            if src not in senders:
+                merge.add(None, sp)
+        pending = list(range(len(recv_reqs)))
+        while pending:
+            j, nbytes = comm.waitany([recv_reqs[i] for i in pending])
+            i = pending.pop(j)
+            piece, sp = decode(recv_bufs[i][:nbytes], method, size, scratch, ("dec", ri, i))
+            merge.add(piece, sp)
+        if send_reqs:
+            comm.waitall(send_reqs)
+        want = rnd.span.get(me, span)
+        if new is not None and merge.span != tuple(want):
+            raise ParallelError(f"rank {me}: plan {plan.strategy} round {ri} left span {merge.span}, "
+                                f"expected {want}")
+        cur, span = new, tuple(want)
+    piece = plan.pieces.get(me, EMPTY)
+    if is_empty(piece) or cur is None:
+        return None
+    if tuple(cur.rect) != tuple(piece):
+        out = empty_partial(method, size, piece)
+        blend_into(out, cur, src_in_front=True)
+        cur = out
+    return cur
+
+
+def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
+           scratch: Scratch | None = None) -> Partial | None:
+    """Collect every rank's piece on ``root`` into a full-frame partial (None elsewhere)."""
+    scratch = scratch or Scratch()
+    kind = "color" if method == "composite" else "scalar"
+    me = comm.rank
+    if me == root:
+        w, h = plan.size
+        out = empty_partial(method, plan.size, (0, 0, w, h))
+        if piece is not None:
+            blend_into(out, piece, src_in_front=True)
+        senders = [r for r, rect in sorted(plan.pieces.items()) if r != root and not is_empty(rect)]
+        reqs, bufs = [], []
+        for i, r in enumerate(senders):
+            b = scratch.get(("gather", i), max_message_bytes(plan.pieces[r], kind))
+            reqs.append(comm.irecv(b, r, TAG_GATHER))
+            bufs.append(b)
+        pending = list(range(len(reqs)))
+        while pending:
+            j, nbytes = comm.waitany([reqs[i] for i in pending])
+            i = pending.pop(j)
+            pc, _ = decode(bufs[i][:nbytes], method, plan.size, scratch, ("gdec", i))
+            blend_into(out, pc, src_in_front=True)
+        out.bbox = None if is_empty(plan.start) else _bbox(out)
+        return out
+    if piece is not None:
+        rect = tuple(piece.rect)
+        msg = encode(piece, rect, (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)))
+        comm.waitall([comm.isend(msg, root, TAG_GATHER)])
+    return None
+
+
+def _bbox(p: Partial):
+    full = (p.rgba[..., 3] > 0) if p.kind == "color" else (p.count > 0)
+    ys, xs = np.nonzero(full)
+    if ys.size == 0:
+        return None
+    return (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+
+

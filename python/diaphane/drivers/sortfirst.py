@@ -1,0 +1,309 @@
+"""Sort-first (image-parallel) rendering: a console hands out strips or tiles of
+the image to workers that each hold the whole volume.
+
+Rank 0 is the console (:mod:`.console`): it announces each frame's scene to the
+workers, sends them subtasks — rectangles of the image — and assembles what
+they return.  Workers render their rectangle with the single-process renderer
+(so assembled frames equal it exactly) and send it back.  The driver keeps the
+console (its balancer, its estimate of every worker's speed) and the workers'
+volumes for the whole run, so an interactive session balances as a
+benchmark does.
+"""
+
+from __future__ import annotations
+
+import pickle
+import time
+from collections import deque
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from ..errors import ParallelError
+from ..model.camera import Camera
+from ..model.image import Image
+from ..model.scene import Scene
+from ..model.volume import Domain, Volume
+from ..render import render_scene, render_scene_partial, resolve_renderer
+from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
+from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
+from .steps import StepData
+
+__all__ = ["Console", "MODES", "SCHEMES", "SortFirstDriver", "orbit", "render_sort_first"]
+
+
+def volume_domain(source: Any, value_range=None) -> Domain:
+    """The domain of a source every rank holds whole (its value range over all steps)."""
+    if isinstance(source, Volume):
+        return source.domain
+    n = int(getattr(source, "n_steps", 1))
+    if value_range is None:
+        value_range = source.value_range() if n > 1 else source.volume(0).value_range
+    return Domain(source.dims, source.spacing, source.origin, value_range,
+                  getattr(source, "name", None) or getattr(source, "path", None), n)
+
+
+class Worker:
+    """A worker rank: renders the subtasks the console sends until it says pause or stop.
+
+    Test hooks standing in for unequal machines: ``slowdown`` > 1 sleeps
+    ``(slowdown - 1)`` times each render's duration after it; with
+    ``sleep_per_sample`` a subtask takes ``slowdown × (render + sleep_per_sample ×
+    samples)`` (a cost model that dominates the real render, so that
+    measurements on a small shared machine are not drowned by its noise).  ``die_after`` stops
+    answering after that many subtasks (failure handling).
+    """
+
+    def __init__(self, comm, volume_at: Callable[[int], Any], plan: Callable[[list], None], *, slowdown: float = 1.0,
+                 threads: int | None = None, tile: Sequence[int] | None = None, die_after: int | None = None,
+                 sleep_per_sample: float | None = None, renderer: str | None = None) -> None:
+        self.comm, self.volume_at, self.plan = comm, volume_at, plan
+        self.slowdown, self.threads, self.tile = slowdown, threads, tile
+        self.die_after, self.sleep_per_sample, self.renderer = die_after, sleep_per_sample, renderer
+        self.scenes: dict[int, Scene] = {}
+        self.buf = np.empty(CONTROL_BYTES, np.uint8)
+        self.scratch = Scratch()
+        self.sends: deque = deque()
+        self.stats = {"rank": comm.rank, "tasks": 0, "busy": 0.0, "idle": 0.0, "samples": 0}
+        self.dead = False
+        self.stopped = False
+
+    def serve(self) -> dict:
+        """Answer the console until it pauses or stops the run; returns the statistics."""
+        comm = self.comm
+        while not self.dead and not self.stopped:
+            t0 = time.perf_counter()
+            n = comm.irecv(self.buf, 0, TAG_CONTROL).wait()
+            self.stats["idle"] += time.perf_counter() - t0
+            msg = pickle.loads(self.buf[:n].tobytes())
+            op = msg["op"]
+            if op == "frame":
+                self.scenes[msg["id"]] = msg["scene"]
+                self.plan([msg["scene"].time_step] + list(msg["ahead"]))
+                for old in [f for f in self.scenes if f < msg["id"] - 64]:
+                    del self.scenes[old]
+            elif op == "task":
+                if self.die_after is not None and self.stats["tasks"] >= self.die_after:
+                    # stop answering, as a hung or lost worker would (test hook)
+                    self.stats["died"] = True
+                    self.dead = True
+                    break
+                self._task(msg)
+            elif op == "pause":
+                break
+            elif op == "stop":
+                for s in self.sends:
+                    s.wait()
+                payload = np.frombuffer(pickle.dumps(self.stats), np.uint8)
+                head = np.array([-1.0, -1.0, 0.0, 0.0], np.float64).view(np.uint8)
+                comm.isend(np.concatenate([head, payload]), 0, TAG_RESULT).wait()
+                self.stopped = True
+            else:
+                raise ParallelError(f"rank {comm.rank}: unknown control message {op!r}")
+        return self.stats
+
+    def _task(self, msg: dict) -> None:
+        scene = self.scenes[msg["frame"]]
+        t1 = time.perf_counter()
+        part = render_scene_partial(self.volume_at(scene.time_step), scene, rect=msg["rect"],
+                                    threads=self.threads, tile=self.tile, renderer=self.renderer)
+        secs = time.perf_counter() - t1
+        samples = int(part.stats["samples"])
+        if self.sleep_per_sample:
+            # the subtask costs slowdown × (render + sleep_per_sample per sample)
+            time.sleep((self.slowdown - 1.0) * secs + self.slowdown * self.sleep_per_sample * samples)
+            secs = time.perf_counter() - t1
+        elif self.slowdown > 1.0:
+            time.sleep((self.slowdown - 1.0) * secs)
+            secs = time.perf_counter() - t1
+        self.stats["tasks"] += 1
+        self.stats["busy"] += secs
+        self.stats["samples"] += samples
+        while len(self.sends) >= 2:
+            self.sends.popleft().wait()
+        slot = self.stats["tasks"] % 2
+        rect = tuple(part.rect)
+        out = self.scratch.get(("result", slot), PREFIX * 8 + max_message_bytes(rect, part.kind))
+        out[:PREFIX * 8].view(np.float64)[:] = (msg["frame"], msg["task"], secs, samples)
+        encode_piece(part, rect, (msg["frame"], msg["task"]), out[PREFIX * 8:])
+        n_body = encoded_size(out[PREFIX * 8:])
+        self.sends.append(self.comm.isend(out[:PREFIX * 8 + n_body], 0, TAG_RESULT))
+
+
+class SortFirstDriver(Driver):
+    """One rank's part of a sort-first run: the console on rank 0, a worker elsewhere.
+
+    ``division`` is the console's work division (``strips`` or ``tiles``);
+    ``console`` options: scheme, frames_in_flight, tile (subtask size), alpha,
+    balance, worker_timeout (:class:`~.console.Console`).  ``render_tile``
+    is the renderer's task shape; ``renderer`` this rank's backend (or
+    ``{rank: name}``).  The test hooks ``slow``, ``die_after`` (per rank) and
+    ``sleep_per_sample`` stand in for unequal and failing machines.
+    """
+
+    mode = "sort-first"
+
+    def __init__(self, comm, source: Any, *, threads: int | None = None, render_tile: Sequence[int] | None = None,
+                 renderer: str | dict | None = None, slow: dict[int, float] | None = None,
+                 die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
+                 budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
+                 telemetry: Any = None, value_range=None, division: str = "strips", **console: Any) -> None:
+        if comm.rank == 0 and comm.size > 1 and value_range is None and not isinstance(source, Volume):
+            value_range = volume_domain(source).value_range
+        if comm.size > 1:
+            value_range = comm.bcast(value_range, 0)
+        super().__init__(comm, volume_domain(source, value_range), telemetry=telemetry)
+        if isinstance(renderer, dict):
+            renderer = renderer.get(comm.rank, "cpu")
+        self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.threads, self.render_tile = threads, render_tile
+        self.source = source
+        works = comm.size == 1 or comm.rank != 0
+        self.data = StepData(self._whole(source), None, budget=budget, prefetch=prefetch,
+                             read_delay=read_delay) if works else None
+        self._vols: dict[int, Volume] = {}
+        self.console = Console(comm, mode=division, **console) if comm.rank == 0 and comm.size > 1 else None
+        self.worker = None
+        if comm.rank != 0:
+            self.worker = Worker(comm, self._volume_at, self._plan, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads,
+                                 tile=render_tile, die_after=(die_after or {}).get(comm.rank),
+                                 sleep_per_sample=sleep_per_sample, renderer=self.renderer)
+
+    @staticmethod
+    def _whole(source: Any) -> Any:
+        """Memory-map a one-step file instead of reading it into memory."""
+        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+            return source.volume(0)
+        return source
+
+    def _volume_at(self, t: int) -> Volume:
+        v = self._vols.get(t)
+        if v is None:
+            if not self.data.room_for(t):
+                self._drop_volumes()  # the budget holds one step: give the old one back first
+            arr, _, _ = self.data.get(t)
+            v = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
+                                                           name=f"step {t}")
+            self._drop_volumes()  # a new step invalidates the old volume
+            self._vols[t] = v
+        return v
+
+    def _drop_volumes(self) -> None:
+        for old in list(self._vols):
+            del self._vols[old]
+            self.data.release(old)
+
+    def _plan(self, steps: list) -> None:
+        if self.n_steps > 1:
+            self.data.plan(steps)
+
+    def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
+        if self.comm.size == 1:
+            return self._run_alone(source, deliver, encode)
+        if self.worker is not None:
+            if not self.worker.dead:
+                self.worker.serve()
+            return None
+
+        def next_frame(idle: bool):
+            s = pull(source, 0.05 if idle and follow else 0.0)
+            if s is STOP or s is None:
+                return s
+            return self.next_id(), self.resolve(s), source.tag(s), ahead_of(source)
+
+        def done(fid, scene, tag, img, rec):
+            self.emit(self._frame(fid, scene, tag, img, rec, encode), deliver)
+
+        self.console.run(next_frame, done)
+        self.console.pause()
+
+    def _frame(self, fid, scene, tag, img: Image, rec: dict, encode) -> Frame:
+        pieces = None
+        enc_s = 0.0
+        if encode is not None:
+            t0 = time.perf_counter()
+            data = encode(img, scene, tag)
+            enc_s = time.perf_counter() - t0
+            pieces = [Piece((0, 0, scene.width, scene.height), data, enc_s)]
+        workers = self.console.workers
+        shares = [rec["share_pixels"][w] for w in workers]
+        base = {"frame": fid, "mode": self.mode, "ranks": self.comm.size, "time_step": scene.time_step,
+                "shares": shares, "composite": 0.0, "gather": 0.0}
+        records = [dict(base, rank=0, render=0.0, encode=enc_s, samples=0, bytes_sent=0,
+                        response=rec["response"], scheme=self.console.scheme, work_division=self.console.mode)]
+        for w in workers:
+            records.append(dict(base, rank=w, render=rec["seconds"][w], encode=0.0, samples=int(rec["samples"][w]),
+                                bytes_sent=rec["bytes"][w], share=rec["share_pixels"][w], estimate=rec["estimate"][w]))
+        self.records.append(records[0])
+        return Frame(fid, scene, image=img, pieces=pieces, records=records, tag=tag)
+
+    def _run_alone(self, source, deliver, encode) -> None:
+        """One rank: render every frame here (the same images, no console)."""
+        while True:
+            s = pull(source, 0.05)
+            if s is STOP:
+                return
+            if s is None:
+                continue
+            scene, fid = self.resolve(s), self.next_id()
+            self._plan([scene.time_step] + ahead_of(source))
+            t0 = time.perf_counter()
+            img = render_scene(self._volume_at(scene.time_step), scene, threads=self.threads, tile=self.render_tile,
+                               renderer=self.renderer)
+            rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
+                   "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,
+                   "samples": int(img.stats["samples"]), "bytes_sent": 0, "encode": 0.0}
+            pieces = None
+            if encode is not None:
+                t1 = time.perf_counter()
+                pieces = [Piece((0, 0, scene.width, scene.height), encode(img, scene, source.tag(s)), 0.0)]
+                rec["encode"] = pieces[0].encode_seconds = time.perf_counter() - t1
+            self.records.append(rec)
+            self.emit(Frame(fid, scene, image=img, pieces=pieces, records=[rec], tag=source.tag(s)), deliver)
+
+    def histogram(self, bins: int):
+        whole = self._whole(self.source)
+        if self.comm.rank != 0 or not isinstance(whole, Volume):
+            return None
+        lo, hi = self.domain.value_range
+        return whole.native().histogram(lo, hi if hi > lo else lo + 1.0, bins)
+
+    @property
+    def worker_stats(self) -> dict:
+        return self.worker.stats if self.worker is not None else {}
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        if self.console is not None:
+            self.console.stop()
+        elif self.worker is not None and not self.worker.dead and not self.worker.stopped:
+            self.worker.serve()
+        if self.data is not None:
+            self.data.close()
+        super().close()
+
+
+def render_sort_first(comm, volume: Any, scenes: Iterable[Scene], **options: Any) -> list[Image] | dict:
+    """Every rank calls this: rank 0 runs the console and returns the frames in
+    order; workers serve and return their statistics.  With one rank, the frames
+    are rendered locally.  ``options`` go to :class:`SortFirstDriver` (``tile``
+    is the subtask size; ``render_tile`` the renderer's task shape)."""
+    if "mode" in options:  # the console's name for the work division
+        options["division"] = options.pop("mode")
+    driver = SortFirstDriver(comm, volume, **options)
+    try:
+        images = driver.frames(list(scenes))
+    finally:
+        driver.close()
+    if comm.rank == 0:
+        if driver.console is not None:
+            render_sort_first.last_console = driver.console  # type: ignore[attr-defined]
+        return images
+    return driver.worker_stats
+
+
+def orbit(camera: Camera, frames: int, degrees: float = 360.0) -> list[Camera]:
+    """``frames`` cameras turning ``degrees`` about the view-up axis."""
+    return [camera.orbit(degrees * i / frames, 0.0) for i in range(frames)]

@@ -1,0 +1,445 @@
+"""Sort-last (data-parallel) rendering: each rank renders its own brick and the
+partial images are composited in visibility order.
+
+Per frame, on every rank::
+
+    render its brick into the brick's screen rectangle
+    allgather the non-empty rectangles      (everyone derives the same plan)
+    visibility order of the kd-tree for this camera
+    plan = strategy.plan(rects, order, size); piece = execute(plan)
+    gather the pieces on the display rank, apply the colour map, done
+    (or: colour and encode each rank's own piece, and send the bytes)
+
+A rank reads only its brick plus ghost layers, so its memory is about its
+brick.  The driver keeps the kd-tree, the bricks (one per time step in use,
+with their macrocell grids), the scratch buffers and the telemetry from frame
+to frame.  With ``in_flight=2`` the brick of frame k+1 renders on a thread
+while frame k is composited and delivered (the render releases the GIL; the
+compositing waits on the network).  Defaults that depend on the data (the
+transfer function's domain) are reduced across all ranks, never taken from
+one brick.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .. import _native
+from ..composite import Scratch, execute, gather, resolve
+from ..decompose.kdtree import KdTree, grid_split
+from ..errors import SceneError
+from ..model.camera import Camera
+from ..model.image import Image, Partial
+from ..model.scene import Scene
+from ..model.transfer import TransferFunction
+from ..model.volume import Brick, Domain, Volume, grow_box
+from ..render import finish, render_scene_partial, resolve_renderer
+from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .steps import StepData
+
+TAG_PIECE = 31
+
+
+@dataclass
+class Timeline:
+    """Stage intervals of one frame on one rank, in seconds since the frame began."""
+
+    t0: float = field(default_factory=time.perf_counter)
+    events: list[tuple[str, float, float]] = field(default_factory=list)
+
+    def stage(self, name: str):
+        tl = self
+
+        class _Stage:
+            def __enter__(self):
+                self.start = time.perf_counter()
+
+            def __exit__(self, *exc):
+                tl.events.append((name, self.start - tl.t0, time.perf_counter() - tl.t0))
+
+        return _Stage()
+
+    def seconds(self, name: str) -> float:
+        return sum(b - a for n, a, b in self.events if n == name)
+
+
+def source_domain(source: Any) -> tuple[tuple[int, int, int], np.dtype, tuple, tuple]:
+    if isinstance(source, Volume):
+        return source.dims, source.dtype, source.spacing, source.origin
+    return tuple(source.dims), np.dtype(source.dtype), tuple(source.spacing), tuple(source.origin)
+
+
+@dataclass
+class _Rendered:
+    """One rank's brick rendered for one frame."""
+
+    id: int
+    scene: Scene
+    tag: Any
+    part: Partial
+    timeline: Timeline
+    read: tuple[float, float]
+
+
+class SortLastDriver(Driver):
+    """One rank's part of a sort-last run (every rank holds one, for the whole run).
+
+    Parameters
+    ----------
+    comm : a communicator (:mod:`diaphane.transport`)
+    source : a :class:`~diaphane.Volume` (each rank takes a view of its brick) or
+        a source (each rank reads only its brick, of any time step)
+    split : ``"kd"`` (kd-tree, any N) or ``"grid"`` (px·py·pz factorisation)
+    weights : per-rank shares of the voxels (e.g. measured speeds)
+    renderer : this rank's backend (ranks of one run may differ: a mixed
+        CPU/GPU cluster); a dict ``{rank: name}`` gives each rank its own
+    strategy, options : the compositing strategy (``auto`` chooses per frame)
+        and its options (e.g. ``{"k": 4}`` for radix-k)
+    in_flight : 2 renders frame k+1 while frame k is composited
+    sync : a barrier between rendering and compositing, so that the composite
+        time measures compositing alone (for benchmarks; frames are faster without)
+    t, brick : the first time step, and this rank's stored voxels of it when
+        already read (the time-series prefetcher reads ahead)
+    """
+
+    mode = "sort-last"
+
+    def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
+                 renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
+                 strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
+                 t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
+                 value_range: tuple[float, float] | None = None) -> None:
+        self.source, self.split = source, split
+        self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
+        if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
+            renderer = renderer.get(comm.rank, "cpu")
+        #: this rank's backend (None: the scene's)
+        self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.gpu_budget, self.threads = gpu_budget, threads
+        self.strategy, self.options = strategy, dict(options or {})
+        self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
+        self.weights = None if weights is None else list(weights)
+        self.comm = comm
+        self.tree = self._tree(self.weights)
+        self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
+        self._open_data()
+        self.read_seconds = self.read_wait = 0.0
+        if brick is not None:
+            self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin)
+        elif not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+            self._brick_at(t)  # read it now, as a rank's run starts
+        n_steps = 1 if isinstance(source, Volume) else int(getattr(source, "n_steps", 1))
+        if value_range is None:
+            value_range = self._global_range(t)
+        super().__init__(comm, Domain(self.dims, self.spacing, self.origin, value_range,
+                                      getattr(source, "name", None) or getattr(source, "path", None), n_steps),
+                         telemetry=telemetry, root=root)
+        self.scratch = Scratch()
+        self.frame_count = 0
+        self._pool: ThreadPoolExecutor | None = None
+
+    # -- the decomposition and the data ------------------------------------------------
+    def _tree(self, weights) -> KdTree:
+        if self.split == "kd":
+            return KdTree(self.dims, self.comm.size, weights, self.spacing)
+        if self.split == "grid":
+            if weights is not None:
+                raise SceneError("weights apply to the kd-tree split only")
+            return grid_split(self.dims, self.comm.size, self.spacing)
+        raise SceneError(f"unknown split {self.split!r} (kd, grid)")
+
+    def _open_data(self) -> None:
+        self.owned = self.tree.leaves[self.comm.rank]
+        self.stored = grow_box(self.owned, self.dims, shading=True)
+        self._bricks: dict[int, Brick] = {}
+        self.data = None if isinstance(self.source, Volume) else StepData(
+            self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
+
+    def _brick_at(self, t: int) -> Brick:
+        """This rank's brick of time step ``t`` (its macrocells kept while it is in use)."""
+        b = self._bricks.get(t)
+        if b is not None:
+            return b
+        if isinstance(self.source, Volume):
+            b = Brick.of(self.source, self.owned, shading=True)
+        else:
+            if not self.data.room_for(t):
+                self._drop_bricks()  # the budget holds one step: give the old one back first
+            arr, secs, waited = self.data.get(t)
+            self.read_seconds, self.read_wait = secs, waited
+            b = Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin)
+            self._drop_bricks()  # a new step invalidates the old bricks
+        self._bricks[t] = b
+        return b
+
+    def _drop_bricks(self) -> None:
+        for old in list(self._bricks):
+            del self._bricks[old]
+            self.data.release(old)
+
+    def _global_range(self, t: int) -> tuple[float, float]:
+        """Finite min/max over the whole volume (all steps of a series), the same on every rank."""
+        if not isinstance(self.source, Volume) and getattr(self.source, "n_steps", 1) > 1 \
+                and hasattr(self.source, "value_range"):
+            vr = self.source.value_range() if self.comm.rank == 0 else None
+            return tuple(self.comm.bcast(vr, 0))
+        lo, hi, _ = self._brick_at(t).native().value_range()
+        ranges = self.comm.allgather((lo, hi))
+        los = [a for a, _ in ranges if math.isfinite(a)]
+        his = [b for _, b in ranges if math.isfinite(b)]
+        return (min(los), max(his)) if los else (math.nan, math.nan)
+
+    @property
+    def brick(self) -> Brick:
+        """This rank's brick of the most recent time step."""
+        return next(reversed(self._bricks.values())) if self._bricks else self._brick_at(0)
+
+    def value_range(self) -> tuple[float, float]:
+        return self.domain.value_range
+
+    def histogram(self, bins: int):
+        """The whole volume's histogram: every rank counts the voxels it owns."""
+        lo, hi = self.domain.value_range
+        b = self.brick
+        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
+        own = np.asarray(b.array[z0:z1, y0:y1, x0:x1])
+        if own.dtype.kind == "f":
+            own = own[np.isfinite(own)]
+        counts = np.histogram(own, bins, (lo, hi if hi > lo else lo + 1.0))[0] if math.isfinite(lo) else \
+            np.zeros(bins, np.int64)
+        total = np.sum(self.comm.allgather(counts), axis=0)
+        return total if self.comm.rank == self.root else None
+
+    def default_tf(self) -> TransferFunction:
+        return TransferFunction.default_for_range(self.domain.value_range)
+
+    def rebalance(self, frames: int = 3) -> list[float]:
+        """Give faster ranks larger bricks: weights in proportion to each rank's
+        measured speed (voxels of its brick per second of rendering, median of
+        the last ``frames`` frames), a new kd-tree, and each rank reads its new
+        brick.  Every rank calls this together; returns the weights."""
+        recent = [r["render"] for r in self.records[-frames:] if r["render"] > 0]
+        secs = statistics.median(recent) if recent else 0.0
+        vox = float(np.prod([hi - lo for lo, hi in self.owned]))
+        speeds = self.comm.allgather(vox / secs if secs > 0 else 0.0)
+        known = [s for s in speeds if s > 0]
+        if not known:
+            return list(self.weights or [1.0] * self.comm.size)
+        fill = statistics.median(known)
+        w = [s if s > 0 else fill for s in speeds]
+        total = sum(w)
+        if self.split != "kd":
+            raise SceneError("rebalancing needs the kd-tree split")
+        self.weights = [x / total for x in w]
+        self.tree = self._tree(self.weights)
+        if self.data is not None:
+            self.data.close()
+        self._open_data()
+        return self.weights
+
+    # -- frames ---------------------------------------------------------------------------
+    def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
+        comm = self.comm
+        pending: _Rendered | None = None
+        while True:
+            if follow:
+                msg = None
+                if comm.rank == self.root:
+                    s = pull(source, 0.0 if pending is not None else 0.05)
+                    msg = ("stop",) if s is STOP else (s, source.tag(s), ahead_of(source)) if s is not None else None
+                msg = comm.bcast(msg, self.root)
+                s = None if msg is None else STOP if msg == ("stop",) else msg[0]
+                tag, ahead = (msg[1], msg[2]) if isinstance(s, Scene) else (None, [])
+            else:
+                s = source.next()
+                tag = source.tag(s) if isinstance(s, Scene) else None
+                ahead = ahead_of(source)
+                self.agree(s if isinstance(s, Scene) else None)
+            nxt = None
+            if isinstance(s, Scene):
+                if self.data is not None and self.n_steps > 1:
+                    self.data.plan([s.time_step] + ahead)
+                nxt = self._submit(self.resolve(s), tag)
+            if pending is not None:
+                self._finish(pending, deliver, encode)
+                pending = None
+            if nxt is not None:
+                if self.in_flight > 1:
+                    pending = nxt
+                else:
+                    self._finish(nxt, deliver, encode)
+            elif s is STOP:
+                return
+
+    def agree(self, scene: Scene | None, extra: dict | None = None) -> None:
+        strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
+        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
+
+    def _submit(self, scene: Scene, tag: Any) -> _Rendered:
+        fid = self.next_id()
+        if self.in_flight > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="brick-render")
+            fut = self._pool.submit(self._render, scene)
+            return _Rendered(fid, scene, tag, fut, None, (0.0, 0.0))  # type: ignore[arg-type]
+        part, tl, read = self._render(scene)
+        return _Rendered(fid, scene, tag, part, tl, read)
+
+    def _render(self, scene: Scene) -> tuple[Partial, Timeline, float]:
+        tl = Timeline()
+        self.read_seconds = self.read_wait = 0.0
+        with tl.stage("read"):
+            brick = self._brick_at(scene.time_step)
+        read = (self.read_seconds, self.read_wait)
+        with tl.stage("render"):
+            lo, hi = brick.bounds
+            rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
+            if rect[2] > rect[0] and rect[3] > rect[1]:
+                part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
+                                            gpu_budget=self.gpu_budget)
+            else:
+                info = scene.method_info
+                part = Partial(info["name"], info["partial"], (0, 0, 0, 0), scene.size, None,
+                               stats={"samples": 0, "seconds": 0.0})
+        return part, tl, read
+
+    def _finish(self, r: _Rendered, deliver, encode) -> None:
+        """Composite one rendered frame and hand it to the display side."""
+        if r.timeline is None:  # rendered on the thread
+            r.part, r.timeline, r.read = r.part.result()
+        comm, scene, part, tl = self.comm, r.scene, r.part, r.timeline
+        c0 = comm.counters.snapshot()
+        if self.sync:
+            with tl.stage("wait"):
+                comm.barrier()
+        size = scene.size
+        with tl.stage("composite"):
+            rects = [g if g is not None else (0, 0, 0, 0) for g in comm.allgather(part.bbox)]
+            order = self.tree.visibility_order(scene.camera, self.origin)
+            if encode is None:
+                strat = resolve(self.strategy, comm.size, scene.width * scene.height)
+                plan = strat.plan(rects, order, size, root=self.root, **self.options)
+            else:
+                # strips of the whole image, 16-row aligned, one per rank: each rank's piece
+                # of the final image is a band it can compress alone (JPEG MCUs never straddle)
+                strat = resolve("direct-send", comm.size, scene.width * scene.height)
+                plan = strat.plan(rects, order, size, align=16, full=True)
+            piece = execute(comm, plan, part, self.scratch)
+        cc = comm.counters.snapshot()
+        image, pieces, enc_s = None, None, 0.0
+        if encode is None:
+            with tl.stage("gather"):
+                final = gather(comm, plan, piece, scene.method, self.root, self.scratch)
+            if comm.rank == self.root:
+                with tl.stage("finish"):
+                    image = finish(final, scene.transfer_function)
+        else:
+            with tl.stage("encode"):
+                mine = None
+                if piece is not None:
+                    mine = finish(piece, scene.transfer_function)
+                    data = encode(mine, scene, r.tag)
+                else:
+                    data = b""
+            enc_s = tl.seconds("encode")
+            with tl.stage("gather"):
+                pieces = self._gather_pieces(plan, data, enc_s)
+        c1 = comm.counters.snapshot()
+        record = {
+            "frame": r.id, "mode": self.mode, "rank": comm.rank, "ranks": comm.size, "time_step": scene.time_step,
+            "strategy": strat.name, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
+            "composite": tl.seconds("composite"), "sync": tl.seconds("wait"), "gather": tl.seconds("gather"),
+            "encode": enc_s, "wait": c1["wait_seconds"] - c0["wait_seconds"], "total": time.perf_counter() - tl.t0,
+            "bytes_sent": c1["bytes_sent"] - c0["bytes_sent"], "bytes_recv": c1["bytes_recv"] - c0["bytes_recv"],
+            "messages": c1["messages_sent"] - c0["messages_sent"],
+            # of which the compositing itself (before the pieces are gathered)
+            "composite_bytes_sent": cc["bytes_sent"] - c0["bytes_sent"],
+            "composite_bytes_recv": cc["bytes_recv"] - c0["bytes_recv"],
+            "samples": int((part.stats or {}).get("samples", 0)), "active_pixels": part.active_pixels,
+            "rounds": len(plan.rounds), "timeline": list(tl.events), "width": scene.width, "height": scene.height,
+            "renderer": (part.stats or {}).get("renderer", self.renderer or scene.renderer),
+            "brick": [list(b) for b in self.owned],
+            "brick_voxels": int(np.prod([hi - lo for lo, hi in self.owned])),
+        }
+        self.records.append(record)
+        self.frame_count += 1
+        everyone = comm.allgather(record)
+        if comm.rank == self.root:
+            if image is not None:
+                image.stats.update({"sort_last": record, "strategy": strat.name, "ranks": comm.size})
+            self.emit(Frame(r.id, scene, image=image, pieces=pieces, records=everyone, tag=r.tag), deliver)
+
+    def _gather_pieces(self, plan, data: bytes, enc_s: float) -> list[Piece] | None:
+        """Every rank's encoded piece to the display rank (metadata by allgather, bytes point to point)."""
+        comm = self.comm
+        prect = plan.pieces.get(comm.rank, (0, 0, 0, 0))
+        meta = comm.allgather((tuple(prect), len(data), enc_s))
+        if comm.rank != self.root:
+            if data:
+                comm.isend(np.frombuffer(data, np.uint8), self.root, TAG_PIECE).wait()
+            return None
+        out = []
+        for r, (pr, n, secs) in enumerate(meta):
+            if n == 0 or pr[2] <= pr[0] or pr[3] <= pr[1]:
+                continue
+            if r == comm.rank:
+                pdata = data
+            else:
+                buf = np.empty(n, np.uint8)
+                comm.irecv(buf, r, TAG_PIECE).wait()
+                pdata = buf.tobytes()
+            out.append(Piece(tuple(pr), pdata, secs))
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        if self.data is not None:
+            self.data.close()
+        super().close()
+
+    # -- the keyword form (one frame) ------------------------------------------------------
+    def render(self, camera: Camera | None, tf: TransferFunction | None, width: int, height: int, *,
+               strategy: str | None = None, root: int | None = None, threads: int | None = None,
+               options: dict | None = None, sync: bool | None = None, t: int | None = None,
+               **settings: Any) -> Image | None:
+        """Render one frame (every rank together); the image on ``root``, None elsewhere.
+
+        ``settings`` are :class:`~diaphane.Scene` fields (method, step, shading, ...).
+        """
+        if strategy is not None:
+            self.strategy = strategy
+        if options is not None:
+            self.options = dict(options)
+        if root is not None:
+            self.root = root
+        if threads is not None:
+            self.threads = threads
+        if sync is not None:
+            self.sync = bool(sync)
+        scene = Scene(camera, tf, width, height, time_step=t or 0, **settings)
+        return self.frame(scene)
+
+
+#: the name this class had before the drivers (public)
+SortLastRenderer = SortLastDriver
+
+
+def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
+                     height: int, **kwargs: Any) -> Image | None:
+    """One sort-last frame (see :class:`SortLastDriver`); the image on the display rank."""
+    keys = ("split", "weights", "renderer", "gpu_budget")
+    opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
+    t = kwargs.pop("t", 0)
+    with SortLastDriver(comm, source, t=t, **opts) as r:
+        return r.render(camera, tf, width, height, t=t, **kwargs)
+

@@ -1,0 +1,238 @@
+"""``render()``: one frame of a volume, or a rectangle of one, or one brick of one.
+
+Everything goes through :func:`render_scene_partial`: a :class:`~diaphane.Scene`
+(validated when it was made), a target (a whole :class:`~diaphane.Volume` or
+one :class:`~diaphane.Brick`), a rectangle and the backend options.  The
+keyword forms (:func:`render`, :func:`render_partial`) build the scene.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..errors import DataWarning, SceneError
+from ..model.camera import Camera
+from ..model.image import Image, Partial
+from ..model.scene import Scene, crop_arg, shading_arg
+from ..model.transfer import TransferFunction
+from ..model.volume import Brick, Volume
+from .backends import resolve_renderer
+
+#: Task shapes of the renderer: "auto" (the default: long thin tiles along the
+#: screen direction that is nearest in memory), square tiles; scanlines and
+#: single pixels exist to measure what the task size costs
+#: (``task_shape(name, width)``).
+TASK_SHAPES = ("auto", "tile", "scanline", "pixel")
+
+
+def task_shape(name: str, width: int, tile: Sequence[int] = (16, 16)) -> tuple[int, int] | None:
+    if name == "auto":
+        return None
+    if name == "tile":
+        return (int(tile[0]), int(tile[1]))
+    if name == "scanline":
+        return (int(width), 1)
+    if name == "pixel":
+        return (1, 1)
+    raise SceneError(f"unknown task shape {name!r}; choose one of {', '.join(TASK_SHAPES)}")
+
+
+def execution_profile(workers: Sequence[tuple], wall: float) -> dict:
+    """Per render worker: seconds rendering, in task overhead (between its first
+    and last task, not rendering) and waiting (before its first and after its
+    last task); the load imbalance is the spread of the workers' finishing
+    times over the frame's duration."""
+    rows = []
+    for tasks, busy, first, last in workers:
+        span = (last - first) if tasks else 0.0
+        rows.append({"tasks": int(tasks), "render": busy, "overhead": max(span - busy, 0.0),
+                     "waiting": max(wall - span, 0.0)})
+    ends = [w[3] for w in workers if w[0]]
+    imbalance = (max(ends) - min(ends)) / wall if ends and wall > 0 else 0.0
+    return {"wall": wall, "workers": rows, "imbalance": imbalance}
+
+
+def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence[int] | None = None,
+                         threads: int | None = None, tile: Sequence[int] | None = None, skipping: bool = True,
+                         progress: Callable[[int, int], Any] | None = None, renderer: str | None = None,
+                         gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
+    """Render ``target`` (a whole volume or one brick) with ``scene`` into ``rect``.
+
+    The scene's camera and transfer function must be set: for bricks the
+    defaults come from the whole volume (DESIGN §2), so the caller resolves them.
+    ``renderer`` overrides the scene's backend (a rank of a mixed cluster).
+    """
+    if scene.camera is None or scene.transfer_function is None:
+        raise SceneError("render_partial needs a camera and a transfer function (the defaults come from the "
+                         "whole volume)")
+    if rect is not None:
+        rect = tuple(int(v) for v in rect)
+        if len(rect) != 4:
+            raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
+    info = scene.method_info
+    backend = resolve_renderer(renderer if renderer is not None else scene.renderer)
+    from .. import _native
+    out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
+                         scene.transfer_function.native(), rect=rect,
+                         owned=target.owned if isinstance(target, Brick) else None, step=scene.step,
+                         method=info["name"], shading=shading_arg(scene.shading) if info["uses_opacity"] else None,
+                         early_termination=scene.early_termination,
+                         crop=crop_arg(target, scene.crop, scene.crop_space),
+                         tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
+                         skipping=bool(skipping), progress=progress, renderer=backend,
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+    stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
+    stats["renderer"] = backend
+    if "gpu" in out:
+        stats["gpu"] = out["gpu"]
+    stats["profile"] = execution_profile(out["workers"], out["loop_seconds"])
+    return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=scene.size,
+                   bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
+                   stats=stats)
+
+
+def finish(partial: Partial, tf: TransferFunction) -> Image:
+    """Turn a (composited) partial image into an :class:`Image`: projections get
+    their colour map here, once, after the last composite."""
+    if partial.kind == "color":
+        return Image(partial.rgba, None, rect=partial.rect, size=partial.size, bbox=partial.bbox,
+                     method=partial.method, stats=partial.stats)
+    from .. import _native
+    rgba, scalar = _native.finish_projection(partial.method, np.ascontiguousarray(partial.value),
+                                             np.ascontiguousarray(partial.count), tf.native())
+    return Image(rgba, scalar, rect=partial.rect, size=partial.size, bbox=partial.bbox,
+                 method=partial.method, stats=partial.stats)
+
+
+def render_scene(volume: Volume, scene: Scene, **options: Any) -> Image:
+    """Render a whole volume with ``scene`` (its defaults filled in from the
+    volume); ``options`` are the backend options of :func:`render_scene_partial`."""
+    if not isinstance(volume, Volume):
+        raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+    scene = scene.resolved(_DefaultsOf(volume))
+    if volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) and volume.nan_count:
+        volume._nan_warned = True
+        warnings.warn(f"{volume!r} has {volume.nan_count} NaN voxels; samples touching them are "
+                      "transparent", DataWarning, stacklevel=3)
+    return finish(render_scene_partial(volume, scene, **options), scene.transfer_function)
+
+
+class _DefaultsOf:
+    """What :meth:`Scene.resolved` needs of a volume, computing the value range
+    only when the transfer function is left to the default."""
+
+    def __init__(self, volume: Volume) -> None:
+        self.volume = volume
+        self.bounds = volume.bounds
+        self.name = repr(volume)
+
+    @property
+    def value_range(self):
+        return self.volume.value_range
+
+
+def default_transfer_function(volume: Volume) -> TransferFunction:
+    """The default: grayscale semi-transparent ramp over the volume's finite range."""
+    return TransferFunction.default_for_range(volume.value_range, repr(volume))
+
+
+def _scene_of(camera, tf, width, height, **settings) -> Scene:
+    if camera is not None and not isinstance(camera, Camera):
+        raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
+    return Scene(camera, tf, width, height, **settings)
+
+
+def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction, width: int, height: int,
+                   *, step: float = 0.5, method: str = "composite", shading: Any = False,
+                   early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
+                   rect: Sequence[int] | None = None, renderer: str = "cpu", **options: Any) -> Partial:
+    """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
+
+    No transfer function default here: for bricks it must come from the whole
+    volume (DESIGN §2), so the caller passes it.  ``options``: ``threads``,
+    ``tile``, ``skipping``, ``progress``, ``gpu_budget``, ``gpu_format``.
+    """
+    if not isinstance(camera, Camera):
+        raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
+    if not isinstance(tf, TransferFunction):
+        raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
+    scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
+                      early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+    return render_scene_partial(volume, scene, rect=rect, **options)
+
+
+def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | None = None,
+           width: int = 512, height: int = 512, step: float = 0.5, method: str = "composite",
+           shading: Any = False, early_termination: Any = 0.99, *, crop: Any = None,
+           crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
+           tile: Sequence[int] | None = None, skipping: bool = True,
+           progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
+           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None) -> Image:
+    """Render a volume.
+
+    Parameters
+    ----------
+    volume : Volume
+    camera : Camera, optional
+        Defaults to ``Camera.fit(volume, aspect=width / height)``.
+    tf : TransferFunction, optional
+        Defaults to :meth:`TransferFunction.default` over the finite value range.
+    width, height : int
+        Image size in pixels.
+    step : float
+        Lattice step in units of the smallest voxel spacing.
+    method : str
+        ``composite``, ``mip``, ``minip`` or ``average`` (see :func:`method_names`).
+    shading : bool or Shading
+        Blinn–Phong with a headlight (composite only).
+    early_termination : float or None
+        Stop rays at this opacity; ``None`` renders exactly.
+    crop : ((x0, y0, z0), (x1, y1, z1)), optional
+        Closed axis-aligned box limiting what is rendered, in ``crop_space``
+        (``"world"`` or ``"voxel"`` coordinates).
+    rect : (x0, y0, x1, y1), optional
+        Render only this rectangle of the image (the result covers just it).
+    threads : int, optional
+        Render threads (default: all cores).
+    tile : (w, h), optional
+        Task shape; by default one chosen per view (long thin tiles along the
+        screen direction nearest in memory). ``(width, 1)`` scanlines and
+        ``(1, 1)`` pixels exist for measuring.
+    skipping : bool
+        Empty-space skipping (on by default; it never changes the image, and
+        turning it off exists to measure its gain).
+    progress : callable(done, total), optional
+        Called now and then with the number of tiles done.
+    renderer : ``"cpu"``, ``"gpu"`` or ``"auto"``
+        The backend (``auto``: a GPU adapter when one exists).  The GPU renders
+        the same image within the tolerance stated in ``docs/gpu.md``.
+    gpu_budget : int, optional
+        Bytes of GPU memory the volume may use; a larger volume is rendered in
+        bricks that are uploaded, rendered and evicted as needed.
+    gpu_format : str, optional
+        Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    scene : Scene, optional
+        All the settings at once; the keyword settings above are then ignored.
+
+    Returns
+    -------
+    Image
+
+    Examples
+    --------
+    >>> import diaphane
+    >>> vol = diaphane.datasets.marschner_lobb(32)
+    >>> img = diaphane.render(vol, width=64, height=48)
+    >>> img.rgba.shape
+    (48, 64, 4)
+    """
+    if not isinstance(volume, Volume):
+        raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+    if scene is None:
+        scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
+                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+    return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)

@@ -1,0 +1,111 @@
+"""Between the viewer's state and a driver: the source of scenes the render
+thread feeds the driver, and the encoder of the pieces it sends.
+
+The source hands out the latest state's scene — at reduced resolution while
+the view moves (coarse JPEG frames), then once more at full resolution,
+losslessly, when it has been still for ``idle`` seconds (progressive
+refinement) — and advances the time step at the playback rate, looping.
+Each scene is tagged with the control sequence number it reflects and the
+codec its pieces get, so that every rank encoding a piece knows how.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..drivers.base import STOP, Source
+from ..errors import SceneError
+from ..model.image import Image
+from ..model.scene import Scene
+
+
+@dataclass(frozen=True)
+class FrameTag:
+    """What a frame carries besides its scene."""
+
+    seq: int
+    level: int          # 0: coarse (moving), 1: full resolution
+    codec: str
+    quality: int
+
+
+def encode_rgb(rgb: np.ndarray, codec: str, quality: int) -> bytes:
+    """8-bit RGB rows to bytes: JPEG (simplejpeg, 4:2:0), PNG, or raw RGB."""
+    if codec == "jpeg":
+        import simplejpeg
+        return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=int(quality), colorspace="RGB",
+                                      colorsubsampling="420", fastdct=True)
+    if codec == "png":
+        from .. import _native
+        return _native.encode_png(np.ascontiguousarray(rgb), True)
+    if codec == "raw":
+        return np.ascontiguousarray(rgb).tobytes()
+    raise SceneError(f"unknown codec {codec!r}")
+
+
+def encode_piece(image: Image, scene: Scene, tag: FrameTag) -> bytes:
+    """A finished piece over the scene's background, in the tag's codec (the
+    driver's encoder: it runs on the rank that owns the piece)."""
+    return encode_rgb(image.to_uint8(scene.background), tag.codec, tag.quality)
+
+
+class ViewerSource(Source):
+    """The scenes a viewer's state asks for, as the render thread's driver pulls them."""
+
+    def __init__(self, server, idle: float = 0.15) -> None:
+        self.server = server
+        self.idle = idle
+        self.done_version = -1
+        self.refined = True
+        self.last_advance = time.monotonic()
+        self.last_tag: FrameTag | None = None
+        self.playing_from: int | None = None
+
+    def next(self):
+        srv = self.server
+        if srv.stop.is_set():
+            return STOP
+        n_steps = srv.n_steps
+        with srv.lock:
+            st, version = srv.state, srv.version
+            moving = time.monotonic() - srv.last_change < self.idle
+        now = time.monotonic()
+        if st.playing and n_steps > 1 and now - self.last_advance >= 1.0 / st.fps:
+            nxt = st.time + 1
+            if nxt >= n_steps and not st.loop:
+                srv.set_playing(False)
+            elif srv.ready(nxt % n_steps):
+                srv.advance(nxt % n_steps)
+                self.last_advance = now
+                with srv.lock:
+                    st, version = srv.state, srv.version
+            else:
+                srv.stats["stalls"] += 1
+                srv.status(f"playback waits for time step {nxt % n_steps} (cannot keep up at {st.fps:g} frames/s)")
+                self.last_advance = now
+        if version == self.done_version and (self.refined or moving or not st.refine):
+            return None
+        interactive = moving and st.refine
+        scene = st.scene
+        if interactive:
+            s = st.interaction_scale
+            scene = scene.replace(width=max(16, int(round(scene.width * s))),
+                                  height=max(16, int(round(scene.height * s))))
+        codec = st.codec if st.codec != "auto" else ("jpeg" if interactive else "png")
+        self.last_tag = FrameTag(st.seq, 0 if interactive else 1, codec, st.jpeg_quality)
+        self.done_version, self.refined = version, not interactive
+        return scene
+
+    def tag(self, scene: Scene) -> Any:
+        return self.last_tag
+
+    def ahead(self, k: int) -> int | None:
+        st, n = self.server.state, self.server.n_steps
+        if not st.playing or n <= 1:
+            return None
+        t = st.time + k
+        return t % n if st.loop or t < n else None
