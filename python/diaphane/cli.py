@@ -15,6 +15,7 @@ import time
 import warnings
 from typing import Any, Callable, Sequence
 
+from ._optional import require
 from .errors import DiaphaneError, SceneError
 
 
@@ -712,11 +713,7 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
 
 
 def _video_writer(path: str, width: int, height: int, fps: float):
-    try:
-        import imageio_ffmpeg
-    except ImportError:
-        raise SceneError(f"{path}: writing video needs imageio-ffmpeg (pip install imageio-ffmpeg); "
-                         "or give a folder for a PNG sequence") from None
+    imageio_ffmpeg = require("imageio_ffmpeg", f"{path}: writing video (a folder gives PNG frames)")
     import numpy as np
     gen = imageio_ffmpeg.write_frames(path, (width, height), fps=fps, macro_block_size=1)
     gen.send(None)

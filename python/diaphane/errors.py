@@ -49,3 +49,8 @@ class DataWarning(UserWarning):
 
 class GpuUnavailable(DiaphaneError, RuntimeError):
     """No GPU adapter (or device) could be opened; the message says why."""
+
+
+class MissingDependency(DiaphaneError, ImportError):
+    """An optional package is missing; the message names the extra that brings it
+    (``pip install 'diaphane[io]'``)."""

@@ -29,6 +29,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from .._optional import require
 from ..errors import DataWarning, DataError, DataFileNotFound
 from .base import Box, Source, check_box
 
@@ -59,14 +60,8 @@ def warn(message: str) -> None:
 # -- optional packages ---------------------------------------------------
 
 def need(module: str, fmt: str) -> Any:
-    """Import an optional package, or raise ImportError saying how to install it."""
-    import importlib
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:
-        pip = {"nrrd": "pynrrd"}.get(module, module)
-        raise ImportError(f"reading {fmt} files needs the '{pip}' package: pip install {pip} "
-                          f"(or pip install 'diaphane[io]')") from exc
+    """Import an optional package, or raise MissingDependency naming the extra that brings it."""
+    return require(module, f"reading {fmt} files")
 
 
 # -- files -----------------------------------------------------------------

@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from .._optional import require
 from ..errors import DiaphaneError, ParallelError
 
 
@@ -364,7 +365,7 @@ class _MPIRequest:
         self.req, self.nbytes, self.comm = req, nbytes, comm
 
     def wait(self) -> int:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
         st = MPI.Status()
         t0 = time.perf_counter()
         self.req.Wait(st)
@@ -376,7 +377,7 @@ class MPIComm:
     """MPI through mpi4py; pixels travel as raw byte buffers, never pickled."""
 
     def __init__(self, comm: Any = None) -> None:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
         self.MPI = MPI
         self.comm = comm if comm is not None else MPI.COMM_WORLD
         self.rank = self.comm.Get_rank()
@@ -510,7 +511,7 @@ def launched_under_mpi() -> bool:
     if not any(k in os.environ for k in keys):
         return False
     try:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
     except ImportError:
         return False
     return MPI.COMM_WORLD.Get_size() > 1

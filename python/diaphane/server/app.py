@@ -25,6 +25,7 @@ import threading
 import time
 from dataclasses import replace
 
+from .._optional import require
 from ..camera import Camera
 from ..errors import DiaphaneError, SceneError
 from ..render import method_names
@@ -187,7 +188,7 @@ class Server:
         return self.token is None or secrets.compare_digest(request.query.get("token", ""), self.token)
 
     async def handle_static(self, request):
-        from aiohttp import web
+        web = require("aiohttp.web")
         name = request.match_info.get("name") or "index.html"
         path = self._static.get(name)
         if path is None:
@@ -198,7 +199,7 @@ class Server:
                             headers={"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff"})
 
     async def handle_info(self, request):
-        from aiohttp import web
+        web = require("aiohttp.web")
         if not self._authorised(request):
             raise web.HTTPForbidden(text="a valid token is required")
         return web.json_response(self.hello())
@@ -209,7 +210,8 @@ class Server:
         return dict(self.info, type="info", state=st, methods=method_names(), n_steps=self.engine.n_steps)
 
     async def handle_ws(self, request):
-        from aiohttp import WSMsgType, web
+        web = require("aiohttp.web")
+        WSMsgType = web.WSMsgType
         if not self._authorised(request):
             raise web.HTTPForbidden(text="a valid token is required")
         ws = web.WebSocketResponse(max_msg_size=protocol.MAX_MESSAGE * 2, heartbeat=20)
@@ -256,7 +258,7 @@ class Server:
             return
 
     def make_app(self):
-        from aiohttp import web
+        web = require("aiohttp.web")
         app = web.Application(client_max_size=protocol.MAX_MESSAGE)
         app.router.add_get("/ws", self.handle_ws)
         app.router.add_get("/api/info", self.handle_info)
@@ -270,7 +272,7 @@ class Server:
         return f"http://{host}:{self.port}/{q}"
 
     async def run(self, ready: threading.Event | None = None, announce=print) -> None:
-        from aiohttp import web
+        web = require("aiohttp.web")
         self.loop = asyncio.get_running_loop()
         runner = web.AppRunner(self.make_app(), access_log=None)
         await runner.setup()

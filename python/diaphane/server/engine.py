@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from .._optional import require
 from ..camera import Camera
 from ..colormaps import colormap
 from ..errors import SceneError
@@ -60,7 +61,7 @@ class ViewState:
 def encode(rgb: np.ndarray, codec: str, quality: int) -> bytes:
     """8-bit RGB rows to bytes: JPEG (simplejpeg, 4:2:0), PNG, or raw RGB."""
     if codec == "jpeg":
-        import simplejpeg
+        simplejpeg = require("simplejpeg")
         return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=int(quality), colorspace="RGB",
                                       colorsubsampling="420", fastdct=True)
     if codec == "png":
