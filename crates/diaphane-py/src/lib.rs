@@ -4,6 +4,8 @@
 //! the GIL around every heavy call (`py.detach`), and keeps Ctrl-C working by
 //! rendering on a helper thread while this thread polls for signals.
 
+mod hostcpu;
+
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::sync::{mpsc, Arc, Mutex, OnceLock};
@@ -800,6 +802,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(threads_default, m)?)?;
     m.add("TABLE_SIZE", diaphane_core::transfer::DEFAULT_TABLE_SIZE)?;
     m.add_function(wrap_pyfunction!(isa, m)?)?;
+    m.add_function(wrap_pyfunction!(hostcpu::cpu_features, m)?)?;
     m.add_function(wrap_pyfunction!(gpu_info, m)?)?;
     Ok(())
 }
