@@ -15,6 +15,7 @@ import time
 import warnings
 from typing import Any, Callable, Sequence
 
+from . import __version__, doctor
 from ._optional import require
 from .errors import DiaphaneError, SceneError
 
@@ -783,12 +784,14 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "doctor": (doctor.cmd_doctor, "report what this installation can do and how to install what is missing"),
 }
 
 
 def make_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"diaphane {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     r = sub.add_parser("render", help=COMMANDS["render"][1], description=COMMANDS["render"][1])
     add_input_options(r)
@@ -820,6 +823,7 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("--demo-steps", type=_positive_int, default=16, help="steps of --demo time-varying")
     v.add_argument("-q", "--quiet", action="store_true")
     add_render_options(v)
+    doctor.add_options(sub.add_parser("doctor", help=COMMANDS["doctor"][1], description=COMMANDS["doctor"][1]))
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
