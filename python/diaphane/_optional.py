@@ -12,6 +12,7 @@ reports from it, and a test checks it against the wheel's metadata.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from dataclasses import dataclass
 from types import ModuleType
 
@@ -67,6 +68,14 @@ EXTRAS: dict[str, str] = {
 }
 
 
+def installed(module: str) -> bool:
+    """Whether ``module`` can be found (it may still fail to import)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def require(module: str, what: str | None = None) -> ModuleType:
     """Import ``module`` (an entry of :data:`PACKAGES`, or a submodule of one).
 
@@ -89,7 +98,7 @@ def require(module: str, what: str | None = None) -> ModuleType:
         return importlib.import_module(module)
     except ImportError as exc:
         doing = what or entry.purpose
-        if isinstance(exc, ModuleNotFoundError) and exc.name == root:
+        if not installed(root):
             raise MissingDependency(f"{doing} needs the '{entry.package}' package: {entry.install} "
                                     f"(or pip install {entry.package})") from exc
         raise MissingDependency(f"{doing}: '{entry.package}' is installed but does not import ({exc}); "

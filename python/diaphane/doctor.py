@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.metadata
-import importlib.util
 import json
 import os
 import platform
@@ -25,7 +24,7 @@ import sys
 from dataclasses import asdict, dataclass
 from typing import Callable
 
-from ._optional import EXTRAS, PACKAGES
+from ._optional import EXTRAS, PACKAGES, installed
 
 #: how long a probe may wait for a helper program (mpiexec --version, chromium --version)
 TIMEOUT = 20.0
@@ -65,8 +64,7 @@ def _module(module: str) -> Check:
     try:
         mod = importlib.import_module(module)
     except ImportError as exc:
-        missing = isinstance(exc, ModuleNotFoundError) and exc.name == module
-        detail = "not installed" if missing else f"installed but does not import: {exc}"
+        detail = f"installed but does not import: {exc}" if installed(module) else "not installed"
         return Check(entry.package, False, f"{detail} (needed for {entry.purpose})", entry.install)
     return Check(entry.package, True, f"{_version(entry.package, mod)} ({entry.purpose})")
 
@@ -141,7 +139,7 @@ def mpi() -> list[Check]:
     entry = PACKAGES["mpi4py"]
     checks: list[Check] = []
     library = None
-    if importlib.util.find_spec("mpi4py") is None:
+    if not installed("mpi4py"):
         checks.append(Check("mpi4py", False, "not installed: one process with threads only", entry.install))
     else:
         out = subprocess.run([sys.executable, "-c", _MPI_PROBE], capture_output=True, text=True,
@@ -211,7 +209,7 @@ def browser() -> list[Check]:
                             "apt-get install chromium"))
     else:
         checks.append(Check("chromium", True, f"{exe} ({_run([exe, '--version']) or 'version unknown'})"))
-    if importlib.util.find_spec("playwright") is None:
+    if not installed("playwright"):
         checks.append(Check("playwright", False, "not installed (only the viewer's tests need it)",
                             "pip install playwright (it drives the system chromium; no browser download)"))
     else:
