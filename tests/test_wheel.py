@@ -93,13 +93,17 @@ def test_wheel_is_abi3_manylinux_and_holds_the_viewer(wheel):
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
         meta = z.read(f"diaphane-{diaphane.__version__}.dist-info/METADATA").decode()
+        native = z.read("diaphane/_native.abi3.so")
     src = os.path.join(ROOT, "python")
     for folder, _dirs, files in os.walk(os.path.join(src, "diaphane")):
         for f in files:
             if f.endswith((".py", ".js", ".html", ".css", ".svg")):
                 assert os.path.relpath(os.path.join(folder, f), src) in names, f
     assert {f"diaphane/web/{f}" for f in os.listdir(os.path.join(src, "diaphane", "web"))} <= names
-    assert "diaphane/_native.abi3.so" in names
+    dev_native = os.path.join(src, "diaphane", "_native.abi3.so")
+    if os.path.exists(dev_native):  # the wheel links its own module, never packs the development one
+        with open(dev_native, "rb") as fh:
+            assert fh.read() != native
     assert not [n for n in names if "__pycache__" in n or n.startswith("tests/")]
     assert "Requires-Python: >=3.10" in meta
 
@@ -108,7 +112,7 @@ def test_wheel_metadata_extras_match_the_table(wheel):
     with zipfile.ZipFile(wheel) as z:
         meta = z.read(f"diaphane-{diaphane.__version__}.dist-info/METADATA").decode()
     provides = set(re.findall(r"^Provides-Extra: (\S+)$", meta, re.M))
-    assert set(EXTRAS) | {"all"} <= provides and "sim" not in provides
+    assert set(EXTRAS) | {"all"} <= provides
     reqs = re.findall(r"^Requires-Dist: (.+)$", meta, re.M)
 
     def of(extra):
@@ -117,6 +121,7 @@ def test_wheel_metadata_extras_match_the_table(wheel):
         assert entry.package in of(entry.extra), entry
     assert "mpich" in of("mpi")
     assert of("all") == {"diaphane"}
+    # [all] is exactly the extras of the table: one that builds from source (a future [sim]) stays out
     (self_ref,) = [r for r in reqs if "extra == 'all'" in r]
     assert set(re.search(r"\[(.*?)\]", self_ref).group(1).split(",")) == set(EXTRAS)
 
