@@ -13,6 +13,7 @@ import sys
 import warnings
 from typing import Callable, Sequence
 
+from .. import __version__, doctor
 from ..errors import DiaphaneError
 from .animate import cmd_animate
 from .bench import cmd_bench
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "doctor": (doctor.cmd_doctor, "report what this installation can do and how to install what is missing"),
 }
 
 
@@ -33,6 +35,7 @@ def make_parser() -> argparse.ArgumentParser:
     from .options import _Parser, _positive_int, _size, add_input_options, add_render_options, add_series_options
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"diaphane {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     r = sub.add_parser("render", help=COMMANDS["render"][1], description=COMMANDS["render"][1])
     add_input_options(r)
@@ -66,6 +69,7 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("-q", "--quiet", action="store_true")
     add_render_options(v)
     add_series_options(v)
+    doctor.add_options(sub.add_parser("doctor", help=COMMANDS["doctor"][1], description=COMMANDS["doctor"][1]))
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")

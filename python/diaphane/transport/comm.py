@@ -22,6 +22,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from .._optional import require
 from ..errors import DiaphaneError, ParallelError
 
 
@@ -115,7 +116,7 @@ def launched_under_mpi() -> bool:
     if not any(k in os.environ for k in keys):
         return False
     try:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
     except ImportError:
         return False
     return MPI.COMM_WORLD.Get_size() > 1

@@ -7,6 +7,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .._optional import require
 from .comm import Counters
 
 
@@ -15,7 +16,7 @@ class _MPIRequest:
         self.req, self.nbytes, self.comm = req, nbytes, comm
 
     def wait(self) -> int:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
         st = MPI.Status()
         t0 = time.perf_counter()
         self.req.Wait(st)
@@ -27,7 +28,7 @@ class MPIComm:
     """MPI through mpi4py; pixels travel as raw byte buffers, never pickled."""
 
     def __init__(self, comm: Any = None) -> None:
-        from mpi4py import MPI
+        MPI = require("mpi4py.MPI")
         self.MPI = MPI
         self.comm = comm if comm is not None else MPI.COMM_WORLD
         self.rank = self.comm.Get_rank()

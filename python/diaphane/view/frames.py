@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from .._optional import require
 from ..drivers.base import STOP, Source
 from ..errors import SceneError
 from ..model.image import Image
@@ -36,7 +37,7 @@ class FrameTag:
 def encode_rgb(rgb: np.ndarray, codec: str, quality: int) -> bytes:
     """8-bit RGB rows to bytes: JPEG (simplejpeg, 4:2:0), PNG, or raw RGB."""
     if codec == "jpeg":
-        import simplejpeg
+        simplejpeg = require("simplejpeg")
         return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=int(quality), colorspace="RGB",
                                       colorsubsampling="420", fastdct=True)
     if codec == "png":
