@@ -390,3 +390,12 @@ def test_nan_voxels_render_transparent_with_a_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         diaphane.render(vol, width=8, height=8)  # warned once per volume
+
+
+def test_backend_table_matches_the_binding():
+    """One table of backends: Python's rows are the binding's, in the same order."""
+    from diaphane.render.backends import BACKENDS
+    assert list(BACKENDS) == _native.backends()
+    with pytest.raises(SceneError, match="renderer must be one of"):
+        _native.render(small_volume().native(), diaphane.Camera((0, -5, 0)).native(), 8, 8,
+                       diaphane.TransferFunction.default((0, 1)).native(), renderer="tpu")

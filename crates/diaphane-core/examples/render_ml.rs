@@ -6,12 +6,12 @@
 
 use std::time::Instant;
 
-use diaphane_core::camera::{Camera, Projection};
+use diaphane_core::scene::camera::{Camera, Projection};
 use diaphane_core::geom::Vec3;
-use diaphane_core::macrocell::MacrocellGrid;
-use diaphane_core::raycast::{render, Control, Prepared, RenderParams};
-use diaphane_core::transfer::TransferFunction;
-use diaphane_core::volume::{Brick, StridedView};
+use diaphane_core::grid::macrocell::MacrocellGrid;
+use diaphane_core::cpu::{render, Control, Prepared, RenderParams};
+use diaphane_core::scene::transfer::TransferFunction;
+use diaphane_core::grid::volume::{Brick, StridedView};
 
 fn main() {
     let args: Vec<usize> = std::env::args().skip(1).map(|a| a.parse().expect("numbers")).collect();

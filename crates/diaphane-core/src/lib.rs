@@ -3,23 +3,23 @@
 //! Everything here is plain Rust: no Python, no MPI.  The conventions are those
 //! of `shared/DESIGN.md` §2 and are restated where they are implemented:
 //!
-//! * [`camera`]: pixel centres, ray starts and directions;
-//! * [`volume`]: zero-copy strided views over the caller's voxels, bricks with
-//!   ghost layers, ownership of sample points by position;
-//! * [`transfer`]: piecewise-linear transfer functions baked to a table with
-//!   opacity corrected for the step;
-//! * [`macrocell`]: the min/max grid used for empty-space skipping;
-//! * [`raycast`]: the lattice walk and the render-method registry;
-//! * [`image`]: partial images, compositing operators, background, 8-bit and PNG.
+//! * [`scene`]: the camera (pixel centres, ray starts and directions), the
+//!   transfer function baked to a table with opacity corrected for the step,
+//!   the shading coefficients, and the render-method registry;
+//! * [`grid`]: zero-copy strided views over the caller's voxels, bricks with
+//!   ghost layers, ownership of sample points by position, the kd split and
+//!   visibility order of bricks, and the macrocell grid for empty-space skipping;
+//! * [`backend`]: the renderer interface every backend implements;
+//! * [`cpu`]: the CPU ray caster (lattice walk, skipping, sampling, tiles, SIMD);
+//! * [`image`]: partial images, compositing operators, the projections' colour
+//!   map, background, 8-bit, PNG, and sparse run-length coding.
 
-pub mod camera;
+pub mod backend;
+pub mod cpu;
 pub mod error;
 pub mod geom;
+pub mod grid;
 pub mod image;
-pub mod macrocell;
-pub mod raycast;
-pub mod sparse;
-pub mod transfer;
-pub mod volume;
+pub mod scene;
 
 pub use error::{Error, Result};

@@ -18,15 +18,17 @@
 //! completed fence), never when the dispatch returns.
 
 use std::collections::HashMap;
+use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::time::Instant;
 
-use diaphane_core::camera::Camera;
+use diaphane_core::backend::{Control, RenderParams};
+use diaphane_core::grid::kdtree::{self, Leaf};
+use diaphane_core::grid::macrocell::{Classification, MacrocellGrid};
+use diaphane_core::grid::volume::{Brick, Grid, IndexBox, Region, StridedView, Voxel};
 use diaphane_core::image::{PartialData, PartialImage, Rect};
-use diaphane_core::macrocell::{Classification, MacrocellGrid};
-use diaphane_core::raycast::{Method, RenderParams};
-use diaphane_core::transfer::Table;
-use diaphane_core::volume::{Brick, Grid, IndexBox, Region, StridedView, Voxel};
+use diaphane_core::scene::methods::Method;
+use diaphane_core::scene::transfer::Table;
 use thiserror::Error;
 
 const SHADER: &str = include_str!("raycast.wgsl");
@@ -43,6 +45,8 @@ pub enum GpuError {
     Budget { budget: u64, need: u64 },
     #[error("GPU error: {0}")]
     Backend(String),
+    #[error("render cancelled")]
+    Cancelled,
 }
 
 pub type Result<T> = std::result::Result<T, GpuError>;
@@ -368,11 +372,10 @@ struct Resident {
 }
 
 struct GpuBrick {
-    owned: IndexBox,
+    /// the leaf of the core's kd split: owned planes and the splits above them
+    leaf: Leaf,
     stored: IndexBox,
     cells: MacrocellGrid,
-    /// split plane tree position for visibility order: (axis, plane, low child first?) chain
-    path: Vec<(usize, usize, bool)>,
 }
 
 /// GPU state of one volume (or CPU brick): its GPU bricks and what is resident.
@@ -387,46 +390,6 @@ pub struct GpuVolume {
     peak: u64,
     clock: u64,
     stats: GpuStats,
-}
-
-fn split_boxes(
-    owned: IndexBox,
-    dims: [usize; 3],
-    fits: &dyn Fn(&IndexBox) -> bool,
-    path: Vec<(usize, usize, bool)>,
-    out: &mut Vec<(IndexBox, IndexBox, Vec<(usize, usize, bool)>)>,
-) -> Result<()> {
-    let stored = grow(&owned, dims);
-    if fits(&stored) {
-        out.push((owned, stored, path));
-        return Ok(());
-    }
-    let s = owned.size();
-    let axis = (0..3).max_by_key(|&a| s[a]).unwrap_or(0);
-    if s[axis] < 2 {
-        return Err(GpuError::Invalid("a brick of one voxel plane does not fit the GPU limits".into()));
-    }
-    let mid = owned.lo[axis] + s[axis] / 2;
-    let mut lo = owned;
-    lo.hi[axis] = mid;
-    let mut hi = owned;
-    hi.lo[axis] = mid;
-    let mut pl = path.clone();
-    pl.push((axis, mid, true));
-    split_boxes(lo, dims, fits, pl, out)?;
-    let mut ph = path;
-    ph.push((axis, mid, false));
-    split_boxes(hi, dims, fits, ph, out)
-}
-
-/// The stored box of an owned box: ghost layers for shading (1 below, 2 above).
-fn grow(owned: &IndexBox, dims: [usize; 3]) -> IndexBox {
-    let mut b = *owned;
-    for a in 0..3 {
-        b.lo[a] = owned.lo[a].saturating_sub(1);
-        b.hi[a] = (owned.hi[a] + 2).min(dims[a]);
-    }
-    b
 }
 
 impl GpuVolume {
@@ -444,7 +407,6 @@ impl GpuVolume {
             let bytes = (s[0] * s[1] * s[2] * format.bytes()) as u64;
             inside && s.iter().all(|&n| n <= max3d) && budget.map(|m| bytes * 3 <= m).unwrap_or(true)
         };
-        let mut boxes = Vec::new();
         // the data's own owned box; ghost planes beyond the CPU brick's stored box are not there
         let clip = |b: IndexBox| {
             let mut c = b;
@@ -454,17 +416,18 @@ impl GpuVolume {
             }
             c
         };
-        split_boxes(cpu.owned, dims, &|b: &IndexBox| fits(&clip(*b)), Vec::new(), &mut boxes)?;
+        let leaves = kdtree::split_until(cpu.owned, &|b: &IndexBox| fits(&clip(b.grown(dims, true))))
+            .map_err(|_| GpuError::Invalid("a brick of one voxel plane does not fit the GPU limits".into()))?;
         let mut bricks = Vec::new();
-        for (owned, stored, path) in boxes {
-            let stored = clip(stored);
+        for leaf in leaves {
+            let stored = clip(leaf.owned.grown(dims, true));
             let sub = cpu.data.sub(
                 [stored.lo[0] - cpu.stored.lo[0], stored.lo[1] - cpu.stored.lo[1], stored.lo[2] - cpu.stored.lo[2]],
                 stored.size(),
             )
             .map_err(|e| GpuError::Invalid(e.to_string()))?;
             let cells = MacrocellGrid::build(&sub);
-            bricks.push(GpuBrick { owned, stored, cells, path });
+            bricks.push(GpuBrick { leaf, stored, cells });
         }
         let d = cpu.data;
         Ok(GpuVolume {
@@ -621,28 +584,6 @@ impl GpuVolume {
         Ok(())
     }
 
-    fn order(&self, cam: &Camera, grid: &Grid) -> Vec<usize> {
-        let forward = (cam.focal_point - cam.position).normalized();
-        let ortho = matches!(cam.projection, diaphane_core::camera::Projection::Orthographic { .. });
-        let mut idx: Vec<usize> = (0..self.bricks.len()).collect();
-        // compare the split paths: at the first split where two bricks differ, the
-        // child on the eye's side (orthographic: entered first) goes first
-        idx.sort_by(|&a, &b| {
-            let (pa, pb) = (&self.bricks[a].path, &self.bricks[b].path);
-            for (x, y) in pa.iter().zip(pb.iter()) {
-                if x.2 != y.2 {
-                    let (axis, plane) = (x.0, x.1);
-                    let p = grid.plane(axis, plane);
-                    let low_first = if ortho { forward.get(axis) >= 0.0 } else { cam.position.get(axis) < p };
-                    let a_first = x.2 == low_first;
-                    return if a_first { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater };
-                }
-            }
-            std::cmp::Ordering::Equal
-        });
-        idx
-    }
-
     /// Render `cpu` (the data this GpuVolume was planned for) into `params.rect`.
     pub fn render<T: GpuVoxel>(
         &mut self,
@@ -650,6 +591,7 @@ impl GpuVolume {
         cpu: &Brick<'_, T>,
         table: &Table,
         params: &RenderParams,
+        control: &Control,
     ) -> Result<(PartialImage, GpuStats)> {
         let d = cpu.data;
         if self.key.1 != d.shape() || self.key.2 != d.strides() {
@@ -678,7 +620,7 @@ impl GpuVolume {
         self.account(frame_bytes)?;
         let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let result = self.render_passes(gpu, cpu, table, params, &frame, npix, acc_bytes);
+        let result = self.render_passes(gpu, cpu, table, params, &frame, npix, acc_bytes, control);
         let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
         self.used -= frame_bytes;
         if let Some(e) = errors.into_iter().flatten().next() {
@@ -712,9 +654,10 @@ impl GpuVolume {
         cpu: &Brick<'_, T>,
         table: &Table,
         params: &RenderParams,
-        frame: &diaphane_core::camera::RayFrame,
+        frame: &diaphane_core::scene::camera::RayFrame,
         npix: usize,
         acc_bytes: u64,
+        control: &Control,
     ) -> Result<(Vec<f32>, f64, &'static str, usize)> {
         let dev = &gpu.device;
         let method = params.method;
@@ -787,12 +730,16 @@ impl GpuVolume {
             )
         });
         let grid = cpu.grid;
-        let order = self.order(&params.camera, &grid);
+        let leaves: Vec<Leaf> = self.bricks.iter().map(|b| b.leaf.clone()).collect();
+        let order = kdtree::visibility_order(&leaves, &params.camera, &grid);
         let mut passes = 0usize;
         let mut gpu_ns = 0.0f64;
         let mut fence = 0.0f64;
         for &bi in &order {
-            let mut region = Region::owned_voxels(&grid, &self.bricks[bi].owned);
+            if control.cancel.load(Ordering::Relaxed) {
+                return Err(GpuError::Cancelled);
+            }
+            let mut region = Region::owned_voxels(&grid, &self.bricks[bi].leaf.owned);
             if let Some((lo, hi)) = params.crop {
                 let to_voxel = |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - grid.origin[a]) / grid.spacing[a]);
                 region = region.crop(to_voxel(lo), to_voxel(hi));
@@ -893,7 +840,7 @@ fn flags_bytes(cl: &Classification) -> Vec<u8> {
 #[allow(clippy::too_many_arguments)]
 fn uniform_bytes(
     params: &RenderParams,
-    frame: &diaphane_core::camera::RayFrame,
+    frame: &diaphane_core::scene::camera::RayFrame,
     grid: &Grid,
     region: &Region,
     b: &GpuBrick,

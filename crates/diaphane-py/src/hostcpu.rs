@@ -5,7 +5,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 /// The instruction-set extensions the wider tile loops are compiled with
-/// (`raycast/mod.rs`: AVX2 needs avx, avx2, bmi1, bmi2, lzcnt, popcnt; AVX-512
+/// (`cpu/tiles.rs`: AVX2 needs avx, avx2, bmi1, bmi2, lzcnt, popcnt; AVX-512
 /// adds avx512f, avx512vl, avx512dq), each mapped to whether this CPU has it.
 /// Empty on other architectures, where the portable loop runs.
 #[pyfunction]

@@ -50,6 +50,18 @@ pub struct IndexBox {
 }
 
 impl IndexBox {
+    /// The stored box of an owned box: grown by the ghost layers (see
+    /// [`ghost_layers`]), clipped to the domain of `dims` planes.
+    pub fn grown(&self, dims: [usize; 3], shading: bool) -> IndexBox {
+        let (glo, ghi) = ghost_layers(shading);
+        let mut b = *self;
+        for a in 0..3 {
+            b.lo[a] = self.lo[a].saturating_sub(glo);
+            b.hi[a] = (self.hi[a] + ghi).min(dims[a]);
+        }
+        b
+    }
+
     pub fn new(lo: [usize; 3], hi: [usize; 3]) -> Self {
         Self { lo, hi }
     }

@@ -5,7 +5,7 @@
 //! when its alpha is 0 (colour) or its hit count is 0 (scalar).  Compositing
 //! reads the runs directly, so an empty stretch costs nothing to blend.
 
-use crate::image::{over_back_into, over_front_into};
+use crate::image::blend::{over_back_into, over_front_into};
 
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Runs {

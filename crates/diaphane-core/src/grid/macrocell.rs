@@ -9,8 +9,8 @@
 
 use rayon::prelude::*;
 
-use crate::transfer::Table;
-use crate::volume::{StridedView, Voxel};
+use crate::grid::volume::{StridedView, Voxel};
+use crate::scene::transfer::Table;
 
 /// Macrocell edge (voxel cells) for bricks of up to [`SMALL_BRICK`] voxels: finer
 /// cells skip more space in small volumes.

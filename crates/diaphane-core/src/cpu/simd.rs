@@ -15,7 +15,7 @@
 
 use std::arch::x86_64::*;
 
-use crate::transfer::Table;
+use crate::scene::transfer::Table;
 
 /// What the eight-lane batch needs from the render context, as lane constants.
 #[derive(Clone, Copy)]

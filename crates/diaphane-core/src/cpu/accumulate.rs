@@ -1,99 +1,11 @@
-//! The render-method registry.
-//!
-//! A method is an accumulator over the samples of one ray with its own
+//! The per-ray accumulators of the render methods, each with its own
 //! empty-space rule (DESIGN §2): composite skips macrocells whose opacity is
 //! zero over their range; maximum skips cells whose max is not above the ray's
 //! current max, minimum likewise with min; average skips only cells with no
-//! finite voxel.  Every method listed in [`METHODS`] is rendered by the tests.
+//! finite voxel.
 
-use crate::image::PartialKind;
-use crate::transfer::Table;
-
-use super::shading::Shading;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Method {
-    Composite,
-    Maximum,
-    Minimum,
-    Average,
-}
-
-/// How partial images of a method combine (between bricks).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Blend {
-    /// Premultiplied `over`, in visibility order.
-    Over,
-    Max,
-    Min,
-    /// Sum of values and of hit counts.
-    Sum,
-}
-
-#[derive(Debug, Clone, Copy)]
-pub struct MethodInfo {
-    pub method: Method,
-    pub name: &'static str,
-    pub aliases: &'static [&'static str],
-    pub description: &'static str,
-    pub partial: PartialKind,
-    pub blend: Blend,
-    /// Whether the transfer function's opacity and the shading apply per sample.
-    pub uses_opacity: bool,
-}
-
-pub static METHODS: &[MethodInfo] = &[
-    MethodInfo {
-        method: Method::Composite,
-        name: "composite",
-        aliases: &["dvr", "emission-absorption"],
-        description: "front-to-back emission-absorption compositing through the transfer function",
-        partial: PartialKind::Color,
-        blend: Blend::Over,
-        uses_opacity: true,
-    },
-    MethodInfo {
-        method: Method::Maximum,
-        name: "mip",
-        aliases: &["maximum", "max"],
-        description: "maximum intensity projection; the colour map is applied to the projected value",
-        partial: PartialKind::Scalar,
-        blend: Blend::Max,
-        uses_opacity: false,
-    },
-    MethodInfo {
-        method: Method::Minimum,
-        name: "minip",
-        aliases: &["minimum", "min"],
-        description: "minimum intensity projection; the colour map is applied to the projected value",
-        partial: PartialKind::Scalar,
-        blend: Blend::Min,
-        uses_opacity: false,
-    },
-    MethodInfo {
-        method: Method::Average,
-        name: "average",
-        aliases: &["mean", "xray"],
-        description: "mean of the samples along the ray (a radiograph-like projection)",
-        partial: PartialKind::Scalar,
-        blend: Blend::Sum,
-        uses_opacity: false,
-    },
-];
-
-impl Method {
-    pub fn info(self) -> &'static MethodInfo {
-        METHODS.iter().find(|m| m.method == self).expect("every method is registered")
-    }
-
-    pub fn from_name(name: &str) -> Option<Method> {
-        let n = name.trim().to_ascii_lowercase();
-        METHODS
-            .iter()
-            .find(|m| m.name == n || m.aliases.contains(&n.as_str()))
-            .map(|m| m.method)
-    }
-}
+use crate::scene::shading::Shading;
+use crate::scene::transfer::Table;
 
 /// One macrocell as seen by the walk.
 #[derive(Clone, Copy)]
@@ -107,7 +19,7 @@ pub(crate) struct Cell {
 /// The per-ray accumulator of a method.
 pub(crate) trait Accumulate {
     /// [`Self::skip`] looks at the cell's transparency alone (the walk may then
-    /// use [`crate::macrocell::Classification::climb`]).
+    /// use [`crate::grid::macrocell::Classification::climb`]).
     const SKIPS_TRANSPARENT: bool = false;
     /// May the walk skip every sample of this macrocell?
     fn skip(&self, cell: Cell) -> bool;
@@ -226,22 +138,5 @@ impl Accumulate for Average {
         self.sum += v as f64;
         self.count += 1;
         false
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn names_and_aliases_resolve() {
-        for m in METHODS {
-            assert_eq!(Method::from_name(m.name), Some(m.method));
-            for a in m.aliases {
-                assert_eq!(Method::from_name(a), Some(m.method));
-            }
-        }
-        assert_eq!(Method::from_name("MIP"), Some(Method::Maximum));
-        assert_eq!(Method::from_name("nope"), None);
     }
 }

@@ -1,0 +1,99 @@
+//! The renderer interface: what every backend (the CPU ray caster here, the
+//! GPU one in `diaphane-gpu`) takes and gives.  The scene that reaches a
+//! renderer is backend-neutral (DESIGN §2): camera, the baked transfer
+//! function, lattice step, method, the brick (owned box, ghost layers, data)
+//! and the image rectangle; nothing CPU-specific is in it.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize};
+
+use crate::grid::macrocell::{Classification, MacrocellGrid};
+use crate::image::Rect;
+use crate::scene::camera::Camera;
+use crate::scene::methods::Method;
+use crate::scene::shading::Shading;
+use crate::scene::transfer::Table;
+
+/// Everything about a frame except the data.
+#[derive(Debug, Clone)]
+pub struct RenderParams {
+    pub camera: Camera,
+    pub width: u32,
+    pub height: u32,
+    /// Part of the image to render (global pixel coordinates).
+    pub rect: Rect,
+    /// Lattice step in units of the smallest voxel spacing.
+    pub step: f64,
+    pub method: Method,
+    pub shading: Option<Shading>,
+    /// Stop a ray once its opacity reaches this; `None` renders exactly.
+    pub early_termination: Option<f32>,
+    /// Closed world-space crop box `(lo, hi)`.
+    pub crop: Option<([f64; 3], [f64; 3])>,
+    /// Task shape in pixels (width, height); `None` picks one per view: strips
+    /// two pixels thick along the screen direction nearest in memory.  `[width, 1]` gives scanlines and `[1, 1]` single pixels,
+    /// for measuring their cost.
+    pub tile: Option<[u32; 2]>,
+    /// Empty-space skipping through the macrocell grid (off only to measure it
+    /// or to show that it changes nothing).
+    pub skipping: bool,
+}
+
+impl RenderParams {
+    pub fn new(camera: Camera, width: u32, height: u32) -> Self {
+        RenderParams {
+            camera,
+            width,
+            height,
+            rect: Rect::new(0, 0, width, height),
+            step: 0.5,
+            method: Method::Composite,
+            shading: None,
+            early_termination: Some(0.99),
+            crop: None,
+            tile: None,
+            skipping: true,
+        }
+    }
+}
+
+/// Cancellation and progress shared with the caller.
+#[derive(Debug, Default)]
+pub struct Control {
+    pub cancel: AtomicBool,
+    pub tiles_done: AtomicUsize,
+    pub tiles_total: AtomicUsize,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RenderStats {
+    /// Samples interpolated (including transparent ones, excluding skipped space).
+    pub samples: u64,
+    /// Rays that intersected the owned region.
+    pub rays: u64,
+    pub tiles: u64,
+    /// Wall time of the tile loop, nanoseconds.
+    pub wall_ns: u64,
+    /// Execution profile, one entry per render worker.
+    pub workers: Vec<WorkerProfile>,
+}
+
+/// What one render worker did during a frame (times in nanoseconds from the
+/// start of the tile loop).  Between its first and last task a worker is either
+/// rendering (`busy_ns`) or fetching its next task; before the first and after
+/// the last it waits.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WorkerProfile {
+    pub tasks: u64,
+    pub busy_ns: u64,
+    pub first_ns: u64,
+    pub last_ns: u64,
+}
+
+/// Per-brick state that does not depend on the camera: the macrocell grid and
+/// the transfer function classification it was last given.
+pub struct Prepared<'a> {
+    pub cells: &'a MacrocellGrid,
+    pub table: &'a Table,
+    /// `cells` classified against `table` (see [`MacrocellGrid::classify`]).
+    pub classes: &'a Classification,
+}

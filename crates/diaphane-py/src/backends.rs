@@ -1,0 +1,164 @@
+//! `render`: the scene from Python's arguments, then one table of backends.
+//!
+//! Every backend takes the same backend-neutral request (the handle's brick,
+//! the baked table, `RenderParams`, the image rectangle) and returns the same
+//! partial image and statistics as a dict; Python's `render/backends.py`
+//! table names the same rows (`backends()` lists them, and a test checks the
+//! two agree).  A long render of any backend can be stopped with Ctrl-C.
+
+use std::time::Instant;
+
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use diaphane_core::backend::{Control, Prepared, RenderParams};
+use diaphane_core::cpu;
+use diaphane_core::grid::volume::{Brick, IndexBox};
+use diaphane_core::image::Rect;
+use diaphane_core::scene::shading::Shading;
+use diaphane_core::scene::transfer::Table;
+use diaphane_core::Error;
+
+use crate::args::{camera_of, method_of, rect_of, table_of, CameraArg, TfArg};
+use crate::gpu;
+use crate::handle::{with_view, VolumeHandle};
+use crate::images::partial_dict;
+use crate::run::{pool, run_interruptible};
+use crate::{to_py, SceneError};
+
+/// One render request, as every backend receives it.
+pub(crate) struct Request<'a, 'py> {
+    pub volume: &'a VolumeHandle,
+    pub owned: IndexBox,
+    pub table: &'a Table,
+    pub params: &'a RenderParams,
+    pub threads: Option<usize>,
+    pub progress: Option<&'a Bound<'py, PyAny>>,
+    pub gpu_budget: Option<u64>,
+    pub gpu_format: Option<&'a str>,
+}
+
+type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
+
+/// A row of the backend table.
+pub(crate) struct Backend {
+    pub name: &'static str,
+    pub render: RenderFn,
+}
+
+pub(crate) static BACKENDS: &[Backend] = &[
+    Backend { name: "cpu", render: render_cpu },
+    Backend { name: "gpu", render: gpu::render },
+];
+
+/// The names of the backends, in table order.
+#[pyfunction]
+pub(crate) fn backends() -> Vec<&'static str> {
+    BACKENDS.iter().map(|b| b.name).collect()
+}
+
+/// Render the handle's brick (or the whole volume) into a rectangle of the image.
+///
+/// Returns a dict with `rect`, `kind` ("color" or "scalar"), the pixel arrays
+/// (`rgba` H×W×4 premultiplied, or `value` and `count` H×W), `bbox` of the
+/// non-empty pixels (or None), `samples`, `rays` and `seconds`.
+#[pyfunction]
+#[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
+    method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn render<'py>(
+    py: Python<'py>,
+    volume: &VolumeHandle,
+    camera: CameraArg,
+    width: u32,
+    height: u32,
+    tf: TfArg,
+    rect: Option<(u32, u32, u32, u32)>,
+    owned: Option<((usize, usize), (usize, usize), (usize, usize))>,
+    step: f64,
+    method: &str,
+    shading: Option<(f32, f32, f32, f32)>,
+    early_termination: Option<f32>,
+    crop: Option<((f64, f64, f64), (f64, f64, f64))>,
+    tile: Option<(u32, u32)>,
+    threads: Option<usize>,
+    table_size: usize,
+    skipping: bool,
+    progress: Option<Bound<'py, PyAny>>,
+    renderer: &str,
+    gpu_budget: Option<u64>,
+    gpu_format: Option<&str>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
+        SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
+    })?;
+    let cam = camera_of(&camera)?;
+    let method = method_of(method)?;
+    if !(step > 0.0 && step.is_finite()) {
+        return Err(SceneError::new_err(format!("step must be a positive number of voxel spacings, got {step}")));
+    }
+    let table = table_of(&tf, table_size, step)?;
+    let mut params = RenderParams::new(cam, width, height);
+    params.rect = rect.map(rect_of).unwrap_or(Rect::new(0, 0, width, height));
+    params.step = step;
+    params.method = method;
+    params.shading = shading.map(|s| Shading { ambient: s.0, diffuse: s.1, specular: s.2, shininess: s.3 });
+    params.early_termination = early_termination;
+    params.crop = crop.map(|(lo, hi)| ([lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]));
+    params.tile = tile.map(|t| [t.0, t.1]);
+    params.skipping = skipping;
+    let owned = match owned {
+        Some(((x0, x1), (y0, y1), (z0, z1))) => IndexBox::new([x0, y0, z0], [x1, y1, z1]),
+        None => {
+            let s = volume.stored_lo;
+            IndexBox::new(s, [s[0] + volume.shape[0], s[1] + volume.shape[1], s[2] + volume.shape[2]])
+        }
+    };
+    let request = Request {
+        volume,
+        owned,
+        table: &table,
+        params: &params,
+        threads,
+        progress: progress.as_ref(),
+        gpu_budget,
+        gpu_format,
+    };
+    (backend.render)(py, &request)
+}
+
+/// The CPU ray caster on a render pool.
+fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'py, PyDict>> {
+    let pool = pool(req.threads)?;
+    let control = Control::default();
+    let start = Instant::now();
+    let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
+    let cells_ready = volume.cells.get().is_some();
+    let work = || -> Result<_, Error> {
+        let (classes, classified) = volume.classification(table);
+        let prep = Prepared { cells: volume.cells(), table, classes: &classes };
+        with_view!(volume, v => {
+            let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
+            cpu::render(&brick, &prep, params, &control).map(|r| (r, classified))
+        })
+    };
+    let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;
+    let seconds = start.elapsed().as_secs_f64();
+    let ((image, stats), classified) = result.map_err(to_py)?;
+    let d = partial_dict(py, image)?;
+    d.set_item("samples", stats.samples)?;
+    d.set_item("rays", stats.rays)?;
+    d.set_item("tiles", stats.tiles)?;
+    let prof: Vec<(u64, f64, f64, f64)> = stats
+        .workers
+        .iter()
+        .map(|w| (w.tasks, w.busy_ns as f64 * 1e-9, w.first_ns as f64 * 1e-9, w.last_ns as f64 * 1e-9))
+        .collect();
+    d.set_item("workers", prof)?;
+    d.set_item("loop_seconds", stats.wall_ns as f64 * 1e-9)?;
+    d.set_item("seconds", seconds)?;
+    d.set_item("built_macrocells", !cells_ready)?;
+    d.set_item("classified", classified)?;
+    Ok(d)
+}
