@@ -84,6 +84,17 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _slow(text: str) -> dict[int, float]:
+    try:
+        rank, factor = text.split(":")
+        r, f = int(rank), float(factor)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--slow must look like RANK:FACTOR (e.g. 2:3), got {text!r}")
+    if r < 1 or not (math.isfinite(f) and f >= 1.0):
+        raise argparse.ArgumentTypeError(f"--slow needs a worker rank >= 1 and a factor >= 1, got {text!r}")
+    return {r: f}
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -164,6 +175,8 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=("strips", "tiles"), default="strips", help="sort-first work division")
     g.add_argument("--subtask", type=_size, default=(64, 64), metavar="WxH", help="sort-first tile size")
     g.add_argument("--alpha", type=float, default=0.9, help="sort-first balancing: forgetting factor")
+    g.add_argument("--slow", type=_slow, default=None, metavar="RANK:FACTOR",
+                   help="experiments: sort-first worker RANK takes FACTOR times as long per subtask")
     g.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank: stage seconds, "
                    "samples, bytes, and the mode's state (strip shares, brick, group)")
 
@@ -348,7 +361,7 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
     elif kind == "sort-first":
         opts = dict(render_tile=args.tile, renderer=backend if comm.rank else None,
                     scheme=args.scheme, frames_in_flight=args.frames_in_flight or 2, division=args.mode,
-                    tile=args.subtask, alpha=args.alpha)
+                    tile=args.subtask, alpha=args.alpha, slow=getattr(args, "slow", None))
     if hasattr(args, "budget"):
         opts["budget"] = int(args.budget * 2**20)
     if mode == "groups":

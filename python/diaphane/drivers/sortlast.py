@@ -367,6 +367,8 @@ class SortLastDriver(Driver):
             "rounds": len(plan.rounds), "timeline": list(tl.events), "width": scene.width, "height": scene.height,
             "renderer": (part.stats or {}).get("renderer", self.renderer or scene.renderer),
             "brick": [list(b) for b in self.owned],
+            "built_macrocells": bool((part.stats or {}).get("built_macrocells", False)),
+            "classified": bool((part.stats or {}).get("classified", False)),
             "brick_voxels": int(np.prod([hi - lo for lo, hi in self.owned])),
         }
         self.records.append(record)
