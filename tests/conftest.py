@@ -58,3 +58,19 @@ def save_comparison(folder, name, actual_rgba, expected_rgba):
         with open(os.path.join(folder, f"{name}-{label}.png"), "wb") as fh:
             fh.write(png)
     return folder
+
+
+#: the launcher that comes with the mpich wheel, next to the interpreter
+MPIEXEC = os.path.join(os.path.dirname(__import__("sys").executable), "mpiexec")
+
+
+def mpi_missing() -> str | None:
+    """Why the MPI tests cannot run here, or None."""
+    import shutil
+    try:
+        import mpi4py  # noqa: F401
+    except ImportError:
+        return "mpi4py is not installed (pip install mpi4py mpich)"
+    if not os.path.exists(MPIEXEC) and not shutil.which("mpiexec"):
+        return "no mpiexec next to the interpreter (pip install mpich)"
+    return None

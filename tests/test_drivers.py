@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import diaphane
-from diaphane.drivers import MODES, ListSource, STOP, Source, open_driver
+from diaphane.drivers import MODES, STOP, Source, open_driver
 from diaphane.io.series import ArraySeries
 from diaphane.telemetry import FIELDS, JsonlWriter, read_jsonl
 from diaphane.transport import SelfComm, run_threads

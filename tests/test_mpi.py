@@ -14,22 +14,12 @@ import numpy as np
 import pytest
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+from conftest import MPIEXEC, mpi_missing  # noqa: E402
 
 pytestmark = pytest.mark.mpi
 
 
-def _have_mpi() -> str | None:
-    try:
-        import mpi4py  # noqa: F401
-    except ImportError:
-        return "mpi4py is not installed (pip install mpi4py mpich)"
-    if not os.path.exists(MPIEXEC) and not shutil.which("mpiexec"):
-        return "no mpiexec next to the interpreter (pip install mpich)"
-    return None
-
-
-skip = _have_mpi()
+skip = mpi_missing()
 if skip:
     pytestmark = [pytestmark, pytest.mark.skip(reason=skip)]
 

@@ -24,23 +24,13 @@ from diaphane.telemetry import read_jsonl  # noqa: E402
 from diaphane.view import protocol  # noqa: E402
 from diaphane.view.state import viewer_tf  # noqa: E402
 
-MPIEXEC = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+from conftest import MPIEXEC, mpi_missing  # noqa: E402
 
 pytestmark = pytest.mark.mpi
 
 
-def _have_mpi() -> str | None:
-    try:
-        import mpi4py  # noqa: F401
-    except ImportError:
-        return "mpi4py is not installed (pip install mpi4py mpich)"
-    if not os.path.exists(MPIEXEC) and not shutil.which("mpiexec"):
-        return "no mpiexec next to the interpreter (pip install mpich)"
-    return None
-
-
-if _have_mpi():
-    pytestmark = [pytestmark, pytest.mark.skip(reason=_have_mpi())]
+if mpi_missing():
+    pytestmark = [pytestmark, pytest.mark.skip(reason=mpi_missing())]
 
 
 class Served:

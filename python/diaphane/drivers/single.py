@@ -43,21 +43,15 @@ class SingleDriver(Driver):
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.data = StepData(source, None, budget=budget, prefetch=prefetch, read_delay=read_delay)
-        self._vol: tuple[int, Volume] | None = None
 
     def volume_at(self, t: int) -> Volume:
-        if self._vol is not None and self._vol[0] == t:
-            return self._vol[1]
-        if self._vol is not None and not self.data.room_for(t):
-            self.data.release(self._vol[0])  # the budget holds one step: give the old one back first
-            self._vol = None
-        arr, _, _ = self.data.get(t)
-        vol = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                         name=f"step {t}")
-        if self._vol is not None:
-            self.data.release(self._vol[0])
-        self._vol = (t, vol)
-        return vol
+        """The volume of step ``t`` (its macrocell grid kept while it is the current step)."""
+        return self.data.hold(t, self._wrap)
+
+    def _wrap(self, arr, t: int) -> Volume:
+        if isinstance(arr, Volume):
+            return arr
+        return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
 
     def histogram(self, bins: int):
         lo, hi = self.domain.value_range
@@ -65,7 +59,7 @@ class SingleDriver(Driver):
 
     def ready(self, t: int) -> bool:
         """Whether step ``t`` can render without waiting for its data."""
-        return self.data.in_memory or t in self.data.loaded or (self._vol is not None and self._vol[0] == t)
+        return self.data.in_memory or t in self.data.loaded
 
     def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
         while True:
@@ -76,9 +70,9 @@ class SingleDriver(Driver):
                 continue
             scene, fid, tag = self.resolve(s), self.next_id(), source.tag(s)
             t0 = time.perf_counter()
-            read0 = self.data.read_seconds.get(scene.time_step, 0.0) if self._vol is None or \
-                self._vol[0] != scene.time_step else 0.0
+            fresh = self.data.current is None or self.data.current[0] != scene.time_step
             vol = self.volume_at(scene.time_step)
+            read0 = self.data.last_read[0] if fresh else 0.0
             if self.n_steps > 1:
                 self.data.plan([t for t in (source.ahead(k) for k in (1, 2, 3)) if t is not None])
             t1 = time.perf_counter()

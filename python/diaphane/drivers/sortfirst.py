@@ -24,7 +24,7 @@ from ..model.camera import Camera
 from ..model.image import Image
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
-from ..render import render_scene, render_scene_partial, resolve_renderer
+from ..render import render_scene_partial, resolve_renderer
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
@@ -159,11 +159,16 @@ class SortFirstDriver(Driver):
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.threads, self.render_tile = threads, render_tile
         self.source = source
-        works = comm.size == 1 or comm.rank != 0
+        works = comm.size > 1 and comm.rank != 0
         self.data = StepData(self._whole(source), None, budget=budget, prefetch=prefetch,
                              read_delay=read_delay) if works else None
-        self._vols: dict[int, Volume] = {}
         self.console = Console(comm, mode=division, **console) if comm.rank == 0 and comm.size > 1 else None
+        self._alone = None
+        if comm.size == 1:
+            from .single import SingleDriver
+            self._alone = SingleDriver(comm, self._whole(source), threads=threads, tile=render_tile,
+                                       renderer=renderer, budget=budget, prefetch=prefetch, read_delay=read_delay)
+            self._alone.mode = self.mode
         self.worker = None
         if comm.rank != 0:
             self.worker = Worker(comm, self._volume_at, self._plan, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads,
@@ -178,29 +183,20 @@ class SortFirstDriver(Driver):
         return source
 
     def _volume_at(self, t: int) -> Volume:
-        v = self._vols.get(t)
-        if v is None:
-            if not self.data.room_for(t):
-                self._drop_volumes()  # the budget holds one step: give the old one back first
-            arr, _, _ = self.data.get(t)
-            v = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                           name=f"step {t}")
-            self._drop_volumes()  # a new step invalidates the old volume
-            self._vols[t] = v
-        return v
+        return self.data.hold(t, self._wrap)
 
-    def _drop_volumes(self) -> None:
-        for old in list(self._vols):
-            del self._vols[old]
-            self.data.release(old)
+    def _wrap(self, arr, t: int) -> Volume:
+        if isinstance(arr, Volume):
+            return arr
+        return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
 
     def _plan(self, steps: list) -> None:
         if self.n_steps > 1:
             self.data.plan(steps)
 
     def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
-        if self.comm.size == 1:
-            return self._run_alone(source, deliver, encode)
+        if self.comm.size == 1:  # one rank: the single-process driver renders every frame
+            return self._alone.run(source, lambda fr: self.emit(fr, deliver), encode=encode, follow=follow)
         if self.worker is not None:
             if not self.worker.dead:
                 self.worker.serve()
@@ -238,30 +234,6 @@ class SortFirstDriver(Driver):
         self.records.append(records[0])
         return Frame(fid, scene, image=img, pieces=pieces, records=records, tag=tag)
 
-    def _run_alone(self, source, deliver, encode) -> None:
-        """One rank: render every frame here (the same images, no console)."""
-        while True:
-            s = pull(source, 0.05)
-            if s is STOP:
-                return
-            if s is None:
-                continue
-            scene, fid = self.resolve(s), self.next_id()
-            self._plan([scene.time_step] + ahead_of(source))
-            t0 = time.perf_counter()
-            img = render_scene(self._volume_at(scene.time_step), scene, threads=self.threads, tile=self.render_tile,
-                               renderer=self.renderer)
-            rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
-                   "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,
-                   "samples": int(img.stats["samples"]), "bytes_sent": 0, "encode": 0.0}
-            pieces = None
-            if encode is not None:
-                t1 = time.perf_counter()
-                pieces = [Piece((0, 0, scene.width, scene.height), encode(img, scene, source.tag(s)), 0.0)]
-                rec["encode"] = pieces[0].encode_seconds = time.perf_counter() - t1
-            self.records.append(rec)
-            self.emit(Frame(fid, scene, image=img, pieces=pieces, records=[rec], tag=source.tag(s)), deliver)
-
     def histogram(self, bins: int):
         whole = self._whole(self.source)
         if self.comm.rank != 0 or not isinstance(whole, Volume):
@@ -282,6 +254,8 @@ class SortFirstDriver(Driver):
             self.worker.serve()
         if self.data is not None:
             self.data.close()
+        if self._alone is not None:
+            self._alone.close()
         super().close()
 
 

@@ -105,8 +105,7 @@ class SortLastDriver(Driver):
     in_flight : 2 renders frame k+1 while frame k is composited
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
-    t, brick : the first time step, and this rank's stored voxels of it when
-        already read (the time-series prefetcher reads ahead)
+    t : the first time step (a one-step file is read when the driver opens)
     """
 
     mode = "sort-last"
@@ -115,7 +114,7 @@ class SortLastDriver(Driver):
                  renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
-                 t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
+                 t: int = 0, telemetry: Any = None, root: int = 0,
                  value_range: tuple[float, float] | None = None) -> None:
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
@@ -132,9 +131,7 @@ class SortLastDriver(Driver):
         self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
-        if brick is not None:
-            self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin)
-        elif not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             self._brick_at(t)  # read it now, as a rank's run starts
         n_steps = 1 if isinstance(source, Volume) else int(getattr(source, "n_steps", 1))
         if value_range is None:
@@ -159,31 +156,23 @@ class SortLastDriver(Driver):
     def _open_data(self) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True)
-        self._bricks: dict[int, Brick] = {}
+        self._brick: Brick | None = None
         self.data = None if isinstance(self.source, Volume) else StepData(
             self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
 
     def _brick_at(self, t: int) -> Brick:
         """This rank's brick of time step ``t`` (its macrocells kept while it is in use)."""
-        b = self._bricks.get(t)
-        if b is not None:
-            return b
-        if isinstance(self.source, Volume):
-            b = Brick.of(self.source, self.owned, shading=True)
-        else:
-            if not self.data.room_for(t):
-                self._drop_bricks()  # the budget holds one step: give the old one back first
-            arr, secs, waited = self.data.get(t)
-            self.read_seconds, self.read_wait = secs, waited
-            b = Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin)
-            self._drop_bricks()  # a new step invalidates the old bricks
-        self._bricks[t] = b
+        if self.data is None:  # a view of an in-memory volume
+            if self._brick is None:
+                self._brick = Brick.of(self.source, self.owned, shading=True)
+            return self._brick
+        fresh = self.data.current is None or self.data.current[0] != t
+        b = self.data.hold(t, self._wrap)
+        self.read_seconds, self.read_wait = self.data.last_read if fresh else (0.0, 0.0)
         return b
 
-    def _drop_bricks(self) -> None:
-        for old in list(self._bricks):
-            del self._bricks[old]
-            self.data.release(old)
+    def _wrap(self, arr, t: int) -> Brick:
+        return Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin)
 
     def _global_range(self, t: int) -> tuple[float, float]:
         """Finite min/max over the whole volume (all steps of a series), the same on every rank."""
@@ -200,7 +189,9 @@ class SortLastDriver(Driver):
     @property
     def brick(self) -> Brick:
         """This rank's brick of the most recent time step."""
-        return next(reversed(self._bricks.values())) if self._bricks else self._brick_at(0)
+        if self.data is not None and self.data.current is not None:
+            return self.data.current[1]
+        return self._brick_at(0)
 
     def value_range(self) -> tuple[float, float]:
         return self.domain.value_range

@@ -85,8 +85,11 @@ class StepData:
         self.loaded: dict[int, np.ndarray] = {}
         self.pinned: dict[int, int] = {}
         self.read_seconds: dict[int, float] = {}
+        #: (seconds the last held step's read took, seconds waited for it)
+        self.last_read = (0.0, 0.0)
         self.planned: list[int] = []
         self.cond = threading.Condition()
+        self.current: tuple[int, Any] | None = None
         self.stopping = False
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
@@ -135,6 +138,24 @@ class StepData:
             if t in self.planned:
                 self.planned.remove(t)
             return self.loaded[t], self.read_seconds.get(t, 0.0), time.perf_counter() - t0
+
+    def hold(self, t: int, wrap: Callable[[Any, int], Any]) -> Any:
+        """Step ``t`` as ``wrap(array, t)`` makes it (a Volume, a Brick: what keeps its
+        macrocell grid), kept as the current step until another is asked for; the
+        previous current step goes back to the budget (first, when the budget
+        holds only one step)."""
+        if self.current is not None and self.current[0] == t:
+            return self.current[1]
+        if self.current is not None and not self.room_for(t):
+            self.release(self.current[0])
+            self.current = None
+        arr, secs, waited = self.get(t)
+        self.last_read = (secs, waited)
+        obj = wrap(arr, t)
+        if self.current is not None:
+            self.release(self.current[0])
+        self.current = (t, obj)
+        return obj
 
     def room_for(self, t: int) -> bool:
         """Whether step ``t`` can be had without giving back a step in use."""
