@@ -42,7 +42,7 @@ def test_doctor_json_agrees_with_the_renderer():
     isa = _native.isa()
     assert cpu["instruction set"].detail.startswith(isa)
     features = _native.cpu_features()
-    # the dispatch rule of raycast::isa(): AVX2 needs avx2 + bmi2, AVX-512 adds f, vl, dq
+    # the dispatch rule of cpu::isa(): AVX2 needs avx2 + bmi2, AVX-512 adds f, vl, dq
     if isa in ("avx2", "avx512"):
         assert features["avx2"] and features["bmi2"]
     if isa == "avx512":
