@@ -10,13 +10,15 @@
 //!   opacity corrected for the step;
 //! * [`macrocell`]: the min/max grid used for empty-space skipping;
 //! * [`raycast`]: the lattice walk and the render-method registry;
-//! * [`image`]: partial images, compositing operators, background, 8-bit and PNG.
+//! * [`image`]: partial images, compositing operators, background, 8-bit and PNG;
+//! * [`mesh`]: cell projection of tetrahedral meshes in visibility order.
 
 pub mod camera;
 pub mod error;
 pub mod geom;
 pub mod image;
 pub mod macrocell;
+pub mod mesh;
 pub mod raycast;
 pub mod sparse;
 pub mod transfer;

@@ -1,0 +1,286 @@
+//! The visibility graph of a frame: which cells must be drawn before which.
+//!
+//! **Faces (MPVO).**  Every ray that crosses a face crosses it the same way
+//! (from the eye's side of its plane; orthographic: against the view
+//! direction), so of two cells sharing a face the one on the eye's side is in
+//! front.  The side is the exact sign of the face's orientation seen from the
+//! eye ([`super::predicates`]), the same geometry the rasteriser decides
+//! coverage by; a face whose plane holds the eye is crossed by no ray and
+//! orders nothing.  For a convex mesh this orders every pair of cells a ray
+//! meets: consecutive cells along a ray share the face it crosses.
+//!
+//! **Gaps (non-convex meshes, holes, overlapping parts).**  A ray that leaves
+//! the mesh and enters it again meets two cells with no shared face between
+//! them.  Those pairs are found exactly, per pixel, as in XMPVO: the boundary
+//! faces are rasterised with the same predicates as the cells, each pixel's
+//! crossings sorted by depth, and every exit followed by an entry gives an
+//! edge `exit cell → entry cell`.  Only the pixels of the frame's rectangle
+//! are looked at, which is all a frame needs: the cells a pixel's ray meets
+//! are then totally ordered along it by a chain of edges, so two cells drawn
+//! at the same time never share a pixel and every valid drawing order gives
+//! every pixel the same sequence of segments (the image is independent of the
+//! number of threads, bit for bit).
+//!
+//! **Cycles.**  Face edges can form cycles (the "in front of" relation of a
+//! non-Delaunay mesh need not be acyclic).  The scheduler notices when cells
+//! remain but none is ready; the strongly connected components of what is
+//! left ([`components`]) are then drawn as units whose segments are sorted per
+//! pixel by depth, which is exact, and the rest of the graph continues.
+
+use std::sync::atomic::AtomicU32;
+
+use rayon::prelude::*;
+
+use super::predicates::{orient2d, sign_det3};
+use super::project::{CellRaster, FaceRaster, View, EXIT_SIGN};
+use super::tetra::{TetMesh, FACES, NONE};
+
+/// The graph of one frame over the cells that may cover a pixel of its rectangle.
+pub(crate) struct Graph {
+    /// Cells whose projection meets the rectangle in front of the eye.
+    pub keep: Vec<bool>,
+    /// Per cell, bit `f`: face `f` is left by rays into a kept neighbour.
+    pub exits: Vec<u8>,
+    /// Edges across gaps, by source cell (CSR).
+    pub gap_start: Vec<u32>,
+    pub gap_to: Vec<u32>,
+    /// Unfinished predecessors per cell.
+    pub indegree: Vec<AtomicU32>,
+    pub sources: Vec<u32>,
+    pub kept: usize,
+    pub face_edges: usize,
+    /// Boundary crossings looked at and the pixels' depth-sorted fragments they gave.
+    pub boundary_fragments: usize,
+}
+
+impl Graph {
+    pub fn build(mesh: &TetMesh, view: &View) -> Graph {
+        let m = mesh.len();
+        let keep: Vec<bool> = (0..m)
+            .into_par_iter()
+            .map(|t| {
+                let cell = CellRaster::new(view, mesh, t);
+                cell.bbox(view).is_some()
+            })
+            .collect();
+        // faces: in-degree from entered faces, successors across left ones
+        let (exits, mut indeg): (Vec<u8>, Vec<u32>) = (0..m)
+            .into_par_iter()
+            .map(|t| {
+                if !keep[t] {
+                    return (0u8, 0u32);
+                }
+                let (mut ex, mut ind) = (0u8, 0u32);
+                for f in 0..4 {
+                    let n = mesh.neighbours[t][f];
+                    if n == NONE || !keep[n as usize] {
+                        continue;
+                    }
+                    let s = facing(mesh, view, t, f);
+                    if s == EXIT_SIGN as i32 {
+                        ex |= 1 << f;
+                    } else if s != 0 {
+                        ind += 1;
+                    }
+                }
+                (ex, ind)
+            })
+            .unzip();
+        let face_edges = exits.par_iter().map(|e| e.count_ones() as usize).sum();
+        let (gap_start, gap_to, boundary_fragments) = if mesh.convex {
+            (Vec::new(), Vec::new(), 0)
+        } else {
+            gap_edges(mesh, view, &keep, &mut indeg)
+        };
+        let sources = (0..m as u32).into_par_iter().filter(|&t| keep[t as usize] && indeg[t as usize] == 0).collect();
+        let kept = keep.par_iter().filter(|&&k| k).count();
+        Graph {
+            keep,
+            exits,
+            gap_start,
+            gap_to,
+            indegree: indeg.into_iter().map(AtomicU32::new).collect(),
+            sources,
+            kept,
+            face_edges,
+            boundary_fragments,
+        }
+    }
+
+    /// Call `f` on each successor of cell `t`.
+    #[inline]
+    pub fn successors(&self, mesh: &TetMesh, t: u32, mut f: impl FnMut(u32)) {
+        let ex = self.exits[t as usize];
+        if ex != 0 {
+            for face in 0..4 {
+                if ex & (1 << face) != 0 {
+                    f(mesh.neighbours[t as usize][face]);
+                }
+            }
+        }
+        if !self.gap_start.is_empty() {
+            let (a, b) = (self.gap_start[t as usize] as usize, self.gap_start[t as usize + 1] as usize);
+            for &s in &self.gap_to[a..b] {
+                f(s);
+            }
+        }
+    }
+
+    pub fn gap_edge_count(&self) -> usize {
+        self.gap_to.len()
+    }
+}
+
+/// Exact sign of face `f` of cell `t` as seen by the rays (`EXIT_SIGN`: rays
+/// leave the cell through it; 0: edge-on).
+fn facing(mesh: &TetMesh, view: &View, t: usize, f: usize) -> i32 {
+    let tv = &mesh.tets[t];
+    let [a, b, c] = FACES[f].map(|k| view.cam[tv[k] as usize]);
+    if view.ortho {
+        orient2d([a[0], a[1]], [b[0], b[1]], [c[0], c[1]]).1
+    } else {
+        sign_det3(a, b, c)
+    }
+}
+
+/// Edges between cells that follow each other along a pixel's ray across
+/// empty space, with the in-degrees they add; returns the CSR arrays and the
+/// number of boundary crossings.
+fn gap_edges(mesh: &TetMesh, view: &View, keep: &[bool], indeg: &mut [u32]) -> (Vec<u32>, Vec<u32>, usize) {
+    // (pixel, depth, 0 = exit / 1 = entry, cell)
+    let mut frags: Vec<(u32, f64, u8, u32)> = mesh
+        .boundary
+        .par_iter()
+        .filter(|(t, _)| keep[*t as usize])
+        .flat_map_iter(|&(t, f)| {
+            let cell = CellRaster::new(view, mesh, t as usize);
+            let mut out = Vec::new();
+            FaceRaster::new(&cell, f as usize).raster(view, |i, depth, exit| {
+                out.push((i as u32, depth, (!exit) as u8, t));
+            });
+            out
+        })
+        .collect();
+    let n_frags = frags.len();
+    frags.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)).then(a.3.cmp(&b.3)));
+    let mut edges: Vec<(u32, u32)> = frags
+        .par_windows(2)
+        .filter_map(|w| {
+            let (x, y) = (w[0], w[1]);
+            (x.0 == y.0 && x.2 == 0 && y.2 == 1 && x.3 != y.3).then_some((x.3, y.3))
+        })
+        .collect();
+    drop(frags);
+    edges.par_sort_unstable();
+    edges.dedup();
+    let mut start = vec![0u32; mesh.len() + 1];
+    for &(a, b) in &edges {
+        start[a as usize + 1] += 1;
+        indeg[b as usize] += 1;
+    }
+    for i in 0..mesh.len() {
+        start[i + 1] += start[i];
+    }
+    let to = edges.into_iter().map(|e| e.1).collect();
+    (start, to, n_frags)
+}
+
+/// Strongly connected components of the subgraph of `nodes` (those for which
+/// `alive` holds), by Tarjan's algorithm without recursion.  Returns the
+/// components in reverse topological order (a component's successors come
+/// before it).
+pub(crate) fn components(
+    nodes: &[u32],
+    alive: impl Fn(u32) -> bool,
+    successors: impl Fn(u32, &mut Vec<u32>),
+    universe: usize,
+) -> Vec<Vec<u32>> {
+    const UNSEEN: u32 = u32::MAX;
+    let mut index = vec![UNSEEN; universe];
+    let mut low = vec![0u32; universe];
+    let mut on_stack = vec![false; universe];
+    let mut stack: Vec<u32> = Vec::new();
+    let mut out = Vec::new();
+    let mut next = 0u32;
+    // the depth-first search's frames: (node, its live successors, next one)
+    let mut frames: Vec<(u32, Vec<u32>, usize)> = Vec::new();
+    for &root in nodes {
+        if index[root as usize] != UNSEEN || !alive(root) {
+            continue;
+        }
+        index[root as usize] = next;
+        low[root as usize] = next;
+        next += 1;
+        stack.push(root);
+        on_stack[root as usize] = true;
+        let mut s = Vec::new();
+        successors(root, &mut s);
+        s.retain(|&w| alive(w));
+        frames.push((root, s, 0));
+        while let Some(top) = frames.last_mut() {
+            let v = top.0;
+            if top.2 < top.1.len() {
+                let w = top.1[top.2];
+                top.2 += 1;
+                if index[w as usize] == UNSEEN {
+                    index[w as usize] = next;
+                    low[w as usize] = next;
+                    next += 1;
+                    stack.push(w);
+                    on_stack[w as usize] = true;
+                    let mut s = Vec::new();
+                    successors(w, &mut s);
+                    s.retain(|&x| alive(x));
+                    frames.push((w, s, 0));
+                } else if on_stack[w as usize] {
+                    low[v as usize] = low[v as usize].min(index[w as usize]);
+                }
+                continue;
+            }
+            frames.pop();
+            if let Some(parent) = frames.last() {
+                low[parent.0 as usize] = low[parent.0 as usize].min(low[v as usize]);
+            }
+            if low[v as usize] == index[v as usize] {
+                let mut comp = Vec::new();
+                loop {
+                    let w = stack.pop().expect("v is on the stack");
+                    on_stack[w as usize] = false;
+                    comp.push(w);
+                    if w == v {
+                        break;
+                    }
+                }
+                out.push(comp);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn components_find_cycles_and_order() {
+        // 0 -> 1 -> 2 -> 0 (a cycle), 2 -> 3, 4 alone, 3 -> 5
+        let succ = |v: u32, out: &mut Vec<u32>| match v {
+            0 => out.push(1),
+            1 => out.push(2),
+            2 => out.extend([0, 3]),
+            3 => out.push(5),
+            _ => {}
+        };
+        let comps = components(&[0, 1, 2, 3, 4, 5], |_| true, succ, 6);
+        let mut big: Vec<Vec<u32>> = comps.iter().filter(|c| c.len() > 1).cloned().collect();
+        big[0].sort();
+        assert_eq!(big, vec![vec![0, 1, 2]]);
+        assert_eq!(comps.len(), 4);
+        let pos = |x: u32| comps.iter().position(|c| c.contains(&x)).unwrap();
+        assert!(pos(5) < pos(3) && pos(3) < pos(0), "reverse topological: {comps:?}");
+        // nodes that are not alive are left out
+        let comps = components(&[0, 1, 2], |v| v != 2, succ, 6);
+        assert!(comps.iter().all(|c| c.len() == 1));
+    }
+}

@@ -1,0 +1,367 @@
+//! Exact integration of one ray segment in the continuous model (DESIGN §6).
+//!
+//! Along a segment of length `L` through a tetrahedron the value is linear,
+//! `v(s) = v0 + (v1 - v0) s / L`.  The transfer function's opacity `α(v)` and
+//! colour `c(v)` are linear between its points (clamped outside its domain),
+//! so the segment splits at the points it crosses into pieces on which
+//! `β = 1 - α` and `c` are linear in `s`.  On a piece of length `ℓ`:
+//!
+//! * the optical depth is closed-form: `τ = -(ℓ/u) · mean(ln β)` with
+//!   `mean(ln β) = (b ln b - a ln a) / (b - a) - 1` over `β ∈ [a, b]`
+//!   (a series when `a ≈ b`), so the transmittance `exp(-τ)` is exact;
+//! * the emitted colour `∫ c κ T ds` (`κ = -ln β / u`, `κ T = -dT/ds`) is by
+//!   parts `c_a - c_b T(ℓ) + c' ∫ T ds`: exact when the colour is constant,
+//!   and otherwise needs only the mean transmittance over the piece, which is
+//!   smooth and monotone: Gauss–Legendre quadrature on sub-pieces of bounded
+//!   optical depth and bounded change of β (error below 1e-6 of the colour's
+//!   change).
+//!
+//! Nothing depends on a sampling step: the result is that of the model up to
+//! that quadrature, whatever the segment's length.
+
+use crate::error::{invalid, Result};
+use crate::transfer::TransferFunction;
+
+/// Most optical depth of one quadrature sub-piece.
+const SUB_DEPTH: f64 = 1.0;
+/// Most that β may change by (as a ratio) over one quadrature sub-piece.
+const BETA_RATIO: f64 = 1.5;
+/// Three-point Gauss–Legendre rule on a unit interval: (offset of the outer
+/// nodes from the centre, their weight), (0, the centre's weight).
+const GL3: [(f64, f64); 2] = [(0.387_298_334_620_741_7, 5.0 / 18.0), (0.0, 8.0 / 18.0)];
+/// The transmittance below which the rest of a segment adds nothing visible.
+const OPAQUE: f64 = 1e-14;
+
+/// The transfer function as the continuous model reads it.
+#[derive(Debug, Clone)]
+pub struct Continuous {
+    /// Piece boundaries in value: the domain's ends and every point inside.
+    knots: Vec<f64>,
+    /// Per piece, `β = 1 - α` and the colour at its two ends (limits from
+    /// inside the piece, so steps in the transfer function stay steps).
+    beta: Vec<[f64; 2]>,
+    color: Vec<[[f64; 3]; 2]>,
+    inv_u: f64,
+}
+
+/// The values of a piecewise-linear function of `points` at the two ends of
+/// `[a, b]`, an interval no point lies strictly inside.
+fn ends<const N: usize>(points: &[(f64, [f64; N])], a: f64, b: f64) -> ([f64; N], [f64; N]) {
+    let first = points[0];
+    let last = points[points.len() - 1];
+    if b <= first.0 {
+        return (first.1, first.1);
+    }
+    if a >= last.0 {
+        return (last.1, last.1);
+    }
+    for w in points.windows(2) {
+        let (p, q) = (w[0], w[1]);
+        if p.0 <= a && b <= q.0 && p.0 < q.0 {
+            let at = |x: f64| {
+                let f = (x - p.0) / (q.0 - p.0);
+                let mut out = [0.0; N];
+                for c in 0..N {
+                    out[c] = p.1[c] * (1.0 - f) + q.1[c] * f;
+                }
+                out
+            };
+            return (at(a), at(b));
+        }
+    }
+    unreachable!("the pieces are cut at every point")
+}
+
+impl Continuous {
+    /// The transfer function with opacity per `unit_distance` world units.
+    pub fn new(tf: &TransferFunction, unit_distance: f64) -> Result<Continuous> {
+        tf.validate()?;
+        if !(unit_distance > 0.0 && unit_distance.is_finite()) {
+            return invalid(format!("unit_distance must be a positive length, got {unit_distance}"));
+        }
+        let (lo, hi) = tf.domain;
+        let mut knots = vec![lo, hi];
+        knots.extend(tf.colors.iter().map(|p| p.0).chain(tf.opacities.iter().map(|p| p.0)).filter(|&v| v > lo && v < hi));
+        knots.sort_by(f64::total_cmp);
+        knots.dedup();
+        let op: Vec<(f64, [f64; 1])> = tf.opacities.iter().map(|&(v, a)| (v, [a as f64])).collect();
+        let col: Vec<(f64, [f64; 3])> =
+            tf.colors.iter().map(|&(v, c)| (v, [c[0] as f64, c[1] as f64, c[2] as f64])).collect();
+        let mut beta = Vec::with_capacity(knots.len() - 1);
+        let mut color = Vec::with_capacity(knots.len() - 1);
+        for w in knots.windows(2) {
+            let (a0, a1) = ends(&op, w[0], w[1]);
+            beta.push([1.0 - a0[0], 1.0 - a1[0]]);
+            let (c0, c1) = ends(&col, w[0], w[1]);
+            color.push([c0, c1]);
+        }
+        Ok(Continuous { knots, beta, color, inv_u: 1.0 / unit_distance })
+    }
+
+    /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
+    #[inline(always)]
+    fn on_piece(&self, i: usize, v: f64) -> (f64, [f64; 3]) {
+        let (k0, k1) = (self.knots[i], self.knots[i + 1]);
+        let f = ((v - k0) / (k1 - k0)).clamp(0.0, 1.0);
+        let [b0, b1] = self.beta[i];
+        let [c0, c1] = self.color[i];
+        (
+            b0 + (b1 - b0) * f,
+            [c0[0] + (c1[0] - c0[0]) * f, c0[1] + (c1[1] - c0[1]) * f, c0[2] + (c1[2] - c0[2]) * f],
+        )
+    }
+
+    /// The piece holding the open value interval between two knots-or-ends.
+    #[inline(always)]
+    fn piece_of(&self, v: f64) -> usize {
+        // knots[i] <= v < knots[i + 1], clamped to the pieces there are
+        let i = self.knots.partition_point(|&k| k <= v);
+        i.saturating_sub(1).min(self.beta.len() - 1)
+    }
+
+    /// Premultiplied colour and opacity of a segment of length `len` whose
+    /// value runs linearly from `v0` to `v1`.
+    pub fn segment(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
+        if !(len > 0.0) {
+            return ([0.0; 3], 0.0);
+        }
+        let mut out = Acc { c: [0.0; 3], t: 1.0 };
+        if v0 == v1 {
+            let (b, c) = self.on_piece(self.piece_of(v0), v0);
+            out.add(piece(len * self.inv_u, b, b, c, c));
+            return out.result();
+        }
+        // knots strictly between v0 and v1, in the order the ray meets them
+        let (a, b) = if v0 < v1 { (v0, v1) } else { (v1, v0) };
+        let i0 = self.knots.partition_point(|&k| k <= a);
+        let i1 = self.knots.partition_point(|&k| k < b);
+        let inv = 1.0 / (v1 - v0);
+        let mut s_prev = 0.0f64;
+        let mut v_prev = v0;
+        let n = i1.saturating_sub(i0);
+        for step in 0..=n {
+            let (s, v) = if step == n {
+                (1.0, v1)
+            } else {
+                let k = if v0 < v1 { self.knots[i0 + step] } else { self.knots[i1 - 1 - step] };
+                ((k - v0) * inv, k)
+            };
+            let l = (s - s_prev) * len;
+            if l > 0.0 {
+                let i = self.piece_of(0.5 * (v_prev + v));
+                let (ba, ca) = self.on_piece(i, v_prev);
+                let (bb, cb) = self.on_piece(i, v);
+                out.add(piece(l * self.inv_u, ba, bb, ca, cb));
+                if out.t < OPAQUE {
+                    break;
+                }
+            }
+            s_prev = s;
+            v_prev = v;
+        }
+        out.result()
+    }
+}
+
+struct Acc {
+    c: [f64; 3],
+    t: f64,
+}
+
+impl Acc {
+    #[inline(always)]
+    fn add(&mut self, (c, t): ([f64; 3], f64)) {
+        for k in 0..3 {
+            self.c[k] += self.t * c[k];
+        }
+        self.t *= t;
+    }
+    fn result(&self) -> ([f64; 3], f64) {
+        (self.c, 1.0 - self.t)
+    }
+}
+
+/// Mean of `ln β` for β running linearly over `[a, b]` (either order), `a, b >= 0`.
+#[inline(always)]
+fn mean_ln(a: f64, b: f64) -> f64 {
+    if a == b {
+        return a.ln();
+    }
+    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
+    if lo == 0.0 {
+        return hi.ln() - 1.0;
+    }
+    let m = 0.5 * (lo + hi);
+    let r = 0.5 * (hi - lo) / m;
+    if r < 1e-2 {
+        // mean of ln(1 + y) over y in [-r, r]: -sum r^2k / (2k (2k + 1))
+        let r2 = r * r;
+        return m.ln() - r2 * (1.0 / 6.0 + r2 * (1.0 / 20.0 + r2 * (1.0 / 42.0 + r2 / 72.0)));
+    }
+    (hi * hi.ln() - lo * lo.ln()) / (hi - lo) - 1.0
+}
+
+/// One piece of optical length `lu = ℓ / u` on which β and the colour are
+/// linear: its emitted colour (for unit incoming transmittance) and its
+/// transmittance.
+fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f64) {
+    let ln_a = ba.ln();
+    let depth = |f: f64| -> f64 {
+        // optical depth from the piece's start to fraction f of it
+        if f <= 0.0 {
+            return 0.0;
+        }
+        let b = ba + (bb - ba) * f;
+        let m = if b == ba { ln_a } else { mean_ln(ba, b) };
+        -(f * lu) * m
+    };
+    let tau = depth(1.0);
+    let t_end = (-tau).exp();
+    if ca == cb {
+        return ([ca[0] * (1.0 - t_end), ca[1] * (1.0 - t_end), ca[2] * (1.0 - t_end)], t_end);
+    }
+    let mean_t = if tau.is_infinite() { 0.0 } else { mean_transmittance(ba, bb, tau, &depth) };
+    let mut c = [0.0; 3];
+    for k in 0..3 {
+        c[k] = ca[k] - cb[k] * t_end + (cb[k] - ca[k]) * mean_t;
+    }
+    (c, t_end)
+}
+
+/// `∫₀¹ exp(-depth(f)) df` by three-point Gauss–Legendre on sub-pieces over
+/// which β changes by at most [`BETA_RATIO`] (so `ln β`'s derivatives stay
+/// small) and whose optical depth is at most [`SUB_DEPTH`]: the error is then
+/// below 1e-6 of the piece's colour change (see the tests).
+fn mean_transmittance(ba: f64, bb: f64, tau: f64, depth: &impl Fn(f64) -> f64) -> f64 {
+    let (lo, hi) = (ba.min(bb), ba.max(bb));
+    let lo_eff = lo.max(hi * 1e-12);
+    let nb = if hi <= lo * BETA_RATIO { 1 } else { (((hi / lo_eff).ln() / BETA_RATIO.ln()).ceil() as usize).clamp(1, 160) };
+    let (b0, b1) = if ba < bb { (ba.max(lo_eff), bb) } else { (ba, bb.max(lo_eff)) };
+    let q = (b1 / b0).powf(1.0 / nb as f64);
+    let mut sum = 0.0;
+    let (mut f_prev, mut d_prev) = (0.0f64, 0.0f64);
+    let mut beta_j = b0;
+    for j in 1..=nb {
+        let (f, d) = if j == nb {
+            (1.0, tau)
+        } else {
+            beta_j *= q;
+            let f = ((beta_j - ba) / (bb - ba)).clamp(f_prev, 1.0);
+            (f, depth(f))
+        };
+        let m = (((d - d_prev) / SUB_DEPTH).ceil() as usize).clamp(1, 4096);
+        let h = (f - f_prev) / m as f64;
+        for i in 0..m {
+            let c = f_prev + (i as f64 + 0.5) * h;
+            let s = GL3[0].1 * ((-depth(c - GL3[0].0 * h)).exp() + (-depth(c + GL3[0].0 * h)).exp())
+                + GL3[1].1 * (-depth(c)).exp();
+            sum += s * h;
+        }
+        if (-d).exp() < OPAQUE {
+            break; // T only falls from here: the rest adds below 1e-14
+        }
+        f_prev = f;
+        d_prev = d;
+    }
+    sum
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tf(opacities: Vec<(f64, f32)>) -> TransferFunction {
+        TransferFunction {
+            colors: vec![(0.0, [0.0, 0.2, 1.0]), (0.5, [1.0, 1.0, 0.0]), (1.0, [1.0, 0.0, 0.0])],
+            opacities,
+            domain: (0.0, 1.0),
+        }
+    }
+
+    /// The model integrated by brute force (midpoint rule, many steps).
+    fn brute(tf: &TransferFunction, u: f64, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
+        let n = 200_000;
+        let ds = len / n as f64;
+        let (mut c, mut t) = ([0.0f64; 3], 1.0f64);
+        for i in 0..n {
+            let v = (v0 + (v1 - v0) * (i as f64 + 0.5) / n as f64).clamp(0.0, 1.0);
+            let (rgb, a) = tf.eval(v);
+            let kappa = -(1.0 - a as f64).ln() / u;
+            let da = 1.0 - (-kappa * ds).exp();
+            for k in 0..3 {
+                c[k] += t * da * rgb[k] as f64;
+            }
+            t *= 1.0 - da;
+        }
+        (c, 1.0 - t)
+    }
+
+    #[test]
+    fn constant_opacity_is_the_step_correction() {
+        let t = tf(vec![(0.0, 0.3), (1.0, 0.3)]);
+        let c = Continuous::new(&t, 0.5).unwrap();
+        for len in [0.01, 0.5, 1.7, 20.0] {
+            let (_, a) = c.segment(0.25, 0.25, len);
+            let want = 1.0 - (1.0 - 0.3f32 as f64).powf(len / 0.5);
+            assert!((a - want).abs() < 1e-14, "{len}: {a} vs {want}");
+        }
+    }
+
+    #[test]
+    fn segments_match_brute_force() {
+        let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
+        let c = Continuous::new(&t, 0.2).unwrap();
+        for &(v0, v1, len) in &[(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0),
+                                 (0.4, 0.4, 0.3), (0.3, 0.6, 4.0)] {
+            let (rgb, a) = c.segment(v0, v1, len);
+            let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
+            assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");
+            for k in 0..3 {
+                assert!((rgb[k] - brgb[k]).abs() < 2e-6, "rgb {v0} {v1} {len}: {rgb:?} vs {brgb:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn splitting_a_segment_changes_nothing() {
+        let t = tf(vec![(0.0, 0.1), (0.45, 0.9), (0.55, 0.9), (1.0, 0.0)]);
+        let c = Continuous::new(&t, 0.1).unwrap();
+        let (v0, v1, len) = (0.05, 0.97, 0.4);
+        let (whole_c, whole_a) = c.segment(v0, v1, len);
+        let f = 0.37;
+        let vm = v0 + (v1 - v0) * f;
+        let (c1, a1) = c.segment(v0, vm, len * f);
+        let (c2, a2) = c.segment(vm, v1, len * (1.0 - f));
+        let a = a1 + (1.0 - a1) * a2;
+        assert!((a - whole_a).abs() < 1e-12);
+        for k in 0..3 {
+            assert!((c1[k] + (1.0 - a1) * c2[k] - whole_c[k]).abs() < 1e-7);
+        }
+    }
+
+    #[test]
+    fn full_opacity_and_steps() {
+        // alpha 1 over a range absorbs everything behind its start
+        let t = tf(vec![(0.0, 0.0), (0.5, 0.0), (0.5, 1.0), (1.0, 1.0)]);
+        let c = Continuous::new(&t, 1.0).unwrap();
+        let (rgb, a) = c.segment(0.2, 0.9, 1.0);
+        assert_eq!(a, 1.0);
+        let (col, _) = t.eval(0.5);
+        for k in 0..3 {
+            assert!((rgb[k] - col[k] as f64).abs() < 1e-6, "{rgb:?} {col:?}");
+        }
+        let (rgb0, a0) = c.segment(0.1, 0.4, 5.0);
+        assert_eq!((rgb0, a0), ([0.0; 3], 0.0));
+    }
+
+    #[test]
+    fn mean_ln_series_meets_the_formula() {
+        // against the midpoint rule on many sub-intervals
+        for &(a, b) in &[(0.5, 0.5 + 1e-9), (0.3, 0.3061), (0.3, 0.3059), (1e-3, 1.0), (0.7, 0.2)] {
+            let n = 100_000;
+            let mid: f64 = (0..n).map(|i| (a + (b - a) * (i as f64 + 0.5) / n as f64).ln()).sum::<f64>() / n as f64;
+            assert!((mean_ln(a, b) - mid).abs() < 1e-8, "{a} {b}: {} vs {mid}", mean_ln(a, b));
+        }
+        assert_eq!(mean_ln(0.0, 0.7), 0.7f64.ln() - 1.0);
+    }
+}

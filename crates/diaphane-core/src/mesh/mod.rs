@@ -1,0 +1,352 @@
+//! Cell projection of unstructured meshes in visibility order.
+//!
+//! ## About this technique
+//!
+//! The mesh is a set of tetrahedra (other cell types are split into
+//! tetrahedra before they get here, consistently across shared faces).  A
+//! frame projects every cell onto the pixels whose rays cross it and
+//! integrates each ray's segment through the cell exactly in the continuous
+//! model (DESIGN §6, [`integrate`]): the value is linear along the segment,
+//! so its front value, back value and length determine its colour and
+//! opacity, with no sampling step.  Segments are composited front to back, so
+//! the cells must be drawn in visibility order: a cell may be drawn once every
+//! cell in front of it along any ray it shares is drawn.  [`graph`] builds
+//! that order as a directed acyclic graph (face adjacency oriented by the eye,
+//! as in MPVO, plus exact per-pixel edges across gaps for non-convex meshes;
+//! cycles are found and drawn by per-pixel sorting); [`parallel`] executes it
+//! on all threads from a ready list.  Coverage is decided with exact
+//! predicates ([`project`]), so a ray through a shared face or edge is
+//! counted once, and the image is the same bit for bit for any number of
+//! threads and for any sub-rectangle rendered alone.
+//!
+//! Methods follow the ray caster's registry: `composite` integrates colour
+//! and opacity; `mip` and `minip` take the maximum and minimum of the linear
+//! field along the ray (the larger or smaller end of each segment); `average`
+//! is the length-weighted mean `∫ v ds / ∫ ds` (the ray caster's mean of
+//! samples as the step goes to zero).  The projections carry a value and a
+//! count per pixel like the ray caster's partial images, so the same finish
+//! step applies.
+
+pub mod integrate;
+mod graph;
+pub mod parallel;
+pub mod predicates;
+mod project;
+pub mod tetra;
+
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+pub use integrate::Continuous;
+pub use parallel::{ThreadProfile, HISTOGRAM_BINS};
+pub use project::Segment;
+pub use tetra::{TetMesh, Values};
+
+use crate::camera::Camera;
+use crate::error::{invalid, Error, Result};
+use crate::image::{PartialData, PartialImage, Rect};
+use crate::raycast::{Control, Method};
+use crate::transfer::TransferFunction;
+use graph::Graph;
+use parallel::{Outcome, Round};
+use project::{CellRaster, View};
+
+/// Everything about a mesh frame except the mesh.
+#[derive(Debug, Clone)]
+pub struct MeshParams {
+    pub camera: Camera,
+    pub width: u32,
+    pub height: u32,
+    pub rect: Rect,
+    pub method: Method,
+    /// World length over which the transfer function's opacity applies.
+    pub unit_distance: f64,
+    /// Stop adding to a pixel once its opacity reaches this; `None`: exact.
+    pub early_termination: Option<f32>,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct MeshStats {
+    pub cells: usize,
+    /// Cells whose projection meets the rectangle in front of the eye.
+    pub kept: usize,
+    pub segments: u64,
+    pub face_edges: usize,
+    pub gap_edges: usize,
+    pub boundary_fragments: usize,
+    /// Strongly connected components of more than one cell, their cells, the largest.
+    pub cycles: usize,
+    pub cycle_cells: usize,
+    pub largest_cycle: usize,
+    /// Graph construction (part of every thread's start-up), nanoseconds.
+    pub setup_ns: u64,
+    pub wall_ns: u64,
+    pub threads: Vec<ThreadProfile>,
+}
+
+/// Per-pixel accumulators of a method, written with relaxed atomics (see
+/// [`parallel`] for why no two threads write one pixel at once).
+enum Accum {
+    Color { px: Vec<AtomicU32>, cont: Continuous, threshold: f32 },
+    Extreme { value: Vec<AtomicU32>, count: Vec<AtomicU32>, max: bool },
+    Average { sum_vl: Vec<AtomicU64>, sum_l: Vec<AtomicU64>, sum_v: Vec<AtomicU64>, count: Vec<AtomicU32> },
+}
+
+fn f32s(n: usize, v: f32) -> Vec<AtomicU32> {
+    (0..n).into_par_iter().map(|_| AtomicU32::new(v.to_bits())).collect()
+}
+
+fn f64s(n: usize) -> Vec<AtomicU64> {
+    (0..n).into_par_iter().map(|_| AtomicU64::new(0f64.to_bits())).collect()
+}
+
+#[inline(always)]
+fn ld(a: &AtomicU32) -> f32 {
+    f32::from_bits(a.load(Ordering::Relaxed))
+}
+
+#[inline(always)]
+fn st(a: &AtomicU32, v: f32) {
+    a.store(v.to_bits(), Ordering::Relaxed)
+}
+
+#[inline(always)]
+fn add64(a: &AtomicU64, v: f64) {
+    a.store((f64::from_bits(a.load(Ordering::Relaxed)) + v).to_bits(), Ordering::Relaxed)
+}
+
+impl Accum {
+    fn new(n: usize, p: &MeshParams, tf: &TransferFunction) -> Result<Accum> {
+        Ok(match p.method {
+            Method::Composite => Accum::Color {
+                px: f32s(4 * n, 0.0),
+                cont: Continuous::new(tf, p.unit_distance)?,
+                threshold: p.early_termination.unwrap_or(f32::INFINITY),
+            },
+            Method::Maximum | Method::Minimum => Accum::Extreme {
+                value: f32s(n, 0.0),
+                count: f32s(n, 0.0),
+                max: p.method == Method::Maximum,
+            },
+            Method::Average => Accum::Average { sum_vl: f64s(n), sum_l: f64s(n), sum_v: f64s(n), count: f32s(n, 0.0) },
+        })
+    }
+
+    /// Add segment `s` behind what pixel `i` holds.
+    #[inline(always)]
+    fn apply(&self, i: usize, s: &Segment) {
+        match self {
+            Accum::Color { px, cont, threshold } => {
+                let a = ld(&px[4 * i + 3]);
+                if a >= *threshold || !(s.length > 0.0) {
+                    return;
+                }
+                let (rgb, alpha) = cont.segment(s.v0, s.v1, s.length);
+                if !(alpha > 0.0) {
+                    return;
+                }
+                let w = 1.0 - a;
+                for k in 0..3 {
+                    st(&px[4 * i + k], ld(&px[4 * i + k]) + w * rgb[k] as f32);
+                }
+                st(&px[4 * i + 3], a + w * alpha as f32);
+            }
+            Accum::Extreme { value, count, max } => {
+                let v = if *max { s.v0.max(s.v1) } else { s.v0.min(s.v1) } as f32;
+                let c = count[i].load(Ordering::Relaxed);
+                let old = ld(&value[i]);
+                st(&value[i], if c == 0 { v } else if *max { old.max(v) } else { old.min(v) });
+                count[i].store(c + 1, Ordering::Relaxed);
+            }
+            Accum::Average { sum_vl, sum_l, sum_v, count } => {
+                let mid = 0.5 * (s.v0 + s.v1);
+                add64(&sum_vl[i], s.length * mid);
+                add64(&sum_l[i], s.length);
+                add64(&sum_v[i], mid);
+                count[i].store(count[i].load(Ordering::Relaxed) + 1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    fn into_image(self, width: u32, height: u32, rect: Rect) -> PartialImage {
+        let data = match self {
+            Accum::Color { px, .. } => PartialData::Color(px.into_par_iter().map(|a| f32::from_bits(a.into_inner())).collect()),
+            Accum::Extreme { value, count, max } => {
+                let count: Vec<u32> = count.into_par_iter().map(|a| a.into_inner()).collect();
+                let empty = if max { f32::NEG_INFINITY } else { f32::INFINITY };
+                let value = value
+                    .into_par_iter()
+                    .zip(count.par_iter())
+                    .map(|(v, &c)| if c == 0 { empty } else { f32::from_bits(v.into_inner()) })
+                    .collect();
+                PartialData::Scalar { value, count }
+            }
+            Accum::Average { sum_vl, sum_l, sum_v, count } => {
+                let count: Vec<u32> = count.into_par_iter().map(|a| a.into_inner()).collect();
+                let value = (0..count.len())
+                    .into_par_iter()
+                    .map(|i| {
+                        let c = count[i];
+                        if c == 0 {
+                            return 0.0;
+                        }
+                        let l = f64::from_bits(sum_l[i].load(Ordering::Relaxed));
+                        let mean = if l > 0.0 {
+                            f64::from_bits(sum_vl[i].load(Ordering::Relaxed)) / l
+                        } else {
+                            f64::from_bits(sum_v[i].load(Ordering::Relaxed)) / c as f64
+                        };
+                        // the value the finish step divides by the count
+                        (mean * c as f64) as f32
+                    })
+                    .collect();
+                PartialData::Scalar { value, count }
+            }
+        };
+        let mut im = PartialImage { width, height, rect, data, bbox: None };
+        im.update_bbox();
+        im
+    }
+}
+
+/// Render `mesh` into `params.rect` of the image.  Runs on the current rayon
+/// pool; `control.cancel` stops it (returns [`Error::Cancelled`]).
+pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, control: &Control) -> Result<(PartialImage, MeshStats)> {
+    let frame = params.camera.frame(params.width, params.height)?;
+    let r = params.rect;
+    if r.is_empty() || r.x1 > params.width || r.y1 > params.height {
+        return invalid(format!(
+            "rect {:?} must be a non-empty part of the {}x{} image",
+            (r.x0, r.y0, r.x1, r.y1),
+            params.width,
+            params.height
+        ));
+    }
+    if !(params.unit_distance > 0.0 && params.unit_distance.is_finite()) {
+        return invalid(format!("unit_distance must be a positive length, got {}", params.unit_distance));
+    }
+    let start = Instant::now();
+    let accum = Accum::new(r.area(), params, tf)?;
+    let view = View::new(mesh, &frame, r);
+    let g = Graph::build(mesh, &view);
+    let mut stats = MeshStats {
+        cells: mesh.len(),
+        kept: g.kept,
+        face_edges: g.face_edges,
+        gap_edges: g.gap_edge_count(),
+        boundary_fragments: g.boundary_fragments,
+        setup_ns: start.elapsed().as_nanos() as u64,
+        ..Default::default()
+    };
+    control.tiles_total.store(g.kept, Ordering::Relaxed);
+    control.tiles_done.store(0, Ordering::Relaxed);
+    let draw_cell = |t: u32| -> u64 {
+        if mesh.has_nan(t as usize) {
+            return 0;
+        }
+        let cell = CellRaster::new(&view, mesh, t as usize);
+        let mut n = 0u64;
+        cell.raster(&view, |i, s| {
+            accum.apply(i, &s);
+            n += 1;
+        });
+        n
+    };
+    let round = Round { sources: &g.sources, indegree: &g.indegree, total: g.kept, start, first_round: true, control };
+    let outcome = parallel::run(&round, &mut stats.threads, draw_cell, |t, f| g.successors(mesh, t, f));
+    match outcome {
+        Outcome::Finished => {}
+        Outcome::Cancelled => return Err(Error::Cancelled),
+        Outcome::Stalled => {
+            draw_cycles(mesh, &view, &g, &accum, start, control, &mut stats)?;
+        }
+    }
+    stats.wall_ns = start.elapsed().as_nanos() as u64;
+    stats.segments = stats.threads.iter().map(|p| p.segments).sum();
+    for p in &mut stats.threads {
+        p.close(stats.wall_ns);
+    }
+    Ok((accum.into_image(params.width, params.height, r), stats))
+}
+
+/// Draw the cells left when the graph stalled: condense the strongly
+/// connected components of what remains, draw a component of several cells
+/// by sorting its segments per pixel, and run the (now acyclic) rest.
+fn draw_cycles(
+    mesh: &TetMesh,
+    view: &View,
+    g: &Graph,
+    accum: &Accum,
+    start: Instant,
+    control: &Control,
+    stats: &mut MeshStats,
+) -> Result<()> {
+    let m = mesh.len();
+    let left = |t: u32| g.keep[t as usize] && g.indegree[t as usize].load(Ordering::Relaxed) > 0;
+    let nodes: Vec<u32> = (0..m as u32).into_par_iter().filter(|&t| left(t)).collect();
+    let comps = graph::components(&nodes, left, |t, out| g.successors(mesh, t, |s| out.push(s)), m);
+    let mut comp_of = vec![u32::MAX; m];
+    for (c, members) in comps.iter().enumerate() {
+        for &t in members {
+            comp_of[t as usize] = c as u32;
+        }
+        if members.len() > 1 {
+            stats.cycles += 1;
+            stats.cycle_cells += members.len();
+            stats.largest_cycle = stats.largest_cycle.max(members.len());
+        }
+    }
+    // the condensation: edges between components, with multiplicity
+    let mut start_of = vec![0u32; comps.len() + 1];
+    let mut to: Vec<u32> = Vec::new();
+    let mut indeg = vec![0u32; comps.len()];
+    for (c, members) in comps.iter().enumerate() {
+        for &t in members {
+            g.successors(mesh, t, |s| {
+                let d = comp_of[s as usize];
+                if d != u32::MAX && d != c as u32 {
+                    to.push(d);
+                    indeg[d as usize] += 1;
+                }
+            });
+        }
+        start_of[c + 1] = to.len() as u32;
+    }
+    let sources: Vec<u32> = (0..comps.len() as u32).filter(|&c| indeg[c as usize] == 0).collect();
+    let indeg: Vec<AtomicU32> = indeg.into_iter().map(AtomicU32::new).collect();
+    let draw = |c: u32| -> u64 {
+        let members = &comps[c as usize];
+        let mut frags: Vec<(u32, u32, Segment)> = Vec::new();
+        for &t in members {
+            if mesh.has_nan(t as usize) {
+                continue;
+            }
+            let cell = CellRaster::new(view, mesh, t as usize);
+            cell.raster(view, |i, s| frags.push((i as u32, t, s)));
+        }
+        // per pixel in depth order: exactly the order along the ray
+        frags.sort_unstable_by(|a, b| {
+            a.0.cmp(&b.0).then(a.2.t0.total_cmp(&b.2.t0)).then(a.2.t1.total_cmp(&b.2.t1)).then(a.1.cmp(&b.1))
+        });
+        for (i, _, s) in &frags {
+            accum.apply(*i as usize, s);
+        }
+        frags.len() as u64
+    };
+    let round = Round { sources: &sources, indegree: &indeg, total: comps.len(), start, first_round: false, control };
+    match parallel::run(&round, &mut stats.threads, draw, |c, f| {
+        let (a, b) = (start_of[c as usize] as usize, start_of[c as usize + 1] as usize);
+        for &d in &to[a..b] {
+            f(d);
+        }
+    }) {
+        Outcome::Finished => Ok(()),
+        Outcome::Cancelled => Err(Error::Cancelled),
+        Outcome::Stalled => unreachable!("the condensation of a graph is acyclic"),
+    }
+}
+
+#[cfg(test)]
+mod tests;

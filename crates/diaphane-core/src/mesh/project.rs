@@ -1,0 +1,663 @@
+//! Projection of one tetrahedron onto the pixels it covers, and the ray
+//! segment through it at each.
+//!
+//! Points are taken into camera coordinates once per frame: `(x, y, z)` along
+//! the image's right, up and viewing directions, relative to the eye (the
+//! orthographic start plane's centre).  The ray of a pixel is `(X, Y)`, exactly
+//! the values [`RayFrame::ray`] scales its right and up vectors by: direction
+//! `(X, Y, 1)` from the eye (perspective) or the line through `(X, Y, 0)`
+//! along `z` (orthographic).
+//!
+//! Which side of an edge `p → q` a ray passes is the sign of one determinant:
+//! `det[(X, Y, 1); p; q]` (perspective: the rays are lines through the eye) or
+//! `orient2d(p, q, (X, Y))` (orthographic).  It is evaluated with the vertices
+//! in global index order and exactly ([`super::predicates`]), and where it is
+//! exactly zero the pixel is moved by an infinitesimal `(ε, ε²)` (symbolic
+//! perturbation).  So two cells sharing an edge agree for every pixel, a pixel
+//! whose centre lies on a shared edge or face belongs to exactly one side, and
+//! the cells a ray crosses tile it with no gap and no overlap.  A face is
+//! crossed when the ray passes its three edges the same way round; which way
+//! says whether it is entered or left.  The crossing's barycentric
+//! coordinates are the three edge values (for the line through the eye,
+//! `det[d; q; r] : det[d; r; p] : det[d; p; q]`), summed in global order, so a
+//! face shared by two cells gives both the same `t` and the same value.
+
+use super::predicates::{det3_exact, orient2d, sign_det2, ERR3};
+use super::tetra::{TetMesh, EDGES, FACES};
+use crate::camera::RayFrame;
+use crate::image::Rect;
+
+/// What a cell's edges all return for the sign of a ray's side: the face is
+/// left (exit) when its three outward-oriented edge values have this sign.
+pub(crate) const EXIT_SIGN: i8 = -1;
+const NO_FACE: u8 = 4;
+
+/// `EDGE_OF[i][j]`: the local edge joining local vertices `i` and `j`.
+const EDGE_OF: [[usize; 4]; 4] = [[9, 0, 1, 2], [0, 9, 3, 4], [1, 3, 9, 5], [2, 4, 5, 9]];
+
+/// Per face, its three cycle edges as (local edge, +1 when the cycle runs
+/// from the edge's first to its second vertex).
+const FACE_EDGES: [[(usize, i8); 3]; 4] = face_edges();
+
+const fn face_edges() -> [[(usize, i8); 3]; 4] {
+    let mut out = [[(0usize, 0i8); 3]; 4];
+    let mut f = 0;
+    while f < 4 {
+        let mut k = 0;
+        while k < 3 {
+            let a = FACES[f][k];
+            let b = FACES[f][(k + 1) % 3];
+            let e = EDGE_OF[a][b];
+            out[f][k] = (e, if a < b { 1 } else { -1 });
+            k += 1;
+        }
+        f += 1;
+    }
+    out
+}
+
+/// The entered and the left face for each pattern of the six edge signs
+/// (bit `e` set: local edge `e`, first vertex to second, has a positive value).
+static FACE_TABLE: [(u8, u8); 64] = face_table();
+
+const fn face_table() -> [(u8, u8); 64] {
+    let mut out = [(NO_FACE, NO_FACE); 64];
+    let mut pat = 0;
+    while pat < 64 {
+        let mut signs = [0i8; 6];
+        let mut e = 0;
+        while e < 6 {
+            signs[e] = if pat & (1 << e) != 0 { 1 } else { -1 };
+            e += 1;
+        }
+        out[pat] = faces_of(&signs);
+        pat += 1;
+    }
+    out
+}
+
+/// Entered and left face for edge signs in `{-1, 0, 1}` (0: a degenerate edge,
+/// whose faces no ray crosses).
+const fn faces_of(signs: &[i8; 6]) -> (u8, u8) {
+    let (mut entry, mut exit) = (NO_FACE, NO_FACE);
+    let mut f = 0;
+    while f < 4 {
+        let mut all = [0i8; 3];
+        let mut k = 0;
+        while k < 3 {
+            let (e, d) = FACE_EDGES[f][k];
+            all[k] = signs[e] * d;
+            k += 1;
+        }
+        if all[0] != 0 && all[0] == all[1] && all[1] == all[2] {
+            if all[0] == EXIT_SIGN {
+                if exit == NO_FACE {
+                    exit = f as u8;
+                }
+            } else if entry == NO_FACE {
+                entry = f as u8;
+            }
+        }
+        f += 1;
+    }
+    (entry, exit)
+}
+
+/// The frame's rays and the mesh's points in camera coordinates.
+pub(crate) struct View {
+    pub ortho: bool,
+    pub width: u32,
+    pub height: u32,
+    pub rect: Rect,
+    pub half_w: f64,
+    pub half_h: f64,
+    /// `X` of each column of `rect`, `Y` of each row.
+    pub xs: Vec<f64>,
+    pub ys: Vec<f64>,
+    pub cam: Vec<[f64; 3]>,
+}
+
+impl View {
+    pub fn new(mesh: &TetMesh, frame: &RayFrame, rect: Rect) -> View {
+        use rayon::prelude::*;
+        let (e, r, u, f) = (frame.eye, frame.right, frame.up, frame.forward);
+        let cam = mesh
+            .points
+            .par_iter()
+            .map(|p| {
+                let d = crate::geom::Vec3::from_array(*p) - e;
+                [d.dot(r), d.dot(u), d.dot(f)]
+            })
+            .collect();
+        // the same expressions as RayFrame::ray, so a pixel's ray does not
+        // depend on the rectangle it is rendered in
+        let xs = (rect.x0..rect.x1)
+            .map(|px| (((px as f64 + 0.5) / frame.width as f64) * 2.0 - 1.0) * frame.half_w)
+            .collect();
+        let ys = (rect.y0..rect.y1)
+            .map(|py| (1.0 - ((py as f64 + 0.5) / frame.height as f64) * 2.0) * frame.half_h)
+            .collect();
+        View {
+            ortho: frame.orthographic,
+            width: frame.width,
+            height: frame.height,
+            rect,
+            half_w: frame.half_w,
+            half_h: frame.half_h,
+            xs,
+            ys,
+            cam,
+        }
+    }
+
+    /// Continuous pixel coordinates of a camera-space point (perspective: z > 0).
+    #[inline(always)]
+    fn pixel(&self, p: [f64; 3]) -> (f64, f64) {
+        let (x, y) = if self.ortho { (p[0], p[1]) } else { (p[0] / p[2], p[1] / p[2]) };
+        ((x / self.half_w + 1.0) * 0.5 * self.width as f64, (1.0 - y / self.half_h) * 0.5 * self.height as f64)
+    }
+
+    /// Whether the perspective projection of `p` is safe to use for spans.
+    #[inline(always)]
+    fn projectable(&self, p: [f64; 3]) -> bool {
+        self.ortho || p[2] > 1e-9 * (p[0].abs() + p[1].abs()) + f64::MIN_POSITIVE
+    }
+}
+
+/// One edge's side function, vertices in global order.
+#[derive(Clone, Copy, Default)]
+struct Edge {
+    p: [f64; 3],
+    q: [f64; 3],
+    /// Perspective: the minors of `(p, q)` and their permanents.
+    m: [f64; 3],
+    perm: [f64; 3],
+    /// The local edge runs against global order.
+    flip: bool,
+}
+
+impl Edge {
+    fn new(p: [f64; 3], q: [f64; 3], flip: bool) -> Edge {
+        Edge {
+            p,
+            q,
+            m: [p[1] * q[2] - p[2] * q[1], p[0] * q[2] - p[2] * q[0], p[0] * q[1] - p[1] * q[0]],
+            perm: [
+                (p[1] * q[2]).abs() + (p[2] * q[1]).abs(),
+                (p[0] * q[2]).abs() + (p[2] * q[0]).abs(),
+                (p[0] * q[1]).abs() + (p[1] * q[0]).abs(),
+            ],
+            flip,
+        }
+    }
+
+    /// The side value in global order and its exact, perturbed sign.
+    #[inline(always)]
+    fn side<const ORTHO: bool>(&self, x: f64, y: f64) -> (f64, i8) {
+        if ORTHO {
+            let (v, s) = orient2d([self.p[0], self.p[1]], [self.q[0], self.q[1]], [x, y]);
+            if s != 0 {
+                return (v, s as i8);
+            }
+            // perturb the pixel by (eps, eps^2): X grows, Y falls
+            let dy = self.p[1] - self.q[1];
+            let dx = self.p[0] - self.q[0];
+            (0.0, if dy != 0.0 { dy.signum() as i8 } else { dx.signum() as i8 * (dx != 0.0) as i8 })
+        } else {
+            let v = x * self.m[0] - y * self.m[1] + self.m[2];
+            let bound = ERR3 * (x.abs() * self.perm[0] + y.abs() * self.perm[1] + self.perm[2]);
+            if v.abs() > bound {
+                return (v, if v > 0.0 { 1 } else { -1 });
+            }
+            self.side_slow(x, y)
+        }
+    }
+
+    #[cold]
+    fn side_slow(&self, x: f64, y: f64) -> (f64, i8) {
+        let v = x * self.m[0] - y * self.m[1] + self.m[2];
+        let s = det3_exact([x, y, 1.0], self.p, self.q);
+        if s != 0 {
+            return (v, s as i8);
+        }
+        let (p, q) = (self.p, self.q);
+        let s0 = sign_det2(p[1], p[2], q[1], q[2]);
+        if s0 != 0 {
+            return (0.0, s0 as i8);
+        }
+        (0.0, sign_det2(p[0], p[2], q[0], q[2]) as i8)
+    }
+}
+
+/// A ray's piece inside one cell: parameters along the ray (depths), values
+/// at its ends, and its world length.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Segment {
+    pub t0: f64,
+    pub t1: f64,
+    pub v0: f64,
+    pub v1: f64,
+    pub length: f64,
+}
+
+/// One cell made ready to rasterize.
+pub(crate) struct CellRaster {
+    p: [[f64; 3]; 4],
+    gid: [u32; 4],
+    val: [f64; 4],
+    edges: [Edge; 6],
+    ortho: bool,
+}
+
+impl CellRaster {
+    pub fn new(view: &View, mesh: &TetMesh, t: usize) -> CellRaster {
+        let gid = mesh.tets[t];
+        let p = gid.map(|g| view.cam[g as usize]);
+        let val = [0, 1, 2, 3].map(|k| mesh.value(t, k) as f64);
+        let mut edges = [Edge::default(); 6];
+        for (e, &[i, j]) in EDGES.iter().enumerate() {
+            edges[e] = if gid[i] < gid[j] { Edge::new(p[i], p[j], false) } else { Edge::new(p[j], p[i], true) };
+        }
+        CellRaster { p, gid, val, edges, ortho: view.ortho }
+    }
+
+    /// Whether no part of the cell lies in front of the eye (or the start plane).
+    pub fn behind(&self) -> bool {
+        self.p.iter().all(|p| p[2] <= 0.0)
+    }
+
+    /// The pixel rows and, per row, the column runs to test (within `rect`).
+    /// `None` when the cell's projection misses `rect`.
+    pub fn bbox(&self, view: &View) -> Option<Rect> {
+        if self.behind() {
+            return None;
+        }
+        if !self.p.iter().all(|&p| view.projectable(p)) {
+            return Some(view.rect);
+        }
+        let mut lo = [f64::INFINITY; 2];
+        let mut hi = [f64::NEG_INFINITY; 2];
+        for &p in &self.p {
+            let (u, v) = view.pixel(p);
+            lo = [lo[0].min(u), lo[1].min(v)];
+            hi = [hi[0].max(u), hi[1].max(v)];
+        }
+        pixel_range(lo, hi, view.rect)
+    }
+
+    /// Call `emit(index in rect, segment)` for every pixel of `view.rect`
+    /// whose ray crosses the cell in front of its start.
+    pub fn raster(&self, view: &View, emit: impl FnMut(usize, Segment)) {
+        if self.ortho {
+            self.raster_in::<true>(view, emit)
+        } else {
+            self.raster_in::<false>(view, emit)
+        }
+    }
+
+    fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, Segment)) {
+        let Some(bb) = self.bbox(view) else { return };
+        let rw = view.rect.width() as usize;
+        let projectable = self.p.iter().all(|&p| view.projectable(p));
+        let pix: [(f64, f64); 4] = if projectable { self.p.map(|p| view.pixel(p)) } else { [(0.0, 0.0); 4] };
+        let mut runs = [(0u32, 0u32); 8];
+        for py in bb.y0..bb.y1 {
+            let n = if projectable {
+                hull_run(&pix, py, bb).map_or(0, |r| {
+                    runs[0] = r;
+                    1
+                })
+            } else {
+                self.face_runs(view, py, &mut runs)
+            };
+            let iy = (py - view.rect.y0) as usize;
+            let y = view.ys[iy];
+            for &(x0, x1) in &runs[..n] {
+                for px in x0..x1 {
+                    let ix = (px - view.rect.x0) as usize;
+                    if let Some(seg) = self.segment::<ORTHO>(view.xs[ix], y) {
+                        emit(iy * rw + ix, seg);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The segment of the ray `(x, y)` in this cell, clipped to the ray's start.
+    #[inline(always)]
+    fn segment<const ORTHO: bool>(&self, x: f64, y: f64) -> Option<Segment> {
+        let mut val = [0.0f64; 6];
+        let mut signs = [0i8; 6];
+        let mut pat = 0usize;
+        let mut degenerate = false;
+        for e in 0..6 {
+            let (v, s) = self.edges[e].side::<ORTHO>(x, y);
+            val[e] = v;
+            let s = if self.edges[e].flip { -s } else { s };
+            signs[e] = s;
+            pat |= ((s > 0) as usize) << e;
+            degenerate |= s == 0;
+        }
+        let (entry, exit) = if degenerate { faces_of(&signs) } else { FACE_TABLE[pat] };
+        if exit == NO_FACE {
+            return None;
+        }
+        let (t1, v1) = self.crossing(exit as usize, &val);
+        if !(t1 > 0.0) {
+            return None;
+        }
+        let (t0, v0) = if entry == NO_FACE {
+            // the ray starts on the cell's boundary: the eye is on one of its
+            // edges or vertices (their faces are edge-on, so none is entered)
+            (0.0, v1)
+        } else {
+            let (t, v) = self.crossing(entry as usize, &val);
+            if t.is_nan() {
+                return None;
+            }
+            if t < 0.0 {
+                // the ray starts inside the cell: its value there, on the
+                // segment's line
+                (0.0, v + (v1 - v) * (0.0 - t) / (t1 - t))
+            } else {
+                (t, v)
+            }
+        };
+        let t1 = t1.max(t0);
+        let scale = if ORTHO { 1.0 } else { (x * x + y * y + 1.0).sqrt() };
+        Some(Segment { t0, t1, v0, v1, length: (t1 - t0) * scale })
+    }
+
+    /// Depth and value where the ray crosses face `f`, from the edge values
+    /// in global vertex order (so both cells of the face compute the same).
+    #[inline(always)]
+    fn crossing(&self, f: usize, val: &[f64; 6]) -> (f64, f64) {
+        let mut v = FACES[f];
+        v.sort_unstable_by_key(|&k| self.gid[k]);
+        let [a, b, c] = v;
+        // value of the global-order edge i -> j
+        let s = |i: usize, j: usize| val[EDGE_OF[i][j]];
+        let la = s(b, c);
+        let lb = -s(a, c);
+        let lc = s(a, b);
+        let sum = la + lb + lc;
+        if sum == 0.0 {
+            return (f64::NAN, f64::NAN);
+        }
+        let t = (la * self.p[a][2] + lb * self.p[b][2] + lc * self.p[c][2]) / sum;
+        let value = (la * self.val[a] + lb * self.val[b] + lc * self.val[c]) / sum;
+        (t, value)
+    }
+
+    /// Column runs of row `py` where one of the faces may be crossed, from
+    /// the faces' edge values (linear in `X` along a row).  For cells that do
+    /// not project (a vertex at or behind the eye's plane).
+    fn face_runs(&self, view: &View, py: u32, runs: &mut [(u32, u32); 8]) -> usize {
+        let y = view.ys[(py - view.rect.y0) as usize];
+        let px_w = 2.0 * view.half_w / view.width as f64;
+        let mut n = 0;
+        for fe in FACE_EDGES {
+            for sign in [1.0f64, -1.0] {
+                let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+                for (e, d) in fe {
+                    let ed = &self.edges[e];
+                    let dir = sign * d as f64 * if ed.flip { -1.0 } else { 1.0 };
+                    // dir * (a X + b) > 0
+                    let (a, b) = (dir * ed.m[0], dir * (ed.m[2] - y * ed.m[1]));
+                    let slack = 1e-9 * (b.abs() + (y * ed.m[1]).abs() + ed.m[2].abs());
+                    if a == 0.0 {
+                        if b + slack < 0.0 {
+                            hi = f64::NEG_INFINITY;
+                        }
+                        continue;
+                    }
+                    let r = -b / a;
+                    let tol = px_w + slack / a.abs() + 1e-9 * r.abs();
+                    if a > 0.0 {
+                        lo = lo.max(r - tol);
+                    } else {
+                        hi = hi.min(r + tol);
+                    }
+                }
+                if lo <= hi {
+                    let to_px = |x: f64| (x / view.half_w + 1.0) * 0.5 * view.width as f64;
+                    if let Some(r) = pixel_range([to_px(lo), 0.5], [to_px(hi), 0.5], Rect::new(view.rect.x0, 0, view.rect.x1, 1)) {
+                        if n < runs.len() {
+                            runs[n] = (r.x0, r.x1);
+                            n += 1;
+                        }
+                    }
+                }
+            }
+        }
+        merge_runs(runs, n)
+    }
+}
+
+/// Pixels whose centres may lie in `[lo, hi]` (continuous pixel coordinates),
+/// within `rect`; `None` when none.
+fn pixel_range(lo: [f64; 2], hi: [f64; 2], rect: Rect) -> Option<Rect> {
+    let m = |v: f64| 1e-3 + 1e-12 * v.abs();
+    let first = |v: f64, a: u32, b: u32| -> u32 {
+        let c = (v - 0.5 - m(v)).ceil();
+        if c.is_nan() || c <= a as f64 { a } else if c >= b as f64 { b } else { c as u32 }
+    };
+    let last = |v: f64, a: u32, b: u32| -> u32 {
+        let c = (v - 0.5 + m(v)).floor() + 1.0;
+        if c.is_nan() || c >= b as f64 { b } else if c <= a as f64 { a } else { c as u32 }
+    };
+    let r = Rect::new(first(lo[0], rect.x0, rect.x1), first(lo[1], rect.y0, rect.y1), last(hi[0], rect.x0, rect.x1), last(hi[1], rect.y0, rect.y1));
+    (!r.is_empty()).then_some(r)
+}
+
+/// The column run of row `py` inside the convex hull of the projected points.
+fn hull_run(pix: &[(f64, f64)], py: u32, bb: Rect) -> Option<(u32, u32)> {
+    let yc = py as f64 + 0.5;
+    let m = 1e-3 + 1e-12 * yc.abs();
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for i in 0..pix.len() {
+        for j in i + 1..pix.len() {
+            let (a, b) = (pix[i], pix[j]);
+            let (ylo, yhi) = (a.1.min(b.1), a.1.max(b.1));
+            if yc < ylo - m || yc > yhi + m {
+                continue;
+            }
+            if yhi - ylo <= m {
+                lo = lo.min(a.0.min(b.0));
+                hi = hi.max(a.0.max(b.0));
+            } else {
+                let f = ((yc - a.1) / (b.1 - a.1)).clamp(0.0, 1.0);
+                let x = a.0 + (b.0 - a.0) * f;
+                lo = lo.min(x);
+                hi = hi.max(x);
+            }
+        }
+    }
+    if lo > hi {
+        return None;
+    }
+    let r = pixel_range([lo, yc], [hi, yc], Rect::new(bb.x0, py, bb.x1, py + 1))?;
+    Some((r.x0, r.x1))
+}
+
+fn merge_runs(runs: &mut [(u32, u32); 8], n: usize) -> usize {
+    let r = &mut runs[..n];
+    r.sort_unstable();
+    let mut m = 0;
+    for i in 0..n {
+        if m > 0 && r[i].0 <= r[m - 1].1 {
+            r[m - 1].1 = r[m - 1].1.max(r[i].1);
+        } else {
+            r[m] = r[i];
+            m += 1;
+        }
+    }
+    m
+}
+
+/// One face of a cell, for the boundary's per-pixel crossings.
+pub(crate) struct FaceRaster<'c> {
+    cell: &'c CellRaster,
+    face: usize,
+}
+
+impl<'c> FaceRaster<'c> {
+    pub fn new(cell: &'c CellRaster, face: usize) -> Self {
+        FaceRaster { cell, face }
+    }
+
+    /// Call `emit(index in rect, depth, exit)` for every pixel whose ray
+    /// crosses the face in front of its start.
+    pub fn raster(&self, view: &View, emit: impl FnMut(usize, f64, bool)) {
+        if self.cell.ortho {
+            self.raster_in::<true>(view, emit)
+        } else {
+            self.raster_in::<false>(view, emit)
+        }
+    }
+
+    fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, f64, bool)) {
+        let c = self.cell;
+        let Some(bb) = c.bbox(view) else { return };
+        let rw = view.rect.width() as usize;
+        let corners = FACES[self.face];
+        let projectable = corners.iter().all(|&k| view.projectable(c.p[k]));
+        let pix: [(f64, f64); 3] = if projectable { corners.map(|k| view.pixel(c.p[k])) } else { [(0.0, 0.0); 3] };
+        let mut runs = [(0u32, 0u32); 8];
+        for py in bb.y0..bb.y1 {
+            let n = if projectable {
+                hull_run(&pix, py, bb).map_or(0, |r| {
+                    runs[0] = r;
+                    1
+                })
+            } else {
+                c.face_runs(view, py, &mut runs)
+            };
+            let iy = (py - view.rect.y0) as usize;
+            let y = view.ys[iy];
+            for &(x0, x1) in &runs[..n] {
+                for px in x0..x1 {
+                    let ix = (px - view.rect.x0) as usize;
+                    let x = view.xs[ix];
+                    let mut val = [0.0f64; 6];
+                    let mut all = [0i8; 3];
+                    for (k, &(e, d)) in FACE_EDGES[self.face].iter().enumerate() {
+                        let (v, s) = c.edges[e].side::<ORTHO>(x, y);
+                        val[e] = v;
+                        all[k] = if c.edges[e].flip { -s } else { s } * d;
+                    }
+                    if all[0] == 0 || all[0] != all[1] || all[1] != all[2] {
+                        continue;
+                    }
+                    let (t, _) = c.crossing(self.face, &val);
+                    if t > 0.0 {
+                        emit(iy * rw + ix, t, all[0] == EXIT_SIGN);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::{Camera, Projection};
+    use crate::geom::Vec3;
+    use crate::mesh::tetra::{tests::cube_mesh, Values};
+
+    fn single() -> TetMesh {
+        TetMesh::new(
+            vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            vec![[0, 1, 2, 3]],
+            Values::Point(vec![0.0, 1.0, 2.0, 3.0]),
+        )
+        .unwrap()
+    }
+
+    fn camera(pos: [f64; 3], at: [f64; 3], proj: Projection) -> Camera {
+        Camera { position: Vec3::from_array(pos), focal_point: Vec3::from_array(at), view_up: Vec3::new(0.0, 0.0, 1.0), projection: proj }
+    }
+
+    #[test]
+    fn a_ray_through_a_tetrahedron_enters_before_it_leaves() {
+        let m = single();
+        for proj in [Projection::Perspective { fov_deg: 40.0 }, Projection::Orthographic { view_height: 2.0 }] {
+            let cam = camera([0.2, -4.0, 0.25], [0.2, 0.0, 0.25], proj);
+            let frame = cam.frame(33, 33).unwrap();
+            let view = View::new(&m, &frame, Rect::new(0, 0, 33, 33));
+            let cell = CellRaster::new(&view, &m, 0);
+            let mut hits = 0;
+            cell.raster(&view, |i, s| {
+                hits += 1;
+                assert!(s.t0 > 0.0 && s.t1 >= s.t0, "{i}: {s:?}");
+                // the value is x + 2y + 3z: check it at both ends
+                let (px, py) = (i % 33, i / 33);
+                let (o, d) = frame.ray(px as u32, py as u32);
+                for (t, v) in [(s.t0, s.v0), (s.t1, s.v1)] {
+                    let dist = if frame.orthographic { t } else { t / d.dot(frame.forward) };
+                    let p = o + d * dist;
+                    let want = p.x + 2.0 * p.y + 3.0 * p.z;
+                    assert!((v - want).abs() < 1e-9, "{v} vs {want} at {p:?}");
+                }
+            });
+            assert!(hits > 20, "{hits}");
+        }
+    }
+
+    #[test]
+    fn cells_of_a_cube_tile_every_ray_exactly() {
+        // a view straight along an axis with pixel centres on the cell faces:
+        // every ray's segments must add up to the cube's depth, with no
+        // overlap (the symbolic perturbation decides ties)
+        let m = cube_mesh(4, |p| p[2] as f32);
+        for proj in [Projection::Orthographic { view_height: 1.0 }, Projection::Perspective { fov_deg: 20.0 }] {
+            let cam = camera([0.5, -3.0, 0.5], [0.5, 0.0, 0.5], proj);
+            let (w, h) = (16, 16);
+            let frame = cam.frame(w, h).unwrap();
+            let view = View::new(&m, &frame, Rect::new(0, 0, w, h));
+            let mut spans: Vec<Vec<(f64, f64)>> = vec![Vec::new(); (w * h) as usize];
+            for t in 0..m.len() {
+                let cell = CellRaster::new(&view, &m, t);
+                cell.raster(&view, |i, s| spans[i].push((s.t0, s.t1)));
+            }
+            for (i, s) in spans.iter_mut().enumerate() {
+                s.retain(|a| a.1 - a.0 > 1e-12);
+                s.sort_by(|a, b| a.0.total_cmp(&b.0));
+                if s.is_empty() {
+                    continue;
+                }
+                // neighbours share the crossing exactly; a cell the ray only
+                // touches (along an edge) has zero length up to rounding
+                for w2 in s.windows(2) {
+                    assert!((w2[0].1 - w2[1].0).abs() <= 1e-14 * w2[0].1.abs(), "pixel {i}: gap or overlap in {s:?}");
+                }
+            }
+            let covered = spans.iter().filter(|s| !s.is_empty()).count();
+            if matches!(proj, Projection::Orthographic { .. }) {
+                assert_eq!(covered, (w * h) as usize);
+                for s in &spans {
+                    assert!((s[s.len() - 1].1 - s[0].0 - 1.0).abs() < 1e-12);
+                }
+            } else {
+                assert!(covered > 0);
+            }
+        }
+    }
+
+    #[test]
+    fn the_cell_holding_the_eye_starts_at_the_eye() {
+        let m = single();
+        let cam = camera([0.1, 0.1, 0.1], [1.0, 1.0, 0.3], Projection::Perspective { fov_deg: 60.0 });
+        let frame = cam.frame(9, 9).unwrap();
+        let view = View::new(&m, &frame, Rect::new(0, 0, 9, 9));
+        let cell = CellRaster::new(&view, &m, 0);
+        let mut n = 0;
+        cell.raster(&view, |_, s| {
+            n += 1;
+            assert_eq!(s.t0, 0.0);
+            assert!((s.v0 - 0.6).abs() < 1e-9, "{s:?}"); // x + 2y + 3z at the eye
+        });
+        assert_eq!(n, 81);
+    }
+}
