@@ -15,6 +15,7 @@ from .camera import Camera
 from .errors import DataError, DiaphaneError, SceneError
 from .image import Image
 from .io import open_volume
+from .mesh import Mesh, open_mesh
 from .render import Shading, method_names, render, render_partial
 from .scene import Scene
 from .transfer import TransferFunction
@@ -23,7 +24,7 @@ from .volume import Brick, Volume
 __version__ = "0.1.0"
 
 __all__ = [
-    "Brick", "Camera", "DataError", "DiaphaneError", "Image", "Scene", "SceneError", "Shading",
-    "TransferFunction", "Volume", "datasets", "method_names", "open_volume", "render",
+    "Brick", "Camera", "DataError", "DiaphaneError", "Image", "Mesh", "Scene", "SceneError", "Shading",
+    "TransferFunction", "Volume", "datasets", "method_names", "open_mesh", "open_volume", "render",
     "render_partial",
 ]

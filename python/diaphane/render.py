@@ -282,8 +282,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None) -> Image:
-    """Render a volume.
+           gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None) -> Image:
+    """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
     ----------
@@ -318,9 +318,14 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
-    renderer : ``"cpu"``, ``"gpu"`` or ``"auto"``
+    renderer : ``"cpu"``, ``"gpu"``, ``"auto"`` or ``"projection"``
         The backend (``auto``: a GPU adapter when one exists).  The GPU renders
-        the same image within the tolerance stated in ``docs/gpu.md``.
+        the same image within the tolerance stated in ``docs/gpu.md``;
+        ``projection`` renders the voxel cells by cell projection
+        (``docs/meshes.md``).
+    unit_distance : float, optional
+        Meshes: the world length the opacity is given for (default: the
+        median edge length).
     gpu_budget : int, optional
         Bytes of GPU memory the volume may use; a larger volume is rendered in
         bricks that are uploaded, rendered and evicted as needed.
@@ -339,8 +344,15 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     >>> img.rgba.shape
     (48, 64, 4)
     """
+    from .mesh import Mesh, render_mesh, render_volume_projection
+    if isinstance(volume, Mesh) or (renderer == "projection" and isinstance(volume, Volume)):
+        kw = dict(method=method, early_termination=early_termination, rect=rect, threads=threads, progress=progress,
+                  shading=shading, crop=crop)
+        if isinstance(volume, Mesh):
+            return render_mesh(volume, camera, tf, width, height, unit_distance=unit_distance, **kw)
+        return render_volume_projection(volume, camera, tf, width, height, **kw)
     if not isinstance(volume, Volume):
-        raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+        raise SceneError(f"volume must be a diaphane.Volume or Mesh, got {type(volume).__name__}")
     w, h = _size(width, height)
     if camera is None:
         camera = Camera.fit(volume, aspect=w / h)

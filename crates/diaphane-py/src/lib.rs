@@ -26,6 +26,8 @@ use diaphane_core::transfer::{Table, TransferFunction};
 use diaphane_core::volume::{Brick, Grid, IndexBox, StridedView, Voxel};
 use diaphane_core::{sparse, Error};
 
+mod mesh;
+
 pyo3::import_exception!(diaphane.errors, SceneError);
 pyo3::import_exception!(diaphane.errors, ShapeError);
 pyo3::import_exception!(diaphane.errors, RenderCancelled);
@@ -786,6 +788,8 @@ fn threads_default() -> usize {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<VolumeHandle>()?;
+    m.add_class::<mesh::MeshHandle>()?;
+    m.add_function(wrap_pyfunction!(mesh::render_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(render, m)?)?;
     m.add_function(wrap_pyfunction!(finish_projection, m)?)?;
     m.add_function(wrap_pyfunction!(to_rgb8, m)?)?;

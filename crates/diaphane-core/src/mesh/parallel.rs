@@ -128,7 +128,8 @@ where
         let mut prof = ThreadProfile::default();
         let Some(local) = local else { return prof };
         let mut first = round.first_round;
-        let mut mark = ns(round.start);
+        // the first round's start-up runs from the frame's start (graph construction)
+        let mut mark = if round.first_round { 0 } else { ns(round.start) };
         let mut spins = 0u32;
         loop {
             if round.control.cancel.load(Ordering::Relaxed) {

@@ -1,0 +1,14 @@
+"""Unstructured meshes: reading (meshio), splitting into tetrahedra, and cell
+projection in visibility order (the Rust core's ``mesh`` module).
+
+>>> mesh = diaphane.open_mesh("flow.vtu", field="p")                 # doctest: +SKIP
+>>> img = diaphane.render(mesh, diaphane.Camera.fit(mesh), width=512, height=512)  # doctest: +SKIP
+"""
+
+from .io import MESH_EXTENSIONS, is_mesh_path, open_mesh
+from .mesh import Mesh
+from .render import (kuhn_tetrahedra, render_mesh, render_mesh_partial, render_volume_projection, thread_profile,
+                     volume_as_mesh)
+
+__all__ = ["MESH_EXTENSIONS", "Mesh", "is_mesh_path", "kuhn_tetrahedra", "open_mesh", "render_mesh",
+           "render_mesh_partial", "render_volume_projection", "thread_profile", "volume_as_mesh"]
