@@ -58,10 +58,7 @@ impl Graph {
         let m = mesh.len();
         let keep: Vec<bool> = (0..m)
             .into_par_iter()
-            .map(|t| {
-                let cell = CellRaster::new(view, mesh, t);
-                cell.bbox(view).is_some()
-            })
+            .map(|t| CellRaster::visible(view, mesh, t))
             .collect();
         // faces: in-degree from entered faces, successors across left ones
         let (exits, mut indeg): (Vec<u8>, Vec<u32>) = (0..m)

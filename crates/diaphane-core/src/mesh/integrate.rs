@@ -22,6 +22,9 @@
 use crate::error::{invalid, Result};
 use crate::transfer::TransferFunction;
 
+/// A piece this thin (optical depth, ratio of β) needs no quadrature.
+const THIN_DEPTH: f64 = 0.05;
+const THIN_RATIO: f64 = 1.05;
 /// Most optical depth of one quadrature sub-piece.
 const SUB_DEPTH: f64 = 1.0;
 /// Most that β may change by (as a ratio) over one quadrature sub-piece.
@@ -42,7 +45,13 @@ pub struct Continuous {
     beta: Vec<[f64; 2]>,
     color: Vec<[[f64; 3]; 2]>,
     inv_u: f64,
+    /// The piece at the start of each of [`BUCKETS`] equal value intervals
+    /// of the domain: finding a value's piece is then a short scan.
+    bucket: Vec<u32>,
+    bucket_scale: f64,
 }
+
+const BUCKETS: usize = 256;
 
 /// The values of a piecewise-linear function of `points` at the two ends of
 /// `[a, b]`, an interval no point lies strictly inside.
@@ -95,7 +104,14 @@ impl Continuous {
             let (c0, c1) = ends(&col, w[0], w[1]);
             color.push([c0, c1]);
         }
-        Ok(Continuous { knots, beta, color, inv_u: 1.0 / unit_distance })
+        let bucket_scale = BUCKETS as f64 / (hi - lo);
+        let bucket = (0..BUCKETS)
+            .map(|b| {
+                let v = lo + b as f64 / bucket_scale;
+                (knots.partition_point(|&k| k <= v).saturating_sub(1)).min(beta.len() - 1) as u32
+            })
+            .collect();
+        Ok(Continuous { knots, beta, color, inv_u: 1.0 / unit_distance, bucket, bucket_scale })
     }
 
     /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
@@ -115,8 +131,19 @@ impl Continuous {
     #[inline(always)]
     fn piece_of(&self, v: f64) -> usize {
         // knots[i] <= v < knots[i + 1], clamped to the pieces there are
-        let i = self.knots.partition_point(|&k| k <= v);
-        i.saturating_sub(1).min(self.beta.len() - 1)
+        let x = (v - self.knots[0]) * self.bucket_scale;
+        if !(x >= 0.0) {
+            return 0;
+        }
+        let last = self.beta.len() - 1;
+        if x >= BUCKETS as f64 {
+            return last;
+        }
+        let mut i = self.bucket[x as usize] as usize;
+        while i < last && self.knots[i + 1] <= v {
+            i += 1;
+        }
+        i
     }
 
     /// Premultiplied colour and opacity of a segment of length `len` whose
@@ -133,8 +160,21 @@ impl Continuous {
         }
         // knots strictly between v0 and v1, in the order the ray meets them
         let (a, b) = if v0 < v1 { (v0, v1) } else { (v1, v0) };
-        let i0 = self.knots.partition_point(|&k| k <= a);
-        let i1 = self.knots.partition_point(|&k| k < b);
+        let last = self.knots.len() - 1;
+        // first knot above a, first knot at or above b
+        let i0 = if a < self.knots[0] {
+            0
+        } else if a >= self.knots[last] {
+            last + 1
+        } else {
+            self.piece_of(a) + 1
+        };
+        let i1 = if b > self.knots[last] {
+            last + 1
+        } else {
+            let p = self.piece_of(b);
+            if self.knots[p] < b { p + 1 } else { p }
+        };
         let inv = 1.0 / (v1 - v0);
         let mut s_prev = 0.0f64;
         let mut v_prev = v0;
@@ -181,24 +221,31 @@ impl Acc {
     }
 }
 
+/// Mean of `ln β` for β running linearly over `[a, b]` (either order),
+/// `a, b >= 0`, given `la = ln a` and `lb = ln b`.
+#[inline(always)]
+fn mean_ln_of(a: f64, b: f64, la: f64, lb: f64) -> f64 {
+    if a == b {
+        return la;
+    }
+    let (lo, hi, l_lo, l_hi) = if a < b { (a, b, la, lb) } else { (b, a, lb, la) };
+    if lo == 0.0 {
+        return l_hi - 1.0;
+    }
+    let r = (hi - lo) / (hi + lo);
+    if r < 1e-2 {
+        // with m the midpoint and a, b = m (1 -+ r): the mean of ln is
+        // (ln a + ln b) / 2 + sum r^2k / (2k + 1), free of cancellation
+        let r2 = r * r;
+        return 0.5 * (la + lb) + r2 * (1.0 / 3.0 + r2 * (1.0 / 5.0 + r2 * (1.0 / 7.0 + r2 / 9.0)));
+    }
+    (hi * l_hi - lo * l_lo) / (hi - lo) - 1.0
+}
+
 /// Mean of `ln β` for β running linearly over `[a, b]` (either order), `a, b >= 0`.
 #[inline(always)]
 fn mean_ln(a: f64, b: f64) -> f64 {
-    if a == b {
-        return a.ln();
-    }
-    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-    if lo == 0.0 {
-        return hi.ln() - 1.0;
-    }
-    let m = 0.5 * (lo + hi);
-    let r = 0.5 * (hi - lo) / m;
-    if r < 1e-2 {
-        // mean of ln(1 + y) over y in [-r, r]: -sum r^2k / (2k (2k + 1))
-        let r2 = r * r;
-        return m.ln() - r2 * (1.0 / 6.0 + r2 * (1.0 / 20.0 + r2 * (1.0 / 42.0 + r2 / 72.0)));
-    }
-    (hi * hi.ln() - lo * lo.ln()) / (hi - lo) - 1.0
+    mean_ln_of(a, b, a.ln(), b.ln())
 }
 
 /// One piece of optical length `lu = ℓ / u` on which β and the colour are
@@ -206,21 +253,31 @@ fn mean_ln(a: f64, b: f64) -> f64 {
 /// transmittance.
 fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f64) {
     let ln_a = ba.ln();
+    let ln_b = if bb == ba { ln_a } else { bb.ln() };
     let depth = |f: f64| -> f64 {
         // optical depth from the piece's start to fraction f of it
         if f <= 0.0 {
             return 0.0;
         }
         let b = ba + (bb - ba) * f;
-        let m = if b == ba { ln_a } else { mean_ln(ba, b) };
-        -(f * lu) * m
+        -(f * lu) * mean_ln_of(ba, b, ln_a, b.ln())
     };
-    let tau = depth(1.0);
+    let tau = -lu * mean_ln_of(ba, bb, ln_a, ln_b);
     let t_end = (-tau).exp();
     if ca == cb {
         return ([ca[0] * (1.0 - t_end), ca[1] * (1.0 - t_end), ca[2] * (1.0 - t_end)], t_end);
     }
-    let mean_t = if tau.is_infinite() { 0.0 } else { mean_transmittance(ba, bb, tau, &depth) };
+    let mean_t = if tau.is_infinite() {
+        0.0
+    } else if tau <= THIN_DEPTH && ba.max(bb) <= THIN_RATIO * ba.min(bb) {
+        // a thin piece: the endpoint form of Euler–Maclaurin,
+        // ∫₀¹ T ≈ (T0 + T1)/2 - (T1' - T0')/12 with T' = lu ln β T, whose
+        // error (~ T''''/720) is below 1e-8 here
+        let (d0, d1) = (lu * ln_a, lu * ln_b * t_end);
+        0.5 * (1.0 + t_end) - (d1 - d0) / 12.0
+    } else {
+        mean_transmittance(ba, bb, tau, &depth)
+    };
     let mut c = [0.0; 3];
     for k in 0..3 {
         c[k] = ca[k] - cb[k] * t_end + (cb[k] - ca[k]) * mean_t;
@@ -312,7 +369,8 @@ mod tests {
         let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
         let c = Continuous::new(&t, 0.2).unwrap();
         for &(v0, v1, len) in &[(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0),
-                                 (0.4, 0.4, 0.3), (0.3, 0.6, 4.0)] {
+                                 (0.4, 0.4, 0.3), (0.3, 0.6, 4.0), (0.2, 0.21, 0.01), (0.55, 0.552, 0.002),
+                                 (0.9, 0.88, 0.03), (1.2, 1.5, 0.4), (1.5, 1.0, 0.4), (-0.3, -0.1, 0.5)] {
             let (rgb, a) = c.segment(v0, v1, len);
             let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
             assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");

@@ -243,9 +243,10 @@ pub struct Segment {
 /// One cell made ready to rasterize.
 pub(crate) struct CellRaster {
     p: [[f64; 3]; 4],
-    gid: [u32; 4],
     val: [f64; 4],
     edges: [Edge; 6],
+    /// Each face's vertices in global index order.
+    sorted: [[usize; 3]; 4],
     ortho: bool,
 }
 
@@ -258,31 +259,25 @@ impl CellRaster {
         for (e, &[i, j]) in EDGES.iter().enumerate() {
             edges[e] = if gid[i] < gid[j] { Edge::new(p[i], p[j], false) } else { Edge::new(p[j], p[i], true) };
         }
-        CellRaster { p, gid, val, edges, ortho: view.ortho }
+        let sorted = [0, 1, 2, 3].map(|f| {
+            let mut v = FACES[f];
+            v.sort_unstable_by_key(|&k| gid[k]);
+            v
+        });
+        CellRaster { p, val, edges, sorted, ortho: view.ortho }
     }
 
-    /// Whether no part of the cell lies in front of the eye (or the start plane).
-    pub fn behind(&self) -> bool {
-        self.p.iter().all(|p| p[2] <= 0.0)
+    /// Whether the cell's projection may meet `view.rect` in front of the eye
+    /// (what [`Self::bbox`] says, without setting up the edges).
+    pub fn visible(view: &View, mesh: &TetMesh, t: usize) -> bool {
+        let p = mesh.tets[t].map(|g| view.cam[g as usize]);
+        bbox_of(view, &p).is_some()
     }
 
     /// The pixel rows and, per row, the column runs to test (within `rect`).
     /// `None` when the cell's projection misses `rect`.
     pub fn bbox(&self, view: &View) -> Option<Rect> {
-        if self.behind() {
-            return None;
-        }
-        if !self.p.iter().all(|&p| view.projectable(p)) {
-            return Some(view.rect);
-        }
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        for &p in &self.p {
-            let (u, v) = view.pixel(p);
-            lo = [lo[0].min(u), lo[1].min(v)];
-            hi = [hi[0].max(u), hi[1].max(v)];
-        }
-        pixel_range(lo, hi, view.rect)
+        bbox_of(view, &self.p)
     }
 
     /// Call `emit(index in rect, segment)` for every pixel of `view.rect`
@@ -372,9 +367,7 @@ impl CellRaster {
     /// in global vertex order (so both cells of the face compute the same).
     #[inline(always)]
     fn crossing(&self, f: usize, val: &[f64; 6]) -> (f64, f64) {
-        let mut v = FACES[f];
-        v.sort_unstable_by_key(|&k| self.gid[k]);
-        let [a, b, c] = v;
+        let [a, b, c] = self.sorted[f];
         // value of the global-order edge i -> j
         let s = |i: usize, j: usize| val[EDGE_OF[i][j]];
         let la = s(b, c);
@@ -432,6 +425,23 @@ impl CellRaster {
         }
         merge_runs(runs, n)
     }
+}
+
+fn bbox_of(view: &View, p: &[[f64; 3]; 4]) -> Option<Rect> {
+    if p.iter().all(|p| p[2] <= 0.0) {
+        return None;
+    }
+    if !p.iter().all(|&p| view.projectable(p)) {
+        return Some(view.rect);
+    }
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for &q in p {
+        let (u, v) = view.pixel(q);
+        lo = [lo[0].min(u), lo[1].min(v)];
+        hi = [hi[0].max(u), hi[1].max(v)];
+    }
+    pixel_range(lo, hi, view.rect)
 }
 
 /// Pixels whose centres may lie in `[lo, hi]` (continuous pixel coordinates),
