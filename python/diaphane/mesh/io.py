@@ -8,6 +8,8 @@ file, a format meshio cannot read, a mesh with no 3D cells, a missing field
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 
 from ..errors import DataError, DataFileNotFound
@@ -51,11 +53,18 @@ def open_mesh(path: str | os.PathLike, field: str | None = None, file_format: st
         import meshio
     except ImportError:
         raise DataError(f"{p}: reading meshes needs meshio (pip install meshio)") from None
+    said = io.StringIO()
     try:
-        m = meshio.read(p, file_format=file_format)
+        # meshio prints its complaints and may even exit: keep both in hand
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            m = meshio.read(p, file_format=file_format)
+    except SystemExit:
+        lines = [ln.strip() for ln in said.getvalue().splitlines() if ln.strip()]
+        why = lines[-1].replace("Error: ", "") if lines else "unknown format"
+        raise DataError(f"{p}: cannot read as a mesh ({why.replace(p, 'the file')})") from None
     except meshio.ReadError as exc:
         raise DataError(f"{p}: cannot read as a mesh: {str(exc).strip().splitlines()[0] if str(exc).strip() else exc}") from None
-    except (ValueError, KeyError, IndexError, EOFError, OSError) as exc:
+    except (ValueError, KeyError, IndexError, EOFError, OSError, TypeError, AttributeError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DataError(f"{p}: cannot read as a mesh ({type(exc).__name__}: {msg})") from None
     return Mesh(m.points[:, :3] if m.points.ndim == 2 and m.points.shape[1] > 3 else m.points,

@@ -1,0 +1,290 @@
+"""Unstructured meshes: reading, splitting, and cell projection against an
+independent numpy ray–tetrahedron integrator (tests/mesh_reference.py)."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import diaphane
+from diaphane.errors import DataError, DataWarning, SceneError
+
+sys.path.insert(0, os.path.dirname(__file__))
+import mesh_reference as ref  # noqa: E402
+
+# Max abs error on covered pixels (premultiplied RGBA), from the issue: the
+# reference's own error (48 sub-steps per segment) is ~1e-5, the renderer's
+# quadrature ~1e-6, so 2e-3 leaves room only for wrong geometry or order.
+TOL = 2e-3
+
+
+def field(p):
+    p = np.asarray(p, float)
+    return 0.5 + 0.35 * np.sin(2.1 * p[..., 0] + 0.7) * np.cos(1.7 * p[..., 1]) + 0.25 * p[..., 2]
+
+
+def hex_block(n=8, keep=lambda i, j, k: True, seed=3, size=1.0):
+    """Hexahedra on an n^3 grid over [0, size]^3 (those ``keep`` accepts), with
+    the points numbered at random so the split is exercised on every rotation."""
+    g = np.linspace(0, size, n + 1)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    pts = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    perm = np.random.default_rng(seed).permutation(len(pts))
+    new_id = np.empty_like(perm)
+    new_id[perm] = np.arange(len(pts))
+    idx = lambda i, j, k: (k * (n + 1) + j) * (n + 1) + i  # noqa: E731
+    hexes = []
+    for k in range(n):
+        for j in range(n):
+            for i in range(n):
+                if keep(i, j, k):
+                    c = [idx(i, j, k), idx(i + 1, j, k), idx(i + 1, j + 1, k), idx(i, j + 1, k)]
+                    hexes.append(c + [v + (n + 1) ** 2 for v in c])
+    hexes = new_id[np.array(hexes)]
+    pts = pts[perm]
+    return diaphane.Mesh(pts, {"hexahedron": hexes}, point_data={"f": field(pts).astype(np.float32)})
+
+
+def l_block(n=8):
+    return hex_block(n, lambda i, j, k: not (i >= n // 2 and k >= n // 2))
+
+
+def holed_block(n=8):
+    # a square tunnel through the block along y: rays leave and re-enter it
+    return hex_block(n, lambda i, j, k: not (3 <= i < 5 and 2 <= k < 5))
+
+
+def tf():
+    return diaphane.TransferFunction(colors=[(0.0, 0.1, 0.3, 0.9), (0.55, 0.9, 0.8, 0.2), (1.2, 0.9, 0.1, 0.1)],
+                                     opacities=[(0.0, 0.02), (0.5, 0.25), (0.8, 0.6), (1.2, 0.3)],
+                                     domain=(0.0, 1.2))
+
+
+def reference(mesh, cam, w, h, method="composite", u=0.2):
+    tets, parent = mesh.tetrahedra()
+    return ref.render(mesh.points, tets, mesh.point_data["f"], cam, tf(), w, h, u, method=method)
+
+
+CAMERAS = {
+    "perspective": lambda m: diaphane.Camera.fit(m, -60, 30),
+    "orthographic": lambda m: diaphane.Camera.fit(m, -60, 30, projection="orthographic"),
+    "perspective-inside": lambda m: diaphane.Camera((0.15, 0.35, 0.2), (0.9, 0.8, 0.7), (0, 0, 1), fov=75),
+    "orthographic-inside": lambda m: diaphane.Camera((0.2, 0.3, 0.4), (0.8, 0.9, 0.7), (0, 0, 1),
+                                                     projection="orthographic", view_height=1.2),
+}
+MESHES = {"convex": hex_block, "l-shaped": l_block, "holed": holed_block}
+
+
+@pytest.mark.parametrize("shape", list(MESHES))
+@pytest.mark.parametrize("view", list(CAMERAS))
+def test_composite_matches_the_reference(shape, view):
+    mesh = MESHES[shape]()
+    cam = CAMERAS[view](mesh)
+    w, h = 32, 24
+    img = diaphane.render(mesh, cam, tf(), w, h, early_termination=None, unit_distance=0.2)
+    want = reference(mesh, cam, w, h)
+    covered = (want[..., 3] > 0) | (img.rgba[..., 3] > 0)
+    assert covered.sum() > w * h // 4
+    err = np.abs(img.rgba - want)[covered].max()
+    assert err <= TOL, f"{shape} {view}: max abs error {err:.2e}"
+    if shape != "convex" and "inside" not in view:
+        assert img.stats["gap_edges"] > 0  # rays leave the mesh and enter it again
+
+
+@pytest.mark.parametrize("method", ["mip", "minip", "average"])
+@pytest.mark.parametrize("view", ["perspective", "orthographic-inside"])
+def test_projections_match_the_reference(method, view):
+    mesh = holed_block(6)
+    cam = CAMERAS[view](mesh)
+    w, h = 24, 18
+    img = diaphane.render(mesh, cam, tf(), w, h, method=method)
+    want = reference(mesh, cam, w, h, method=method)
+    hit = ~np.isnan(want)
+    assert np.array_equal(hit, ~np.isnan(img.scalar))
+    assert np.abs(img.scalar[hit] - want[hit]).max() < 1e-5
+
+
+def test_threads_and_strips_change_no_bit():
+    mesh = holed_block(8)
+    for cam in (CAMERAS["perspective"](mesh), CAMERAS["perspective-inside"](mesh)):
+        full = diaphane.render(mesh, cam, tf(), 64, 48, threads=1)
+        two = diaphane.render(mesh, cam, tf(), 64, 48, threads=2)
+        assert np.array_equal(full.rgba, two.rgba)
+        for y0, y1 in ((0, 5), (5, 30), (30, 48)):
+            strip = diaphane.render(mesh, cam, tf(), 64, 48, rect=(0, y0, 64, y1), threads=2)
+            assert strip.rgba.shape == (y1 - y0, 64, 4)
+            assert np.array_equal(strip.rgba, full.rgba[y0:y1])
+        tile = diaphane.render(mesh, cam, tf(), 64, 48, rect=(10, 7, 41, 33))
+        assert np.array_equal(tile.rgba, full.rgba[7:33, 10:41])
+
+
+def sticks():
+    """Three tilted planks, each over the next where they cross: seen from
+    above they are in front of one another in a cycle."""
+    pts, hexes = [], []
+    for k in range(3):
+        a = np.array([math.cos(2 * math.pi * k / 3), math.sin(2 * math.pi * k / 3)])
+        b = np.array([math.cos(2 * math.pi * (k + 1) / 3), math.sin(2 * math.pi * (k + 1) / 3)])
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-d[1], d[0]]) * 0.12
+        s, e = a - 0.35 * d, b + 0.35 * d
+        base = len(pts)
+        for (xy, z) in ((s, 0.0), (e, 1.0)):
+            for corner in (xy - n, xy + n):
+                pts.append([corner[0], corner[1], z])
+        # bottom (z) and top (z + 0.1) of the plank, VTK hexahedron order
+        pts += [[p[0], p[1], p[2] + 0.1] for p in pts[base:base + 4]]
+        c = [base + 0, base + 2, base + 3, base + 1]
+        hexes.append(c + [v + 4 for v in c])
+    pts = np.array(pts)
+    return diaphane.Mesh(pts, {"hexahedron": np.array(hexes)}, point_data={"f": (0.3 + 0.6 * pts[:, 2])})
+
+
+def test_cycles_are_found_and_drawn_in_depth_order():
+    mesh = sticks()
+    cam = diaphane.Camera((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), (0, 1, 0), projection="orthographic", view_height=2.8)
+    w, h = 40, 40
+    img = diaphane.render(mesh, cam, tf(), w, h, early_termination=None, unit_distance=0.2)
+    assert img.stats["cycles"] >= 1 and img.stats["cycle_cells"] >= 3
+    want = ref.render(mesh.points, mesh.tetrahedra()[0], mesh.point_data["f"], cam, tf(), w, h, 0.2)
+    assert np.abs(img.rgba - want).max() <= TOL
+    assert np.array_equal(img.rgba, diaphane.render(mesh, cam, tf(), w, h, early_termination=None,
+                                                    unit_distance=0.2, threads=1).rgba)
+
+
+def test_projection_of_a_volume_matches_the_ray_caster():
+    n = 24
+    g = np.linspace(-1, 1, n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+    vol = diaphane.Volume(arr, spacing=(2 / (n - 1),) * 3, origin=(-1, -1, -1))
+    t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
+    cam = diaphane.Camera.fit(vol, 30, 20)
+    ray = diaphane.render(vol, cam, t, 96, 80, step=0.05, early_termination=None)
+    proj = diaphane.render(vol, cam, t, 96, 80, renderer="projection", early_termination=None)
+    err = np.abs(proj.rgba - ray.rgba)
+    assert err.mean() <= 1 / 255, err.mean()
+    assert np.percentile(err, 99) <= 8 / 255, np.percentile(err, 99)
+    mip = diaphane.render(vol, cam, t, 48, 40, method="mip", renderer="projection")
+    assert np.nanmax(np.abs(mip.scalar - diaphane.render(vol, cam, t, 48, 40, method="mip", step=0.05).scalar)) < 0.02
+
+
+def test_cell_data_render_per_cell():
+    mesh = hex_block(4)
+    cell_values = np.arange(mesh.n_cells, dtype=float) / mesh.n_cells
+    m = diaphane.Mesh(mesh.points, dict(mesh.blocks), cell_data={"id": [cell_values]})
+    assert m.fields == {"id": "cell"}
+    cam = CAMERAS["orthographic"](m)
+    img = diaphane.render(m, cam, tf(), 24, 18, method="mip")
+    tets, parent = m.tetrahedra()
+    want = ref.render(m.points, tets, cell_values[parent], cam, tf(), 24, 18, 0.2, method="mip", per_cell=True)
+    hit = ~np.isnan(want)
+    assert np.abs(img.scalar[hit] - want[hit]).max() < 1e-6
+
+
+def test_split_is_conforming_and_counts_bad_cells():
+    mesh = hex_block(4)
+    h = mesh.native()
+    assert h.convex and h.overshared_faces == 0
+    assert h.boundary_faces == 6 * 16 * 2  # every boundary quad cut in two, nothing inside
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [2, 2, 2], [3, 3, 3]], float)
+    cells = {"tetra": np.array([[0, 1, 2, 3], [0, 2, 1, 4], [0, 1, 2, 3], [4, 5, 6, 3]])}  # inverted, degenerate
+    m = diaphane.Mesh(pts, cells, point_data={"f": pts[:, 0]})
+    with pytest.warns(DataWarning, match="skipped 1 degenerate and 1 inverted cells of 4"):
+        tets, parent = m.tetrahedra()
+    assert sorted(parent.tolist()) == [0, 2]
+
+
+def write(tmp_path, name, points, cells, **data):
+    meshio = pytest.importorskip("meshio", reason="meshio reads and writes mesh files (pip install meshio)")
+    p = str(tmp_path / name)
+    meshio.write(p, meshio.Mesh(points, cells, **data))
+    return p
+
+
+def test_bad_inputs_each_have_one_line(tmp_path):
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    tri = write(tmp_path, "tri.vtu", pts, [("triangle", np.array([[0, 1, 2]]))])
+    with pytest.raises(DataError, match=r"tri.vtu: no 3D cells \(found: triangle x1\)"):
+        diaphane.open_mesh(tri)
+    ok = write(tmp_path, "tet.vtu", pts, [("tetra", np.array([[0, 1, 2, 3]]))], point_data={"p": pts[:, 0]},
+               cell_data={"rank": [np.array([1.0])]})
+    with pytest.raises(DataError, match=r"no field 'q'; fields: p \(point\), rank \(cell\)"):
+        diaphane.open_mesh(ok, field="q")
+    bad = pts.copy()
+    bad[2, 1] = np.nan
+    nan = write(tmp_path, "nan.vtu", bad, [("tetra", np.array([[0, 1, 2, 3]]))])
+    with pytest.raises(DataError, match=r"1 points are not finite \(first: point 2"):
+        diaphane.open_mesh(nan)
+    with pytest.raises(DataError, match="refers to point"):
+        diaphane.Mesh(pts, {"tetra": [[0, 1, 2, 9]]})
+    with pytest.raises(DataError, match="no such file"):
+        diaphane.open_mesh(tmp_path / "missing.vtu")
+    garbage = tmp_path / "garbage.vtu"
+    garbage.write_text("not a mesh")
+    with pytest.raises(DataError, match="garbage.vtu: cannot read as a mesh"):
+        diaphane.open_mesh(garbage)
+    m = diaphane.open_mesh(ok, field="rank")
+    assert m.field == "rank" and m.value_range == (1.0, 1.0)
+    with pytest.raises(SceneError, match="shading is not available"):
+        diaphane.render(m, shading=True)
+
+
+def test_cli_renders_and_describes_a_mesh(tmp_path):
+    mesh = holed_block(5)
+    path = write(tmp_path, "block.vtu", mesh.points, mesh.blocks,
+                 point_data={"p": mesh.point_data["f"], "v": np.stack([mesh.points[:, 0]] * 3, 1)})
+    exe = [sys.executable, "-m", "diaphane"]
+    out = str(tmp_path / "out.png")
+    r = subprocess.run(exe + ["render", path, "--field", "p", "-o", out, "--size", "64x48", "--unit-distance", "0.1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert os.path.getsize(out) > 100
+    r = subprocess.run(exe + ["info", path], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "hexahedron" in r.stdout and "p (point" in r.stdout and "v (point, 3 components" in r.stdout
+    r = subprocess.run(exe + ["render", path, "--field", "nope", "-o", out], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "no field 'nope'; fields: p (point), v (point)" in r.stderr
+
+
+GEO = """
+SetFactory("OpenCASCADE");
+Box(1) = {0, 0, 0, 1, 1, 1};
+Cylinder(2) = {0.5, -0.1, 0.5, 0, 1.2, 0, 0.22};
+BooleanDifference(3) = { Volume{1}; Delete; }{ Volume{2}; Delete; };
+Mesh.CharacteristicLengthMax = 0.2;
+Mesh.CharacteristicLengthMin = 0.2;
+"""
+
+
+@pytest.mark.skipif(shutil.which("gmsh") is None, reason="gmsh is not installed (apt-get install gmsh)")
+def test_a_gmsh_mesh_with_a_hole(tmp_path):
+    geo = tmp_path / "holed.geo"
+    geo.write_text(GEO)
+    msh = tmp_path / "holed.msh"
+    r = subprocess.run(["gmsh", "-3", str(geo), "-o", str(msh), "-format", "msh22"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    meshio = pytest.importorskip("meshio", reason="meshio reads the mesh files (pip install meshio)")
+    raw = meshio.read(str(msh))
+    vtu = write(tmp_path, "holed.vtu", raw.points, [(b.type, b.data) for b in raw.cells if b.type == "tetra"],
+                point_data={"T": field(raw.points)})
+    mesh = diaphane.open_mesh(vtu)
+    assert 500 < mesh.n_cells < 20000 and not mesh.native().convex
+    cam = diaphane.Camera.fit(mesh, 10, 15, projection="orthographic")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        img = diaphane.render(mesh, cam, tf(), 28, 24, early_termination=None, unit_distance=0.2)
+    tets, _ = mesh.tetrahedra()
+    want = ref.render(mesh.points, tets, mesh.point_data["T"], cam, tf(), 28, 24, 0.2)
+    assert np.abs(img.rgba - want).max() <= TOL
+    assert img.stats["gap_edges"] > 0
+    assert np.array_equal(img.rgba, diaphane.render(mesh, cam, tf(), 28, 24, early_termination=None,
+                                                    unit_distance=0.2, threads=1).rgba)
