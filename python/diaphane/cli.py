@@ -110,6 +110,7 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--spacing", type=_floats(3, "spacing"), metavar="SX,SY,SZ", help="override the voxel spacing")
     p.add_argument("--origin", type=_floats(3, "origin"), metavar="OX,OY,OZ", help="override the origin")
     p.add_argument("-t", "--time-step", type=int, default=0, metavar="T", help="time step of a series")
+    p.add_argument("--field", metavar="NAME", help="mesh: the point or cell field to render (NAME:0 for a component)")
 
 
 def add_render_options(p: argparse.ArgumentParser) -> None:
@@ -146,8 +147,11 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tile", type=_size, default=None, metavar="WxH",
                    help="task shape in pixels (default: chosen per view, long thin tiles along the "
                         "screen direction nearest in memory)")
-    g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
-                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
+    g.add_argument("--renderer", choices=("cpu", "gpu", "auto", "projection"), default="cpu",
+                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12), auto (a GPU when there is one) or "
+                        "projection (cell projection of the voxel cells)")
+    g.add_argument("--unit-distance", type=_positive_float, default=None, metavar="U",
+                   help="meshes: world length the opacity is given for (default: the median edge length)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
@@ -196,9 +200,12 @@ def _input_request(args: argparse.Namespace) -> tuple[Any, str | None, dict]:
 
 def load_volume(args: argparse.Namespace):
     from .io import open_volume
+    from .mesh import is_mesh_path, open_mesh
     demo, path, options = _input_request(args)
     if demo is not None:
         return demo
+    if args.format == "mesh" or (args.format is None and is_mesh_path(path)):
+        return open_mesh(path, field=args.field)
     return open_volume(path, format=args.format, t=args.time_step, **options)
 
 
@@ -400,7 +407,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     scene = build_scene(args, volume)
     bar = Progress("rendering", not args.quiet)
     from .render import gpu_info, resolve_renderer
-    backend = resolve_renderer(args.renderer)
+    backend = "projection" if args.renderer == "projection" else resolve_renderer(args.renderer)
     if args.renderer == "auto" and not args.quiet:
         g = gpu_info()
         print(f"renderer: {'gpu: ' + g['name'] + ' (' + g['backend'] + ', ' + g['device_type'] + ')' if g else 'cpu'}")
@@ -408,7 +415,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         img = scene.render(volume, threads=args.threads, tile=args.tile, progress=bar, renderer=backend,
-                           gpu_budget=budget)
+                           gpu_budget=budget, unit_distance=args.unit_distance)
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
@@ -429,7 +436,10 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
+    from .mesh import Mesh, print_info
     volume = load_volume(args)
+    if isinstance(volume, Mesh):
+        return print_info(volume, args.json)
     lo, hi = volume.value_range
     src = volume.source
     info: dict[str, Any] = {

@@ -5,10 +5,10 @@ projection in visibility order (the Rust core's ``mesh`` module).
 >>> img = diaphane.render(mesh, diaphane.Camera.fit(mesh), width=512, height=512)  # doctest: +SKIP
 """
 
-from .io import MESH_EXTENSIONS, is_mesh_path, open_mesh
+from .io import MESH_EXTENSIONS, is_mesh_path, open_mesh, print_info
 from .mesh import Mesh
 from .render import (kuhn_tetrahedra, render_mesh, render_mesh_partial, render_volume_projection, thread_profile,
                      volume_as_mesh)
 
-__all__ = ["MESH_EXTENSIONS", "Mesh", "is_mesh_path", "kuhn_tetrahedra", "open_mesh", "render_mesh",
+__all__ = ["MESH_EXTENSIONS", "Mesh", "is_mesh_path", "kuhn_tetrahedra", "open_mesh", "print_info", "render_mesh",
            "render_mesh_partial", "render_volume_projection", "thread_profile", "volume_as_mesh"]

@@ -70,3 +70,26 @@ def open_mesh(path: str | os.PathLike, field: str | None = None, file_format: st
     return Mesh(m.points[:, :3] if m.points.ndim == 2 and m.points.shape[1] > 3 else m.points,
                 [(b.type, b.data) for b in m.cells], point_data=dict(m.point_data),
                 cell_data={k: list(v) for k, v in m.cell_data.items()}, field=field, name=p)
+
+
+def print_info(mesh: Mesh, as_json: bool = False) -> int:
+    """``diaphane info`` for a mesh: cells by type, fields with their ranges, bounds."""
+    import json
+    d = mesh.describe()
+    if as_json:
+        print(json.dumps(d, indent=2))
+        return 0
+    print(mesh.name or "mesh")
+    print(f"  points           {d['points']}")
+    for kind, n in d["cells"].items():
+        print(f"  {kind:<16} {n}")
+    lo, hi = d["bounds"]
+    print(f"  bounds           {', '.join(f'{a:g}..{b:g}' for a, b in zip(lo, hi))}")
+    print("  fields")
+    for name, f in d["fields"].items():
+        comps = f", {f['components']} components (magnitude)" if f["components"] > 1 else ""
+        rng = f"{f['range'][0]:g} .. {f['range'][1]:g}" if f["range"] else "no finite value"
+        bad = f", {f['non_finite']} non-finite" if f["non_finite"] else ""
+        mark = "  <- rendered" if name == d["field"] else ""
+        print(f"    {name} ({f['where']}{comps}): {rng}{bad}{mark}")
+    return 0
