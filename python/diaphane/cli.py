@@ -563,6 +563,18 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.mesh:
+        from .mesh import open_mesh
+        from .mesh.bench import print_mesh_bench, run_mesh_bench
+        rows = run_mesh_bench(open_mesh(args.mesh, field=args.field), args.threads or [1], args.sizes[0], args.reps,
+                              args.method)
+        print_mesh_bench(rows)
+        if args.json:
+            _write_json(args.json, {"kind": "mesh", "mesh": args.mesh, "rows": rows})
+        return 0
+    if args.threads is not None and len(args.threads) > 1:
+        raise SceneError("a list of --threads is for --mesh; give one number")
+    args.threads = args.threads[0] if args.threads else None
     if args.series:
         from .parallel.comm import guarded, run_threads, world
         comm = world()
@@ -837,7 +849,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
     b.add_argument("--reps", type=_positive_int, default=5, help="timed renders per scene")
-    b.add_argument("--threads", type=_positive_int, default=None)
+    b.add_argument("--threads", type=lambda t: [_positive_int(x) for x in t.split(",")], default=None,
+                   help="render threads (with --mesh: a list, e.g. 1,2,4, for the speedup)")
+    b.add_argument("--mesh", metavar="FILE", help="cell projection of this mesh against --threads")
+    b.add_argument("--field", metavar="NAME", help="--mesh: the field to render")
+    b.add_argument("--method", default="composite", help="--mesh: render method")
     b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")
