@@ -22,9 +22,10 @@
 use crate::error::{invalid, Result};
 use crate::transfer::TransferFunction;
 
-/// A piece this thin (optical depth, ratio of β) needs no quadrature.
-const THIN_DEPTH: f64 = 0.05;
-const THIN_RATIO: f64 = 1.05;
+/// A piece whose extinction (per unit fraction of it) and its rate of change
+/// stay below these needs no quadrature ([`thin_mean`]).
+const THIN_K: f64 = 0.5;
+const THIN_KP: f64 = 0.15;
 /// Most optical depth of one quadrature sub-piece.
 const SUB_DEPTH: f64 = 1.0;
 /// Most that β may change by (as a ratio) over one quadrature sub-piece.
@@ -44,6 +45,8 @@ pub struct Continuous {
     /// inside the piece, so steps in the transfer function stay steps).
     beta: Vec<[f64; 2]>,
     color: Vec<[[f64; 3]; 2]>,
+    /// 1 / width of each piece.
+    inv_width: Vec<f64>,
     inv_u: f64,
     /// The piece at the start of each of [`BUCKETS`] equal value intervals
     /// of the domain: finding a value's piece is then a short scan.
@@ -111,14 +114,14 @@ impl Continuous {
                 (knots.partition_point(|&k| k <= v).saturating_sub(1)).min(beta.len() - 1) as u32
             })
             .collect();
-        Ok(Continuous { knots, beta, color, inv_u: 1.0 / unit_distance, bucket, bucket_scale })
+        let inv_width = knots.windows(2).map(|w| 1.0 / (w[1] - w[0])).collect();
+        Ok(Continuous { knots, beta, color, inv_width, inv_u: 1.0 / unit_distance, bucket, bucket_scale })
     }
 
     /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
     #[inline(always)]
     fn on_piece(&self, i: usize, v: f64) -> (f64, [f64; 3]) {
-        let (k0, k1) = (self.knots[i], self.knots[i + 1]);
-        let f = ((v - k0) / (k1 - k0)).clamp(0.0, 1.0);
+        let f = ((v - self.knots[i]) * self.inv_width[i]).clamp(0.0, 1.0);
         let [b0, b1] = self.beta[i];
         let [c0, c1] = self.color[i];
         (
@@ -156,6 +159,15 @@ impl Continuous {
         if v0 == v1 {
             let (b, c) = self.on_piece(self.piece_of(v0), v0);
             out.add(piece(len * self.inv_u, b, b, c, c));
+            return out.result();
+        }
+        let (p0, p1) = (self.piece_of(v0), self.piece_of(v1));
+        let (k0, k1) = (self.knots[p0], self.knots[p0 + 1]);
+        if p0 == p1 && v0 >= k0 && v1 >= k0 && v0 <= k1 && v1 <= k1 {
+            // no knot inside the segment (the common case): one piece
+            let (ba, ca) = self.on_piece(p0, v0);
+            let (bb, cb) = self.on_piece(p0, v1);
+            out.add(piece(len * self.inv_u, ba, bb, ca, cb));
             return out.result();
         }
         // knots strictly between v0 and v1, in the order the ray meets them
@@ -269,12 +281,8 @@ fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f6
     }
     let mean_t = if tau.is_infinite() {
         0.0
-    } else if tau <= THIN_DEPTH && ba.max(bb) <= THIN_RATIO * ba.min(bb) {
-        // a thin piece: the endpoint form of Euler–Maclaurin,
-        // ∫₀¹ T ≈ (T0 + T1)/2 - (T1' - T0')/12 with T' = lu ln β T, whose
-        // error (~ T''''/720) is below 1e-8 here
-        let (d0, d1) = (lu * ln_a, lu * ln_b * t_end);
-        0.5 * (1.0 + t_end) - (d1 - d0) / 12.0
+    } else if let Some(m) = thin_mean(lu, ba, bb, ln_a, ln_b, t_end) {
+        m
     } else {
         mean_transmittance(ba, bb, tau, &depth)
     };
@@ -283,6 +291,37 @@ fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f6
         c[k] = ca[k] - cb[k] * t_end + (cb[k] - ca[k]) * mean_t;
     }
     (c, t_end)
+}
+
+/// `∫₀¹ T(f) df` for a thin piece by Euler–Maclaurin from its ends,
+/// `(T0 + T1)/2 - ΔT'/12 + ΔT'''/720 - ΔT⁽⁵⁾/30240`, the derivatives in closed
+/// form: with `k = D' = -lu ln β` (so `T' = -k T`) and `β' = b`, `k⁽ⁿ⁾ =
+/// -lu (n-1)! (-1)ⁿ⁻¹ bⁿ / βⁿ`, and `T⁽ⁿ⁾ = Pₙ T`, `Pₙ₊₁ = Pₙ' - k Pₙ`.
+/// `None` unless `k <= THIN_K` and `|k'| <= THIN_KP` at both ends, where the
+/// remainder is below 5e-7 (see the tests).
+#[inline(always)]
+fn thin_mean(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64, t_end: f64) -> Option<f64> {
+    let b = bb - ba;
+    let (k0, k1) = (-lu * ln_a, -lu * ln_b);
+    if !(k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * ba.min(bb)) {
+        return None;
+    }
+    // P1, P3, P5 at one end
+    let p = |k: f64, beta: f64| -> (f64, f64, f64) {
+        let r = b / beta;
+        let (k1, k2, k3, k4) = (-lu * r, lu * r * r, -2.0 * lu * r * r * r, 6.0 * lu * r * r * r * r);
+        let kk = k * k;
+        let p3 = -k2 + 3.0 * k * k1 - kk * k;
+        let p5 = -k4 + 10.0 * k1 * k2 + 5.0 * k * k3 - 15.0 * k * k1 * k1 - 10.0 * kk * k2 + 10.0 * kk * k * k1
+            - kk * kk * k;
+        (-k, p3, p5)
+    };
+    let (a1, a3, a5) = p(k0, ba);
+    let (c1, c3, c5) = p(k1, bb);
+    Some(
+        0.5 * (1.0 + t_end) - (c1 * t_end - a1) / 12.0 + (c3 * t_end - a3) / 720.0
+            - (c5 * t_end - a5) / 30240.0,
+    )
 }
 
 /// `∫₀¹ exp(-depth(f)) df` by three-point Gauss–Legendre on sub-pieces over
@@ -294,7 +333,7 @@ fn mean_transmittance(ba: f64, bb: f64, tau: f64, depth: &impl Fn(f64) -> f64) -
     let lo_eff = lo.max(hi * 1e-12);
     let nb = if hi <= lo * BETA_RATIO { 1 } else { (((hi / lo_eff).ln() / BETA_RATIO.ln()).ceil() as usize).clamp(1, 160) };
     let (b0, b1) = if ba < bb { (ba.max(lo_eff), bb) } else { (ba, bb.max(lo_eff)) };
-    let q = (b1 / b0).powf(1.0 / nb as f64);
+    let q = ((b1 / b0).ln() / nb as f64).exp();
     let mut sum = 0.0;
     let (mut f_prev, mut d_prev) = (0.0f64, 0.0f64);
     let mut beta_j = b0;
@@ -371,6 +410,30 @@ mod tests {
         for &(v0, v1, len) in &[(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0),
                                  (0.4, 0.4, 0.3), (0.3, 0.6, 4.0), (0.2, 0.21, 0.01), (0.55, 0.552, 0.002),
                                  (0.9, 0.88, 0.03), (1.2, 1.5, 0.4), (1.5, 1.0, 0.4), (-0.3, -0.1, 0.5)] {
+            let (rgb, a) = c.segment(v0, v1, len);
+            let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
+            assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");
+            for k in 0..3 {
+                assert!((rgb[k] - brgb[k]).abs() < 2e-6, "rgb {v0} {v1} {len}: {rgb:?} vs {brgb:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn random_segments_match_brute_force() {
+        let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
+        let c = Continuous::new(&t, 0.2).unwrap();
+        let mut x = 0x2545f4914f6cdd1du64;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..40 {
+            let v0 = rnd() * 1.2 - 0.1;
+            let v1 = v0 + (rnd() - 0.5) * 0.2 * rnd();
+            let len = 0.3 * rnd() * rnd();
             let (rgb, a) = c.segment(v0, v1, len);
             let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
             assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");

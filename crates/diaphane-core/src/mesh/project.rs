@@ -377,8 +377,9 @@ impl CellRaster {
         if sum == 0.0 {
             return (f64::NAN, f64::NAN);
         }
-        let t = (la * self.p[a][2] + lb * self.p[b][2] + lc * self.p[c][2]) / sum;
-        let value = (la * self.val[a] + lb * self.val[b] + lc * self.val[c]) / sum;
+        let inv = 1.0 / sum;
+        let t = (la * self.p[a][2] + lb * self.p[b][2] + lc * self.p[c][2]) * inv;
+        let value = (la * self.val[a] + lb * self.val[b] + lc * self.val[c]) * inv;
         (t, value)
     }
 

@@ -1,0 +1,268 @@
+"""diaphane's cell projection against ParaView's unstructured volume rendering.
+
+One mesh, one transfer function, one camera for everyone:
+
+- the mesh: a unit box with a cylindrical hole through it, meshed to
+  tetrahedra by Gmsh (``--size`` sets the element size; without gmsh a
+  hexahedral block with a tunnel, split into tetrahedra), with the smooth
+  point field ``p`` of tests/test_mesh.py, written to one ``.vtu``;
+- the transfer function: three colour points and four opacity points in data
+  units, opacity per ``unit_distance`` (ParaView's ScalarOpacityUnitDistance);
+- a perspective camera (view angle 30 degrees, azimuth 30, elevation 20).
+
+ParaView (``pvbatch`` under Xvfb, its own Python) renders with each of its
+unstructured mappers: ``Projected tetra`` (OpenGL; on this machine Mesa's
+llvmpipe), ``Z sweep`` and ``Bunyk ray cast`` (CPU), and ``Resample To Image``
+(resampled to a grid, ParaView's default size, and ray cast).  diaphane renders the same
+``.vtu`` read through meshio.  Timings alternate between diaphane and one
+pvbatch process per round (``--rounds``), each timing ``--reps`` frames per
+renderer after a warm-up; medians are reported, and ratios are only taken
+within this run.  ParaView's frame time is ``Render()``: its mapper's work plus
+drawing the image (its framebuffer is read only once, after the timing).
+
+Agreement: every renderer draws the view again at ``--check`` pixels, compared
+(RGB over black, 0..1) with the independent numpy ray–tetrahedron integrator
+of tests/mesh_reference.py: mean and 99th percentile of the absolute error,
+over all pixels and channels.
+
+Usage::
+
+    .venv/bin/python benches/bench_mesh.py --size 0.05 --pixels 512 --check 96 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+import diaphane  # noqa: E402
+import mesh_reference as ref  # noqa: E402
+from test_mesh import field, holed_block  # noqa: E402
+
+MAPPERS = ("Projected tetra", "Z sweep", "Bunyk ray cast", "Resample To Image")
+
+GEO = """SetFactory("OpenCASCADE");
+Box(1) = {{0, 0, 0, 1, 1, 1}};
+Cylinder(2) = {{0.5, -0.1, 0.5, 0, 1.2, 0, 0.22}};
+BooleanDifference(3) = {{ Volume{{1}}; Delete; }}{{ Volume{{2}}; Delete; }};
+Mesh.CharacteristicLengthMax = {h};
+Mesh.CharacteristicLengthMin = {h};
+"""
+
+PV_SCRIPT = r'''
+import json, sys, time
+import numpy as np
+from paraview.simple import *
+import vtk
+from vtkmodules.util.numpy_support import vtk_to_numpy
+cfg = json.load(open(sys.argv[1]))
+r = XMLUnstructuredGridReader(FileName=[cfg["file"]])
+v = CreateView("RenderView")
+v.OrientationAxesVisibility = 0
+try:
+    v.UseColorPaletteForBackground = 0
+except AttributeError:
+    pass
+v.Background = [0.0, 0.0, 0.0]
+d = Show(r, v)
+d.SetRepresentationType("Volume")
+ColorBy(d, ("POINTS", "p"))
+lut = GetColorTransferFunction("p")
+lut.AutomaticRescaleRangeMode = "Never"
+lut.ColorSpace = "RGB"
+lut.RGBPoints = [x for p in cfg["colors"] for x in p]
+pwf = GetOpacityTransferFunction("p")
+pwf.Points = [x for p in cfg["opacities"] for x in (p[0], p[1], 0.5, 0.0)]
+d.ScalarOpacityFunction = pwf
+d.ScalarOpacityUnitDistance = cfg["unit_distance"]
+cam = cfg["camera"]
+
+def frame(w, h, nudge=0.0):
+    v.ViewSize = [w, h]
+    v.CameraPosition = [c + nudge for c in cam["position"]]
+    v.CameraFocalPoint = cam["focal_point"]
+    v.CameraViewUp = cam["view_up"]
+    v.CameraViewAngle = cam["fov"]
+    v.CameraParallelProjection = 0
+    Render(v)
+
+def grab(w, h):
+    w2i = vtk.vtkWindowToImageFilter()
+    w2i.SetInput(v.GetRenderWindow())
+    w2i.ReadFrontBufferOff()
+    w2i.Update()
+    a = vtk_to_numpy(w2i.GetOutput().GetPointData().GetScalars()).reshape(h, w, -1)[::-1, :, :3]
+    return np.ascontiguousarray(a)
+
+out = {}
+for mapper in cfg["mappers"]:
+    d.SelectMapper = mapper
+    w, h = cfg["pixels"]
+    frame(w, h)
+    times = []
+    for i in range(cfg["reps"]):
+        t0 = time.perf_counter()
+        frame(w, h, nudge=1e-7 * ((i % 2) * 2 - 1))
+        times.append(time.perf_counter() - t0)
+    cw, ch = cfg["check"]
+    frame(cw, ch)
+    np.save(cfg["out"] + "/" + mapper.replace(" ", "_") + ".npy", grab(cw, ch))
+    out[mapper] = times
+json.dump(out, open(cfg["out"] + "/times.json", "w"))
+'''
+
+
+def make_mesh(folder: str, h: float) -> str:
+    """The benchmark mesh as a .vtu with point field p; returns its path."""
+    import meshio
+    path = os.path.join(folder, "bench.vtu")
+    if shutil.which("gmsh"):
+        geo = os.path.join(folder, "bench.geo")
+        with open(geo, "w") as fh:
+            fh.write(GEO.format(h=h))
+        msh = os.path.join(folder, "bench.msh")
+        subprocess.run(["gmsh", "-3", geo, "-o", msh, "-format", "msh22"], check=True, capture_output=True)
+        m = meshio.read(msh)
+        tets = np.concatenate([b.data for b in m.cells if b.type == "tetra"])
+        pts = m.points
+    else:
+        b = holed_block(max(8, int(round(1 / h))))
+        pts, tets = b.points, b.tetrahedra()[0].astype(np.int64)
+    meshio.write(path, meshio.Mesh(pts, [("tetra", tets)], point_data={"p": field(pts).astype(np.float32)}))
+    return path
+
+
+def transfer_function() -> diaphane.TransferFunction:
+    return diaphane.TransferFunction(colors=[(0.0, 0.1, 0.3, 0.9), (0.55, 0.9, 0.8, 0.2), (1.2, 0.9, 0.1, 0.1)],
+                                     opacities=[(0.0, 0.02), (0.5, 0.25), (0.8, 0.6), (1.2, 0.3)],
+                                     domain=(0.0, 1.2))
+
+
+def reference_image(mesh, cam, tf, w, h, u) -> np.ndarray:
+    """The numpy reference at w x h, each pixel's ray tested only against the
+    tetrahedra whose projected bounding box holds it (8x8 pixel bins)."""
+    tets = mesh.tetrahedra()[0].astype(np.int64)
+    pts = mesh.points
+    values = mesh.point_data["p"].astype(float)
+    f, r, up = cam.basis()
+    rel = pts - np.asarray(cam.position)
+    z = rel @ f
+    th = np.tan(np.radians(cam.fov) / 2)
+    px = ((rel @ r) / (z * th * w / h) + 1) * 0.5 * w
+    py = (1 - (rel @ up) / (z * th)) * 0.5 * h
+    tx0 = np.floor(px[tets].min(1) / 8 - 0.2).astype(int).clip(0, (w - 1) // 8)
+    tx1 = np.floor(px[tets].max(1) / 8 + 0.2).astype(int).clip(0, (w - 1) // 8)
+    ty0 = np.floor(py[tets].min(1) / 8 - 0.2).astype(int).clip(0, (h - 1) // 8)
+    ty1 = np.floor(py[tets].max(1) / 8 + 0.2).astype(int).clip(0, (h - 1) // 8)
+    bins: dict[tuple[int, int], list[int]] = {}
+    for t in range(len(tets)):
+        for by in range(ty0[t], ty1[t] + 1):
+            for bx in range(tx0[t], tx1[t] + 1):
+                bins.setdefault((bx, by), []).append(t)
+    o, d = ref.rays(cam, w, h)
+    out = np.zeros((h, w, 3))
+    for (bx, by), cand in bins.items():
+        sub = tets[np.array(cand)]
+        for y in range(by * 8, min(h, by * 8 + 8)):
+            for x in range(bx * 8, min(w, bx * 8 + 8)):
+                t0, t1, v0, v1 = ref.segments(pts, sub, values, False, o[y, x], d[y, x])
+                if len(t0) == 0:
+                    continue
+                k = 24
+                fr = (np.arange(k) + 0.5) / k
+                v = (v0[:, None] + (v1 - v0)[:, None] * fr).ravel()
+                ds = np.repeat((t1 - t0) / k, k)
+                rgb, alpha = ref._tf_eval(tf, v)
+                a = 1 - np.exp(np.log1p(-np.minimum(alpha, 1 - 1e-15)) / u * ds)
+                trans = np.concatenate([[1.0], np.cumprod(1 - a)[:-1]])
+                out[y, x] = (trans[:, None] * a[:, None] * rgb).sum(0)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", type=float, default=0.05, help="Gmsh element size (smaller: more tetrahedra)")
+    ap.add_argument("--pixels", type=int, default=512, help="timed image size (square)")
+    ap.add_argument("--check", type=int, default=96, help="image size of the agreement check (square)")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--mappers", default=",".join(MAPPERS))
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args()
+    folder = tempfile.mkdtemp(prefix="diaphane-bench-mesh-")
+    path = make_mesh(folder, args.size)
+    mesh = diaphane.open_mesh(path)
+    tf = transfer_function()
+    u = mesh.median_edge_length
+    w = h = args.pixels
+    cam = diaphane.Camera.fit(mesh, 30, 20)
+    cfg = {"file": path, "colors": [list(p) for p in tf.colors], "opacities": [list(p) for p in tf.opacities],
+           "unit_distance": u, "camera": cam.to_dict(), "pixels": [w, h], "check": [args.check, args.check],
+           "reps": args.reps, "mappers": args.mappers.split(","), "out": folder}
+    cfg_path = os.path.join(folder, "cfg.json")
+    with open(cfg_path, "w") as fh:
+        json.dump(cfg, fh)
+    script = os.path.join(folder, "pv.py")
+    with open(script, "w") as fh:
+        fh.write(PV_SCRIPT)
+    xvfb = subprocess.Popen(["Xvfb", ":47", "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1.5)
+    env = dict(os.environ, DISPLAY=":47", LP_NUM_THREADS=str(args.threads))
+    times: dict[str, list[float]] = {"diaphane": []}
+    try:
+        diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=None)
+        for _ in range(args.rounds):
+            for _ in range(args.reps):
+                t0 = time.perf_counter()
+                diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=None)
+                times["diaphane"].append(time.perf_counter() - t0)
+            p = subprocess.run(["pvbatch", script, cfg_path], env=env, capture_output=True, text=True)
+            if p.returncode != 0:
+                raise SystemExit(f"pvbatch failed: {p.stderr[-2000:]}")
+            with open(os.path.join(folder, "times.json")) as fh:
+                for k, v in json.load(fh).items():
+                    times.setdefault(k, []).extend(v)
+    finally:
+        xvfb.terminate()
+    c = args.check
+    want = reference_image(mesh, cam, tf, c, c, u)
+    images = {"diaphane": diaphane.render(mesh, cam, tf, c, c, unit_distance=u, early_termination=None).rgba[..., :3]}
+    for m in cfg["mappers"]:
+        images[m] = np.load(os.path.join(folder, m.replace(" ", "_") + ".npy")).astype(float) / 255
+    rows = []
+    for name, ts in times.items():
+        err = np.abs(images[name] - want)
+        rows.append({"renderer": name, "frame_s": statistics.median(ts), "frames": len(ts),
+                     "mean_abs": float(err.mean()), "p99_abs": float(np.percentile(err, 99)),
+                     "max_abs": float(err.max())})
+    base = rows[0]["frame_s"]
+    print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads; agreement at {c}x{c} with the "
+          "numpy reference (RGB 0..1)")
+    print(f"| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['renderer']} | {r['frame_s'] * 1e3:.0f} | {r['frame_s'] / base:.2f} | {r['mean_abs']:.4f} | "
+              f"{r['p99_abs']:.4f} | {r['max_abs']:.3f} |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"cells": mesh.n_cells, "pixels": w, "threads": args.threads, "unit_distance": u,
+                       "rows": rows}, fh, indent=2)
+    shutil.rmtree(folder, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
