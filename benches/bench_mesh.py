@@ -200,8 +200,10 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--mappers", default=",".join(MAPPERS))
+    ap.add_argument("--early-termination", default="0.99", help="diaphane's (default 0.99, as render(); off: exact)")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args()
+    et = None if args.early_termination == "off" else float(args.early_termination)
     folder = tempfile.mkdtemp(prefix="diaphane-bench-mesh-")
     path = make_mesh(folder, args.size)
     mesh = diaphane.open_mesh(path)
@@ -224,11 +226,11 @@ def main() -> int:
     env = dict(os.environ, DISPLAY=":47", LP_NUM_THREADS=str(args.threads))
     times: dict[str, list[float]] = {"diaphane": []}
     try:
-        diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=None)
+        diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
         for _ in range(args.rounds):
             for _ in range(args.reps):
                 t0 = time.perf_counter()
-                diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=None)
+                diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
                 times["diaphane"].append(time.perf_counter() - t0)
             p = subprocess.run(["pvbatch", script, cfg_path], env=env, capture_output=True, text=True)
             if p.returncode != 0:
@@ -240,7 +242,7 @@ def main() -> int:
         xvfb.terminate()
     c = args.check
     want = reference_image(mesh, cam, tf, c, c, u)
-    images = {"diaphane": diaphane.render(mesh, cam, tf, c, c, unit_distance=u, early_termination=None).rgba[..., :3]}
+    images = {"diaphane": diaphane.render(mesh, cam, tf, c, c, unit_distance=u, early_termination=et).rgba[..., :3]}
     for m in cfg["mappers"]:
         images[m] = np.load(os.path.join(folder, m.replace(" ", "_") + ".npy")).astype(float) / 255
     rows = []
@@ -250,8 +252,8 @@ def main() -> int:
                      "mean_abs": float(err.mean()), "p99_abs": float(np.percentile(err, 99)),
                      "max_abs": float(err.max())})
     base = rows[0]["frame_s"]
-    print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads; agreement at {c}x{c} with the "
-          "numpy reference (RGB 0..1)")
+    print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads, diaphane early termination "
+          f"{args.early_termination}; agreement at {c}x{c} with the numpy reference (RGB 0..1)")
     print(f"| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['renderer']} | {r['frame_s'] * 1e3:.0f} | {r['frame_s'] / base:.2f} | {r['mean_abs']:.4f} | "

@@ -162,6 +162,22 @@ class Partial:
     stats: dict | None = None
 
 
+def frame_args(camera: Any, tf: Any, width: Any, height: Any, method: str,
+               rect: Sequence[int] | None) -> tuple[int, int, dict, tuple | None]:
+    """Check what every partial render takes: ``(w, h, method info, rect)``."""
+    if not isinstance(camera, Camera):
+        raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
+    if not isinstance(tf, TransferFunction):
+        raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
+    w, h = _size(width, height)
+    info = method_info(method)
+    if rect is not None:
+        rect = tuple(int(v) for v in rect)
+        if len(rect) != 4:
+            raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
+    return w, h, info, rect
+
+
 def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction, width: int, height: int,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
@@ -174,16 +190,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     No transfer function default here: for bricks it must come from the whole
     volume (DESIGN §2), so the caller passes it.
     """
-    if not isinstance(camera, Camera):
-        raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
-    if not isinstance(tf, TransferFunction):
-        raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
-    w, h = _size(width, height)
-    info = method_info(method)
-    if rect is not None:
-        rect = tuple(int(v) for v in rect)
-        if len(rect) != 4:
-            raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
+    w, h, info, rect = frame_args(camera, tf, width, height, method, rect)
     try:
         step_f = float(step)
     except (TypeError, ValueError) as exc:
@@ -349,6 +356,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         kw = dict(method=method, early_termination=early_termination, rect=rect, threads=threads, progress=progress,
                   shading=shading, crop=crop)
         if isinstance(volume, Mesh):
+            if renderer not in ("cpu", "auto", "projection"):
+                raise SceneError(f"meshes render by cell projection on the CPU; renderer {renderer!r} is for volumes")
             return render_mesh(volume, camera, tf, width, height, unit_distance=unit_distance, **kw)
         return render_volume_projection(volume, camera, tf, width, height, **kw)
     if not isinstance(volume, Volume):

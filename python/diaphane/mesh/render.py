@@ -19,7 +19,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import DataError, SceneError
 from ..image import Image
-from ..render import Partial, _size, early_termination_arg, finish, method_info
+from ..render import Partial, _size, early_termination_arg, finish, frame_args
 from ..transfer import TransferFunction
 from .mesh import Mesh
 
@@ -61,16 +61,7 @@ def render_mesh_partial(mesh: Mesh, camera: Camera, tf: TransferFunction, width:
     from .. import _native
     if not isinstance(mesh, Mesh):
         raise SceneError(f"mesh must be a diaphane.Mesh, got {type(mesh).__name__}")
-    if not isinstance(camera, Camera):
-        raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
-    if not isinstance(tf, TransferFunction):
-        raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
-    w, h = _size(width, height)
-    info = method_info(method)
-    if rect is not None:
-        rect = tuple(int(v) for v in rect)
-        if len(rect) != 4:
-            raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
+    w, h, info, rect = frame_args(camera, tf, width, height, method, rect)
     u = _unit_distance(mesh, unit_distance)
     out = _native.render_mesh(mesh.native(), camera.native(), w, h, tf.native(), rect=rect, method=info["name"],
                               unit_distance=u, early_termination=early_termination_arg(early_termination),

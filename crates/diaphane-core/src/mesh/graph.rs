@@ -193,56 +193,62 @@ pub(crate) fn components(
     universe: usize,
 ) -> Vec<Vec<u32>> {
     const UNSEEN: u32 = u32::MAX;
-    let mut index = vec![UNSEEN; universe];
-    let mut low = vec![0u32; universe];
-    let mut on_stack = vec![false; universe];
-    let mut stack: Vec<u32> = Vec::new();
+    struct Search {
+        index: Vec<u32>,
+        low: Vec<u32>,
+        on_stack: Vec<bool>,
+        stack: Vec<u32>,
+        next: u32,
+        // the depth-first search's frames: (node, its live successors, next one)
+        frames: Vec<(u32, Vec<u32>, usize)>,
+    }
+    let mut st = Search {
+        index: vec![UNSEEN; universe],
+        low: vec![0; universe],
+        on_stack: vec![false; universe],
+        stack: Vec::new(),
+        next: 0,
+        frames: Vec::new(),
+    };
+    let open = |st: &mut Search, v: u32| {
+        st.index[v as usize] = st.next;
+        st.low[v as usize] = st.next;
+        st.next += 1;
+        st.stack.push(v);
+        st.on_stack[v as usize] = true;
+        let mut s = Vec::new();
+        successors(v, &mut s);
+        s.retain(|&w| alive(w));
+        st.frames.push((v, s, 0));
+    };
     let mut out = Vec::new();
-    let mut next = 0u32;
-    // the depth-first search's frames: (node, its live successors, next one)
-    let mut frames: Vec<(u32, Vec<u32>, usize)> = Vec::new();
     for &root in nodes {
-        if index[root as usize] != UNSEEN || !alive(root) {
+        if st.index[root as usize] != UNSEEN || !alive(root) {
             continue;
         }
-        index[root as usize] = next;
-        low[root as usize] = next;
-        next += 1;
-        stack.push(root);
-        on_stack[root as usize] = true;
-        let mut s = Vec::new();
-        successors(root, &mut s);
-        s.retain(|&w| alive(w));
-        frames.push((root, s, 0));
-        while let Some(top) = frames.last_mut() {
+        open(&mut st, root);
+        while let Some(top) = st.frames.last_mut() {
             let v = top.0;
             if top.2 < top.1.len() {
                 let w = top.1[top.2];
                 top.2 += 1;
-                if index[w as usize] == UNSEEN {
-                    index[w as usize] = next;
-                    low[w as usize] = next;
-                    next += 1;
-                    stack.push(w);
-                    on_stack[w as usize] = true;
-                    let mut s = Vec::new();
-                    successors(w, &mut s);
-                    s.retain(|&x| alive(x));
-                    frames.push((w, s, 0));
-                } else if on_stack[w as usize] {
-                    low[v as usize] = low[v as usize].min(index[w as usize]);
+                if st.index[w as usize] == UNSEEN {
+                    open(&mut st, w);
+                } else if st.on_stack[w as usize] {
+                    st.low[v as usize] = st.low[v as usize].min(st.index[w as usize]);
                 }
                 continue;
             }
-            frames.pop();
-            if let Some(parent) = frames.last() {
-                low[parent.0 as usize] = low[parent.0 as usize].min(low[v as usize]);
+            st.frames.pop();
+            if let Some(parent) = st.frames.last() {
+                let p = parent.0 as usize;
+                st.low[p] = st.low[p].min(st.low[v as usize]);
             }
-            if low[v as usize] == index[v as usize] {
+            if st.low[v as usize] == st.index[v as usize] {
                 let mut comp = Vec::new();
                 loop {
-                    let w = stack.pop().expect("v is on the stack");
-                    on_stack[w as usize] = false;
+                    let w = st.stack.pop().expect("v is on the stack");
+                    st.on_stack[w as usize] = false;
                     comp.push(w);
                     if w == v {
                         break;

@@ -403,13 +403,11 @@ mod tests {
         }
     }
 
-    #[test]
-    fn segments_match_brute_force() {
+    /// Every segment within 1e-6 (opacity) and 2e-6 (colour) of brute force.
+    fn check(cases: impl IntoIterator<Item = (f64, f64, f64)>) {
         let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
         let c = Continuous::new(&t, 0.2).unwrap();
-        for &(v0, v1, len) in &[(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0),
-                                 (0.4, 0.4, 0.3), (0.3, 0.6, 4.0), (0.2, 0.21, 0.01), (0.55, 0.552, 0.002),
-                                 (0.9, 0.88, 0.03), (1.2, 1.5, 0.4), (1.5, 1.0, 0.4), (-0.3, -0.1, 0.5)] {
+        for (v0, v1, len) in cases {
             let (rgb, a) = c.segment(v0, v1, len);
             let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
             assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");
@@ -420,27 +418,30 @@ mod tests {
     }
 
     #[test]
+    fn segments_match_brute_force() {
+        // long and short, rising and falling, beyond the domain, constant
+        check([(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0), (0.4, 0.4, 0.3),
+               (0.3, 0.6, 4.0), (0.2, 0.21, 0.01), (0.55, 0.552, 0.002), (0.9, 0.88, 0.03), (1.2, 1.5, 0.4),
+               (1.5, 1.0, 0.4), (-0.3, -0.1, 0.5)]);
+    }
+
+    #[test]
     fn random_segments_match_brute_force() {
-        let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
-        let c = Continuous::new(&t, 0.2).unwrap();
         let mut x = 0x2545f4914f6cdd1du64;
-        let mut rnd = || {
+        let mut rnd = move || {
             x ^= x << 13;
             x ^= x >> 7;
             x ^= x << 17;
             (x >> 11) as f64 / (1u64 << 53) as f64
         };
-        for _ in 0..40 {
-            let v0 = rnd() * 1.2 - 0.1;
-            let v1 = v0 + (rnd() - 0.5) * 0.2 * rnd();
-            let len = 0.3 * rnd() * rnd();
-            let (rgb, a) = c.segment(v0, v1, len);
-            let (brgb, ba) = brute(&t, 0.2, v0, v1, len);
-            assert!((a - ba).abs() < 1e-6, "alpha {v0} {v1} {len}: {a} vs {ba}");
-            for k in 0..3 {
-                assert!((rgb[k] - brgb[k]).abs() < 2e-6, "rgb {v0} {v1} {len}: {rgb:?} vs {brgb:?}");
-            }
-        }
+        let cases: Vec<(f64, f64, f64)> = (0..40)
+            .map(|_| {
+                let v0 = rnd() * 1.2 - 0.1;
+                let v1 = v0 + (rnd() - 0.5) * 0.2 * rnd();
+                (v0, v1, 0.3 * rnd() * rnd())
+            })
+            .collect();
+        check(cases);
     }
 
     #[test]

@@ -109,8 +109,10 @@ fn orient2d_exact(p: [f64; 2], q: [f64; 2], s: [f64; 2]) -> i32 {
     sign_of_sum(&t)
 }
 
-/// Exact sign of the 3×3 determinant with rows `a`, `b`, `c`.
-pub fn sign_det3(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> i32 {
+/// Floating-point 3×3 determinant with rows `a`, `b`, `c`, and its permanent
+/// (the sum of the absolute values of its terms) for the error bound.
+#[inline(always)]
+fn det3_with_permanent(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> (f64, f64) {
     let m0 = b[1] * c[2] - b[2] * c[1];
     let m1 = b[0] * c[2] - b[2] * c[0];
     let m2 = b[0] * c[1] - b[1] * c[0];
@@ -118,6 +120,12 @@ pub fn sign_det3(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> i32 {
     let perm = a[0].abs() * ((b[1] * c[2]).abs() + (b[2] * c[1]).abs())
         + a[1].abs() * ((b[0] * c[2]).abs() + (b[2] * c[0]).abs())
         + a[2].abs() * ((b[0] * c[1]).abs() + (b[1] * c[0]).abs());
+    (det, perm)
+}
+
+/// Exact sign of the 3×3 determinant with rows `a`, `b`, `c`.
+pub fn sign_det3(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> i32 {
+    let (det, perm) = det3_with_permanent(a, b, c);
     if det.abs() > ERR3 * perm {
         return sign(det);
     }
@@ -150,14 +158,7 @@ pub(crate) fn det3_exact(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> i32 {
 /// `det[p - s, q - s, r - s]`, computed from the original coordinates.
 pub fn orient3d(p: [f64; 3], q: [f64; 3], r: [f64; 3], s: [f64; 3]) -> i32 {
     let d = |u: [f64; 3]| [u[0] - s[0], u[1] - s[1], u[2] - s[2]];
-    let (a, b, c) = (d(p), d(q), d(r));
-    let m0 = b[1] * c[2] - b[2] * c[1];
-    let m1 = b[0] * c[2] - b[2] * c[0];
-    let m2 = b[0] * c[1] - b[1] * c[0];
-    let det = a[0] * m0 - a[1] * m1 + a[2] * m2;
-    let perm = a[0].abs() * ((b[1] * c[2]).abs() + (b[2] * c[1]).abs())
-        + a[1].abs() * ((b[0] * c[2]).abs() + (b[2] * c[0]).abs())
-        + a[2].abs() * ((b[0] * c[1]).abs() + (b[1] * c[0]).abs());
+    let (det, perm) = det3_with_permanent(d(p), d(q), d(r));
     // the differences themselves round: a wider bound (Shewchuk's o3derrboundA
     // is (7 + 56 eps) eps for this form)
     if det.abs() > 2.0 * ERR3 * perm {

@@ -291,10 +291,23 @@ impl CellRaster {
     }
 
     fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, Segment)) {
+        self.for_each_pixel(view, [0, 1, 2, 3], |i, x, y| {
+            if let Some(seg) = self.segment::<ORTHO>(x, y) {
+                emit(i, seg);
+            }
+        });
+    }
+
+    /// Call `f(index in rect, X, Y)` for every pixel of `view.rect` that the
+    /// corners `corners` (all four, or one face's three) may cover: the rows of
+    /// the cell's box, in each the run inside the corners' projected hull (or,
+    /// for a cell that does not project, the runs where its faces may be).
+    #[inline(always)]
+    fn for_each_pixel<const N: usize>(&self, view: &View, corners: [usize; N], mut f: impl FnMut(usize, f64, f64)) {
         let Some(bb) = self.bbox(view) else { return };
         let rw = view.rect.width() as usize;
-        let projectable = self.p.iter().all(|&p| view.projectable(p));
-        let pix: [(f64, f64); 4] = if projectable { self.p.map(|p| view.pixel(p)) } else { [(0.0, 0.0); 4] };
+        let projectable = corners.iter().all(|&k| view.projectable(self.p[k]));
+        let pix: [(f64, f64); N] = if projectable { corners.map(|k| view.pixel(self.p[k])) } else { [(0.0, 0.0); N] };
         let mut runs = [(0u32, 0u32); 8];
         for py in bb.y0..bb.y1 {
             let n = if projectable {
@@ -310,9 +323,7 @@ impl CellRaster {
             for &(x0, x1) in &runs[..n] {
                 for px in x0..x1 {
                     let ix = (px - view.rect.x0) as usize;
-                    if let Some(seg) = self.segment::<ORTHO>(view.xs[ix], y) {
-                        emit(iy * rw + ix, seg);
-                    }
+                    f(iy * rw + ix, view.xs[ix], y);
                 }
             }
         }
@@ -529,44 +540,22 @@ impl<'c> FaceRaster<'c> {
 
     fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, f64, bool)) {
         let c = self.cell;
-        let Some(bb) = c.bbox(view) else { return };
-        let rw = view.rect.width() as usize;
-        let corners = FACES[self.face];
-        let projectable = corners.iter().all(|&k| view.projectable(c.p[k]));
-        let pix: [(f64, f64); 3] = if projectable { corners.map(|k| view.pixel(c.p[k])) } else { [(0.0, 0.0); 3] };
-        let mut runs = [(0u32, 0u32); 8];
-        for py in bb.y0..bb.y1 {
-            let n = if projectable {
-                hull_run(&pix, py, bb).map_or(0, |r| {
-                    runs[0] = r;
-                    1
-                })
-            } else {
-                c.face_runs(view, py, &mut runs)
-            };
-            let iy = (py - view.rect.y0) as usize;
-            let y = view.ys[iy];
-            for &(x0, x1) in &runs[..n] {
-                for px in x0..x1 {
-                    let ix = (px - view.rect.x0) as usize;
-                    let x = view.xs[ix];
-                    let mut val = [0.0f64; 6];
-                    let mut all = [0i8; 3];
-                    for (k, &(e, d)) in FACE_EDGES[self.face].iter().enumerate() {
-                        let (v, s) = c.edges[e].side::<ORTHO>(x, y);
-                        val[e] = v;
-                        all[k] = if c.edges[e].flip { -s } else { s } * d;
-                    }
-                    if all[0] == 0 || all[0] != all[1] || all[1] != all[2] {
-                        continue;
-                    }
-                    let (t, _) = c.crossing(self.face, &val);
-                    if t > 0.0 {
-                        emit(iy * rw + ix, t, all[0] == EXIT_SIGN);
-                    }
-                }
+        c.for_each_pixel(view, FACES[self.face], |i, x, y| {
+            let mut val = [0.0f64; 6];
+            let mut all = [0i8; 3];
+            for (k, &(e, d)) in FACE_EDGES[self.face].iter().enumerate() {
+                let (v, s) = c.edges[e].side::<ORTHO>(x, y);
+                val[e] = v;
+                all[k] = if c.edges[e].flip { -s } else { s } * d;
             }
-        }
+            if all[0] == 0 || all[0] != all[1] || all[1] != all[2] {
+                return;
+            }
+            let (t, _) = c.crossing(self.face, &val);
+            if t > 0.0 {
+                emit(i, t, all[0] == EXIT_SIGN);
+            }
+        });
     }
 }
 
