@@ -96,8 +96,9 @@ pub fn orient2d(p: [f64; 2], q: [f64; 2], s: [f64; 2]) -> (f64, i32) {
     (det, orient2d_exact(p, q, s))
 }
 
+/// Exact sign of [`orient2d`], by expansions.
 #[cold]
-fn orient2d_exact(p: [f64; 2], q: [f64; 2], s: [f64; 2]) -> i32 {
+pub fn orient2d_exact(p: [f64; 2], q: [f64; 2], s: [f64; 2]) -> i32 {
     // px qy - py qx - px sy + py sx - sx qy + sy qx: the s_x s_y terms cancel
     let mut t = [0.0f64; 12];
     let prods = [(p[0], q[1]), (-p[1], q[0]), (-p[0], s[1]), (p[1], s[0]), (-s[0], q[1]), (s[1], q[0])];

@@ -22,7 +22,7 @@
 //! `det[d; q; r] : det[d; r; p] : det[d; p; q]`), summed in global order, so a
 //! face shared by two cells gives both the same `t` and the same value.
 
-use super::predicates::{det3_exact, orient2d, sign_det2, ERR3};
+use super::predicates::{det3_exact, orient2d_exact, sign_det2, ERR2, ERR3};
 use super::tetra::{TetMesh, EDGES, FACES};
 use crate::camera::RayFrame;
 use crate::image::Rect;
@@ -191,11 +191,38 @@ impl Edge {
         }
     }
 
-    /// The side value in global order and its exact, perturbed sign.
+    /// The edge's side function on the pixel row `y`: its value along the row is
+    /// linear in `X`, so the parts that depend on `y` alone are computed once.
+    /// Every caller goes through this, so all cells compute the same numbers.
     #[inline(always)]
-    fn side<const ORTHO: bool>(&self, x: f64, y: f64) -> (f64, i8) {
+    fn row<const ORTHO: bool>(&self, y: f64) -> RowEdge {
         if ORTHO {
-            let (v, s) = orient2d([self.p[0], self.p[1]], [self.q[0], self.q[1]], [x, y]);
+            // orient2d(p, q, (x, y)) = (px - x)(qy - y) - (py - y)(qx - x)
+            RowEdge { a: self.q[1] - y, b: self.p[1] - y, pa: 0.0, pb: 0.0, y }
+        } else {
+            // x m0 + (m2 - y m1), bounded by ERR3 times its permanent
+            RowEdge {
+                a: self.m[0],
+                b: self.m[2] - y * self.m[1],
+                pa: ERR3 * self.perm[0],
+                pb: ERR3 * (y.abs() * self.perm[1] + self.perm[2]),
+                y,
+            }
+        }
+    }
+
+    /// The side value in global order and its exact, perturbed sign, at `x`
+    /// on the row `r` (from [`Self::row`]).
+    #[inline(always)]
+    fn side<const ORTHO: bool>(&self, r: &RowEdge, x: f64) -> (f64, i8) {
+        if ORTHO {
+            let l = (self.p[0] - x) * r.a;
+            let rr = r.b * (self.q[0] - x);
+            let v = l - rr;
+            if v.abs() > ERR2 * (l.abs() + rr.abs()) {
+                return (v, if v > 0.0 { 1 } else { -1 });
+            }
+            let s = orient2d_exact([self.p[0], self.p[1]], [self.q[0], self.q[1]], [x, r.y]);
             if s != 0 {
                 return (v, s as i8);
             }
@@ -204,18 +231,16 @@ impl Edge {
             let dx = self.p[0] - self.q[0];
             (0.0, if dy != 0.0 { dy.signum() as i8 } else { dx.signum() as i8 * (dx != 0.0) as i8 })
         } else {
-            let v = x * self.m[0] - y * self.m[1] + self.m[2];
-            let bound = ERR3 * (x.abs() * self.perm[0] + y.abs() * self.perm[1] + self.perm[2]);
-            if v.abs() > bound {
+            let v = x * r.a + r.b;
+            if v.abs() > x.abs() * r.pa + r.pb {
                 return (v, if v > 0.0 { 1 } else { -1 });
             }
-            self.side_slow(x, y)
+            self.side_slow(v, x, r.y)
         }
     }
 
     #[cold]
-    fn side_slow(&self, x: f64, y: f64) -> (f64, i8) {
-        let v = x * self.m[0] - y * self.m[1] + self.m[2];
+    fn side_slow(&self, v: f64, x: f64, y: f64) -> (f64, i8) {
         let s = det3_exact([x, y, 1.0], self.p, self.q);
         if s != 0 {
             return (v, s as i8);
@@ -227,6 +252,16 @@ impl Edge {
         }
         (0.0, sign_det2(p[0], p[2], q[0], q[2]) as i8)
     }
+}
+
+/// An edge's side function restricted to one pixel row.
+#[derive(Clone, Copy, Default)]
+struct RowEdge {
+    a: f64,
+    b: f64,
+    pa: f64,
+    pb: f64,
+    y: f64,
 }
 
 /// A ray's piece inside one cell: parameters along the ray (depths), values
@@ -291,8 +326,8 @@ impl CellRaster {
     }
 
     fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, Segment)) {
-        self.for_each_pixel(view, [0, 1, 2, 3], |i, x, y| {
-            if let Some(seg) = self.segment::<ORTHO>(x, y) {
+        self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], |rows, i, x| {
+            if let Some(seg) = self.segment::<ORTHO>(rows, x) {
                 emit(i, seg);
             }
         });
@@ -303,7 +338,12 @@ impl CellRaster {
     /// the cell's box, in each the run inside the corners' projected hull (or,
     /// for a cell that does not project, the runs where its faces may be).
     #[inline(always)]
-    fn for_each_pixel<const N: usize>(&self, view: &View, corners: [usize; N], mut f: impl FnMut(usize, f64, f64)) {
+    fn for_each_pixel<const N: usize, const ORTHO: bool>(
+        &self,
+        view: &View,
+        corners: [usize; N],
+        mut f: impl FnMut(&[RowEdge; 6], usize, f64),
+    ) {
         let Some(bb) = self.bbox(view) else { return };
         let rw = view.rect.width() as usize;
         let projectable = corners.iter().all(|&k| view.projectable(self.p[k]));
@@ -318,12 +358,16 @@ impl CellRaster {
             } else {
                 self.face_runs(view, py, &mut runs)
             };
+            if n == 0 {
+                continue;
+            }
             let iy = (py - view.rect.y0) as usize;
             let y = view.ys[iy];
+            let rows = self.edges.map(|e| e.row::<ORTHO>(y));
             for &(x0, x1) in &runs[..n] {
                 for px in x0..x1 {
                     let ix = (px - view.rect.x0) as usize;
-                    f(iy * rw + ix, view.xs[ix], y);
+                    f(&rows, iy * rw + ix, view.xs[ix]);
                 }
             }
         }
@@ -331,13 +375,13 @@ impl CellRaster {
 
     /// The segment of the ray `(x, y)` in this cell, clipped to the ray's start.
     #[inline(always)]
-    fn segment<const ORTHO: bool>(&self, x: f64, y: f64) -> Option<Segment> {
+    fn segment<const ORTHO: bool>(&self, rows: &[RowEdge; 6], x: f64) -> Option<Segment> {
         let mut val = [0.0f64; 6];
         let mut signs = [0i8; 6];
         let mut pat = 0usize;
         let mut degenerate = false;
         for e in 0..6 {
-            let (v, s) = self.edges[e].side::<ORTHO>(x, y);
+            let (v, s) = self.edges[e].side::<ORTHO>(&rows[e], x);
             val[e] = v;
             let s = if self.edges[e].flip { -s } else { s };
             signs[e] = s;
@@ -370,6 +414,7 @@ impl CellRaster {
             }
         };
         let t1 = t1.max(t0);
+        let y = rows[0].y;
         let scale = if ORTHO { 1.0 } else { (x * x + y * y + 1.0).sqrt() };
         Some(Segment { t0, t1, v0, v1, length: (t1 - t0) * scale })
     }
@@ -540,11 +585,11 @@ impl<'c> FaceRaster<'c> {
 
     fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, f64, bool)) {
         let c = self.cell;
-        c.for_each_pixel(view, FACES[self.face], |i, x, y| {
+        c.for_each_pixel::<3, ORTHO>(view, FACES[self.face], |rows, i, x| {
             let mut val = [0.0f64; 6];
             let mut all = [0i8; 3];
             for (k, &(e, d)) in FACE_EDGES[self.face].iter().enumerate() {
-                let (v, s) = c.edges[e].side::<ORTHO>(x, y);
+                let (v, s) = c.edges[e].side::<ORTHO>(&rows[e], x);
                 val[e] = v;
                 all[k] = if c.edges[e].flip { -s } else { s } * d;
             }
