@@ -176,6 +176,21 @@ def test_projection_of_a_volume_matches_the_ray_caster():
     assert np.nanmax(np.abs(mip.scalar - diaphane.render(vol, cam, t, 48, 40, method="mip", step=0.05).scalar)) < 0.02
 
 
+def test_nan_values_make_their_cells_transparent():
+    mesh = hex_block(5)
+    f = mesh.point_data["f"].copy()
+    f[np.argsort(np.linalg.norm(mesh.points - 0.5, axis=1))[:20]] = np.nan  # points near the centre
+    m = diaphane.Mesh(mesh.points, dict(mesh.blocks), point_data={"f": f})
+    assert np.isfinite(m.value_range).all()
+    cam = CAMERAS["perspective"](m)
+    img = diaphane.render(m, cam, tf(), 32, 24, early_termination=None, unit_distance=0.2)
+    assert np.isfinite(img.rgba).all()
+    tets, _ = m.tetrahedra()
+    keep = np.isfinite(f[tets.astype(np.int64)]).all(axis=1)
+    want = ref.render(m.points, tets[keep], np.nan_to_num(f), cam, tf(), 32, 24, 0.2)
+    assert np.abs(img.rgba - want).max() <= TOL
+
+
 def test_cell_data_render_per_cell():
     mesh = hex_block(4)
     cell_values = np.arange(mesh.n_cells, dtype=float) / mesh.n_cells

@@ -428,6 +428,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         if "gpu" in st:
             print(f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
                   f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}")
+        if st.get("cycles"):
+            print(f"visibility cycles: {st['cycles']} ({st['cycle_cells']} cells), drawn in per-pixel depth order")
         print(f"{out}: {img.width}x{img.height} {scene.method} of {volume!r} in "
               f"{elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, {st['samples'] / 1e6:.1f} M samples, "
               f"{rate:.0f} M samples/s)")

@@ -255,7 +255,7 @@ fn mean_ln_of(a: f64, b: f64, la: f64, lb: f64) -> f64 {
 }
 
 /// Mean of `ln β` for β running linearly over `[a, b]` (either order), `a, b >= 0`.
-#[inline(always)]
+#[cfg(test)]
 fn mean_ln(a: f64, b: f64) -> f64 {
     mean_ln_of(a, b, a.ln(), b.ln())
 }
