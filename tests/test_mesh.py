@@ -98,6 +98,22 @@ def test_composite_matches_the_reference(shape, view):
         assert img.stats["gap_edges"] > 0  # rays leave the mesh and enter it again
 
 
+def test_degenerate_views_are_counted_once():
+    mesh = hex_block(4)
+    # the eye on a vertex shared by many cells
+    cam = diaphane.Camera((0.5, 0.5, 0.5), (0.9, 0.8, 0.7), (0, 0, 1), fov=80)
+    img = diaphane.render(mesh, cam, tf(), 24, 18, early_termination=None, unit_distance=0.2)
+    assert np.abs(img.rgba - reference(mesh, cam, 24, 18)).max() <= TOL
+    # a view along an axis with pixel centres on the cells' faces: each ray
+    # lying in a face is counted for one of its two cells (the reference,
+    # which would count it for both, looks along a ray moved by 1e-9)
+    cam = diaphane.Camera((0.5, -3, 0.5), (0.5, 0, 0.5), (0, 0, 1), projection="orthographic", view_height=1.0)
+    moved = diaphane.Camera((0.5 + 1e-9, -3, 0.5 + 1.3e-9), (0.5 + 1e-9, 0, 0.5 + 1.3e-9), (0, 0, 1),
+                            projection="orthographic", view_height=1.0)
+    img = diaphane.render(mesh, cam, tf(), 16, 16, early_termination=None, unit_distance=0.2)
+    assert np.abs(img.rgba - reference(mesh, moved, 16, 16)).max() <= TOL
+
+
 @pytest.mark.parametrize("method", ["mip", "minip", "average"])
 @pytest.mark.parametrize("view", ["perspective", "orthographic-inside"])
 def test_projections_match_the_reference(method, view):

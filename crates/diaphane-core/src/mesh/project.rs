@@ -399,7 +399,7 @@ impl CellRaster {
         let (t0, v0) = if entry == NO_FACE {
             // the ray starts on the cell's boundary: the eye is on one of its
             // edges or vertices (their faces are edge-on, so none is entered)
-            (0.0, v1)
+            (0.0, self.value_at_eye())
         } else {
             let (t, v) = self.crossing(entry as usize, &val);
             if t.is_nan() {
@@ -417,6 +417,31 @@ impl CellRaster {
         let y = rows[0].y;
         let scale = if ORTHO { 1.0 } else { (x * x + y * y + 1.0).sqrt() };
         Some(Segment { t0, t1, v0, v1, length: (t1 - t0) * scale })
+    }
+
+    /// The cell's linear field at the eye (the origin of camera coordinates),
+    /// from the eye's barycentric coordinates.
+    #[cold]
+    fn value_at_eye(&self) -> f64 {
+        let p = &self.p;
+        let d = |a: [f64; 3], b: [f64; 3], c: [f64; 3]| {
+            a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0])
+        };
+        let sub = |u: [f64; 3], o: [f64; 3]| [u[0] - o[0], u[1] - o[1], u[2] - o[2]];
+        let o = [0.0; 3];
+        // volume of the tetrahedron with vertex k replaced by the eye
+        let vol = |q: [[f64; 3]; 4]| d(sub(q[1], q[0]), sub(q[2], q[0]), sub(q[3], q[0]));
+        let total = vol(*p);
+        if total == 0.0 {
+            return self.val.iter().sum::<f64>() / 4.0;
+        }
+        let mut v = 0.0;
+        for k in 0..4 {
+            let mut q = *p;
+            q[k] = o;
+            v += vol(q) / total * self.val[k];
+        }
+        v
     }
 
     /// Depth and value where the ray crosses face `f`, from the edge values
