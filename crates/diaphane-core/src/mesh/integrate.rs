@@ -24,8 +24,11 @@ use crate::transfer::TransferFunction;
 
 /// A piece whose extinction (per unit fraction of it) and its rate of change
 /// stay below these needs no quadrature ([`thin_mean`]).
-const THIN_K: f64 = 0.5;
-const THIN_KP: f64 = 0.15;
+const THIN_K: f64 = 0.6;
+const THIN_KP: f64 = 0.1;
+/// ... and whose β changes by at most this fraction (the higher derivatives of
+/// `k` grow with it).
+const THIN_RATIO: f64 = 0.1;
 /// Most optical depth of one quadrature sub-piece.
 const SUB_DEPTH: f64 = 1.0;
 /// Most that β may change by (as a ratio) over one quadrature sub-piece.
@@ -297,13 +300,14 @@ fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f6
 /// `(T0 + T1)/2 - ΔT'/12 + ΔT'''/720 - ΔT⁽⁵⁾/30240`, the derivatives in closed
 /// form: with `k = D' = -lu ln β` (so `T' = -k T`) and `β' = b`, `k⁽ⁿ⁾ =
 /// -lu (n-1)! (-1)ⁿ⁻¹ bⁿ / βⁿ`, and `T⁽ⁿ⁾ = Pₙ T`, `Pₙ₊₁ = Pₙ' - k Pₙ`.
-/// `None` unless `k <= THIN_K` and `|k'| <= THIN_KP` at both ends, where the
-/// remainder is below 5e-7 (see the tests).
+/// `None` unless `k <= THIN_K`, `|k'| <= THIN_KP` and `|β'| <= THIN_RATIO β`
+/// at both ends, where the remainder is below 5e-7 (see the tests).
 #[inline(always)]
 fn thin_mean(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64, t_end: f64) -> Option<f64> {
     let b = bb - ba;
     let (k0, k1) = (-lu * ln_a, -lu * ln_b);
-    if !(k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * ba.min(bb)) {
+    let bmin = ba.min(bb);
+    if !(k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * bmin && b.abs() <= THIN_RATIO * bmin) {
         return None;
     }
     // P1, P3, P5 at one end
@@ -423,6 +427,8 @@ mod tests {
         check([(0.1, 0.9, 0.3), (0.95, 0.05, 1.0), (0.62, 0.66, 0.05), (-0.5, 1.5, 2.0), (0.4, 0.4, 0.3),
                (0.3, 0.6, 4.0), (0.2, 0.21, 0.01), (0.55, 0.552, 0.002), (0.9, 0.88, 0.03), (1.2, 1.5, 0.4),
                (1.5, 1.0, 0.4), (-0.3, -0.1, 0.5)]);
+        // thin pieces where α is high (β ~ 0.2): the end-point rule's edge
+        check([(0.6, 0.601, 0.05), (0.62, 0.625, 0.02), (0.605, 0.6, 0.04), (0.59, 0.6, 0.03)]);
     }
 
     #[test]
