@@ -393,9 +393,10 @@ def test_nan_voxels_render_transparent_with_a_warning():
 
 
 def test_backend_table_matches_the_binding():
-    """One table of backends: Python's rows are the binding's, in the same order."""
+    """One table of backends: Python's ray-casting rows are the binding's, in the same order."""
     from diaphane.render.backends import BACKENDS
-    assert list(BACKENDS) == _native.backends()
+    assert [b.native for b in BACKENDS.values() if b.native] == _native.backends()
+    assert all(b.native in (None, name) for name, b in BACKENDS.items())
     with pytest.raises(SceneError, match="renderer must be one of"):
         _native.render(small_volume().native(), diaphane.Camera((0, -5, 0)).native(), 8, 8,
                        diaphane.TransferFunction.default((0, 1)).native(), renderer="tpu")

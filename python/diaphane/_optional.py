@@ -52,6 +52,7 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("nibabel", "nibabel", "io", "reading NIfTI files"),
     Optional("nrrd", "pynrrd", "io", "reading NRRD files"),
     Optional("pydicom", "pydicom", "io", "reading DICOM series"),
+    Optional("meshio", "meshio", "io", "reading unstructured meshes (.vtu, .vtk, .msh, ...)"),
     Optional("mpi4py", "mpi4py", "mpi", "running under mpiexec"),
     Optional("aiohttp", "aiohttp", "serve", "serving the browser viewer"),
     Optional("simplejpeg", "simplejpeg", "serve", "sending JPEG frames to the viewer"),

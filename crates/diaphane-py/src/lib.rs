@@ -12,6 +12,7 @@ mod gpu;
 mod handle;
 mod hostcpu;
 mod images;
+mod mesh;
 mod registry;
 mod run;
 
@@ -37,6 +38,8 @@ pub(crate) fn to_py(e: Error) -> PyErr {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<handle::VolumeHandle>()?;
+    m.add_class::<mesh::MeshHandle>()?;
+    m.add_function(wrap_pyfunction!(mesh::render_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(backends::backends, m)?)?;
     m.add_function(wrap_pyfunction!(backends::render, m)?)?;
     m.add_function(wrap_pyfunction!(images::finish_projection, m)?)?;

@@ -74,7 +74,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
     b.add_argument("--reps", type=_positive_int, default=5, help="timed renders per scene")
-    b.add_argument("--threads", type=_positive_int, default=None)
+    b.add_argument("--threads", type=lambda t: [_positive_int(x) for x in t.split(",")], default=None,
+                   help="render threads (with --mesh: a list, e.g. 1,2,4, for the speedup)")
+    b.add_argument("--mesh", metavar="FILE", help="cell projection of this mesh against --threads")
+    b.add_argument("--field", metavar="NAME", help="--mesh: the field to render")
+    b.add_argument("--method", default="composite", help="--mesh: render method")
     b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")

@@ -79,6 +79,19 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.mesh:
+        from ..mesh import open_mesh
+        from ..mesh.bench import print_mesh_bench, run_mesh_bench
+        rows = run_mesh_bench(open_mesh(args.mesh, field=args.field), args.threads or [1], args.sizes[0], args.reps,
+                              args.method)
+        print_mesh_bench(rows)
+        if args.json:
+            write_json(args.json, {"kind": "mesh", "mesh": args.mesh, "rows": rows})
+        return 0
+    if args.threads is not None and len(args.threads) > 1:
+        from ..errors import SceneError
+        raise SceneError("a list of --threads is for --mesh; give one number")
+    args.threads = args.threads[0] if args.threads else None
     if args.series:
         from ..transport import guarded, run_threads, world
         comm = world()

@@ -12,8 +12,11 @@ from .options import load_input
 
 def cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
+    from ..mesh import Mesh, print_info
     from ..model.volume import Volume
     source = load_input(args)
+    if isinstance(source, Mesh):
+        return print_info(source, args.json)
     volume = source if isinstance(source, Volume) else source.volume(int(args.time_step or 0))
     lo, hi = volume.value_range
     src = volume.source

@@ -118,6 +118,7 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--origin", type=_floats(3, "origin"), metavar="OX,OY,OZ", help="override the origin")
     p.add_argument("-t", "--time-step", type=int, default=None, metavar="T",
                    help="time step of a series (default 0, or the scene's)")
+    p.add_argument("--field", metavar="NAME", help="mesh: the point or cell field to render (NAME:0 for a component)")
 
 
 def add_render_options(p: argparse.ArgumentParser) -> None:
@@ -154,8 +155,11 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tile", type=_size, default=None, metavar="WxH",
                    help="task shape in pixels (default: chosen per view, long thin tiles along the "
                         "screen direction nearest in memory)")
-    g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
-                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
+    g.add_argument("--renderer", choices=("cpu", "gpu", "auto", "projection"), default="cpu",
+                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12), auto (a GPU when there is one) or "
+                        "projection (cell projection of the voxel cells; meshes always use it)")
+    g.add_argument("--unit-distance", type=_positive_float, default=None, metavar="U",
+                   help="meshes: world length the opacity is given for (default: the median edge length)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
@@ -235,6 +239,9 @@ def load_input(args: argparse.Namespace) -> Any:
         return datasets.demo(args.demo, args.demo_size)
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
+    from ..mesh import is_mesh_path, open_mesh
+    if len(inputs) == 1 and (args.format == "mesh" or (args.format is None and is_mesh_path(inputs[0]))):
+        return open_mesh(inputs[0], field=args.field)
     options = _reader_options(args)
     if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
         return open_series(inputs if len(inputs) > 1 else inputs[0], format=args.format, **options)
@@ -324,6 +331,8 @@ def build_scene(args: argparse.Namespace, domain):
     if args.renderer != "cpu":
         from ..render import resolve_renderer
         changes["renderer"] = resolve_renderer(args.renderer)
+    if getattr(args, "unit_distance", None) is not None:
+        changes["unit_distance"] = args.unit_distance
     return scene.replace(**changes)
 
 

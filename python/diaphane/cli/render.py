@@ -65,5 +65,7 @@ def _summary(out: str, img, scene, driver, elapsed: float, args) -> str:
     if "gpu" in st:
         gpu = (f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
                f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}\n")
+    if st.get("cycles"):
+        gpu += f"visibility cycles: {st['cycles']} ({st['cycle_cells']} cells), drawn in per-pixel depth order\n"
     return (f"{gpu}{what} in {elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, "
             f"{st['samples'] / 1e6:.1f} M samples, {rate:.0f} M samples/s)")

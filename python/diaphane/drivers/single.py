@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from typing import Any, Callable, Sequence
 
+import numpy as np
+
 from ..model.volume import Volume
 from ..render import render_scene, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, pull
@@ -36,7 +38,7 @@ class SingleDriver(Driver):
                  progress: Callable[[int, int], Any] | None = None, budget: int = 1 << 30,
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, **_: Any) -> None:
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
             source = source.volume(0)  # memory-mapped where the format allows
         super().__init__(comm, volume_domain(source), telemetry=telemetry)
         self.source = source
@@ -49,11 +51,13 @@ class SingleDriver(Driver):
         return self.data.hold(t, self._wrap)
 
     def _wrap(self, arr, t: int) -> Volume:
-        if isinstance(arr, Volume):
+        if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
             return arr
         return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
 
     def histogram(self, bins: int):
+        if not isinstance(self.source, Volume) and not hasattr(self.source, "read_brick"):
+            return None  # a mesh
         lo, hi = self.domain.value_range
         return self.volume_at(0).native().histogram(lo, hi if hi > lo else lo + 1.0, bins)
 

@@ -37,6 +37,11 @@ def volume_domain(source: Any, value_range=None) -> Domain:
     """The domain of a source every rank holds whole (its value range over all steps)."""
     if isinstance(source, Volume):
         return source.domain
+    from ..mesh import Mesh
+    if isinstance(source, Mesh):
+        lo, hi = source.bounds
+        return Domain((0, 0, 0), (1.0, 1.0, 1.0), tuple(lo), source.value_range, source.name, 1,
+                      box=(tuple(lo), tuple(hi)))
     n = int(getattr(source, "n_steps", 1))
     if value_range is None:
         value_range = source.value_range() if n > 1 else source.volume(0).value_range
@@ -149,7 +154,7 @@ class SortFirstDriver(Driver):
                  die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, value_range=None, division: str = "strips", **console: Any) -> None:
-        if comm.rank == 0 and comm.size > 1 and value_range is None and not isinstance(source, Volume):
+        if comm.rank == 0 and comm.size > 1 and value_range is None and hasattr(source, "read_brick"):
             value_range = volume_domain(source).value_range
         if comm.size > 1:
             value_range = comm.bcast(value_range, 0)
@@ -178,7 +183,7 @@ class SortFirstDriver(Driver):
     @staticmethod
     def _whole(source: Any) -> Any:
         """Memory-map a one-step file instead of reading it into memory."""
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
             return source.volume(0)
         return source
 
@@ -186,7 +191,7 @@ class SortFirstDriver(Driver):
         return self.data.hold(t, self._wrap)
 
     def _wrap(self, arr, t: int) -> Volume:
-        if isinstance(arr, Volume):
+        if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
             return arr
         return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
 

@@ -116,6 +116,9 @@ class SortLastDriver(Driver):
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, telemetry: Any = None, root: int = 0,
                  value_range: tuple[float, float] | None = None) -> None:
+        if not isinstance(source, Volume) and not hasattr(source, "read_brick"):
+            raise SceneError(f"sort-last splits a voxel grid into bricks; {type(source).__name__} data renders "
+                             "in one process or sort-first")
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
         if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster

@@ -20,7 +20,6 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import ParallelError, SceneError
-from ..model.volume import Volume
 
 
 class Budget:
@@ -73,7 +72,8 @@ class StepData:
                  read_delay: Callable[[int], float] | None = None) -> None:
         self.source = source
         self.box = None if box is None else tuple((int(a), int(b)) for a, b in box)
-        self.in_memory = isinstance(source, Volume)
+        # a Volume (or a mesh) is the data itself; sources read it
+        self.in_memory = not hasattr(source, "read_brick")
         self.n_steps = 1 if self.in_memory else int(source.n_steps)
         self.budget = Budget(budget)
         self.read_delay = read_delay

@@ -28,8 +28,9 @@ from .transfer import TransferFunction
 
 FORMAT_VERSION = 1
 
-#: backends a scene may ask for (``auto``: a GPU adapter when one exists)
-RENDERERS = ("cpu", "gpu", "auto")
+#: backends a scene may ask for (``auto``: a GPU adapter when one exists;
+#: ``projection``: cell projection, what meshes always use)
+RENDERERS = ("cpu", "gpu", "projection", "auto")
 
 #: largest image, in pixels
 MAX_PIXELS = 1 << 28
@@ -169,6 +170,8 @@ class Scene:
     background: Any = field(default=(0.0, 0.0, 0.0))
     time_step: int = 0
     renderer: str = "cpu"
+    #: meshes: the world length opacity is given per (None: the mesh's median edge length)
+    unit_distance: float | None = None
 
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
@@ -193,6 +196,14 @@ class Scene:
             raise SceneError(f"time_step must be an integer >= 0, got {self.time_step!r}")
         if self.renderer not in RENDERERS:
             raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
+        if self.unit_distance is not None:
+            try:
+                u = float(self.unit_distance)
+            except (TypeError, ValueError) as exc:
+                raise SceneError(f"unit_distance must be a positive length, got {self.unit_distance!r}") from exc
+            if not (math.isfinite(u) and u > 0):
+                raise SceneError(f"unit_distance must be a positive length, got {self.unit_distance!r}")
+            set_(self, "unit_distance", u)
 
     # -- derived values ------------------------------------------------------------
     @property
@@ -238,7 +249,7 @@ class Scene:
                 "crop": [list(self.crop[0]), list(self.crop[1])] if self.crop is not None else None,
                 "crop_space": self.crop_space,
                 "background": self.background if isinstance(self.background, str) else list(self.background),
-                "time_step": self.time_step, "renderer": self.renderer}
+                "time_step": self.time_step, "renderer": self.renderer, "unit_distance": self.unit_distance}
 
     def to_dict(self) -> dict[str, Any]:
         """The scene file's object (camera and transfer function must be set)."""
@@ -329,5 +340,5 @@ class Scene:
 _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
     "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
-    "background": (list, str), "time_step": int, "renderer": str,
+    "background": (list, str), "time_step": int, "renderer": str, "unit_distance": (float, int, type(None)),
 }

@@ -86,6 +86,8 @@ class Domain:
     value_range: tuple[float, float] | None = None
     name: str | None = None
     n_steps: int = 1
+    #: the world box of data without a grid (a mesh: ``dims`` are then zeros)
+    box: tuple | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dims", tuple(int(n) for n in self.dims))
@@ -97,6 +99,8 @@ class Domain:
     @property
     def bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """World-space box of the voxel centres: (low corner, high corner)."""
+        if self.box is not None:
+            return self.box  # type: ignore[return-value]
         hi = tuple(o + (n - 1) * s for o, n, s in zip(self.origin, self.dims, self.spacing))
         return self.origin, hi  # type: ignore[return-value]
 

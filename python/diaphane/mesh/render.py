@@ -1,0 +1,113 @@
+"""Rendering meshes (and regular volumes) by cell projection: the
+``projection`` row of the backend table (:mod:`diaphane.render.backends`).
+
+:func:`project_partial` renders one rectangle of a scene into a
+:class:`~diaphane.model.image.Partial` (sort-first strips: a strip holds exactly
+the pixels of the full image), for a :class:`Mesh` or for a regular
+:class:`~diaphane.Volume`, whose voxel cells are split into six tetrahedra
+each with opacity per ``min(spacing)`` as for the ray caster: the classic case
+of the visibility-graph renderer.  :func:`diaphane.render` and every driver
+reach it through the table.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ..errors import DataError, SceneError
+from ..model.image import Partial
+from ..model.scene import Scene
+from ..model.volume import Brick, Volume
+from .mesh import Mesh
+
+#: The most tetrahedra ``renderer="projection"`` builds from a volume.
+MAX_VOLUME_TETS = 6_000_000
+
+
+def thread_profile(threads: list[dict], wall: float) -> dict:
+    """The execution profile of a frame: per thread and as shares of threads × wall
+    (start-up, rendering, synchronisation, waiting for ready cells, end-of-frame
+    imbalance), with the task-length histogram (bins of powers of two ns)."""
+    cats = ("startup", "render", "sync", "wait", "imbalance")
+    total = max(wall * len(threads), 1e-300)
+    shares = {c: sum(t[c] for t in threads) / total for c in cats}
+    hist = np.sum([t["histogram"] for t in threads], axis=0).astype(int).tolist() if threads else []
+    tasks = sum(t["tasks"] for t in threads)
+    render = sum(t["render"] for t in threads)
+    return {"wall": wall, "threads": threads, "shares": shares, "histogram": hist, "tasks": tasks,
+            "mean_task": render / tasks if tasks else 0.0}
+
+
+def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = None, threads: int | None = None,
+                    progress: Callable[[int, int], Any] | None = None, **_: Any) -> Partial:
+    """Render ``rect`` of ``scene`` by cell projection of ``target`` (a mesh, or a
+    volume's voxel cells); the ray casters' own options (tile, skipping, GPU
+    budget) do not apply and are ignored."""
+    from .. import _native
+    if isinstance(target, Brick):
+        raise SceneError("cell projection renders a whole volume or mesh, not one brick of it (use sort-first "
+                         "for parallel cell projection)")
+    if scene.shading is not False:
+        raise SceneError("shading is not available for cell projection (meshes and renderer='projection')")
+    if scene.crop is not None:
+        raise SceneError("crop is not available for cell projection (meshes and renderer='projection')")
+    if isinstance(target, Volume):
+        mesh, u = volume_as_mesh(target), min(target.spacing)
+    elif isinstance(target, Mesh):
+        mesh, u = target, scene.unit_distance if scene.unit_distance is not None else target.median_edge_length
+    else:
+        raise SceneError(f"cell projection renders a diaphane.Mesh or Volume, got {type(target).__name__}")
+    info = scene.method_info
+    out = _native.render_mesh(mesh.native(), scene.camera.native(), scene.width, scene.height,
+                              scene.transfer_function.native(), rect=rect, method=info["name"], unit_distance=u,
+                              early_termination=scene.early_termination, threads=threads, progress=progress)
+    keys = ("seconds", "segments", "cells", "kept", "face_edges", "gap_edges", "boundary_fragments", "cycles",
+            "cycle_cells", "largest_cycle", "setup_seconds")
+    stats = {k: out[k] for k in keys}
+    stats["renderer"] = "projection"
+    stats["unit_distance"] = u
+    stats["samples"] = out["segments"]
+    stats["profile"] = thread_profile(out["threads"], out["loop_seconds"])
+    return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=scene.size,
+                   bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
+                   stats=stats)
+
+
+def kuhn_tetrahedra(dims: Sequence[int]) -> np.ndarray:
+    """Six tetrahedra per voxel cell of a grid of ``dims = (nx, ny, nz)`` points
+    (x fastest), all around the cell's main diagonal: neighbouring cells cut
+    their shared faces the same way."""
+    nx, ny, nz = (int(d) for d in dims)
+    i, j, k = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1), indexing="ij")
+    base = ((k * ny + j) * nx + i).ravel().astype(np.int64)
+    step = {"x": 1, "y": nx, "z": nx * ny}
+    out = []
+    far = base + 1 + nx + nx * ny
+    for a, b, even in (("x", "y", True), ("x", "z", False), ("y", "x", False), ("y", "z", True), ("z", "x", True),
+                       ("z", "y", False)):
+        p1, p2 = base + step[a], base + step[a] + step[b]
+        # odd orders of the axes wind the other way: swap to keep VTK's orientation
+        out.append(np.stack([base, p1, p2, far] if even else [base, p2, p1, far], axis=1))
+    return np.concatenate(out).astype(np.uint32)
+
+
+def volume_as_mesh(volume) -> Mesh:
+    """The volume's voxel cells as a tetrahedral :class:`Mesh` (cached on the volume)."""
+    cached = getattr(volume, "_as_mesh", None)
+    if cached is not None:
+        return cached
+    nx, ny, nz = volume.dims
+    n_tets = 6 * (nx - 1) * (ny - 1) * (nz - 1)
+    if n_tets > MAX_VOLUME_TETS:
+        raise DataError(f"{volume!r}: renderer='projection' splits the voxel cells into {n_tets} tetrahedra, more than "
+                        f"the limit of {MAX_VOLUME_TETS}; use the ray caster (renderer='cpu') for volumes this large")
+    sx, sy, sz = volume.spacing
+    ox, oy, oz = volume.origin
+    z, y, x = np.meshgrid(oz + sz * np.arange(nz), oy + sy * np.arange(ny), ox + sx * np.arange(nx), indexing="ij")
+    points = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    values = np.asarray(volume.array, dtype=np.float32).reshape(-1)
+    mesh = Mesh.from_tetrahedra(points, kuhn_tetrahedra(volume.dims), {"value": values}, name=volume.name)
+    volume._as_mesh = mesh
+    return mesh
