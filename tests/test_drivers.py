@@ -77,7 +77,7 @@ def test_a_driver_keeps_its_state_across_frames(vol):
     scenes = scenes_for(vol, 3)
 
     def body(comm):
-        d = open_driver(comm, vol, "sort-last")
+        d = open_driver(comm, vol, "sort-last", balance="static")
         brick = d.brick
         stats = [d.frame(s) for s in scenes[:2]]
         assert d.brick is brick
@@ -94,8 +94,8 @@ def test_a_driver_keeps_its_state_across_frames(vol):
 
 def test_sort_last_frames_in_flight_give_the_same_images(vol):
     scenes = scenes_for(vol, 6)
-    one, _ = run_mode("sort-last", 3, vol, scenes, in_flight=1)
-    two, _ = run_mode("sort-last", 3, vol, scenes, in_flight=2)
+    one, _ = run_mode("sort-last", 3, vol, scenes, in_flight=1, balance="static")
+    two, _ = run_mode("sort-last", 3, vol, scenes, in_flight=2, balance="static")
     assert len(one) == len(two) == 6
     for a, b in zip(one, two):
         assert np.array_equal(a.rgba, b.rgba)

@@ -333,3 +333,68 @@ def series_curves(rows: list[dict]) -> str:
             series["worst"] = [(r["groups"], r["worst_delay"] * scale) for r in plain]
         charts.append(curves_svg(series, "processor groups L", label, f"time series: {label}"))
     return stack_svg(charts)
+
+
+def run_balance_bench(comm, path: str = "zoom-in", balances=("static", "dynamic"), cost: str = "time",
+                      size=(512, 512), volume_size: int = 256, threads: int | None = None, telemetry=None,
+                      elevation: float = 20.0) -> list[dict] | None:
+    """The classic zoom experiments of view-dependent balancing: the frames of a
+    camera path (``zoom-in``, ``zoom-out``, ``orbit``) over the Marschner–Lobb
+    scene with each balance, one sort-last driver per balance; per frame the
+    slowest rank's frame time, every rank's render seconds and samples, the
+    imbalance (max/mean of the balanced cost) and the bytes moved.  Rows on rank 0."""
+    from .drivers import SortLastDriver
+    from .model.paths import camera_path
+    from .model.scene import Scene
+    vol = datasets.marschner_lobb(volume_size)
+    tf = ml_bands_tf()
+    cams = camera_path(path, vol, Camera.fit(vol, 30, elevation, aspect=size[0] / size[1]), aspect=size[0] / size[1])
+    scenes = [Scene(c, tf, size[0], size[1]) for c in cams]
+    rows = []
+    for balance in balances:
+        with SortLastDriver(comm, vol, balance=balance, balance_cost=cost, threads=threads,
+                            telemetry=telemetry) as driver:
+            driver.frame(scenes[0].replace(width=16, height=16))  # macrocells, outside the timing
+            recs: list = []
+            driver.frames(scenes, on_frame=lambda fr: recs.append(fr.records))
+        if comm.rank != 0:
+            continue
+        for i, fr in enumerate(recs):
+            fr = sorted(fr, key=lambda r: r["rank"])
+            rows.append({"balance": balance, "path": path, "frame": i, "ranks": comm.size, "cost": cost,
+                         "frame_s": max(r["total"] for r in fr), "render_s": [r["render"] for r in fr],
+                         "samples": [r["samples"] for r in fr], "imbalance": fr[0]["imbalance"],
+                         "imbalance_samples": fr[0]["imbalance_samples"],
+                         "bytes_moved": sum(r.get("bytes_moved", 0) for r in fr),
+                         "bricks": [r["brick"] for r in fr]})
+    return rows if comm.rank == 0 else None
+
+
+def print_balance_table(rows: list[dict]) -> None:
+    by = {}
+    for r in rows:
+        by.setdefault(r["balance"], []).append(r)
+    names = list(by)
+    print(f"{'frame':>5} " + " ".join(f"{b + ' ms':>12} {b + ' imb':>12}" for b in names))
+    for i in range(max(len(v) for v in by.values())):
+        cells = []
+        for b in names:
+            r = by[b][i]
+            cells.append(f"{r['frame_s'] * 1e3:>12.1f} {r['imbalance']:>12.2f}")
+        print(f"{i:>5} " + " ".join(cells))
+    for b in names:
+        v = by[b]
+        print(f"{b}: median frame {statistics.median(r['frame_s'] for r in v) * 1e3:.1f} ms, last imbalance "
+              f"{v[-1]['imbalance']:.2f}, bytes moved {sum(r['bytes_moved'] for r in v) / 1e6:.2f} MB")
+
+
+def balance_plot(rows: list[dict]) -> str:
+    """Per-rank render time per frame, one chart per balance, side by side (SVG)."""
+    from .telemetry import curves_svg, row_svg
+    charts = []
+    for balance in dict.fromkeys(r["balance"] for r in rows):
+        v = [r for r in rows if r["balance"] == balance]
+        series = {f"rank {k}": [(r["frame"], r["render_s"][k] * 1e3) for r in v] for k in range(v[0]["ranks"])}
+        charts.append(curves_svg(series, f"frame of the {v[0]['path']} path", "render ms",
+                                 f"{balance}: per-rank render time"))
+    return row_svg(charts)

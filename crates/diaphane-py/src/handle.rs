@@ -4,14 +4,16 @@
 
 use std::sync::{Arc, Mutex, OnceLock};
 
-use numpy::{IntoPyArray, PyArray1, PyArrayDescrMethods, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray1, PyArrayDescrMethods, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use diaphane_core::grid::cost;
 use diaphane_core::grid::macrocell::{self, Classification, MacrocellGrid};
 use diaphane_core::grid::volume::{Grid, StridedView, Voxel};
 use diaphane_core::scene::transfer::Table;
 
+use crate::args::{camera_of, method_of, table_of, CameraArg, TfArg};
 use crate::{to_py, SceneError, ShapeError};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -201,5 +203,33 @@ impl VolumeHandle {
     fn prepare(&self, py: Python<'_>) -> (usize, usize, usize) {
         let d = py.detach(|| self.cells().dims);
         (d[0], d[1], d[2])
+    }
+
+    /// The predicted render cost of every macrocell for a view, as a float32
+    /// array [mz, my, mx], and the macrocell edge in voxel cells: zero where the
+    /// method skips the cell, else the pixels its box covers (`grid/cost.rs`).
+    #[pyo3(signature = (camera, width, height, tf, step=0.5, method="composite", table_size=1024))]
+    #[allow(clippy::too_many_arguments)]
+    fn predicted_cost<'py>(
+        &self,
+        py: Python<'py>,
+        camera: CameraArg,
+        width: u32,
+        height: u32,
+        tf: TfArg,
+        step: f64,
+        method: &str,
+        table_size: usize,
+    ) -> PyResult<(Bound<'py, PyAny>, usize)> {
+        let frame = camera_of(&camera)?.frame(width, height).map_err(to_py)?;
+        let opacity = method_of(method)?.info().uses_opacity;
+        let table = table_of(&tf, table_size, step)?;
+        let cost = py.detach(|| {
+            let (classes, _) = self.classification(&table);
+            cost::projected_cost(self.cells(), &classes, &self.grid, self.stored_lo, self.shape, &frame, opacity)
+        });
+        let d = self.cells().dims;
+        let arr = cost.into_pyarray(py).reshape([d[2], d[1], d[0]])?.into_any();
+        Ok((arr, 1usize << self.cells().shift))
     }
 }

@@ -32,7 +32,8 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from .options import _Parser, _positive_int, _size, add_input_options, add_render_options, add_series_options
+    from .options import (_Parser, _positive_int, _size, add_balance_options, add_input_options, add_render_options,
+                          add_series_options)
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--version", action="version", version=f"diaphane {__version__}")
@@ -99,6 +100,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
     b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
     b.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank")
+    b.add_argument("--camera-path", default=None, metavar="PATH",
+                   help="sort-last balancing experiments: zoom-in, zoom-out or orbit (with --balance, or both)")
+    add_balance_options(b)
     return p
 
 

@@ -7,6 +7,27 @@ import argparse
 from .options import write_json, write_text
 
 
+def _bench_balance(comm, args: argparse.Namespace) -> int:
+    from ..bench import balance_plot, print_balance_table, run_balance_bench
+    from .options import telemetry_writer
+    tel = telemetry_writer(args, comm)
+    balances = (args.balance,) if args.balance else ("static", "dynamic")
+    try:
+        rows = run_balance_bench(comm, args.camera_path, balances, args.balance_cost, args.sizes[0], args.volume_size,
+                                 args.threads, tel)
+    finally:
+        if tel is not None:
+            tel.close()
+    if rows is None:
+        return 0
+    print_balance_table(rows)
+    if args.json:
+        write_json(args.json, {"kind": "balance", "rows": rows})
+    if args.plot:
+        write_text(args.plot, balance_plot(rows))
+    return 0
+
+
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
     from ..bench import print_sort_last_table, run_sort_last_bench
     rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads)
@@ -116,14 +137,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if comm.rank == 0:
             _finish_sort_first(args, rows)
         return 0
+    if args.camera_path and args.parallel != "sort-last":
+        from ..errors import SceneError
+        raise SceneError("--camera-path is for the sort-last balancing experiments: add --parallel sort-last")
     if args.parallel == "sort-last":
         from ..transport import guarded, run_threads, world
         comm = world()
         ranks = int(args.ranks.split(",")[0])
+        body = _bench_balance if args.camera_path else _bench_sort_last
+        if args.camera_path:
+            from ..model.paths import PATHS
+            if args.camera_path not in PATHS:
+                from ..errors import SceneError
+                raise SceneError(f"unknown camera path {args.camera_path!r}; choose one of {', '.join(PATHS)}")
         if comm.size == 1 and ranks > 1:
-            run_threads(ranks, _bench_sort_last, args)
+            run_threads(ranks, body, args)
             return 0
-        return guarded(comm, _bench_sort_last, comm, args)
+        return guarded(comm, body, comm, args)
     from ..bench import run_bench, print_table
     records = run_bench(sizes=args.sizes, reps=args.reps, threads=args.threads, scenes=args.scenes,
                         volume_size=args.volume_size)

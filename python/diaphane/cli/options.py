@@ -169,6 +169,7 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    help="serial, direct-send, binary-swap, radix-k, tree or auto (default)")
     g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
     g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
+    add_balance_options(g)
     g.add_argument("--ranks", type=_positive_int, default=1,
                    help="without mpiexec: run this many ranks as threads of one process")
     g.add_argument("--scheme", choices=("simple", "preassign", "pipelined"), default="pipelined",
@@ -183,6 +184,15 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    help="experiments: sort-first worker RANK takes FACTOR times as long per subtask")
     g.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank: stage seconds, "
                    "samples, bytes, and the mode's state (strip shares, brick, group)")
+
+
+def add_balance_options(g) -> None:
+    """Sort-last balancing (render, serve, animate, bench)."""
+    g.add_argument("--balance", choices=("static", "dynamic"), default=None,
+                   help="sort-last: move the kd planes toward equal cost per rank before every frame (dynamic: the "
+                        "default for serve, animate and bench) or keep them (static: the default for render)")
+    g.add_argument("--balance-cost", choices=("time", "samples"), default="time",
+                   help="what dynamic balancing equalises: render seconds (default) or samples (deterministic)")
 
 
 def add_series_options(p: argparse.ArgumentParser) -> None:
@@ -366,7 +376,10 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
     elif kind == "sort-last":
         opts = dict(split=args.split, strategy=args.composite, renderer=backend, gpu_budget=budget,
                     options={"k": args.radix_k} if args.radix_k else None,
-                    in_flight=args.frames_in_flight or 1)
+                    in_flight=args.frames_in_flight or 1,
+                    balance=args.balance or ("static" if args.split != "kd" else getattr(args, "balance_default",
+                                                                                        "dynamic")),
+                    balance_cost=args.balance_cost)
     elif kind == "sort-first":
         opts = dict(render_tile=args.tile, renderer=backend if comm.rank else None,
                     scheme=args.scheme, frames_in_flight=args.frames_in_flight or 2, division=args.mode,

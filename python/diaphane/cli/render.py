@@ -11,6 +11,7 @@ from .progress import Progress
 
 def cmd_render(args: argparse.Namespace) -> int:
     out = check_output(args.output, args)
+    args.balance_default = "static"  # one frame: nothing to learn from
     run_ranks(args, _render_rank, out)
     return 0
 

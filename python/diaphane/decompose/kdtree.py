@@ -123,6 +123,17 @@ class KdTree:
             raise ShapeError(f"box {box} is too small to split further")
         return axis
 
+    def splits(self) -> list[KdNode]:
+        """The internal nodes, depth-first with the low child first: the order
+        :meth:`with_planes` takes their planes in."""
+        return [n for n in self.walk() if not n.is_leaf]
+
+    def with_planes(self, planes: Sequence[int]) -> "KdTree":
+        """The same tree (axes, parts per side) with its split planes moved to
+        ``planes`` (one per node of :meth:`splits`), each kept inside its node's
+        box so that every leaf owns at least one plane per axis."""
+        return _PlanedTree(self, planes)
+
     def walk(self):
         """Nodes depth-first, low child before high child."""
         stack = [self.root]
@@ -207,3 +218,29 @@ class _GridTree(KdTree):
         lo, hi = box[axis]
         return KdNode(box, (a, b), axis, int(mid), self._build(_with(box, axis, lo, int(mid)), a, m),
                       self._build(_with(box, axis, int(mid), hi), m, b))
+
+
+class _PlanedTree(KdTree):
+    """A kd-tree with the structure of ``base`` and the given split planes."""
+
+    def __init__(self, base: KdTree, planes: Sequence[int]) -> None:
+        self._base = [(n.axis, n.parts) for n in base.splits()]
+        if len(planes) != len(self._base):
+            raise ShapeError(f"{len(self._base)} split planes expected, got {len(planes)}")
+        self._planes = [int(p) for p in planes]
+        self._next = 0
+        self.base = base
+        super().__init__(base.dims, base.n, base.weights, base.spacing)
+
+    def _build(self, box: Box, a: int, b: int) -> KdNode:
+        if b - a == 1:
+            return KdNode(box, (a, b))
+        i = self._next
+        self._next += 1
+        axis, parts = self._base[i]
+        m = a + (b - a) // 2
+        lo, hi = box[axis]
+        # each side keeps a plane for every part it holds (their own splits need room)
+        s = min(max(self._planes[i], lo + (m - a)), hi - (b - m))
+        low = self._build(_with(box, axis, lo, s), a, m)
+        return KdNode(box, (a, b), axis, s, low, self._build(_with(box, axis, s, hi), m, b))

@@ -42,6 +42,7 @@ from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .rebalance import Balancing, check_balance, move_brick
 from .steps import StepData
 
 TAG_PIECE = 31
@@ -86,6 +87,7 @@ class _Rendered:
     part: Partial
     timeline: Timeline
     read: tuple[float, float]
+    balance: dict = field(default_factory=dict)
 
 
 class SortLastDriver(Driver):
@@ -102,7 +104,14 @@ class SortLastDriver(Driver):
         CPU/GPU cluster); a dict ``{rank: name}`` gives each rank its own
     strategy, options : the compositing strategy (``auto`` chooses per frame)
         and its options (e.g. ``{"k": 4}`` for radix-k)
+    balance : ``"dynamic"`` (the default) moves the kd planes toward equal cost per
+        rank before every frame (:mod:`.rebalance`); ``"static"`` keeps them
+    balance_cost : what is equalised: ``"time"`` (render seconds, the default) or
+        ``"samples"`` (deterministic); ``balance_threshold`` the imbalance a split
+        tolerates (0.1)
     in_flight : 2 renders frame k+1 while frame k is composited
+    slow : test hook standing in for an unequal machine: ``{rank: factor}`` makes a
+        rank's render take ``factor`` times as long (it sleeps the difference)
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
     t : the first time step (a one-step file is read when the driver opens)
@@ -113,6 +122,8 @@ class SortLastDriver(Driver):
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
                  renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 balance: str = "dynamic", balance_cost: str = "time", balance_threshold: float = 0.10,
+                 slow: dict[int, float] | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, telemetry: Any = None, root: int = 0,
                  value_range: tuple[float, float] | None = None) -> None:
@@ -145,6 +156,13 @@ class SortLastDriver(Driver):
         self.scratch = Scratch()
         self.frame_count = 0
         self._pool: ThreadPoolExecutor | None = None
+        self.balance = check_balance(balance)
+        self.balance_cost = balance_cost
+        self.slowdown = float((slow or {}).get(comm.rank, 1.0))
+        if self.balance == "dynamic" and split != "kd":
+            raise SceneError("dynamic balancing moves kd-tree planes: use split='kd' or balance='static'")
+        self.balancing = Balancing(self, balance_cost, balance_threshold) \
+            if self.balance == "dynamic" and comm.size > 1 else None
 
     # -- the decomposition and the data ------------------------------------------------
     def _tree(self, weights) -> KdTree:
@@ -261,7 +279,10 @@ class SortLastDriver(Driver):
             if isinstance(s, Scene):
                 if self.data is not None and self.n_steps > 1:
                     self.data.plan([s.time_step] + ahead)
-                nxt = self._submit(self.resolve(s), tag)
+                s = self.resolve(s)
+                fid = self.next_id()
+                note = self.balancing.before(s, fid) if self.balancing is not None else {}
+                nxt = self._submit(s, tag, fid, note)
             if pending is not None:
                 self._finish(pending, deliver, encode)
                 pending = None
@@ -277,15 +298,20 @@ class SortLastDriver(Driver):
         strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
         super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
 
-    def _submit(self, scene: Scene, tag: Any) -> _Rendered:
-        fid = self.next_id()
+    def _submit(self, scene: Scene, tag: Any, fid: int, note: dict) -> _Rendered:
         if self.in_flight > 1:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix="brick-render")
             fut = self._pool.submit(self._render, scene)
-            return _Rendered(fid, scene, tag, fut, None, (0.0, 0.0))  # type: ignore[arg-type]
+            return _Rendered(fid, scene, tag, fut, None, (0.0, 0.0), note)  # type: ignore[arg-type]
         part, tl, read = self._render(scene)
-        return _Rendered(fid, scene, tag, part, tl, read)
+        return _Rendered(fid, scene, tag, part, tl, read, note)
+
+    def _move_to(self, tree: KdTree, t: int) -> int:
+        """Take this rank's brick of ``tree`` (dynamic balancing); the bytes read."""
+        if self._pool is not None:  # a frame still rendering on the thread holds the old brick
+            self._pool.submit(lambda: None).result()
+        return move_brick(self, tree, t)
 
     def _render(self, scene: Scene) -> tuple[Partial, Timeline, float]:
         tl = Timeline()
@@ -297,8 +323,11 @@ class SortLastDriver(Driver):
             lo, hi = brick.bounds
             rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
             if rect[2] > rect[0] and rect[3] > rect[1]:
+                t0 = time.perf_counter()
                 part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
                                             gpu_budget=self.gpu_budget)
+                if self.slowdown > 1.0:
+                    time.sleep((self.slowdown - 1.0) * (time.perf_counter() - t0))
             else:
                 info = scene.method_info
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), scene.size, None,
@@ -361,13 +390,21 @@ class SortLastDriver(Driver):
             "rounds": len(plan.rounds), "timeline": list(tl.events), "width": scene.width, "height": scene.height,
             "renderer": (part.stats or {}).get("renderer", self.renderer or scene.renderer),
             "brick": [list(b) for b in self.owned],
+            "balance": self.balance, **r.balance,
             "built_macrocells": bool((part.stats or {}).get("built_macrocells", False)),
             "classified": bool((part.stats or {}).get("classified", False)),
             "brick_voxels": int(np.prod([hi - lo for lo, hi in self.owned])),
         }
         self.records.append(record)
         self.frame_count += 1
+        if self.balancing is not None:
+            self.balancing.after(record)
         everyone = comm.allgather(record)
+        by = {"time": [rec["render"] for rec in everyone], "samples": [float(rec["samples"]) for rec in everyone]}
+        imb = {k: (max(v) / (sum(v) / len(v)) if sum(v) > 0 else 1.0) for k, v in by.items()}
+        cost = self.balance_cost
+        for rec in [record] + everyone:  # under MPI the gathered ones are copies
+            rec.update(imbalance=imb[cost], imbalance_time=imb["time"], imbalance_samples=imb["samples"])
         if comm.rank == self.root:
             if image is not None:
                 image.stats.update({"sort_last": record, "strategy": strat.name, "ranks": comm.size})
@@ -426,8 +463,12 @@ class SortLastDriver(Driver):
         return self.frame(scene)
 
 
-#: the name this class had before the drivers (public)
-SortLastRenderer = SortLastDriver
+class SortLastRenderer(SortLastDriver):
+    """The name the sort-last driver had before there were drivers (public); its
+    planes stay where they are unless ``balance="dynamic"`` is asked for."""
+
+    def __init__(self, comm, source: Any, *, balance: str = "static", **options: Any) -> None:
+        super().__init__(comm, source, balance=balance, **options)
 
 
 def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
@@ -436,6 +477,6 @@ def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunct
     keys = ("split", "weights", "renderer", "gpu_budget")
     opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
     t = kwargs.pop("t", 0)
-    with SortLastDriver(comm, source, t=t, **opts) as r:
+    with SortLastRenderer(comm, source, t=t, **opts) as r:
         return r.render(camera, tf, width, height, t=t, **kwargs)
 

@@ -145,6 +145,8 @@ class StepData:
         previous current step goes back to the budget (first, when the budget
         holds only one step)."""
         if self.current is not None and self.current[0] == t:
+            if self.current[1] is None:  # adopted: wrap it now
+                self.current = (t, wrap(self.loaded[t], t))
             return self.current[1]
         if self.current is not None and not self.room_for(t):
             self.release(self.current[0])
@@ -156,6 +158,20 @@ class StepData:
             self.release(self.current[0])
         self.current = (t, obj)
         return obj
+
+    def adopt(self, t: int, arr: np.ndarray) -> None:
+        """Take ``arr`` as step ``t``'s data (already assembled: a moved brick) and
+        make it the current step."""
+        if self.in_memory:
+            return
+        if arr.nbytes != self.nbytes:
+            raise ParallelError(f"step {t}: {arr.nbytes} bytes adopted for a box of {self.nbytes}")
+        self.budget.acquire(self.nbytes, lambda: self.stopping)
+        with self.cond:
+            self.loaded[t] = arr
+            self.read_seconds[t] = 0.0
+        self.get(t)
+        self.current = (t, None)
 
     def room_for(self, t: int) -> bool:
         """Whether step ``t`` can be had without giving back a step in use."""

@@ -17,7 +17,7 @@ import os
 import threading
 from typing import Any
 
-from .plots import curves_svg, frame_summary, gantt_svg, median_of, stack_svg
+from .plots import curves_svg, frame_summary, gantt_svg, median_of, row_svg, stack_svg
 
 #: every line has these (a stage a mode does not have is 0)
 FIELDS = ("frame", "mode", "rank", "ranks", "time_step", "render", "composite", "gather", "encode", "samples",
@@ -75,4 +75,4 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
 
 
 __all__ = ["FIELDS", "JsonlWriter", "curves_svg", "frame_summary", "gantt_svg", "median_of", "read_jsonl",
-           "stack_svg"]
+           "row_svg", "stack_svg"]
