@@ -21,6 +21,8 @@ What it implements, in the order of the specification:
 * **Ownership.** The whole volume owns the closed box ``[x(0), x(n-1)]`` on every axis,
   ``x(i) = origin + i * spacing``; a sample is taken iff its point lies inside it on all
   three axes.
+* **Clip planes** (DESIGN §6). A sample is taken only if, besides, it lies on the
+  non-negative side of every clip plane ``(q, n)``: ``n · (p - q) >= 0``.
 * **Reconstruction.** ``u = (p - origin) / spacing``, cell ``c = clamp(floor(u), 0, n-2)``,
   fraction ``f = clamp(u - c, 0, 1)``, trilinear interpolation x first, then y, then z,
   with ``lerp(a, b, f) = a * (1 - f) + b * f``. A sample with any NaN corner is skipped
@@ -299,6 +301,7 @@ def render(
     *,
     boundary_eps: float = 1e-9,
     threshold_eps: float = 1e-5,
+    clip_planes: Sequence = (),
 ) -> RefResult:
     """Render ``array_zyx`` (indexed [z, y, x]) exactly as the conventions say.
 
@@ -334,6 +337,8 @@ def render(
 
     # --- ownership: a sample is taken iff p lies in the closed box [x(0), x(n-1)]^3
     inside = owned(p, lo, hi)                                          # (R, K)
+    for q, n in clip_planes:                                           # kept: n · (p - q) >= 0
+        inside &= np.einsum("rki,i->rk", p - np.asarray(q, np.float64), np.asarray(n, np.float64)) >= 0
 
     # diagnostics: lattice points within a hair of a face, where the last bit decides
     u_all = (p - origin) / spacing

@@ -29,6 +29,9 @@ pub struct RenderParams {
     pub early_termination: Option<f32>,
     /// Closed world-space crop box `(lo, hi)`.
     pub crop: Option<([f64; 3], [f64; 3])>,
+    /// World-space clip planes `(point, normal)`, at most six: a sample is kept
+    /// when it lies on the non-negative side of every one (DESIGN §6).
+    pub clip_planes: Vec<([f64; 3], [f64; 3])>,
     /// Task shape in pixels (width, height); `None` picks one per view: strips
     /// two pixels thick along the screen direction nearest in memory.  `[width, 1]` gives scanlines and `[1, 1]` single pixels,
     /// for measuring their cost.
@@ -50,6 +53,7 @@ impl RenderParams {
             shading: None,
             early_termination: Some(0.99),
             crop: None,
+            clip_planes: Vec::new(),
             tile: None,
             skipping: true,
         }

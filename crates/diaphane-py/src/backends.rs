@@ -64,7 +64,7 @@ pub(crate) fn backends() -> Vec<&'static str> {
 /// non-empty pixels (or None), `samples`, `rays` and `seconds`.
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
-    method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
+    method="composite", shading=None, early_termination=Some(0.99), crop=None, clip_planes=None, tile=None,
     threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
@@ -81,6 +81,7 @@ pub(crate) fn render<'py>(
     shading: Option<(f32, f32, f32, f32)>,
     early_termination: Option<f32>,
     crop: Option<((f64, f64, f64), (f64, f64, f64))>,
+    clip_planes: Option<Vec<([f64; 3], [f64; 3])>>,
     tile: Option<(u32, u32)>,
     threads: Option<usize>,
     table_size: usize,
@@ -106,6 +107,7 @@ pub(crate) fn render<'py>(
     params.shading = shading.map(|s| Shading { ambient: s.0, diffuse: s.1, specular: s.2, shininess: s.3 });
     params.early_termination = early_termination;
     params.crop = crop.map(|(lo, hi)| ([lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]));
+    params.clip_planes = clip_planes.unwrap_or_default();
     params.tile = tile.map(|t| [t.0, t.1]);
     params.skipping = skipping;
     let owned = match owned {

@@ -93,6 +93,9 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
 /// The GPU row of the backend table: the handle's brick through wgpu, on a
 /// helper thread polled for Ctrl-C (the GPU checks the cancel flag between passes).
 pub(crate) fn render<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'py, PyDict>> {
+    if !req.params.clip_planes.is_empty() {
+        return Err(SceneError::new_err("clip planes are not available on the GPU backend yet; render them with renderer='cpu'"));
+    }
     let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)? };
     let control = Control::default();
     let start = Instant::now();

@@ -150,6 +150,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    help="stop rays at this opacity (default 0.99); off renders exactly")
     g.add_argument("--crop", type=_floats(6, "crop"), metavar="X0,X1,Y0,Y1,Z0,Z1", help="axis-aligned crop box")
     g.add_argument("--crop-space", choices=("world", "voxel"), default="world", help="units of --crop")
+    g.add_argument("--clip", type=_floats(6, "clip plane"), action="append", default=None,
+                   metavar="X,Y,Z,NX,NY,NZ", help="clip plane through X,Y,Z keeping the side its normal points "
+                   "to (world units; repeatable, at most 6)")
     g.add_argument("--background", default=None, help="black, white, #rrggbb or R,G,B in [0, 1]")
     g.add_argument("--threads", type=_positive_int, default=None, help="render threads (default: all cores)")
     g.add_argument("--tile", type=_size, default=None, metavar="WxH",
@@ -333,6 +336,8 @@ def build_scene(args: argparse.Namespace, domain):
     if args.crop is not None:
         c = args.crop
         changes.update(crop=((c[0], c[2], c[4]), (c[1], c[3], c[5])), crop_space=args.crop_space)
+    if getattr(args, "clip", None):
+        changes["clip_planes"] = [(c[:3], c[3:]) for c in args.clip]
     if args.background is not None:
         bg = args.background
         changes["background"] = _floats(3, "background")(bg) if "," in bg else bg

@@ -53,6 +53,8 @@ def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = N
         raise SceneError("shading is not available for cell projection (meshes and renderer='projection')")
     if scene.crop is not None:
         raise SceneError("crop is not available for cell projection (meshes and renderer='projection')")
+    if scene.clip_planes:
+        raise SceneError("clip planes are not available for cell projection (meshes and renderer='projection')")
     if isinstance(target, Volume):
         mesh, u = volume_as_mesh(target), min(target.spacing)
     elif isinstance(target, Mesh):

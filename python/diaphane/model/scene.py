@@ -23,6 +23,7 @@ from typing import Any
 
 from ..errors import SceneError
 from .camera import Camera
+from .clip import clip_to_json, clip_value
 from .methods import method_info
 from .transfer import TransferFunction
 
@@ -167,6 +168,8 @@ class Scene:
     early_termination: float | None = 0.99
     crop: Any = None
     crop_space: str = "world"
+    #: ``((point, normal), ...)`` in world space, at most six (:mod:`.clip`)
+    clip_planes: Any = ()
     background: Any = field(default=(0.0, 0.0, 0.0))
     time_step: int = 0
     renderer: str = "cpu"
@@ -191,6 +194,7 @@ class Scene:
         set_(self, "crop", crop_value(self.crop))
         if self.crop_space not in ("world", "voxel"):
             raise SceneError(f"crop_space must be 'world' or 'voxel', got {self.crop_space!r}")
+        set_(self, "clip_planes", clip_value(self.clip_planes))
         set_(self, "background", _background_value(self.background))
         if isinstance(self.time_step, bool) or not isinstance(self.time_step, int) or self.time_step < 0:
             raise SceneError(f"time_step must be an integer >= 0, got {self.time_step!r}")
@@ -247,7 +251,7 @@ class Scene:
         return {"width": self.width, "height": self.height, "step": self.step, "method": self.method,
                 "shading": sh, "early_termination": self.early_termination,
                 "crop": [list(self.crop[0]), list(self.crop[1])] if self.crop is not None else None,
-                "crop_space": self.crop_space,
+                "crop_space": self.crop_space, "clip_planes": clip_to_json(self.clip_planes),
                 "background": self.background if isinstance(self.background, str) else list(self.background),
                 "time_step": self.time_step, "renderer": self.renderer, "unit_distance": self.unit_distance}
 
@@ -339,6 +343,6 @@ class Scene:
 
 _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
-    "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
+    "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str, "clip_planes": list,
     "background": (list, str), "time_step": int, "renderer": str, "unit_distance": (float, int, type(None)),
 }

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import DataWarning, SceneError
 from ..model.camera import Camera
+from ..model.clip import clip_arg
 from ..model.image import Image, Partial
 from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
@@ -92,6 +93,7 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          method=info["name"], shading=shading_arg(scene.shading) if info["uses_opacity"] else None,
                          early_termination=scene.early_termination,
                          crop=crop_arg(target, scene.crop, scene.crop_space),
+                         clip_planes=clip_arg(target, scene.clip_planes),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
@@ -161,7 +163,7 @@ def _scene_of(camera, tf, width, height, **settings) -> Scene:
 def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction, width: int, height: int,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
-                   rect: Sequence[int] | None = None, renderer: str = "cpu", **options: Any) -> Partial:
+                   clip_planes: Any = None, rect: Sequence[int] | None = None, renderer: str = "cpu", **options: Any) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
 
     No transfer function default here: for bricks it must come from the whole
@@ -173,14 +175,15 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     if not isinstance(tf, TransferFunction):
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
-                      early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+                      early_termination=early_termination, crop=crop, crop_space=crop_space,
+                      clip_planes=clip_planes, renderer=renderer)
     return render_scene_partial(volume, scene, rect=rect, **options)
 
 
 def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | None = None,
            width: int = 512, height: int = 512, step: float = 0.5, method: str = "composite",
            shading: Any = False, early_termination: Any = 0.99, *, crop: Any = None,
-           crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
+           crop_space: str = "world", clip_planes: Any = None, rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
            gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None,
@@ -207,6 +210,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     crop : ((x0, y0, z0), (x1, y1, z1)), optional
         Closed axis-aligned box limiting what is rendered, in ``crop_space``
         (``"world"`` or ``"voxel"`` coordinates).
+    clip_planes : list of (point, normal), optional
+        Up to six world-space planes; a sample is kept when it lies on the
+        non-negative side of every one (``normal · (p - point) >= 0``).
     rect : (x0, y0, x1, y1), optional
         Render only this rectangle of the image (the result covers just it).
     threads : int, optional
@@ -250,7 +256,7 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     """
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
-                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
-                          unit_distance=unit_distance)
+                          early_termination=early_termination, crop=crop, crop_space=crop_space,
+                          clip_planes=clip_planes, renderer=renderer, unit_distance=unit_distance)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
                         progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)

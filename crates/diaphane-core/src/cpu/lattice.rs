@@ -1,12 +1,14 @@
 //! The global sampling lattice (DESIGN §2): the range of lattice indices a ray
 //! has in the owned region (slab test widened by a step, ends trimmed by
-//! position), the start of a march, and which pixels can see the region.
+//! position, then by the clip planes), the start of a march, and which pixels
+//! can see the region.
 
 use crate::geom::Vec3;
 use crate::grid::volume::{Grid, Region, Voxel};
 use crate::image::Rect;
 use crate::scene::camera::RayFrame;
 
+use super::clip::clip_range;
 use super::{Ctx, March, VoxelRay};
 
 impl<T: Voxel> Ctx<'_, T> {
@@ -54,7 +56,13 @@ impl<T: Voxel> Ctx<'_, T> {
     #[inline(always)]
     pub(super) fn start<A>(&self, s: Vec3, d: Vec3, acc: A) -> std::result::Result<March<A>, A> {
         let r = self.voxel_ray(s, d);
-        match self.k_range(&r) {
+        let range = self.k_range(&r);
+        let range = if self.planes.is_empty() {
+            range
+        } else {
+            range.and_then(|ks| clip_range(&self.planes, &r, self.dt, ks, |k| self.point(&r, k)))
+        };
+        match range {
             Some((k0, k1)) => Ok(March { r, k: k0, k1, samples: 0, acc }),
             None => Err(acc),
         }

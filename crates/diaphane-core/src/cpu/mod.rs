@@ -23,6 +23,7 @@
 //! stealing; each tile checks a cancel flag so a long render can be stopped.
 
 mod accumulate;
+pub mod clip;
 mod lattice;
 mod sampling;
 #[cfg(target_arch = "x86_64")]
@@ -51,6 +52,8 @@ pub(crate) struct Ctx<'a, T> {
     data: StridedView<'a, T>,
     /// The owned region (∩ crop) in continuous voxel coordinates of the domain.
     region: Region,
+    /// The clip planes in the same coordinates.
+    planes: Vec<clip::VoxelPlane>,
     frame: RayFrame,
     dt: f64,
     inv_dt: f64,
@@ -166,6 +169,7 @@ pub fn render<T: Voxel>(
         let to_voxel = |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - g.origin[a]) / g.spacing[a]);
         region = region.crop(to_voxel(lo), to_voxel(hi));
     }
+    let planes = clip::voxel_planes(params, g)?;
     let dt = params.step * g.min_spacing();
     let kind = params.method.info().partial;
     let mut image = PartialImage::new(params.width, params.height, r, kind);
@@ -195,6 +199,7 @@ pub fn render<T: Voxel>(
     let mut ctx = Ctx {
         data: brick.data,
         region,
+        planes,
         frame,
         dt,
         inv_dt: 1.0 / dt,
