@@ -65,6 +65,9 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     v.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
     v.add_argument("--no-token", action="store_true", help="do not require the access token (trusted networks only)")
+    v.add_argument("--max-size", type=_positive_int, default=2048, metavar="N",
+                   help="longest side of a frame in pixels (default 2048): the viewer renders at its window's "
+                        "size times the device pixel ratio, up to this")
     v.add_argument("--series", action="store_true",
                    help="accepted for older scripts: several files, a glob pattern or a 4D file are a series anyway")
     v.add_argument("-q", "--quiet", action="store_true")

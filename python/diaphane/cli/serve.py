@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from dataclasses import replace
 
 from ..errors import DiaphaneError, SceneError
 from .options import build_scene, load_input, open_for, run_ranks
@@ -31,14 +32,14 @@ def _serve_rank(comm, args: argparse.Namespace) -> int:
                     return 0
                 except DiaphaneError:
                     continue  # rank 0 reports it to the viewer; the next change renders again
-        return _serve(comm, args, driver, histogram)
+        return _serve(comm, args, driver, histogram, source)
     finally:
         driver.close()
         if driver.telemetry is not None:
             driver.telemetry.close()
 
 
-def _serve(comm, args: argparse.Namespace, driver, histogram) -> int:
+def _serve(comm, args: argparse.Namespace, driver, histogram, source=None) -> int:
     from ..view.server import Server, make_token
     from ..view.state import default_view, domain_info, initial_state
     domain = driver.domain
@@ -47,9 +48,11 @@ def _serve(comm, args: argparse.Namespace, driver, histogram) -> int:
         base = default_view(domain, args.size)
         scene = scene.replace(transfer_function=base.transfer_function,
                               background=base.background if args.background is None else scene.background)
-    state = initial_state(domain, args.size, scene)
+    if not 16 <= args.max_size <= 8192:
+        raise SceneError(f"--max-size must be in 16..8192 pixels, got {args.max_size}")
+    state = replace(initial_state(domain, args.size, scene), max_size=args.max_size)
     token = None if args.no_token else make_token()
-    server = Server(driver, state, domain_info(domain, histogram), host=args.host, port=args.port,
+    server = Server(driver, state, domain_info(domain, histogram, source), host=args.host, port=args.port,
                     token=token)
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
         print("diaphane: warning: serving without a token on a public address", file=sys.stderr)

@@ -29,9 +29,10 @@ class FrameTag:
     """What a frame carries besides its scene."""
 
     seq: int
-    level: int          # 0: coarse (moving), 1: full resolution
+    level: int          # 0: coarse (moving), 1: full resolution, 2: a snapshot at a chosen size
     codec: str
     quality: int
+    to: Any = None      # a snapshot's recipient (see Server.request_snapshot)
 
 
 def encode_rgb(rgb: np.ndarray, codec: str, quality: int) -> bytes:
@@ -70,6 +71,10 @@ class ViewerSource(Source):
         srv = self.server
         if srv.stop.is_set():
             return STOP
+        snap = srv.next_snapshot()
+        if snap is not None:
+            scene, self.last_tag = snap
+            return scene
         n_steps = srv.n_steps
         with srv.lock:
             st, version = srv.state, srv.version

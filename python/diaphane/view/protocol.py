@@ -102,7 +102,26 @@ def _string(maxlen: int):
     return check
 
 
+def _planes(v: Any, name: str):
+    num = _number(-1e9, 1e9)
+    if not isinstance(v, list) or len(v) > 6:
+        raise ProtocolError(f"{name} must be a list of at most 6 planes")
+    out = []
+    for i, p in enumerate(v):
+        if not isinstance(p, list) or len(p) != 6:
+            raise ProtocolError(f"{name}[{i}] must be [x, y, z, nx, ny, nz]")
+        out.append([num(x, f"{name}[{i}][{j}]") for j, x in enumerate(p)])
+    return out
+
+
+def _object(v: Any, name: str):
+    if not isinstance(v, dict):
+        raise ProtocolError(f"{name} must be a JSON object")
+    return v
+
+
 SEQ = _number(0, 2**31 - 1, integer=True)
+SIDE = _number(16, 8192, integer=True)
 
 #: the declared schema: type -> {field: (checker, required)}
 SCHEMA: dict[str, dict[str, tuple]] = {
@@ -110,16 +129,22 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                "view_up": (_vector(3), True), "projection": (_choice("perspective", "orthographic"), False),
                "fov": (_number(1, 179), False), "view_height": (_number(1e-9, 1e9), False),
                "interacting": (_boolean, False)},
-    "tf": {"seq": (SEQ, False), "colormap": (_string(40), True), "opacities": (_points(2), True),
-           "domain": (_vector(2, -1e30, 1e30), True)},
+    "tf": {"seq": (SEQ, False), "colormap": (_string(40), False), "opacities": (_points(2), True),
+           "domain": (_vector(2, -1e30, 1e30), True), "colors": (_points(4), False), "name": (_string(40), False)},
     "settings": {"seq": (SEQ, False), "method": (_string(20), False), "shading": (_boolean, False),
                  "step": (_number(0.05, 4.0), False), "jpeg_quality": (_number(10, 100, True), False),
                  "interaction_scale": (_number(0.1, 1.0), False), "codec": (_choice("auto", "jpeg", "png", "raw"),
                                                                              False),
-                 "size": (_vector(2, 16, 4096), False), "background": (_vector(3, 0, 1), False),
+                 "size": (_vector(2, 16, 8192), False), "background": (_vector(3, 0, 1), False),
                  "refine": (_boolean, False)},
     "time": {"seq": (SEQ, False), "step": (_number(0, 10**7, True), True)},
-    "play": {"seq": (SEQ, False), "playing": (_boolean, True), "fps": (_number(0.1, 120), False)},
+    "play": {"seq": (SEQ, False), "playing": (_boolean, True), "fps": (_number(0.1, 120), False),
+             "loop": (_boolean, False)},
+    "clip": {"seq": (SEQ, False), "planes": (_planes, True), "interacting": (_boolean, False)},
+    "preset": {"seq": (SEQ, False), "name": (_string(40), True), "colormap": (_string(40), False)},
+    "scene": {"seq": (SEQ, False), "scene": (_object, True)},
+    "export": {"seq": (SEQ, False), "what": (_choice("scene", "transfer_function"), True)},
+    "snapshot": {"seq": (SEQ, False), "width": (SIDE, True), "height": (SIDE, True)},
     "ping": {"seq": (SEQ, False), "t": (_number(-1e15, 1e15), False)},
 }
 
@@ -152,6 +177,8 @@ def parse(raw: str | bytes) -> dict:
         out[name] = check(msg[name], f"{kind}.{name}")
     if kind == "tf" and not out["domain"][0] < out["domain"][1]:
         raise ProtocolError("tf.domain needs low < high")
+    if kind == "tf" and "colormap" not in out and "colors" not in out:
+        raise ProtocolError("tf: give colormap or colors")
     return out
 
 

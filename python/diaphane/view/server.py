@@ -18,6 +18,7 @@ endpoint (unless disabled); only the packaged static files are served, by name.
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import os
 import secrets
@@ -30,7 +31,8 @@ from ..drivers.base import Frame
 from ..errors import DiaphaneError, SceneError
 from ..model.methods import method_names
 from . import protocol
-from .frames import ViewerSource, encode_piece
+from .controls import ECHOED
+from .frames import FrameTag, ViewerSource, encode_piece
 from .state import ViewState, domain_info, initial_state
 
 WEB = os.path.join(os.path.dirname(os.path.abspath(__file__)), "web")
@@ -81,19 +83,54 @@ class Server:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.stop = threading.Event()
         self.stats = {"frames": 0, "stalls": 0}
+        #: frames asked for at a chosen size, each with whom it goes to (a client, or a future)
+        self.snapshots: collections.deque = collections.deque()
         self._static = {n: os.path.join(WEB, n) for n in os.listdir(WEB) if os.path.splitext(n)[1] in CONTENT_TYPES}
 
     # -- control -------------------------------------------------------------------
     def apply(self, msg: dict) -> None:
         """Apply one validated control message to the state (raises on a bad value)."""
         with self.lock:
-            new, interacting = self.state.apply(msg, self.n_steps)
+            new, interacting = self.state.apply(msg, self.n_steps, self.driver.domain)
             if new is self.state:
                 return
             self.state = new
             self.version += 1
             if interacting:
                 self.last_change = time.monotonic()
+        if msg["type"] in ECHOED:
+            self.announce_state()
+
+    def set_scene(self, **changes) -> None:
+        """Change fields of the scene from the program's side (a notebook), and
+        tell every viewer."""
+        with self.lock:
+            self.state = replace(self.state, scene=self.state.scene.replace(**changes))
+            self.version += 1
+        self.announce_state()
+
+    def announce_state(self) -> None:
+        with self.lock:
+            text = json.dumps({"type": "state", "state": self.state.to_dict()})
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._broadcast_text, text)
+
+    def request_snapshot(self, width: int, height: int, to) -> None:
+        """Render the current scene once at ``width`` x ``height``, at full
+        quality, for ``to``: a client (it gets the PNG pieces) or a
+        :class:`concurrent.futures.Future` (it gets the :class:`Image`)."""
+        self.snapshots.append((int(width), int(height), to))
+
+    def next_snapshot(self):
+        """The scene and tag of the next snapshot asked for, or None."""
+        try:
+            w, h, to = self.snapshots.popleft()
+        except IndexError:
+            return None
+        with self.lock:
+            st = self.state
+        codec = "png" if isinstance(to, Client) else "raw"
+        return st.scene.replace(width=w, height=h), FrameTag(st.seq, 2, codec, st.jpeg_quality, to=to)
 
     def advance(self, t: int) -> None:
         """Playback moves to time step ``t``."""
@@ -123,9 +160,15 @@ class Server:
                 return
             except DiaphaneError as exc:
                 self.status(f"render failed: {exc}", error=True)
+                to = getattr(source.last_tag, "to", None)
+                if to is not None and not isinstance(to, Client) and not to.done():
+                    to.set_exception(exc)
 
     def _publish(self, fr: Frame) -> None:
         tag = fr.tag
+        if tag.to is not None and not isinstance(tag.to, Client):
+            tag.to.set_result(fr.image)
+            return
         st = fr.stage_seconds
         pieces = fr.pieces or []
         frame = [protocol.pack_frame(codec=tag.codec, frame=fr.id, seq=tag.seq, full=fr.scene.size, rect=p.rect,
@@ -134,6 +177,10 @@ class Server:
                                      encode_ms=st.get("encode", 0.0) * 1e3, time_step=fr.scene.time_step,
                                      payload=p.data)
                  for i, p in enumerate(pieces)]
+        if tag.to is not None:
+            if self.loop is not None:
+                self.loop.call_soon_threadsafe(lambda: asyncio.ensure_future(_send_frame(tag.to, frame)))
+            return
         self.stats["frames"] += 1
         if self.loop is not None:
             self.loop.call_soon_threadsafe(self._broadcast, frame)
@@ -193,7 +240,7 @@ class Server:
                 self.version += 1  # a new client gets a frame
             async for m in ws:
                 if m.type == WSMsgType.TEXT:
-                    await self._on_text(ws, m.data)
+                    await self._on_text(client, m.data)
                 elif m.type == WSMsgType.BINARY:
                     await ws.send_str(json.dumps({"type": "error", "message": "binary messages are not accepted"}))
                 elif m.type == WSMsgType.ERROR:
@@ -203,12 +250,22 @@ class Server:
             sender.cancel()
         return ws
 
-    async def _on_text(self, ws, data: str) -> None:
+    async def _on_text(self, client: Client, data: str) -> None:
+        ws = client.ws
         try:
             msg = protocol.parse(data)
             if msg["type"] == "ping":
                 await ws.send_str(json.dumps({"type": "pong", "seq": msg.get("seq"), "t": msg.get("t"),
                                               "server_time": time.time(), "stats": self.stats}))
+                return
+            if msg["type"] == "export":
+                with self.lock:
+                    scene = self.state.scene
+                data = scene.to_dict() if msg["what"] == "scene" else scene.transfer_function.to_dict()
+                await ws.send_str(json.dumps({"type": "export", "what": msg["what"], "data": data}))
+                return
+            if msg["type"] == "snapshot":
+                self.request_snapshot(msg["width"], msg["height"], client)
                 return
             self.apply(msg)
         except (protocol.ProtocolError, SceneError, DiaphaneError) as exc:
@@ -259,6 +316,14 @@ class Server:
             self.stop.set()
             thread.join(timeout=10)
             await runner.cleanup()
+
+
+async def _send_frame(client: Client, frame: list[bytes]) -> None:
+    try:
+        for piece in frame:
+            await client.ws.send_bytes(piece)
+    except (ConnectionError, RuntimeError):
+        pass
 
 
 async def _send_text(client: Client, text: str) -> None:

@@ -18,6 +18,7 @@ from ..model.colormaps import COLORMAPS, colormap
 from ..model.methods import method_info
 from ..model.scene import Scene
 from ..model.transfer import TransferFunction
+from .controls import MAX_SIZE, apply_more, fit_size, message_tf, orientation_info, preset_names, state_extras
 
 
 def viewer_tf(name: str, opacities, domain) -> TransferFunction:
@@ -41,6 +42,8 @@ class ViewState:
     loop: bool = True
     refine: bool = True
     seq: int = 0
+    #: the longest side of a frame (``serve --max-size``)
+    max_size: int = MAX_SIZE
 
     # -- the scene's fields, as the viewer names them ------------------------------------
     @property
@@ -82,10 +85,10 @@ class ViewState:
                 "interaction_scale": self.interaction_scale, "codec": self.codec, "size": list(s.size),
                 "background": list(s.background) if not isinstance(s.background, str) else s.background,
                 "time": s.time_step, "playing": self.playing, "fps": self.fps, "loop": self.loop,
-                "refine": self.refine, "early_termination": s.early_termination}
+                "refine": self.refine, "early_termination": s.early_termination, **state_extras(self)}
 
     # -- control messages -----------------------------------------------------------------
-    def apply(self, msg: dict, n_steps: int) -> tuple["ViewState", bool]:
+    def apply(self, msg: dict, n_steps: int, domain: Any = None) -> tuple["ViewState", bool]:
         """The state after one validated control message, and whether it is an
         interaction (the view is moving: frames are coarse until it stops)."""
         kind = msg["type"]
@@ -103,8 +106,9 @@ class ViewState:
             new = replace(self, scene=s.replace(camera=Camera(**kw)), seq=seq)
             interacting = msg.get("interacting", True)
         elif kind == "tf":
-            new = replace(self, scene=s.replace(transfer_function=viewer_tf(msg["colormap"], msg["opacities"],
-                                                                            msg["domain"])), seq=seq)
+            tf = message_tf(msg, s.transfer_function) if "colors" in msg else \
+                viewer_tf(msg["colormap"], msg["opacities"], msg["domain"])
+            new = replace(self, scene=s.replace(transfer_function=tf), seq=seq)
             interacting = True
         elif kind == "settings":
             fields = {k: v for k, v in msg.items() if k not in ("type", "seq")}
@@ -117,8 +121,9 @@ class ViewState:
             if "shading" in fields:
                 scene_kw["shading"] = bool(fields.pop("shading"))
             if "size" in fields:
-                w, h = (int(v) for v in fields.pop("size"))
+                w, h = fit_size(*fields.pop("size"), self.max_size)
                 scene_kw.update(width=w, height=h)
+                interacting = True
             if "background" in fields:
                 scene_kw["background"] = tuple(fields.pop("background"))
             new = replace(self, scene=s.replace(**scene_kw) if scene_kw else s, seq=seq, **fields)
@@ -128,9 +133,10 @@ class ViewState:
                 raise SceneError(f"time step {t} out of range (0..{n_steps - 1})")
             new = replace(self, scene=s.replace(time_step=t), seq=seq)
         elif kind == "play":
-            new = replace(self, playing=msg["playing"], fps=msg.get("fps", self.fps), seq=seq)
+            new = replace(self, playing=msg["playing"], fps=msg.get("fps", self.fps), loop=msg.get("loop", self.loop),
+                          seq=seq)
         else:
-            return self, False
+            return apply_more(self, msg, n_steps, domain)
         return new, interacting
 
 
@@ -155,13 +161,15 @@ def initial_state(domain: Any, size=(512, 512), scene: Scene | None = None) -> V
     return ViewState(scene=default_view(domain, size) if scene is None else scene.resolved(domain))
 
 
-def domain_info(domain: Any, histogram=None) -> dict:
-    """What the viewer is told of the data when it connects."""
+def domain_info(domain: Any, histogram=None, source: Any = None) -> dict:
+    """What the viewer is told of the data when it connects (``source``, the
+    input the domain was read from, tells whether its world space is anatomical)."""
     lo, hi = domain.value_range
     d = {"dims": list(domain.dims), "spacing": list(domain.spacing), "origin": list(domain.origin),
          "bounds": [list(b) for b in domain.bounds], "value_range": [lo, hi],
          "colormaps": {k: [list(p) for p in v] for k, v in COLORMAPS.items()},
-         "name": getattr(domain, "name", None) or "volume"}
+         "name": getattr(domain, "name", None) or "volume", "orientation": orientation_info(domain, source),
+         "presets": preset_names()}
     if histogram is not None:
         d["histogram"] = [int(x) for x in histogram]
     return d
