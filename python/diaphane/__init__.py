@@ -16,11 +16,12 @@ from .io import open_volume
 from .mesh import Mesh, open_mesh
 from .model import Brick, Camera, Domain, Image, Scene, Shading, TransferFunction, Volume, method_names
 from .render import render, render_partial
+from .view.jupyter import Viewer
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Brick", "Camera", "DataError", "DiaphaneError", "Domain", "Image", "Mesh", "Scene", "SceneError", "Shading",
-    "TransferFunction", "Volume", "datasets", "method_names", "open_mesh", "open_volume", "render",
+    "TransferFunction", "Viewer", "Volume", "datasets", "method_names", "open_mesh", "open_volume", "render",
     "render_partial",
 ]

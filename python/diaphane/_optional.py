@@ -57,6 +57,7 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("aiohttp", "aiohttp", "serve", "serving the browser viewer"),
     Optional("simplejpeg", "simplejpeg", "serve", "sending JPEG frames to the viewer"),
     Optional("imageio_ffmpeg", "imageio-ffmpeg", "video", "writing video files"),
+    Optional("ipykernel", "ipykernel", "jupyter", "running diaphane.Viewer in a notebook kernel"),
 )}
 
 #: what each extra is for (README and ``diaphane doctor`` say the same); ``all`` is
@@ -66,6 +67,7 @@ EXTRAS: dict[str, str] = {
     "mpi": "mpi4py and the MPICH wheel, which puts mpiexec next to the interpreter",
     "serve": "the browser viewer's server (aiohttp) and its JPEG encoder (simplejpeg)",
     "video": "animate to .mp4 and other video files (imageio-ffmpeg, which ships ffmpeg)",
+    "jupyter": "diaphane.Viewer in a notebook cell: the serve extra and a notebook kernel (ipykernel)",
 }
 
 

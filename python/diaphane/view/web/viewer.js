@@ -17,8 +17,9 @@ let ws, seq = 0;
 const sentAt = new Map();
 const times = [];
 let latency = null;
-// what arrived, for the overlay and for tests: the last frames' sizes, levels and steps
-const record = (window.diaphane = { frames: [], snapshots: [] });
+// what arrived, for tests and for a look from the console: the last frames' sizes, levels
+// and steps, the snapshots, the state shown
+const record = (window.diaphane = { frames: [], snapshots: [], state: () => app.state });
 
 const app = {
   info: null, state: null,
