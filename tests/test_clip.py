@@ -173,3 +173,23 @@ def test_the_command_line_clips(tmp_path):
     assert len(diaphane.Scene.load(tmp_path / "s.json").clip_planes) == 2
     bad = subprocess.run(base + ["-o", str(cut), "--clip", "0,0,0,1,0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "clip plane must be 6" in bad.stderr and bad.stderr.count("\n") == 1
+
+
+def test_planes_move_into_an_oriented_volume_s_index_frame():
+    """For a volume whose index axes are rotated in the world (DESIGN §6), a plane
+    keeps the same points once both are carried into the index frame."""
+    from types import SimpleNamespace
+
+    from diaphane.model.clip import clip_arg
+    rng = np.random.default_rng(3)
+    d, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    vol = SimpleNamespace(direction=tuple(map(tuple, d)), origin=(1.0, -2.0, 0.5))
+    plane = ((0.3, 0.2, -0.1), (0.5, -1.0, 2.0))
+    ((q2, n2),) = clip_arg(vol, (plane,))
+    o = np.array(vol.origin)
+    for p in rng.normal(size=(200, 3)) * 3:
+        p_index = o + d.T @ (p - o)
+        world = np.dot(plane[1], p - np.array(plane[0]))
+        assert np.isclose(np.dot(n2, p_index - np.array(q2)), world)
+    assert clip_arg(SimpleNamespace(direction=None, origin=(0, 0, 0)), (plane,)) == [plane]
+    assert clip_arg(vol, ()) is None

@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-import shutil
+import sys
 import threading
 import time
 
@@ -18,22 +18,15 @@ import pytest
 
 import diaphane
 
-pytest.importorskip("aiohttp", reason="pip install aiohttp to run the server")
-sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright (the Python package)")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-if CHROMIUM is None:
-    pytest.skip("no chromium on PATH (apt-get install chromium)", allow_module_level=True)
+from test_browser import ARTIFACTS, CHROMIUM, FLAGS, sync_api  # noqa: E402  (its skips apply here too)
 
 from diaphane.drivers import open_driver  # noqa: E402
 from diaphane.io.series import ArraySeries  # noqa: E402
 from diaphane.transport import SelfComm  # noqa: E402
 from diaphane.view.server import Server  # noqa: E402
 from diaphane.view.state import domain_info, initial_state  # noqa: E402
-
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-ARTIFACTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "test-artifacts")
 
 
 class Served:
@@ -321,3 +314,19 @@ def test_scene_and_transfer_function_files_round_trip(phantom, tmp_path):
     assert diaphane.TransferFunction.from_dict(json.load(open(dl.value.path()))) == tf
     os.makedirs(ARTIFACTS, exist_ok=True)
     page.screenshot(path=os.path.join(ARTIFACTS, "viewer-controls.png"))
+
+
+@pytest.mark.slow
+def test_the_docs_screenshot_on_the_head_ct(tmp_path):
+    """docs/viewer_screenshot.py on the real volume of shared/DATA.md."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "viewer_screenshot", os.path.join(os.path.dirname(ARTIFACTS), "docs", "viewer_screenshot.py"))
+    shot = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(shot)
+    if not os.path.exists(shot.CRANIUM):
+        pytest.skip("apt-get install invesalius-examples for the head CT")
+    out = shot.screenshot(str(tmp_path / "viewer.png"), viewport=(900, 600))
+    png = open(out, "rb").read()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(png[16:20], "big") == 900
+    assert len(png) > 50_000  # a picture, not an empty page

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
+import os
+import sys
 import time
 from dataclasses import replace
 
@@ -17,15 +18,14 @@ import pytest
 import diaphane
 from diaphane.errors import SceneError
 
-websockets = pytest.importorskip("websockets", reason="pip install websockets to talk to the server")
-pytest.importorskip("aiohttp", reason="pip install aiohttp to run the server")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from test_server import Running, websockets  # noqa: E402  (its skips apply here too)
 
 from diaphane.drivers import open_driver  # noqa: E402
 from diaphane.transport import SelfComm  # noqa: E402
 from diaphane.view import protocol  # noqa: E402
 from diaphane.view.frames import encode_rgb  # noqa: E402
 from diaphane.view.controls import fit_size, orientation_info, preset_names  # noqa: E402
-from diaphane.view.server import Server  # noqa: E402
 from diaphane.view.state import domain_info, initial_state  # noqa: E402
 
 
@@ -97,26 +97,12 @@ def test_the_info_message_carries_the_orientation(tmp_path):
     assert info["orientation"]["anatomical"] is False and info["presets"] == preset_names()
 
 
-class Running:
-    def __init__(self, vol, size=(96, 64)):
-        self.volume = vol
-        self.server = Server(open_driver(SelfComm(), vol), initial_state(vol, size), domain_info(vol), port=0,
-                             token="t")
-        ready = threading.Event()
-        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.run(ready, announce=lambda m: None)),
-                                       daemon=True)
-        self.thread.start()
-        assert ready.wait(10)
-        self.url = f"ws://127.0.0.1:{self.server.port}/ws?token=t"
-
-    def stop(self):
-        self.server.stop.set()
-        self.thread.join(5)
-
-
 @pytest.fixture
 def running():
-    r = Running(diaphane.datasets.marschner_lobb(32))
+    vol = diaphane.datasets.marschner_lobb(32)
+    r = Running(open_driver(SelfComm(), vol), vol, size=(96, 64), token="t")
+    r.volume = vol
+    r.url += "?token=t"
     yield r
     r.stop()
 

@@ -28,13 +28,13 @@ DEFAULT_AZIMUTH = 30.0
 DEFAULT_ELEVATION = 20.0
 
 
-def _vec(v: Any, name: str) -> tuple[float, float, float]:
+def _vec(v: Any, name: str, what: str = "camera ") -> tuple[float, float, float]:
     try:
         t = tuple(float(x) for x in v)
     except (TypeError, ValueError) as exc:
-        raise SceneError(f"camera {name} must be three numbers, got {v!r}") from exc
+        raise SceneError(f"{what}{name} must be three numbers, got {v!r}") from exc
     if len(t) != 3 or not all(math.isfinite(x) for x in t):
-        raise SceneError(f"camera {name} must be three finite numbers, got {v!r}")
+        raise SceneError(f"{what}{name} must be three finite numbers, got {v!r}")
     return t  # type: ignore[return-value]
 
 

@@ -12,27 +12,17 @@ on the command line ``--clip X,Y,Z,NX,NY,NZ`` (repeatable).
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from ..errors import SceneError
+from .camera import _vec
 
 #: the most planes a scene may have (the renderer's limit)
 MAX_CLIP_PLANES = 6
 
 Plane = tuple[tuple[float, float, float], tuple[float, float, float]]
-
-
-def _triple(v: Any, what: str) -> tuple[float, float, float]:
-    try:
-        t = tuple(float(x) for x in v)
-    except (TypeError, ValueError) as exc:
-        raise SceneError(f"{what} must be three numbers, got {v!r}") from exc
-    if len(t) != 3 or not all(math.isfinite(x) for x in t):
-        raise SceneError(f"{what} must be three finite numbers, got {v!r}")
-    return t  # type: ignore[return-value]
 
 
 def clip_value(planes: Any) -> tuple[Plane, ...]:
@@ -52,7 +42,7 @@ def clip_value(planes: Any) -> tuple[Plane, ...]:
             point, normal = plane
         except (TypeError, ValueError) as exc:
             raise SceneError(f"clip_planes[{i}] must be a (point, normal) pair, got {plane!r}") from exc
-        p, n = _triple(point, f"clip_planes[{i}] point"), _triple(normal, f"clip_planes[{i}] normal")
+        p, n = _vec(point, f"clip_planes[{i}] point", ""), _vec(normal, f"clip_planes[{i}] normal", "")
         if not any(n):
             raise SceneError(f"clip_planes[{i}]: the normal is zero")
         out.append((p, n))
