@@ -150,3 +150,29 @@ def test_export_snapshot_and_the_state_echo(running):
     assert snap["payload"] == encode_rgb(ref.to_uint8(loaded.background), "png", 0)
     assert echoed["state"]["colormap"] == "bone" and st.scene.transfer_function.name == "bone"
     assert not stray
+
+
+def test_serve_caps_frames_at_its_max_size():
+    import subprocess
+    p = subprocess.Popen([sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb", "--demo-size", "24",
+                          "--port", "0", "--max-size", "300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        url = p.stdout.readline().split()[-1]
+        ws_url = url.replace("http://", "ws://").replace("/?token=", "/ws?token=")
+
+        async def body():
+            ws = await websockets.connect(ws_url, max_size=None)
+            info = json.loads(await ws.recv())
+            await ws.send(json.dumps({"type": "settings", "size": [1000, 500], "seq": 1}))
+            f = await recv_until(ws, lambda m: m.get("level") == 1 and m.get("seq", 0) >= 1)
+            await ws.close()
+            return info, f
+        info, f = asyncio.run(body())
+        assert info["state"]["max_size"] == 300 and (f["full_w"], f["full_h"]) == (300, 150)
+    finally:
+        p.terminate()
+        p.wait(10)
+    bad = subprocess.run([sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb", "--max-size", "9"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--max-size must be in 16..8192" in bad.stderr

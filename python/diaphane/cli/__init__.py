@@ -19,7 +19,7 @@ from .animate import cmd_animate
 from .bench import cmd_bench
 from .info import cmd_info
 from .render import cmd_render
-from .serve import cmd_serve
+from .serve import cmd_serve, max_size
 
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
@@ -65,7 +65,7 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
     v.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
     v.add_argument("--no-token", action="store_true", help="do not require the access token (trusted networks only)")
-    v.add_argument("--max-size", type=_positive_int, default=2048, metavar="N",
+    v.add_argument("--max-size", type=max_size, default=2048, metavar="N",
                    help="longest side of a frame in pixels (default 2048): the viewer renders at its window's "
                         "size times the device pixel ratio, up to this")
     v.add_argument("--series", action="store_true",

@@ -15,6 +15,17 @@ from .options import build_scene, load_input, open_for, run_ranks
 _TF_OPTIONS = ("scene", "preset", "domain", "max_opacity")
 
 
+def max_size(text: str) -> int:
+    """``--max-size``: the longest side of a frame, 16..8192 pixels."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--max-size must be a number of pixels, got {text!r}") from None
+    if not 16 <= v <= 8192:
+        raise argparse.ArgumentTypeError(f"--max-size must be in 16..8192 pixels, got {text!r}")
+    return v
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     return run_ranks(args, _serve_rank)
 
@@ -48,8 +59,6 @@ def _serve(comm, args: argparse.Namespace, driver, histogram, source=None) -> in
         base = default_view(domain, args.size)
         scene = scene.replace(transfer_function=base.transfer_function,
                               background=base.background if args.background is None else scene.background)
-    if not 16 <= args.max_size <= 8192:
-        raise SceneError(f"--max-size must be in 16..8192 pixels, got {args.max_size}")
     state = replace(initial_state(domain, args.size, scene), max_size=args.max_size)
     token = None if args.no_token else make_token()
     server = Server(driver, state, domain_info(domain, histogram, source), host=args.host, port=args.port,
