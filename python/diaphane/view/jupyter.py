@@ -178,7 +178,11 @@ class Viewer:
         Scene(scene.camera, scene.transfer_function, w, h)  # the size is checked like a scene's
         done: concurrent.futures.Future = concurrent.futures.Future()
         self._server.request_snapshot(w, h, done)
-        return done.result(timeout)
+        try:
+            return done.result(timeout)
+        except concurrent.futures.TimeoutError:
+            done.cancel()
+            raise SceneError(f"the snapshot took longer than {timeout:g} s") from None
 
     def _repr_html_(self) -> str:
         src = html.escape(self.url, quote=True)

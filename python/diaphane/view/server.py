@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import json
 import os
 import secrets
@@ -161,13 +162,19 @@ class Server:
             except DiaphaneError as exc:
                 self.status(f"render failed: {exc}", error=True)
                 to = getattr(source.last_tag, "to", None)
-                if to is not None and not isinstance(to, Client) and not to.done():
-                    to.set_exception(exc)
+                if to is not None and not isinstance(to, Client):
+                    try:
+                        to.set_exception(exc)
+                    except concurrent.futures.InvalidStateError:
+                        pass
 
     def _publish(self, fr: Frame) -> None:
         tag = fr.tag
         if tag.to is not None and not isinstance(tag.to, Client):
-            tag.to.set_result(fr.image)
+            try:
+                tag.to.set_result(fr.image)
+            except concurrent.futures.InvalidStateError:
+                pass  # the caller stopped waiting
             return
         st = fr.stage_seconds
         pieces = fr.pieces or []
