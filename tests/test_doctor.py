@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from diaphane import _native, doctor
-from diaphane._optional import EXTRAS, PACKAGES
+from diaphane._optional import EXTRAS, INCLUDES, PACKAGES
 from diaphane.errors import GpuUnavailable
 from diaphane.io import FORMATS
 
@@ -68,7 +68,7 @@ def test_every_extra_is_reported_from_the_one_table():
     got = by_name(doctor.extras())
     assert set(got) == {f"[{e}]" for e in EXTRAS}
     for extra in EXTRAS:
-        members = [p for p in PACKAGES.values() if p.extra == extra]
+        members = [p for p in PACKAGES.values() if p.extra in (extra, *INCLUDES.get(extra, ()))]
         assert members, extra
         assert got[f"[{extra}]"].ok == all(doctor._module(p.module).ok for p in members)
 

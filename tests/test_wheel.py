@@ -21,7 +21,7 @@ import zipfile
 import pytest
 
 import diaphane
-from diaphane._optional import EXTRAS, PACKAGES
+from diaphane._optional import EXTRAS, INCLUDES, PACKAGES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CARGO = shutil.which("cargo") or shutil.which(os.path.expanduser("~/.cargo/bin/cargo"))
@@ -124,6 +124,9 @@ def test_wheel_metadata_extras_match_the_table(wheel):
     # [all] is exactly the extras of the table: one that builds from source (a future [sim]) stays out
     (self_ref,) = [r for r in reqs if "extra == 'all'" in r]
     assert set(re.search(r"\[(.*?)\]", self_ref).group(1).split(",")) == set(EXTRAS)
+    for extra, inner in INCLUDES.items():  # an extra that brings another one names it
+        (ref,) = [r for r in reqs if f"extra == '{extra}'" in r and r.startswith("diaphane[")]
+        assert set(re.search(r"\[(.*?)\]", ref).group(1).split(",")) == set(inner)
 
 
 def test_auditwheel_confirms_the_manylinux_tag(wheel):
@@ -181,7 +184,7 @@ def test_each_extra_installs_on_its_own(tmp_path, wheel, extra):
     venv = make_venv(tmp_path / "venv", wheel, extra)
     report = json.loads(sh([venv / "bin" / "diaphane", "doctor", "--json"], env=bare_env(venv), cwd=tmp_path))
     got = {c["name"].strip("[]"): c["ok"] for c in report["Extras"]}
-    want = {e: extra in (e, "all") for e in EXTRAS}
+    want = {e: extra in (e, "all") or e in INCLUDES.get(extra, ()) for e in EXTRAS}
     assert got == want, report["Extras"]
     mpi = {c["name"]: c for c in report["MPI"]}
     if extra in ("mpi", "all"):

@@ -71,6 +71,10 @@ EXTRAS: dict[str, str] = {
 }
 
 
+#: extras that bring another extra's packages too (``jupyter``: the viewer's server)
+INCLUDES: dict[str, tuple[str, ...]] = {"jupyter": ("serve",)}
+
+
 def installed(module: str) -> bool:
     """Whether ``module`` can be found (it may still fail to import)."""
     try:

@@ -24,7 +24,7 @@ import sys
 from dataclasses import asdict, dataclass
 from typing import Callable
 
-from ._optional import EXTRAS, PACKAGES, installed
+from ._optional import EXTRAS, INCLUDES, PACKAGES, installed
 
 #: how long a probe may wait for a helper program (mpiexec --version, chromium --version)
 TIMEOUT = 20.0
@@ -234,7 +234,7 @@ def extras() -> list[Check]:
     """Each extra: installed when every package it brings imports."""
     checks = []
     for extra, brings in EXTRAS.items():
-        found = [_module(p.module) for p in PACKAGES.values() if p.extra == extra]
+        found = [_module(p.module) for p in PACKAGES.values() if p.extra in (extra, *INCLUDES.get(extra, ()))]
         missing = [c.name for c in found if not c.ok]
         detail = brings if not missing else f"{brings}; missing {', '.join(missing)}"
         checks.append(Check(f"[{extra}]", not missing, detail, f"pip install 'diaphane[{extra}]'" if missing else None))
