@@ -383,3 +383,36 @@ def test_serve_shows_a_mesh(tmp_path):
     st = srv.state
     ref = diaphane.render(mesh, scene=st.scene).to_uint8(st.background)
     assert np.array_equal(np.frombuffer(f["payload"], np.uint8).reshape(40, 48, 3), ref)
+
+
+def test_a_series_of_meshes_renders_by_processor_groups(tmp_path):
+    """One file per step, rendered by 2 groups of 2 ranks (sort-first inside), each
+    frame the one-process render of its step; and `animate` on the glob."""
+    from diaphane.drivers import open_driver
+    from diaphane.mesh.series import open_mesh_series
+    from diaphane.transport import run_threads
+    base = l_block(5)
+    steps = []
+    for t in range(4):
+        f = field(base.points + [0.15 * t, 0, 0]).astype(np.float32)
+        steps.append(write(tmp_path, f"m_{t}.vtu", base.points, [("hexahedron", base.blocks[0][1])],
+                           point_data={"f": f}))
+    ser = open_mesh_series(str(tmp_path / "m_*.vtu"))
+    assert ser.n_steps == 4 and ser.field == "f"
+    cam = diaphane.Camera.fit(ser.domain, -60, 30)
+    scenes = [diaphane.Scene(cam, tf(), 32, 24, unit_distance=0.2, time_step=t) for t in (2, 0, 3, 1)]
+
+    def body(comm):
+        with open_driver(comm, ser, "groups", groups=2, inner="sort-first") as d:
+            return d.frames(scenes)
+
+    images = run_threads(4, body)[0]
+    for s, img in zip(scenes, images):
+        ref = diaphane.render(diaphane.open_mesh(steps[s.time_step]), scene=s)
+        assert np.array_equal(img.rgba, ref.rgba), s.time_step
+    out = tmp_path / "frames"
+    r = subprocess.run([sys.executable, "-m", "diaphane", "animate", str(tmp_path / "m_*.vtu"), "-o", str(out),
+                        "--size", "32x24", "--ranks", "2", "--groups", "2", "--parallel", "sort-first", "-q"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert sorted(os.listdir(out)) == [f"frame_{t:05d}.png" for t in range(4)]

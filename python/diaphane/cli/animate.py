@@ -38,8 +38,8 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
         raise SceneError("animate needs a time series: a 4D file, several files, a glob pattern, or "
                          "--demo time-varying")
     vr = comm.bcast(series.value_range() if comm.rank == 0 else None, 0)
-    from ..model.volume import Domain
-    domain = Domain(series.dims, series.spacing, series.origin, vr, getattr(series, "path", None), series.n_steps)
+    from ..drivers.groups import series_domain
+    domain = series_domain(series, vr)
     scene = build_scene(args, domain)
     steps = _steps(args, series.n_steps, scene.time_step)
     if args.camera_path:

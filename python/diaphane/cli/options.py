@@ -250,7 +250,10 @@ def load_input(args: argparse.Namespace) -> Any:
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     from ..mesh import is_mesh_path, open_mesh
-    if len(inputs) == 1 and (args.format == "mesh" or (args.format is None and is_mesh_path(inputs[0]))):
+    from ..mesh.series import open_mesh_series
+    if args.format == "mesh" or (args.format is None and is_mesh_path(inputs[0])):
+        if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
+            return open_mesh_series(inputs if len(inputs) > 1 else inputs[0], field=args.field)
         return open_mesh(inputs[0], field=args.field)
     options = _reader_options(args)
     if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
@@ -262,16 +265,7 @@ def load_input(args: argparse.Namespace) -> Any:
 
 
 def is_series(source: Any) -> bool:
-    return getattr(source, "n_steps", 1) > 1 and hasattr(source, "value_range") and callable(source.value_range)
-
-
-def domain_of(source: Any):
-    """The domain of an input without reading its voxels (value range unknown)."""
-    from ..model.volume import Domain, Volume
-    if isinstance(source, Volume):
-        return Domain(source.dims, source.spacing, source.origin, name=source.name)
-    return Domain(source.dims, source.spacing, source.origin, name=getattr(source, "path", None),
-                  n_steps=getattr(source, "n_steps", 1))
+    return getattr(source, "n_steps", 1) > 1 and hasattr(source, "read_brick")
 
 
 # -- the scene ------------------------------------------------------------------

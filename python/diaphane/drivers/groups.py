@@ -39,6 +39,14 @@ ANSWER_BYTES = 1 << 20
 INNER = ("sort-last", "sort-first")
 
 
+def series_domain(source: Any, value_range: tuple[float, float]) -> Domain:
+    """The domain of a series with its value range (a mesh series knows its own box)."""
+    if not hasattr(source, "dims"):
+        return source.domain
+    return Domain(source.dims, source.spacing, source.origin, value_range, getattr(source, "path", None),
+                  int(source.n_steps))
+
+
 class _Feed:
     """Rank 0: the scenes in frame order, at most ``window`` frames ahead of delivery."""
 
@@ -132,9 +140,7 @@ class GroupsDriver(Driver):
         vr = value_range
         if vr is None:
             vr = comm.bcast(source.value_range() if comm.rank == 0 else None, 0)
-        vr = tuple(vr)
-        super().__init__(comm, Domain(source.dims, source.spacing, source.origin, vr,
-                                      getattr(source, "path", None), int(source.n_steps)), telemetry=telemetry)
+        super().__init__(comm, series_domain(source, tuple(vr)), telemetry=telemetry)
         self.groups, self.inner_mode, self.window = L, inner, window
         self.group_index = comm.rank % L
         # group g: the ranks r with r % L == g, ordered by rank, so its leader is rank g

@@ -39,7 +39,7 @@ class SingleDriver(Driver):
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, **_: Any) -> None:
         if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
-            source = source.volume(0)  # memory-mapped where the format allows
+            source = source.volume(0)  # memory-mapped where the format allows (a mesh series: the mesh)
         super().__init__(comm, volume_domain(source), telemetry=telemetry)
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress

@@ -35,13 +35,8 @@ __all__ = ["Console", "MODES", "SCHEMES", "SortFirstDriver", "orbit", "render_so
 
 def volume_domain(source: Any, value_range=None) -> Domain:
     """The domain of a source every rank holds whole (its value range over all steps)."""
-    if isinstance(source, Volume):
+    if isinstance(source, Volume) or not hasattr(source, "dims"):  # a volume, a mesh, a mesh series
         return source.domain
-    from ..mesh import Mesh
-    if isinstance(source, Mesh):
-        lo, hi = source.bounds
-        return Domain((0, 0, 0), (1.0, 1.0, 1.0), tuple(lo), source.value_range, source.name, 1,
-                      box=(tuple(lo), tuple(hi)))
     n = int(getattr(source, "n_steps", 1))
     if value_range is None:
         value_range = source.value_range() if n > 1 else source.volume(0).value_range

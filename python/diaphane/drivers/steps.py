@@ -79,6 +79,8 @@ class StepData:
         self.read_delay = read_delay
         if self.in_memory:
             self.nbytes = 0
+        elif hasattr(source, "step_nbytes"):  # steps that are objects (meshes), read whole
+            self.nbytes = int(source.step_nbytes)
         else:
             dims = tuple(source.dims) if self.box is None else tuple(b - a for a, b in self.box)
             self.nbytes = int(np.prod(dims)) * np.dtype(source.dtype).itemsize
@@ -226,7 +228,7 @@ class StepData:
             if self.read_delay is not None:
                 time.sleep(self.read_delay(t))
             arr = self.source.read_brick(self.box, t)
-            if arr.nbytes != self.nbytes:
+            if isinstance(arr, np.ndarray) and arr.nbytes != self.nbytes:
                 raise ParallelError(f"step {t} read {arr.nbytes} bytes, expected {self.nbytes}")
         except BaseException:
             self.budget.release(self.nbytes)

@@ -196,6 +196,22 @@ class Mesh:
         return len(self.points)
 
     @property
+    def nbytes(self) -> int:
+        """Bytes of the points, cells and fields held (what a step of a series costs)."""
+        cells = sum(a.nbytes for _, a in self.blocks)
+        data = sum(v.nbytes for v in self.point_data.values())
+        data += sum(np.asarray(a).nbytes for arrs in self.cell_data.values() for a in arrs)
+        return int(self.points.nbytes + cells + data)
+
+    @property
+    def domain(self):
+        """What the drivers know of the mesh: its world box and value range."""
+        from ..model.volume import Domain
+        lo, hi = self.bounds
+        return Domain((0, 0, 0), (1.0, 1.0, 1.0), tuple(lo), self.value_range, self.name, 1,
+                      box=(tuple(lo), tuple(hi)))
+
+    @property
     def n_cells(self) -> int:
         """Volume cells (what is rendered; other cells are not counted)."""
         return sum(len(a) for k, a in self.blocks if _cells.linear_type(k))
