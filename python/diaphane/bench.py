@@ -62,7 +62,7 @@ def _scenes(volume_size: int) -> dict[str, Callable[[], tuple]]:
 
 
 def run_bench(sizes=((512, 512),), reps: int = 5, threads: int | None = None, scenes: str | None = None,
-              volume_size: int = 256) -> list[dict]:
+              volume_size: int = 256, telemetry=None) -> list[dict]:
     from .drivers import SingleDriver
     from .model.scene import Scene
     from .transport import SelfComm
@@ -76,7 +76,7 @@ def run_bench(sizes=((512, 512),), reps: int = 5, threads: int | None = None, sc
     records = []
     for name in names:
         vol, cam, tf, kw = table[name]()
-        with SingleDriver(SelfComm(), vol, threads=threads) as driver:
+        with SingleDriver(SelfComm(), vol, threads=threads, telemetry=telemetry) as driver:
             for (w, h) in sizes:
                 scene = Scene(cam, tf, w, h, **kw)
                 driver.frame(scene)  # warm-up, builds macrocells
@@ -104,7 +104,7 @@ def print_table(records: list[dict]) -> None:
 
 
 def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),), reps: int = 5,
-                        volume_size: int = 256, threads: int | None = None) -> list[dict] | None:
+                        volume_size: int = 256, threads: int | None = None, telemetry=None) -> list[dict] | None:
     """Sort-last frames of the Marschner–Lobb scene per strategy and image size.
 
     Every rank takes its brick of the volume; per frame the records of all ranks
@@ -117,7 +117,7 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
     from .telemetry import frame_summary
     names = list(STRATEGIES) if not strategies else [s.strip() for s in strategies.split(",")]
     vol = datasets.marschner_lobb(volume_size)
-    renderer = SortLastRenderer(comm, vol)
+    renderer = SortLastRenderer(comm, vol, telemetry=telemetry)
     cam, tf = ml_camera(), ml_bands_tf()
     rows = []
     for name in names:
@@ -190,7 +190,7 @@ def print_profile(rows: list[dict]) -> None:
 
 def run_sort_first_bench(comm, schemes: str | None = None, size=(512, 512), frames: int = 24,
                          volume_size: int = 256, mode: str = "strips", slow: dict | None = None,
-                         threads: int | None = None, tile=(64, 64)) -> list[dict] | None:
+                         threads: int | None = None, tile=(64, 64), telemetry=None) -> list[dict] | None:
     """An orbit of ``frames`` frames of the ML scene per sort-first scheme on this
     communicator; rows on rank 0 (None on the workers)."""
     from .drivers import sortfirst as sf
@@ -206,7 +206,7 @@ def run_sort_first_bench(comm, schemes: str | None = None, size=(512, 512), fram
         comm.barrier()
         t0 = time.perf_counter()
         opts = {} if comm.size == 1 else dict(scheme=name, mode=mode, tile=tile, frames_in_flight=2)
-        out = sf.render_sort_first(comm, vol, jobs, slow=slow, threads=threads, **opts)
+        out = sf.render_sort_first(comm, vol, jobs, slow=slow, threads=threads, telemetry=telemetry, **opts)
         seconds = time.perf_counter() - t0
         if comm.rank != 0:
             continue
@@ -267,7 +267,7 @@ def sort_first_curves(rows: list[dict]) -> str:
 
 
 def run_series_bench(comm, steps: int = 32, volume_size: int = 96, size=(256, 256), parallel: str = "sort-last",
-                     folder: str | None = None, threads: int | None = None) -> list[dict] | None:
+                     folder: str | None = None, threads: int | None = None, telemetry=None) -> list[dict] | None:
     """A time series stored as one .npy file per step, rendered with every group
     count L that divides N, then with ``--groups auto``; rows on rank 0."""
     import tempfile
@@ -291,7 +291,8 @@ def run_series_bench(comm, steps: int = 32, volume_size: int = 96, size=(256, 25
     ts.render_series(comm, series, cam, tf, w, h, groups=1, parallel=parallel, steps=[0, 1], threads=threads)
     for L in [g for g in range(1, comm.size + 1) if comm.size % g == 0]:
         comm.barrier()
-        res = ts.render_series(comm, series, cam, tf, w, h, groups=L, parallel=parallel, threads=threads)
+        res = ts.render_series(comm, series, cam, tf, w, h, groups=L, parallel=parallel, threads=threads,
+                               telemetry=telemetry)
         if comm.rank == 0:
             rows.append(dict(res.summary(), chosen=False, parallel=parallel, ranks=comm.size))
     probe = ts.choose_groups(comm, series, cam, tf, w, h, parallel=parallel)

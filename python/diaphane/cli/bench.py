@@ -9,15 +9,9 @@ from .options import write_json, write_text
 
 def _bench_balance(comm, args: argparse.Namespace) -> int:
     from ..bench import balance_plot, print_balance_table, run_balance_bench
-    from .options import telemetry_writer
-    tel = telemetry_writer(args, comm)
     balances = (args.balance,) if args.balance else ("static", "dynamic")
-    try:
-        rows = run_balance_bench(comm, args.camera_path, balances, args.balance_cost, args.sizes[0], args.volume_size,
-                                 args.threads, tel)
-    finally:
-        if tel is not None:
-            tel.close()
+    rows = run_balance_bench(comm, args.camera_path, balances, args.balance_cost, args.sizes[0], args.volume_size,
+                             args.threads, args.telemetry_writer)
     if rows is None:
         return 0
     print_balance_table(rows)
@@ -30,7 +24,8 @@ def _bench_balance(comm, args: argparse.Namespace) -> int:
 
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
     from ..bench import print_sort_last_table, run_sort_last_bench
-    rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads)
+    rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads,
+                               args.telemetry_writer)
     if rows is None:
         return 0
     print_sort_last_table(rows)
@@ -59,7 +54,7 @@ def _bench_sort_first(comm, args: argparse.Namespace, latency: float = 0.0) -> l
         r, f = args.slow.split(":")
         slow = {int(r): float(f)}
     return run_sort_first_bench(comm, args.schemes, args.sizes[0], args.frames, args.volume_size, args.mode,
-                                slow, args.threads)
+                                slow, args.threads, telemetry=args.telemetry_writer)
 
 
 def _bench_sort_first_local(args: argparse.Namespace) -> int:
@@ -88,7 +83,8 @@ def _finish_sort_first(args: argparse.Namespace, rows: list) -> None:
 def _bench_series(comm, args: argparse.Namespace) -> int:
     from ..bench import print_series_table, run_series_bench, series_curves
     rows = run_series_bench(comm, args.frames, args.volume_size, args.sizes[0],
-                            args.parallel if args.parallel else "sort-last", None, args.threads)
+                            args.parallel if args.parallel else "sort-last", None, args.threads,
+                            args.telemetry_writer)
     if rows is None:
         return 0
     print_series_table(rows)
@@ -100,6 +96,21 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    """Every bench writes the frames' telemetry when --telemetry is given (one
+    writer, on the display rank of the run, shared by the in-process ranks)."""
+    from ..transport import world
+    args.telemetry_writer = None
+    if args.telemetry and world().rank == 0:
+        from ..telemetry import JsonlWriter
+        args.telemetry_writer = JsonlWriter(args.telemetry)
+    try:
+        return _bench(args)
+    finally:
+        if args.telemetry_writer is not None:
+            args.telemetry_writer.close()
+
+
+def _bench(args: argparse.Namespace) -> int:
     if args.mesh:
         from ..mesh import open_mesh
         from ..mesh.bench import print_mesh_bench, run_mesh_bench
@@ -156,7 +167,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return guarded(comm, body, comm, args)
     from ..bench import run_bench, print_table
     records = run_bench(sizes=args.sizes, reps=args.reps, threads=args.threads, scenes=args.scenes,
-                        volume_size=args.volume_size)
+                        volume_size=args.volume_size, telemetry=args.telemetry_writer)
     print_table(records)
     if args.json:
         write_json(args.json, {"records": records})
