@@ -108,29 +108,24 @@ def median_of(frames: Sequence[dict], key: str) -> float:
 
 def stack_svg(svgs: Sequence[str]) -> str:
     """Several SVG charts one below the other in one SVG."""
-    import re
-    parts, y, width = [], 0.0, 0.0
-    for s in svgs:
-        m = re.search(r'width="(\d+(?:\.\d+)?)" height="(\d+(?:\.\d+)?)"', s)
-        w, h = (float(m.group(1)), float(m.group(2))) if m else (600.0, 400.0)
-        inner = s[s.index(">", s.index("<svg")) + 1:s.rindex("</svg>")]
-        parts.append(f'<g transform="translate(0 {y:.0f})">{inner}</g>')
-        y += h
-        width = max(width, w)
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{y:.0f}" '
-            f'font-family="sans-serif" font-size="12">\n' + "\n".join(parts) + "\n</svg>\n")
+    return _arrange(svgs, across=False)
 
 
 def row_svg(svgs: Sequence[str]) -> str:
     """Several SVG charts side by side in one SVG."""
+    return _arrange(svgs, across=True)
+
+
+def _arrange(svgs: Sequence[str], across: bool) -> str:
     import re
-    parts, x, height = [], 0.0, 0.0
+    parts, at, width, height = [], 0.0, 0.0, 0.0
     for s in svgs:
         m = re.search(r'width="(\d+(?:\.\d+)?)" height="(\d+(?:\.\d+)?)"', s)
         w, h = (float(m.group(1)), float(m.group(2))) if m else (600.0, 400.0)
         inner = s[s.index(">", s.index("<svg")) + 1:s.rindex("</svg>")]
-        parts.append(f'<g transform="translate({x:.0f} 0)">{inner}</g>')
-        x += w
-        height = max(height, h)
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{x:.0f}" height="{height:.0f}" '
+        parts.append(f'<g transform="translate({at:.0f} 0)">{inner}</g>' if across else
+                     f'<g transform="translate(0 {at:.0f})">{inner}</g>')
+        at += w if across else h
+        width, height = (at, max(height, h)) if across else (max(width, w), at)
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0f}" height="{height:.0f}" '
             f'font-family="sans-serif" font-size="12">\n' + "\n".join(parts) + "\n</svg>\n")
