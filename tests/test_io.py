@@ -575,15 +575,13 @@ def test_nrrd_spacings_field_and_byte_skip(tmp_path):
     check_volume(open_volume(path), a, origin=(0, 0, 0))
 
 
-def test_nrrd_rotation_is_reported(tmp_path):
+def test_nrrd_rotation_is_kept(tmp_path):
     need("nrrd")
     a = ramp()
     path = write_nrrd(tmp_path / "r.nrrd", a, directions="(0,0.5,0) (-0.75,0,0) (0,0,2)")
-    with pytest.warns(DataWarning) as rec:
-        vol = open_volume(path)
-    msg = str(rec[0].message)
-    assert msg.startswith(path) and "rotation is ignored" in msg and "(0.5, 0.75, 2.0)" in msg
+    vol = open_volume(path)
     assert vol.spacing == pytest.approx(SPACING)
+    np.testing.assert_allclose(vol.direction, [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
 
 
 def test_nrrd_missing_file_and_data_file(tmp_path):
@@ -698,16 +696,14 @@ def test_nifti_scaling_is_applied(tmp_path, name):
     ([[0, 0.75, 0, 1], [0.5, 0, 0, 2], [0, 0, 2, 3], [0, 0, 0, 1]], "rotation"),
     ([[-0.5, 0, 0, 1], [0, 0.75, 0, 2], [0, 0, 2, 3], [0, 0, 0, 1]], "flipped x"),
 ])
-def test_nifti_oblique_affine_is_reported(tmp_path, affine, what):
+def test_nifti_oblique_affine_is_kept(tmp_path, affine, what):
     need("nibabel")
     path = write_nifti(tmp_path / "o.nii", ramp(), affine=np.array(affine, float))
-    with pytest.warns(DataWarning) as rec:
-        vol = open_volume(path)
-    msg = str(rec[0].message)
-    assert msg.startswith(path), what
-    assert "not aligned" in msg and "rotation is ignored" in msg
-    assert "spacing (0.5, 0.75, 2.0)" in msg and "origin (1.0, 2.0, 3.0)" in msg
-    assert vol.spacing == pytest.approx(SPACING) and vol.origin == (1, 2, 3)
+    vol = open_volume(path)
+    assert vol.spacing == pytest.approx(SPACING) and vol.origin == (1, 2, 3), what
+    m = np.array(affine, float)[:3, :3]
+    np.testing.assert_allclose(vol.direction, m / np.linalg.norm(m, axis=0))
+    np.testing.assert_allclose(vol.index_to_world, affine, atol=1e-6)
 
 
 def test_nifti_missing_file(tmp_path):
@@ -976,6 +972,10 @@ def test_zarr_nan_warning(tmp_path):
 
 # -- DICOM ------------------------------------------------------------------------------------
 
+#: the test series' first slice position (LPS) in RAS+: x and y negated
+DICOM_RAS_ORIGIN = (-ORIGIN[0], -ORIGIN[1], ORIGIN[2])
+
+
 def test_dicom_round_trip_sorted_by_position(tmp_path):
     need("pydicom")
     stored = ramp(dtype=np.uint16)
@@ -985,7 +985,8 @@ def test_dicom_round_trip_sorted_by_position(tmp_path):
         warnings.simplefilter("error")
         vol = open_volume(tmp_path / "ct")
     expected = stored.astype(np.int16) - 1024
-    check_volume(vol, expected)
+    check_volume(vol, expected, origin=DICOM_RAS_ORIGIN)
+    assert vol.direction == ((-1, 0, 0), (0, -1, 0), (0, 0, 1)) and vol.modality == "CT"
     assert vol.dtype == np.int16
     check_boxes(vol.source, expected)
 
@@ -1012,7 +1013,7 @@ def test_dicom_descending_positions_and_single_file_path(tmp_path):
     pos = [(ORIGIN[0], ORIGIN[1], ORIGIN[2] + (4 - k) * 2.0) for k in range(5)]
     files = write_dicom_series(tmp_path / "d", stored, positions=pos)
     vol = open_volume(files[0])                     # a file of the series opens its series
-    check_volume(vol, stored[::-1])
+    check_volume(vol, stored[::-1], origin=DICOM_RAS_ORIGIN)
 
 
 def test_dicom_several_series(tmp_path):
@@ -1050,15 +1051,15 @@ def test_dicom_duplicate_positions(tmp_path):
     check_error(ei, tmp_path / "u", "same position")
 
 
-def test_dicom_oblique_is_reported(tmp_path):
+def test_dicom_oblique_is_kept_in_ras(tmp_path):
     need("pydicom")
     c, s = np.cos(0.3), np.sin(0.3)
     write_dicom_series(tmp_path / "o", ramp(dtype=np.int16), orientation=(c, s, 0, -s, c, 0))
-    with pytest.warns(DataWarning) as rec:
-        vol = open_volume(tmp_path / "o")
-    msg = str(rec[0].message)
-    assert msg.startswith(str(tmp_path / "o")) and "rotation is ignored" in msg
+    vol = open_volume(tmp_path / "o")
     assert vol.spacing == pytest.approx(SPACING)
+    # LPS row/column directions, x and y negated into RAS
+    np.testing.assert_allclose(vol.direction, [[-c, s, 0], [-s, -c, 0], [0, 0, 1]], atol=1e-9)
+    assert vol.origin == pytest.approx((-ORIGIN[0], -ORIGIN[1], ORIGIN[2]))
 
 
 def test_dicom_missing_and_empty_folder(tmp_path):
@@ -1273,8 +1274,8 @@ def test_real_volpack_brain():
 def test_real_nibabel_example4d():
     need("nibabel")
     path = _package_file("nibabel", "tests/data/example4d.nii.gz")
-    with pytest.warns(DataWarning, match="rotation is ignored"):  # its affine is oblique
-        src = open_source(path)
+    src = open_source(path)  # its affine is oblique: kept as the orientation
+    assert src.direction != ((1, 0, 0), (0, 1, 0), (0, 0, 1))
     assert src.dims == (128, 96, 24) and src.n_steps == 2 and src.dtype == np.int16
     assert src.spacing == pytest.approx((2, 2, 2.2), abs=1e-5)
     import nibabel as nib

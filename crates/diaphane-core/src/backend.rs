@@ -36,6 +36,11 @@ pub struct RenderParams {
     /// Empty-space skipping through the macrocell grid (off only to measure it
     /// or to show that it changes nothing).
     pub skipping: bool,
+    /// The volume's orientation: columns are the world directions of its x, y,
+    /// z index axes (orthonormal; `None` is the identity).  Rays are moved into
+    /// the index frame by [`RenderParams::ray_frame`]; `crop` is given in that
+    /// frame (origin + index × spacing).
+    pub direction: Option<[[f64; 3]; 3]>,
 }
 
 impl RenderParams {
@@ -52,6 +57,7 @@ impl RenderParams {
             crop: None,
             tile: None,
             skipping: true,
+            direction: None,
         }
     }
 }

@@ -597,7 +597,7 @@ impl GpuVolume {
         if self.key.1 != d.shape() || self.key.2 != d.strides() {
             return Err(GpuError::Invalid("GPU volume planned for other data".into()));
         }
-        let frame = params.camera.frame(params.width, params.height).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        let frame = params.ray_frame(cpu.grid.origin).map_err(|e| GpuError::Invalid(e.to_string()))?;
         let r = params.rect;
         let method = params.method;
         let kind = method.info().partial;
@@ -731,7 +731,7 @@ impl GpuVolume {
         });
         let grid = cpu.grid;
         let leaves: Vec<Leaf> = self.bricks.iter().map(|b| b.leaf.clone()).collect();
-        let order = kdtree::visibility_order(&leaves, &params.camera, &grid);
+        let order = kdtree::visibility_order(&leaves, &params.index_camera(grid.origin), &grid);
         let mut passes = 0usize;
         let mut gpu_ns = 0.0f64;
         let mut fence = 0.0f64;

@@ -7,6 +7,7 @@ use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray2, PyReadonlyA
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use diaphane_core::backend::RenderParams;
 use diaphane_core::geom::Vec3;
 use diaphane_core::image::{self as dimage, sparse, PartialData};
 use diaphane_core::scene::methods::Blend;
@@ -171,12 +172,25 @@ pub(crate) fn runs_of<'py>(py: Python<'py>, image: &Bound<'py, PyAny>) -> PyResu
     Ok((r.runs.into_pyarray(py), r.full))
 }
 
-/// Screen rectangle (x0, y0, x1, y1) covering a world box in an image, grown by
+/// Screen rectangle (x0, y0, x1, y1) covering a box in an image, grown by
 /// one pixel, or the whole image when the eye is inside or behind its near side.
+/// The box is in the index frame of a volume oriented by `direction` with
+/// voxel (0, 0, 0) at `origin` (a world box without them).
 #[pyfunction]
-pub(crate) fn box_rect(camera: CameraArg, width: u32, height: u32, lo: (f64, f64, f64), hi: (f64, f64, f64)) -> PyResult<(u32, u32, u32, u32)> {
-    let cam = camera_of(&camera)?;
-    let frame = cam.frame(width, height).map_err(to_py)?;
+#[pyo3(signature = (camera, width, height, lo, hi, direction=None, origin=(0.0, 0.0, 0.0)))]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn box_rect(
+    camera: CameraArg,
+    width: u32,
+    height: u32,
+    lo: (f64, f64, f64),
+    hi: (f64, f64, f64),
+    direction: Option<[[f64; 3]; 3]>,
+    origin: (f64, f64, f64),
+) -> PyResult<(u32, u32, u32, u32)> {
+    let mut params = RenderParams::new(camera_of(&camera)?, width, height);
+    params.direction = direction;
+    let frame = params.ray_frame([origin.0, origin.1, origin.2]).map_err(to_py)?;
     let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
     for n in 0..8 {
         let p = Vec3::new(

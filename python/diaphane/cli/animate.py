@@ -37,9 +37,11 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
     if not is_series(series):
         raise SceneError("animate needs a time series: a 4D file, several files, a glob pattern, or "
                          "--demo time-varying")
-    vr = comm.bcast(series.value_range() if comm.rank == 0 else None, 0)
+    from ..drivers.base import whole_stats
     from ..model.volume import Domain
-    domain = Domain(series.dims, series.spacing, series.origin, vr, getattr(series, "path", None), series.n_steps)
+    vr, hist = comm.bcast(whole_stats(series) if comm.rank == 0 else None, 0)
+    domain = Domain(series.dims, series.spacing, series.origin, vr, getattr(series, "path", None), series.n_steps,
+                    getattr(series, "direction", None), hist, getattr(series, "modality", None))
     scene = build_scene(args, domain)
     steps = _steps(args, series.n_steps, scene.time_step)
     if args.camera_path:

@@ -12,6 +12,7 @@ from .options import load_input
 
 def cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
+    from ..model.orientation import describe
     from ..model.volume import Volume
     source = load_input(args)
     volume = source if isinstance(source, Volume) else source.volume(int(args.time_step or 0))
@@ -20,6 +21,8 @@ def cmd_info(args: argparse.Namespace) -> int:
     info: dict[str, Any] = {
         "name": volume.name, "dims": list(volume.dims), "dtype": str(volume.dtype),
         "spacing": list(volume.spacing), "origin": list(volume.origin),
+        "direction": [list(r) for r in volume.direction], "orientation": describe(volume.direction),
+        "modality": volume.modality,
         "bounds": [list(b) for b in volume.bounds], "value_range": [lo, hi], "nan_voxels": volume.nan_count,
         "bytes": int(volume.array.nbytes), "format": getattr(src, "format", None),
         "time_steps": getattr(src, "n_steps", 1),
@@ -41,6 +44,9 @@ def cmd_info(args: argparse.Namespace) -> int:
           f"  ({info['bytes'] / 2**20:.1f} MiB, {info['dtype']})")
     print(f"  spacing          {', '.join(f'{s:g}' for s in volume.spacing)}")
     print(f"  origin           {', '.join(f'{o:g}' for o in volume.origin)}")
+    print(f"  orientation      {info['orientation']}")
+    if volume.modality:
+        print(f"  modality         {volume.modality}")
     print(f"  value range      {lo:g} .. {hi:g}" + (f"  ({volume.nan_count} NaN voxels)" if volume.nan_count else ""))
     if info["time_steps"] != 1:
         print(f"  time steps       {info['time_steps']}")

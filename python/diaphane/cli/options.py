@@ -6,6 +6,7 @@ sources, :class:`~diaphane.Scene` values and drivers."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -122,8 +123,13 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--focal-point", type=_floats(3, "focal point"), metavar="X,Y,Z")
     g.add_argument("--view-up", type=_floats(3, "view up"), metavar="X,Y,Z", default=(0.0, 0.0, 1.0))
     g = p.add_argument_group("transfer function")
-    g.add_argument("--preset", default=None, help="colour map: grayscale, viridis, magma, inferno, plasma, "
-                   "cool-warm, bone, hot")
+    g.add_argument("--preset", default=None, metavar="NAME|FILE.json",
+                   help="a modality preset (ct-bone, ct-soft-tissue, ct-lung, ct-angio, ct-skin, ct-mip, mr-default, "
+                   "mr-brain, mr-angio, mr-mip), a transfer function or preset JSON file, or a colour map with "
+                   "--opacity (grayscale, viridis, magma, inferno, plasma, cool-warm, bone, hot); default: chosen "
+                   "from the data's histogram")
+    g.add_argument("--modality", type=str.upper, choices=("CT", "MR", "OTHER"), default=None,
+                   help="what the default transfer function assumes (default: from the file, or a CT heuristic)")
     g.add_argument("--opacity", default="ramp", help="opacity shape: ramp, linear, flat, bands, high")
     g.add_argument("--max-opacity", type=float, default=None, help="peak opacity per voxel step (default 0.15)")
     g.add_argument("--domain", type=_floats(2, "domain"), metavar="LO,HI",
@@ -239,8 +245,9 @@ def domain_of(source: Any):
     """The domain of an input without reading its voxels (value range unknown)."""
     from ..model.volume import Domain, Volume
     if isinstance(source, Volume):
-        return Domain(source.dims, source.spacing, source.origin, name=source.name)
+        return Domain(source.dims, source.spacing, source.origin, name=source.name, direction=source.direction)
     return Domain(source.dims, source.spacing, source.origin, name=getattr(source, "path", None),
+                  direction=getattr(source, "direction", None),
                   n_steps=getattr(source, "n_steps", 1))
 
 
@@ -274,19 +281,36 @@ def build_scene(args: argparse.Namespace, domain):
     driver's: its value range is the whole volume's) gives the fitted camera
     and the transfer function's default domain."""
     from ..model.methods import method_info
+    from ..model.presets import PRESETS, load_transfer
     from ..model.scene import Scene
     from ..model.transfer import TransferFunction
     w, h = args.size
     scene = Scene.load(args.scene) if args.scene else None
     camera = _camera(args, domain, scene.camera if scene is not None else None)
     tf = scene.transfer_function if scene is not None else None
-    if tf is None or args.preset or args.domain or args.max_opacity is not None or args.opacity != "ramp":
-        lo_hi = args.domain or TransferFunction.default_for_range(domain.value_range, domain.name).domain
+    suggested = None
+    modality = getattr(args, "modality", None)
+    if modality is not None:
+        domain = dataclasses.replace(domain, modality=None if modality == "OTHER" else modality)
+    if args.preset and (args.preset.lower() in PRESETS or args.preset.lower().endswith(".json")):
+        if args.preset.lower() in PRESETS:
+            tf, suggested = TransferFunction.preset(args.preset, domain, max_opacity=args.max_opacity), \
+                PRESETS[args.preset.lower()].method
+        else:
+            tf, suggested = load_transfer(args.preset, domain, args.max_opacity)
+        if args.domain:
+            tf = tf.rescaled(args.domain)
+    elif tf is None or args.preset or args.domain or args.max_opacity is not None or args.opacity != "ramp":
         if args.preset or args.max_opacity is not None or args.opacity != "ramp":
+            lo_hi = args.domain or TransferFunction.default_for_range(domain.value_range, domain.name).domain
             tf = TransferFunction.preset(args.preset or "grayscale", lo_hi, args.opacity,
                                          0.15 if args.max_opacity is None else args.max_opacity)
+        elif args.domain:
+            tf = TransferFunction.default(args.domain)
         else:
-            tf = TransferFunction.default(lo_hi)
+            tf = TransferFunction.default_for(domain)
+    if suggested is not None and args.method is None:
+        args.method = suggested
     if scene is None:
         scene = Scene(camera, tf, w, h)
     changes: dict[str, Any] = {"camera": camera, "transfer_function": tf}

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -133,10 +133,14 @@ class KdTree:
                 stack.append(node.high)  # type: ignore[arg-type]
                 stack.append(node.low)  # type: ignore[arg-type]
 
-    def visibility_order(self, camera, origin: Sequence[float] = (0.0, 0.0, 0.0)) -> list[int]:
-        """Leaf indices front to back for ``camera`` (grid ``origin`` and this tree's spacing)."""
-        eye = np.asarray(camera.position, float)
-        direction = camera.direction
+    def visibility_order(self, camera, origin: Sequence[float] = (0.0, 0.0, 0.0),
+                         orientation: Any = None) -> list[int]:
+        """Leaf indices front to back for ``camera`` (grid ``origin`` and this tree's
+        spacing; the planes are in the index frame of a volume oriented by
+        ``orientation``, where the eye and the view direction are moved first)."""
+        from ..model.orientation import to_index_frame, vector_to_index_frame
+        eye = to_index_frame(camera.position, origin, orientation)
+        direction = vector_to_index_frame(camera.direction, orientation)
         order: list[int] = []
         stack = [self.root]
         while stack:

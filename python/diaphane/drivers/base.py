@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 from ..errors import ParallelError, SceneError
 from ..model.image import Image
 from ..model.scene import Scene
-from ..model.volume import Domain
+from ..model.volume import Domain, Volume
 
 #: a source's answer meaning "there is no more"
 STOP = object()
@@ -204,6 +204,20 @@ class Driver:
                 if other.get(key) != ref[key]:
                     raise ParallelError(f"rank {r} disagrees with rank 0 on {key}: {other.get(key)!r} "
                                         f"instead of {ref[key]!r}")
+
+
+def whole_stats(source: Any, value_range: Sequence[float] | None = None) -> tuple[tuple, Any]:
+    """``(value_range, histogram)`` of a volume, a one-step source or a series
+    (sampled, like its value range) for one rank that can see all of it: what
+    the data-aware default transfer function needs (:mod:`diaphane.model.defaults`)."""
+    from ..model.defaults import HIST_BINS
+    if isinstance(source, Volume):
+        return source.value_range, source.histogram(HIST_BINS)
+    if int(getattr(source, "n_steps", 1)) > 1:
+        vr = tuple(value_range) if value_range is not None else source.value_range()
+        return vr, source.histogram(HIST_BINS, vr)
+    vol = source.volume(0)
+    return vol.value_range, vol.histogram(HIST_BINS)
 
 
 def pull(source: Source, wait: float = 0.0) -> Scene | None | object:

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import ParallelError, SceneError
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
-from .base import STOP, Driver, Frame, Piece, Source
+from .base import STOP, Driver, Frame, Piece, Source, whole_stats
 
 TAG_REQUEST, TAG_ANSWER, TAG_HEAD, TAG_BODY = 21, 22, 23, 24
 REQUEST_BYTES = 64
@@ -133,14 +133,17 @@ class GroupsDriver(Driver):
         if vr is None:
             vr = comm.bcast(source.value_range() if comm.rank == 0 else None, 0)
         vr = tuple(vr)
+        hist = comm.bcast(whole_stats(source, vr)[1] if comm.rank == 0 else None, 0)
         super().__init__(comm, Domain(source.dims, source.spacing, source.origin, vr,
-                                      getattr(source, "path", None), int(source.n_steps)), telemetry=telemetry)
+                                      getattr(source, "path", None), int(source.n_steps),
+                                      getattr(source, "direction", None), hist,
+                                      getattr(source, "modality", None)), telemetry=telemetry)
         self.groups, self.inner_mode, self.window = L, inner, window
         self.group_index = comm.rank % L
         # group g: the ranks r with r % L == g, ordered by rank, so its leader is rank g
         self.group = comm.split(self.group_index, comm.rank)
         from . import MODES
-        self.inner = MODES[inner].driver(self.group, source, value_range=vr, **inner_options)
+        self.inner = MODES[inner].driver(self.group, source, value_range=vr, histogram=hist, **inner_options)
         self.feed: _Feed | None = None
 
     @property

@@ -158,7 +158,7 @@ def choose_groups(comm, series, camera, tf, width, height, parallel="sort-last",
         t0 = time.perf_counter()
         whole = series.read_brick(None, 0)
         R = time.perf_counter() - t0
-        vol = Volume(whole, series.spacing, series.origin)
+        vol = Volume(whole, series.spacing, series.origin, getattr(series, "direction", None))
         render_scene(vol, scene.replace(width=16, height=16))  # macrocells, outside the timing
         t1 = time.perf_counter()
         render_scene(vol, scene)

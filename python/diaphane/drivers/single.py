@@ -53,7 +53,7 @@ class SingleDriver(Driver):
             self._vol = None
         arr, _, _ = self.data.get(t)
         vol = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                         name=f"step {t}")
+                                                         self.domain.direction, name=f"step {t}")
         if self._vol is not None:
             self.data.release(self._vol[0])
         self._vol = (t, vol)

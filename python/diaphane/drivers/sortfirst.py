@@ -12,6 +12,8 @@ benchmark does.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pickle
 import time
 from collections import deque
@@ -26,22 +28,25 @@ from ..model.scene import Scene
 from ..model.volume import Domain, Volume
 from ..render import render_scene, render_scene_partial, resolve_renderer
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
-from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull, whole_stats
 from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
 from .steps import StepData
 
 __all__ = ["Console", "MODES", "SCHEMES", "SortFirstDriver", "orbit", "render_sort_first"]
 
 
-def volume_domain(source: Any, value_range=None) -> Domain:
-    """The domain of a source every rank holds whole (its value range over all steps)."""
+def volume_domain(source: Any, value_range=None, histogram=None) -> Domain:
+    """The domain of a source every rank holds whole (its value range over all
+    steps, and the histogram of the data-aware default)."""
+    if value_range is None or histogram is None:
+        vr, hist = whole_stats(source, value_range)
+        value_range = vr if value_range is None else value_range
+        histogram = hist if histogram is None else histogram
     if isinstance(source, Volume):
-        return source.domain
-    n = int(getattr(source, "n_steps", 1))
-    if value_range is None:
-        value_range = source.value_range() if n > 1 else source.volume(0).value_range
+        return dataclasses.replace(source.domain, histogram=tuple(histogram))
     return Domain(source.dims, source.spacing, source.origin, value_range,
-                  getattr(source, "name", None) or getattr(source, "path", None), n)
+                  getattr(source, "name", None) or getattr(source, "path", None), int(getattr(source, "n_steps", 1)),
+                  getattr(source, "direction", None), histogram, getattr(source, "modality", None))
 
 
 class Worker:
@@ -148,12 +153,15 @@ class SortFirstDriver(Driver):
                  renderer: str | dict | None = None, slow: dict[int, float] | None = None,
                  die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
-                 telemetry: Any = None, value_range=None, division: str = "strips", **console: Any) -> None:
+                 telemetry: Any = None, value_range=None, histogram=None, division: str = "strips",
+                 **console: Any) -> None:
+        stats = (value_range, histogram)
         if comm.rank == 0 and comm.size > 1 and value_range is None and not isinstance(source, Volume):
-            value_range = volume_domain(source).value_range
+            d = volume_domain(source)
+            stats = (d.value_range, d.histogram)
         if comm.size > 1:
-            value_range = comm.bcast(value_range, 0)
-        super().__init__(comm, volume_domain(source, value_range), telemetry=telemetry)
+            stats = comm.bcast(stats, 0)
+        super().__init__(comm, volume_domain(source, *stats), telemetry=telemetry)
         if isinstance(renderer, dict):
             renderer = renderer.get(comm.rank, "cpu")
         self.renderer = None if renderer is None else resolve_renderer(renderer)
@@ -184,7 +192,7 @@ class SortFirstDriver(Driver):
                 self._drop_volumes()  # the budget holds one step: give the old one back first
             arr, _, _ = self.data.get(t)
             v = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                           name=f"step {t}")
+                                                           self.domain.direction, name=f"step {t}")
             self._drop_volumes()  # a new step invalidates the old volume
             self._vols[t] = v
         return v

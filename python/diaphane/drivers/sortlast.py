@@ -37,6 +37,7 @@ from ..decompose.kdtree import KdTree, grid_split
 from ..errors import SceneError
 from ..model.camera import Camera
 from ..model.image import Image, Partial
+from ..model.orientation import is_identity
 from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
@@ -116,9 +117,10 @@ class SortLastDriver(Driver):
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None) -> None:
+                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None) -> None:
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
+        self.direction = getattr(source, "direction", None)
         if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
             renderer = renderer.get(comm.rank, "cpu")
         #: this rank's backend (None: the scene's)
@@ -133,14 +135,18 @@ class SortLastDriver(Driver):
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
         if brick is not None:
-            self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin)
+            self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin,
+                                    self.direction)
         elif not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             self._brick_at(t)  # read it now, as a rank's run starts
         n_steps = 1 if isinstance(source, Volume) else int(getattr(source, "n_steps", 1))
         if value_range is None:
             value_range = self._global_range(t)
+        if histogram is None:
+            histogram = self._global_histogram(t, value_range)
         super().__init__(comm, Domain(self.dims, self.spacing, self.origin, value_range,
-                                      getattr(source, "name", None) or getattr(source, "path", None), n_steps),
+                                      getattr(source, "name", None) or getattr(source, "path", None), n_steps,
+                                      self.direction, histogram, getattr(source, "modality", None)),
                          telemetry=telemetry, root=root)
         self.scratch = Scratch()
         self.frame_count = 0
@@ -175,7 +181,7 @@ class SortLastDriver(Driver):
                 self._drop_bricks()  # the budget holds one step: give the old one back first
             arr, secs, waited = self.data.get(t)
             self.read_seconds, self.read_wait = secs, waited
-            b = Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin)
+            b = Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin, self.direction)
             self._drop_bricks()  # a new step invalidates the old bricks
         self._bricks[t] = b
         return b
@@ -197,6 +203,31 @@ class SortLastDriver(Driver):
         his = [b for _, b in ranges if math.isfinite(b)]
         return (min(los), max(his)) if los else (math.nan, math.nan)
 
+    def _global_histogram(self, t: int, value_range) -> np.ndarray:
+        """The whole volume's histogram over ``value_range`` for the data-aware default,
+        the same on every rank: each rank counts the voxels it owns and the counts are
+        summed (a series: rank 0 samples it, like its value range)."""
+        from ..model.defaults import HIST_BINS
+        if not isinstance(self.source, Volume) and getattr(self.source, "n_steps", 1) > 1 \
+                and hasattr(self.source, "histogram"):
+            h = self.source.histogram(HIST_BINS, value_range) if self.comm.rank == 0 else None
+            return np.asarray(self.comm.bcast(h, 0))
+        return np.sum(self.comm.allgather(self._owned_histogram(HIST_BINS, value_range, self._brick_at(t))), axis=0)
+
+    def _owned_histogram(self, bins: int, value_range, brick: Brick) -> np.ndarray:
+        """Counts of the finite voxels this rank owns (not its ghosts) over ``value_range``."""
+        lo, hi = value_range
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            return np.zeros(bins, np.int64)
+        hi = hi if hi > lo else lo + 1.0
+        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
+        own = brick.array[z0:z1, y0:y1, x0:x1]
+        if min(own.shape) >= 2:  # the parallel counter needs a cell on every axis
+            handle = _native.VolumeHandle(own, self.spacing, self.origin)
+            return np.asarray(handle.histogram(lo, hi, bins), np.int64)
+        own = np.asarray(own)
+        return np.histogram(own[np.isfinite(own)] if own.dtype.kind == "f" else own, bins, (lo, hi))[0]
+
     @property
     def brick(self) -> Brick:
         """This rank's brick of the most recent time step."""
@@ -207,19 +238,12 @@ class SortLastDriver(Driver):
 
     def histogram(self, bins: int):
         """The whole volume's histogram: every rank counts the voxels it owns."""
-        lo, hi = self.domain.value_range
-        b = self.brick
-        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
-        own = np.asarray(b.array[z0:z1, y0:y1, x0:x1])
-        if own.dtype.kind == "f":
-            own = own[np.isfinite(own)]
-        counts = np.histogram(own, bins, (lo, hi if hi > lo else lo + 1.0))[0] if math.isfinite(lo) else \
-            np.zeros(bins, np.int64)
+        counts = self._owned_histogram(bins, self.domain.value_range, self.brick)
         total = np.sum(self.comm.allgather(counts), axis=0)
         return total if self.comm.rank == self.root else None
 
     def default_tf(self) -> TransferFunction:
-        return TransferFunction.default_for_range(self.domain.value_range)
+        return TransferFunction.default_for(self.domain)
 
     def rebalance(self, frames: int = 3) -> list[float]:
         """Give faster ranks larger bricks: weights in proportion to each rank's
@@ -301,7 +325,8 @@ class SortLastDriver(Driver):
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):
             lo, hi = brick.bounds
-            rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
+            rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi,
+                                    None if is_identity(brick.direction) else brick.direction, self.origin)
             if rect[2] > rect[0] and rect[3] > rect[1]:
                 part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
                                             gpu_budget=self.gpu_budget)
@@ -323,7 +348,7 @@ class SortLastDriver(Driver):
         size = scene.size
         with tl.stage("composite"):
             rects = [g if g is not None else (0, 0, 0, 0) for g in comm.allgather(part.bbox)]
-            order = self.tree.visibility_order(scene.camera, self.origin)
+            order = self.tree.visibility_order(scene.camera, self.origin, self.direction)
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, root=self.root, **self.options)

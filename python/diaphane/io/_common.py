@@ -8,7 +8,7 @@ starts with the path of the offending file (shared/DESIGN.md §2, "Data sources"
 Two base classes carry the behaviour common to all readers:
 
 - :class:`ReaderSource` applies the ``spacing=`` / ``origin=`` overrides,
-  reports grid axes that are not aligned with the world axes, refuses reads
+  turns the header's axes into the volume's orientation, refuses reads
   that would not fit in the machine's physical memory, and warns about NaN
   voxels when a whole time step is opened as a :class:`~diaphane.volume.Volume`.
 - :class:`MappedSource` serves formats whose voxels lie uncompressed in one
@@ -30,6 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from .._optional import require
+from ..model.orientation import from_axes
 from ..errors import DataWarning, DataError, DataFileNotFound
 from .base import Box, Source, check_box
 
@@ -311,19 +312,6 @@ def count_nan(array: np.ndarray) -> int:
                    for i in range(0, array.shape[0], step)))
 
 
-def axes_aligned(axes: np.ndarray, rtol: float = 1e-6) -> bool:
-    """Whether a 3x3 matrix (columns: world direction of the i, j, k index axes) is
-    diagonal with positive entries, i.e. the grid is aligned with the world axes."""
-    m = np.asarray(axes, dtype=np.float64)
-    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        return False
-    scale = np.abs(m).max()
-    if scale == 0:
-        return False
-    off = m - np.diag(np.diag(m))
-    return bool(np.all(np.abs(off) <= rtol * scale) and np.all(np.diag(m) > 0))
-
-
 def inflate(path: str, offset: int, encoding: str, nbytes: int) -> bytearray:
     """Decompress a gzip/zlib or bzip2 stream starting at ``offset`` into exactly ``nbytes``.
 
@@ -450,9 +438,11 @@ class ReaderSource(Source):
     spacing_override, origin_override : (x, y, z), optional
         The ``spacing=`` / ``origin=`` options; they replace the header's values.
     axes : 3x3 array, optional
-        World direction of the i, j, k index axes (columns), from the header.
-        When it is not diagonal and positive a :class:`DataWarning` says that
-        the rotation is ignored and which spacing and origin are used.
+        World steps of the i, j, k index axes (columns), from the header, in
+        RAS+: the volume's ``direction`` is their normalised columns (a
+        rotation or reflection; shear is refused with a :class:`DataError`).
+    modality : str, optional
+        ``"CT"``, ``"MR"``, ... when the header says.
     info : dict, optional
         Format-specific facts shown by ``diaphane info`` (dataset path, series, ...).
     """
@@ -463,7 +453,7 @@ class ReaderSource(Source):
     def __init__(self, path: str, dims: Sequence[int], dtype: np.dtype,
                  spacing: Any = (1.0, 1.0, 1.0), origin: Any = (0.0, 0.0, 0.0),
                  n_steps: int = 1, *, spacing_override: Any = None, origin_override: Any = None,
-                 axes: Any = None, info: dict[str, Any] | None = None) -> None:
+                 axes: Any = None, info: dict[str, Any] | None = None, modality: str | None = None) -> None:
         sp = as_triple(path, "spacing", spacing if spacing_override is None else spacing_override,
                        positive=True)
         org = as_triple(path, "origin", origin if origin_override is None else origin_override,
@@ -472,14 +462,9 @@ class ReaderSource(Source):
         self.info: dict[str, Any] = dict(info or {})
         self._cache: dict[str, Any] = {}
         self._nan_counts: dict[int, int] = {}
-        if axes is not None and not axes_aligned(axes):
-            m = np.asarray(axes, dtype=np.float64)
-            with np.errstate(invalid="ignore"):
-                dirs = m / np.linalg.norm(m, axis=0)
-            shown = np.array2string(dirs, precision=3, suppress_small=True, separator=", ")
-            warn(f"{path}: the grid axes are not aligned with the world axes (rotation, shear "
-                 f"or flipped axes; direction cosines {' '.join(shown.split())}); the rotation "
-                 f"is ignored: using spacing {self.spacing} and origin {self.origin}")
+        if axes is not None:
+            _, self.direction = from_axes(path, axes)
+        self.modality = modality
 
     def read(self, box: Sequence[Sequence[int]] | None = None, t: int = 0) -> np.ndarray:
         """Read a sub-box of time step ``t`` as an array indexed ``[z, y, x]``.

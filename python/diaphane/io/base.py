@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import DataError
+from ..model.orientation import IDENTITY
 from ..model.volume import Volume
 
 Box = tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
@@ -55,6 +56,11 @@ class Source:
         self.spacing = tuple(float(s) for s in spacing)
         self.origin = tuple(float(o) for o in origin)
         self.n_steps = int(n_steps)
+        #: orientation (DESIGN §6): rows of an orthonormal matrix whose columns are the world
+        #: directions of the index axes; identity unless the header says otherwise
+        self.direction = IDENTITY
+        #: "CT", "MR", ... when the file says; None otherwise
+        self.modality: str | None = None
 
     @property
     def nbytes(self) -> int:
@@ -84,7 +90,7 @@ class Source:
     def volume(self, t: int = 0) -> Volume:
         """The whole time step ``t`` as a :class:`Volume` (memory-mapped where possible)."""
         import os
-        return Volume(self.read(None, t), self.spacing, self.origin, source=self,
+        return Volume(self.read(None, t), self.spacing, self.origin, self.direction, source=self,
                       name=os.path.basename(self.path.rstrip("/")) or self.path)
 
     def __repr__(self) -> str:

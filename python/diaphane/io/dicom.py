@@ -5,9 +5,11 @@ normal (the cross product of the two ``ImageOrientationPatient`` directions).
 Spacing is ``PixelSpacing`` in-plane (``[row, column]`` spacing, i.e. y then
 x) and the difference of the sorted positions across slices (never
 ``SliceThickness``); slice positions that are not evenly spaced are an error.
-The origin is the position of the first slice.  An orientation other than
-the plain axial one (rows along +x, columns along +y) is reported and its
-rotation ignored.
+The origin is the position of the first slice and the orientation the two
+``ImageOrientationPatient`` directions and the step between slice
+positions, converted from DICOM's LPS to RAS+ (shared/DESIGN.md §6); a
+gantry tilt (slices not stacked along their normal) is refused as shear.
+The modality is the ``Modality`` tag.
 
 ``RescaleSlope`` / ``RescaleIntercept`` are applied: the result is int16 when
 every slope is 1, every intercept an integer and the stored range
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
+from ..model.orientation import lps_to_ras
 from ._common import ReaderSource, check_file_size, need, require_dir
 
 INT16 = (-(2**15), 2**15 - 1)
@@ -156,12 +159,17 @@ class DicomSource(ReaderSource):
         out_dt = self._output_dtype(first, stored)
         sp = (pixel[1], pixel[0], dz)
         org = np.asarray(slices[order[0]][1].ImagePositionPatient, float)
-        axes = np.column_stack([row_dir * sp[0], col_dir * sp[1], normal * dz])
+        last = np.asarray(slices[order[-1]][1].ImagePositionPatient, float)
+        axes = np.column_stack([row_dir * sp[0], col_dir * sp[1], (last - org) / (len(slices) - 1)])
+        if not (np.all(np.isfinite(axes)) and np.all(np.isfinite(org))):
+            raise DataError(f"{first_path}: ImageOrientationPatient or ImagePositionPatient is not finite")
+        axes, org = lps_to_ras(axes, org)
         super().__init__(folder, (cols, rows, len(slices)), out_dt, sp, org, 1,
                          spacing_override=spacing, origin_override=origin, axes=axes,
                          info={"series": str(first.get("SeriesInstanceUID", "")),
                                "modality": str(first.get("Modality", "")),
-                               "stored_dtype": str(stored)})
+                               "stored_dtype": str(stored)},
+                         modality=str(first.get("Modality", "")).upper() or None)
 
     @staticmethod
     def _choose(folder: str, by_series: dict, series: Any) -> list:

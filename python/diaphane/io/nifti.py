@@ -1,11 +1,13 @@
 """NIfTI-1/2 files (``.nii``, ``.nii.gz``), header parsed by nibabel.
 
 nibabel indexes ``(x, y, z[, t])``; the file stores x fastest, so the data are
-the C-order array ``[t, z, y, x]``.  Spacing is the header's zooms, the origin
-the affine's translation; an affine that is not diagonal and positive
-(rotation, shear, or flipped axes such as the usual radiological ``-x``) is
-reported by a warning and its rotation ignored.  A fourth axis gives time
-steps; trailing axes of size 1 are dropped.
+the C-order array ``[t, z, y, x]``.  The geometry is the sform affine, else
+the qform (nibabel's best affine), in NIfTI's RAS+ world: spacing is the
+length of its columns, the origin its translation, the orientation its
+normalised columns (flips such as the usual radiological ``-x``, permutations
+and rotations are rendered as they are; shear is refused).  The modality is
+taken from the description field when it names CT or MR.  A fourth axis
+gives time steps; trailing axes of size 1 are dropped.
 
 The header's ``scl_slope`` / ``scl_inter`` are applied as nibabel does
 (``np.asanyarray(img.dataobj)``); scaled data come out as float32.
@@ -18,13 +20,31 @@ slicing ``img.dataobj``, which streams the gzip data: memory is about the box.
 from __future__ import annotations
 
 import os
+import re
 from typing import Any
 
 import numpy as np
 
 from ..errors import DataError
+from ..model.orientation import from_axes
 from ._common import (MappedSource, check_deflate_size, check_dtype, check_file_size,
                       data_nbytes, dims_from_shape, is_gzip, need, require_file, to_native)
+
+
+def _text(value: Any) -> str:
+    try:
+        raw = np.asarray(value).item()
+    except (ValueError, TypeError):
+        return ""
+    return (raw.decode("latin-1") if isinstance(raw, bytes) else str(raw)).strip("\0 ")
+
+
+def _modality(description: str) -> str | None:
+    """"CT" or "MR" when the description names one (as scanners' converters write it)."""
+    for name, pattern in (("CT", r"\bCT\b"), ("MR", r"\b(MR|MRI|T1|T2|FLAIR)\b")):
+        if re.search(pattern, description, re.IGNORECASE if name == "MR" else 0):
+            return name
+    return None
 
 
 def _load(path: str):
@@ -80,12 +100,16 @@ class NiftiSource(MappedSource):
         else:
             check_file_size(path, size, offset + nbytes,
                             f"vox_offset {offset} + shape {shape} x {file_dt.name}")
-        zooms = [float(z) for z in hdr.get_zooms()[:3]]
         affine = np.asarray(img.affine, dtype=np.float64)
-        super().__init__(path, dims, out_dt, zooms, affine[:3, 3], n_steps,
+        if not np.all(np.isfinite(affine)):
+            raise DataError(f"{path}: the NIfTI affine is not finite: {affine[:3].tolist()}")
+        spacing_h, _ = from_axes(path, affine[:3, :3])
+        descrip = _text(hdr.get("descrip"))
+        super().__init__(path, dims, out_dt, spacing_h, affine[:3, 3], n_steps,
                          spacing_override=spacing, origin_override=origin, axes=affine[:3, :3],
                          info={"file_dtype": str(file_dt), "scaling": self._scale,
-                               "compressed": self._compressed})
+                               "compressed": self._compressed, "description": descrip},
+                         modality=_modality(descrip))
         self._ndim = len(img.shape)
         if not self._compressed:
             nx, ny, nz = dims

@@ -2,9 +2,10 @@
 
 NRRD lists axes fastest first, so ``sizes: nx ny nz [nt]`` is the C-order array
 ``[t, z, y, x]``.  Spacing is the length of each spatial axis' ``space
-directions`` vector (or ``spacings``), the origin is ``space origin``; a
-direction matrix that is not diagonal and positive is reported and its
-rotation ignored.  A fourth, non-spatial axis (``kinds`` other than
+directions`` vector (or ``spacings``), the origin is ``space origin``, the
+orientation the normalised space directions; a ``space`` of
+left-posterior-superior (LPS) or left-anterior-superior is converted to RAS+
+(shared/DESIGN.md §6); shear is refused.  A fourth, non-spatial axis (``kinds`` other than
 ``domain``/``space``, or a ``none`` space direction) is the time axis; it may
 be the first or the last axis.
 
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
+from ..model.orientation import SPACES_TO_RAS
 from ._common import (MappedSource, check_deflate_size, check_dims, check_file_size, data_nbytes,
                       guard_memory, inflate, need, require_file, to_native)
 
@@ -87,8 +89,12 @@ def _geometry(path: str, header: dict, spatial: list[int]) -> tuple[list, list, 
             raise DataError(f"{path}: NRRD space dimension must be 3, got space directions "
                             f"{dirs!r}")
         axes = m[spatial].T  # columns: world direction of x, y, z index steps
-        if not np.all(np.isfinite(axes)):
+        if not np.all(np.isfinite(axes)) or not np.all(np.isfinite(origin)):
             raise DataError(f"{path}: a spatial axis has no space direction: {dirs!r}")
+        space = str(header.get("space", "")).lower()
+        if space in SPACES_TO_RAS:
+            flip = np.asarray(SPACES_TO_RAS[space], np.float64)
+            axes, origin = axes * flip[:, None], list(np.multiply(origin, flip))
         return list(np.linalg.norm(axes, axis=0)), origin, axes
     sp = header.get("spacings")
     spacing = [1.0, 1.0, 1.0]

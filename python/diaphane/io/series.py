@@ -30,12 +30,13 @@ class Series(Source):
         first = sources[0]
         self.steps: list[tuple[Source, int]] = []
         for src in sources:
-            for what in ("dims", "dtype", "spacing"):
+            for what in ("dims", "dtype", "spacing", "direction"):
                 if getattr(src, what) != getattr(first, what):
                     raise DataError(f"{src.path}: {what} {getattr(src, what)} differs from {getattr(first, what)} "
                                     f"of {first.path}, the first step of the series")
             self.steps += [(src, t) for t in range(src.n_steps)]
         super().__init__(name, first.dims, first.dtype, first.spacing, first.origin, len(self.steps))
+        self.direction, self.modality = first.direction, first.modality
 
     def _read(self, box: Box, t: int) -> np.ndarray:
         src, k = self.steps[t]
@@ -51,26 +52,40 @@ class Series(Source):
     def step_path(self, t: int) -> str:
         return self.steps[t][0].path
 
+    def _sampled(self, steps: int, voxels: int):
+        """The finite voxels of up to ``steps`` steps evenly spread (always the
+        first and the last), a strided subset of about ``voxels`` of each."""
+        nx, ny, nz = self.dims
+        stride = max(1, int(round((nx * ny * nz / voxels) ** (1 / 3))))
+        picks = sorted({int(round(i * (self.n_steps - 1) / max(1, steps - 1))) for i in range(min(steps,
+                                                                                                   self.n_steps))})
+        for t in picks:
+            src, k = self.steps[t]
+            a = np.asarray(src.read(None, k)[::stride, ::stride, ::stride])
+            yield a[np.isfinite(a)] if a.dtype.kind == "f" else a.ravel()
+
     def value_range(self, steps: int = 8, voxels: int = 1 << 22) -> tuple[float, float]:
         """Finite min/max over the series, sampled: up to ``steps`` steps evenly
         spread (always the first and the last) and, in each, a strided subset of
         about ``voxels`` voxels, so no step is read in full twice.  Values beyond
         the sampled range clamp to the transfer function's ends."""
-        nx, ny, nz = self.dims
-        stride = max(1, int(round((nx * ny * nz / voxels) ** (1 / 3))))
-        picks = sorted({int(round(i * (self.n_steps - 1) / max(1, steps - 1))) for i in range(min(steps,
-                                                                                                   self.n_steps))})
         lo, hi = math.inf, -math.inf
-        for t in picks:
-            src, k = self.steps[t]
-            a = np.asarray(src.read(None, k)[::stride, ::stride, ::stride])
-            if a.dtype.kind == "f":
-                a = a[np.isfinite(a)]
+        for a in self._sampled(steps, voxels):
             if a.size:
                 lo, hi = min(lo, float(a.min())), max(hi, float(a.max()))
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise DataError(f"{self.path}: no finite value in the sampled steps")
         return lo, hi
+
+    def histogram(self, bins: int, value_range: Sequence[float], steps: int = 8,
+                  voxels: int = 1 << 22) -> np.ndarray:
+        """Voxel counts over ``value_range``, sampled like :meth:`value_range`
+        (for the data-aware default transfer function of the series)."""
+        lo, hi = float(value_range[0]), float(value_range[1])
+        out = np.zeros(bins, np.int64)
+        for a in self._sampled(steps, voxels):
+            out += np.histogram(a, bins, (lo, hi if hi > lo else lo + 1.0))[0]
+        return out
 
 
 def open_series(paths: str | os.PathLike | Sequence[str | os.PathLike], format: str | None = None,
@@ -113,6 +128,13 @@ class ArraySeries(Source):
 
     def value_range(self, steps: int = 8, voxels: int = 1 << 22) -> tuple[float, float]:
         return Series.value_range(self, steps, voxels)  # type: ignore[arg-type]
+
+    def histogram(self, bins: int, value_range: Sequence[float], steps: int = 8,
+                  voxels: int = 1 << 22) -> np.ndarray:
+        return Series.histogram(self, bins, value_range, steps, voxels)  # type: ignore[arg-type]
+
+    def _sampled(self, steps: int, voxels: int):
+        return Series._sampled(self, steps, voxels)  # type: ignore[arg-type]
 
     @property
     def steps(self):

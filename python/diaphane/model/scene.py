@@ -21,7 +21,10 @@ import os
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
+
 from ..errors import SceneError
+from . import orientation
 from .camera import Camera
 from .methods import method_info
 from .transfer import TransferFunction
@@ -135,7 +138,22 @@ def crop_arg(volume: Any, crop: Any, space: str) -> tuple | None:
         hi = tuple(o + v * s for o, v, s in zip(volume.origin, hi, volume.spacing))
     elif space != "world":
         raise SceneError(f"crop_space must be 'world' or 'voxel', got {space!r}")
+    elif not orientation.is_identity(getattr(volume, "direction", None)):
+        lo, hi = _index_frame_box(volume, lo, hi)
     return lo, hi
+
+
+def _index_frame_box(volume: Any, lo, hi) -> tuple:
+    """A world crop box in an oriented volume's index frame: exact when the
+    volume's axes are the world's up to flips and permutations, refused otherwise
+    (a rotated box is not a box of the index frame)."""
+    d = orientation.matrix(volume.direction)
+    if not np.array_equal(d, np.round(d)):
+        raise SceneError(f"a world-space crop of {volume!r}, whose axes are rotated ("
+                         f"{orientation.describe(d)}), is not a box of its grid: give the crop in voxels "
+                         "(crop_space='voxel')")
+    corners = [orientation.to_index_frame(p, volume.origin, d) for p in (lo, hi)]
+    return tuple(map(float, np.minimum(*corners))), tuple(map(float, np.maximum(*corners)))
 
 
 def _background_value(bg: Any) -> Any:
@@ -210,13 +228,14 @@ class Scene:
     def resolved(self, domain: Any) -> "Scene":
         """This scene with the data's defaults filled in from ``domain`` (a
         :class:`~diaphane.model.volume.Domain`, or anything with ``bounds`` and
-        ``value_range``): the camera that fits it and the default transfer
-        function over its value range."""
+        ``value_range``, and ``histogram`` for the data-aware default): the
+        camera that fits it and the default transfer function of its data
+        (:meth:`TransferFunction.default_for`)."""
         cam, tf = self.camera, self.transfer_function
         if cam is None:
             cam = Camera.fit(domain, aspect=self.width / self.height)
         if tf is None:
-            tf = TransferFunction.default_for_range(domain.value_range, getattr(domain, "name", None))
+            tf = TransferFunction.default_for(domain)
         if cam is self.camera and tf is self.transfer_function:
             return self
         return self.replace(camera=cam, transfer_function=tf)

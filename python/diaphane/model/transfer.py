@@ -104,13 +104,23 @@ class TransferFunction:
         return sorted(COLORMAPS)
 
     @classmethod
-    def preset(cls, name: str, domain: Sequence[float], opacity: str = "ramp",
-               max_opacity: float = 0.15) -> "TransferFunction":
-        """A named colour map over ``domain`` with an opacity shape.
+    def preset(cls, name: str, domain: Any, opacity: str = "ramp",
+               max_opacity: float | None = None) -> "TransferFunction":
+        """A named colour map over ``domain`` with an opacity shape, or a
+        modality preset (``ct-bone``, ``ct-soft-tissue``, ``ct-lung``,
+        ``ct-angio``, ``ct-skin``, ``ct-mip``, ``mr-default``, ``mr-brain``,
+        ``mr-angio``, ``mr-mip``: :mod:`diaphane.model.presets`).
 
         ``opacity`` is one of :data:`OPACITY_SHAPES` (``"ramp"``, ``"linear"``,
-        ``"flat"``, ``"bands"``, ``"high"``), scaled to ``max_opacity`` per voxel step.
+        ``"flat"``, ``"bands"``, ``"high"``), scaled to ``max_opacity`` per voxel
+        step (default 0.15).  A modality preset takes the volume as ``domain``
+        (the MR ones need its histogram); ``max_opacity`` rescales its peak.
         """
+        from .presets import PRESETS
+        if str(name).lower() in PRESETS:
+            return PRESETS[str(name).lower()].build(domain, max_opacity)
+        max_opacity = 0.15 if max_opacity is None else max_opacity
+        domain = getattr(domain, "value_range", domain)
         try:
             lo, hi = float(domain[0]), float(domain[1])
         except (TypeError, ValueError, IndexError) as exc:
@@ -141,6 +151,16 @@ class TransferFunction:
             raise SceneError(f"{what if what is not None else 'the volume'} has no finite value; "
                              "give a transfer function explicitly")
         return cls.default((lo, hi if hi > lo else lo + 1.0))
+
+    @classmethod
+    def default_for(cls, volume: Any, modality: str | None = None) -> "TransferFunction":
+        """The data-aware default of ``volume`` (a Volume, or a Domain with the
+        histogram its driver reduced): background peaks (air, padding, a zero
+        background) transparent, a gentle ramp over robust percentiles of the
+        rest (:mod:`diaphane.model.defaults`).  What :func:`diaphane.render`
+        uses when no transfer function is given."""
+        from .defaults import default_transfer_function
+        return default_transfer_function(volume, modality)
 
     # -- evaluation ------------------------------------------------------------
     def __call__(self, values: Any) -> np.ndarray:
@@ -174,6 +194,17 @@ class TransferFunction:
         if self.name:
             d["name"] = self.name
         return d
+
+    def save(self, path: Any) -> str:
+        """Write this transfer function to a JSON file (the viewer reads the same)."""
+        from .presets import save_transfer_function
+        return save_transfer_function(self, path)
+
+    @classmethod
+    def load(cls, path: Any, volume: Any = None) -> "TransferFunction":
+        """Read a transfer function file, or a preset file built for ``volume``."""
+        from .presets import load_transfer
+        return load_transfer(path, volume)[0]
 
     @classmethod
     def from_dict(cls, d: Any) -> "TransferFunction":

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import DataError
+from . import orientation
 
 #: dtypes the renderer samples natively, without conversion
 NATIVE_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.int16), np.dtype(np.float32))
@@ -86,8 +87,18 @@ class Domain:
     value_range: tuple[float, float] | None = None
     name: str | None = None
     n_steps: int = 1
+    #: orthonormal 3x3 (rows), columns the world directions of the index axes (DESIGN §6)
+    direction: tuple | None = None
+    #: voxel counts over ``value_range`` (the whole volume's, reduced across ranks), for
+    #: the data-aware default transfer function
+    histogram: tuple | None = None
+    #: "CT", "MR", ... when the file says (or a heuristic found it)
+    modality: str | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "direction", orientation.as_direction(self.direction, self.name or "domain"))
+        if self.histogram is not None:
+            object.__setattr__(self, "histogram", tuple(int(c) for c in self.histogram))
         object.__setattr__(self, "dims", tuple(int(n) for n in self.dims))
         object.__setattr__(self, "spacing", tuple(float(v) for v in self.spacing))
         object.__setattr__(self, "origin", tuple(float(v) for v in self.origin))
@@ -96,9 +107,13 @@ class Domain:
 
     @property
     def bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """World-space box of the voxel centres: (low corner, high corner)."""
-        hi = tuple(o + (n - 1) * s for o, n, s in zip(self.origin, self.dims, self.spacing))
-        return self.origin, hi  # type: ignore[return-value]
+        """World-space box of the voxel centres: (low corner, high corner); for an
+        oriented volume the axis-aligned box around its corners."""
+        if orientation.is_identity(self.direction):
+            hi = tuple(o + (n - 1) * s for o, n, s in zip(self.origin, self.dims, self.spacing))
+            return self.origin, hi  # type: ignore[return-value]
+        c = orientation.world_corners(self.dims, self.spacing, self.origin, self.direction)
+        return tuple(map(float, c.min(axis=0))), tuple(map(float, c.max(axis=0)))  # type: ignore[return-value]
 
     @property
     def center(self) -> tuple[float, float, float]:
@@ -107,7 +122,13 @@ class Domain:
 
     @property
     def diagonal(self) -> float:
-        return math.dist(*self.bounds)
+        """Length of the diagonal of the box of voxel centres (whatever its orientation)."""
+        return math.hypot(*((n - 1) * s for n, s in zip(self.dims, self.spacing)))
+
+    @property
+    def index_to_world(self) -> np.ndarray:
+        """4x4 matrix from homogeneous voxel indices (i, j, k, 1) to world points."""
+        return orientation.index_to_world(self.spacing, self.origin, self.direction)
 
     def __repr__(self) -> str:
         label = f" {self.name!r}" if self.name else ""
@@ -127,6 +148,11 @@ class Volume:
         Distance between voxel centres along x, y, z in world units (e.g. mm).
     origin : (ox, oy, oz)
         World position of voxel ``(0, 0, 0)``.
+    direction : 3x3, optional
+        Orthonormal matrix (rotation or reflection) whose columns are the world
+        directions of the x, y, z index axes (identity by default):
+        ``world = origin + direction @ ((i, j, k) * spacing)``.  The array is
+        used as it is; rays are carried into its index frame.  Shear is refused.
 
     Examples
     --------
@@ -137,8 +163,8 @@ class Volume:
     """
 
     def __init__(self, array: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0),
-                 origin: Sequence[float] = (0.0, 0.0, 0.0), *, source: Any = None,
-                 name: str | None = None) -> None:
+                 origin: Sequence[float] = (0.0, 0.0, 0.0), direction: Any = None, *, source: Any = None,
+                 name: str | None = None, modality: str | None = None) -> None:
         what = name or "volume"
         arr = as_native_array(array, what)
         nz, ny, nx = arr.shape
@@ -148,8 +174,11 @@ class Volume:
         self._array = arr
         self._spacing = _triple(spacing, f"{what}: spacing", positive=True)
         self._origin = _triple(origin, f"{what}: origin", positive=False)
+        self._direction = orientation.as_direction(direction, what)
         self.source = source
         self.name = name
+        #: "CT", "MR", ... (from the file, or given); None: unknown
+        self.modality = modality if modality is not None else getattr(source, "modality", None)
         self._native = None
         self._value_range: tuple[float, float] | None = None
         self._nan_count: int | None = None
@@ -168,6 +197,16 @@ class Volume:
         return self._origin
 
     @property
+    def direction(self):
+        """The orientation (rows of an orthonormal 3x3 matrix; identity by default)."""
+        return self._direction
+
+    @property
+    def index_to_world(self) -> np.ndarray:
+        """4x4 matrix from homogeneous voxel indices (i, j, k, 1) to world points."""
+        return orientation.index_to_world(self._spacing, self._origin, self._direction)
+
+    @property
     def dims(self) -> tuple[int, int, int]:
         nz, ny, nx = self._array.shape
         return (nx, ny, nz)
@@ -180,26 +219,30 @@ class Volume:
     def domain(self) -> Domain:
         """The grid and the value range of this volume."""
         n_steps = getattr(self.source, "n_steps", 1) if self.source is not None else 1
-        return Domain(self.dims, self._spacing, self._origin, self.value_range, self.name, n_steps)
+        return Domain(self.dims, self._spacing, self._origin, self.value_range, self.name, n_steps,
+                      self._direction, modality=self.modality)
 
     @property
     def bounds(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """World-space domain: (low corner, high corner) of the voxel centres."""
-        return Domain(self.dims, self._spacing, self._origin).bounds
+        return self._grid().bounds
 
     @property
     def center(self) -> tuple[float, float, float]:
-        return Domain(self.dims, self._spacing, self._origin).center
+        return self._grid().center
 
     @property
     def diagonal(self) -> float:
-        return Domain(self.dims, self._spacing, self._origin).diagonal
+        return self._grid().diagonal
+
+    def _grid(self) -> Domain:
+        return Domain(self.dims, self._spacing, self._origin, direction=self._direction)
 
     def native(self):
         """The Rust-side handle (macrocell grid and statistics are cached on it)."""
         if self._native is None:
             from .. import _native
-            self._native = _native.VolumeHandle(self._array, self._spacing, self._origin)
+            self._native = _native.VolumeHandle(aligned(self._array, self), self._spacing, self._origin)
         return self._native
 
     def _stats(self) -> None:
@@ -214,6 +257,18 @@ class Volume:
             self._stats()
         return self._value_range  # type: ignore[return-value]
 
+    def histogram(self, bins: int = 512) -> np.ndarray:
+        """Voxel counts in ``bins`` equal bins over :attr:`value_range` (finite
+        values only; computed in parallel, cached per bin count)."""
+        cache = self.__dict__.setdefault("_histograms", {})
+        if bins not in cache:
+            lo, hi = self.value_range
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                cache[bins] = np.zeros(bins, np.int64)
+            else:
+                cache[bins] = np.asarray(self.native().histogram(lo, hi if hi > lo else lo + 1.0, bins), np.int64)
+        return cache[bins]
+
     @property
     def nan_count(self) -> int:
         if self._nan_count is None:
@@ -226,6 +281,16 @@ class Volume:
         label = f" {self.name!r}" if self.name else ""
         return (f"<Volume{label} dims=({nx}, {ny}, {nz}) dtype={self.dtype} "
                 f"spacing=({sx:g}, {sy:g}, {sz:g})>")
+
+
+def aligned(array: np.ndarray, what: Any) -> np.ndarray:
+    """``array`` as the renderer reads it: whole items at aligned addresses (a memory map
+    at an odd file offset is copied, once, when it is first rendered)."""
+    if array.flags.aligned:
+        return array
+    warnings.warn(f"{what}: the data are not aligned for {array.dtype} in memory (copies them to render)",
+                  stacklevel=3)
+    return np.array(array)
 
 
 def ghost_layers(shading: bool) -> tuple[int, int]:
@@ -254,8 +319,11 @@ class Brick:
     """
 
     def __init__(self, array: Any, stored, owned, dims: Sequence[int],
-                 spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+                 spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0),
+                 direction: Any = None) -> None:
         arr = as_native_array(array, "brick")
+        #: the whole volume's orientation; ``bounds`` stay in its index frame
+        self.direction = orientation.as_direction(direction, "brick")
         self._array = arr
         self.stored = tuple((int(a), int(b)) for a, b in stored)
         self.owned = tuple((int(a), int(b)) for a, b in owned)
@@ -277,7 +345,7 @@ class Brick:
         stored = grow_box(owned, volume.dims, shading)
         (x0, x1), (y0, y1), (z0, z1) = stored
         return cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
-                   volume.spacing, volume.origin)
+                   volume.spacing, volume.origin, volume.direction)
 
     @property
     def array(self) -> np.ndarray:
@@ -289,7 +357,8 @@ class Brick:
 
     @property
     def bounds(self):
-        """World box of the owned region (low corner, high corner)."""
+        """Box of the owned region (low corner, high corner) in the volume's index
+        frame (the world box when the volume is not oriented)."""
         lo = tuple(o + b[0] * s for o, b, s in zip(self.origin, self.owned, self.spacing))
         hi = tuple(o + (min(b[1], n - 1)) * s
                    for o, b, s, n in zip(self.origin, self.owned, self.spacing, self.dims))
@@ -298,7 +367,7 @@ class Brick:
     def native(self):
         if self._native is None:
             from .. import _native
-            self._native = _native.VolumeHandle(self._array, self.spacing, self.origin,
+            self._native = _native.VolumeHandle(aligned(self._array, self), self.spacing, self.origin,
                                                 tuple(lo for lo, _ in self.stored), self.dims)
         return self._native
 

@@ -16,6 +16,7 @@ import numpy as np
 from ..errors import DataWarning, SceneError
 from ..model.camera import Camera
 from ..model.image import Image, Partial
+from ..model.orientation import is_identity
 from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
@@ -83,7 +84,8 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          crop=crop_arg(target, scene.crop, scene.crop_space),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
-                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         direction=None if is_identity(target.direction) else target.direction)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -133,10 +135,17 @@ class _DefaultsOf:
     def value_range(self):
         return self.volume.value_range
 
+    @property
+    def modality(self):
+        return self.volume.modality
+
+    def histogram(self, bins: int):
+        return self.volume.histogram(bins)
+
 
 def default_transfer_function(volume: Volume) -> TransferFunction:
-    """The default: grayscale semi-transparent ramp over the volume's finite range."""
-    return TransferFunction.default_for_range(volume.value_range, repr(volume))
+    """The default: the data-aware one of :meth:`TransferFunction.default_for`."""
+    return TransferFunction.default_for(volume)
 
 
 def _scene_of(camera, tf, width, height, **settings) -> Scene:

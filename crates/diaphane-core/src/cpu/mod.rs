@@ -132,7 +132,7 @@ pub fn render<T: Voxel>(
     if !(params.step > 0.0 && params.step.is_finite()) {
         return invalid(format!("step must be positive, got {}", params.step));
     }
-    let frame = params.camera.frame(params.width, params.height)?;
+    let frame = params.ray_frame(brick.grid.origin)?;
     let r = params.rect;
     if r.x1 > params.width || r.y1 > params.height || r.x0 > r.x1 || r.y0 > r.y1 {
         return invalid(format!(

@@ -4,5 +4,6 @@
 
 pub mod camera;
 pub mod methods;
+pub mod orientation;
 pub mod shading;
 pub mod transfer;
