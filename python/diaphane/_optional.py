@@ -52,6 +52,11 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("nibabel", "nibabel", "io", "reading NIfTI files"),
     Optional("nrrd", "pynrrd", "io", "reading NRRD files"),
     Optional("pydicom", "pydicom", "io", "reading DICOM series"),
+    Optional("tifffile", "tifffile", "io", "reading TIFF stacks"),
+    Optional("mrcfile", "mrcfile", "io", "reading MRC maps"),
+    Optional("xarray", "xarray", "io", "reading NetCDF files"),
+    Optional("netCDF4", "netCDF4", "io", "reading NetCDF files"),
+    Optional("SimpleITK", "SimpleITK", "itk", "reading MetaImage files"),
     Optional("mpi4py", "mpi4py", "mpi", "running under mpiexec"),
     Optional("aiohttp", "aiohttp", "serve", "serving the browser viewer"),
     Optional("simplejpeg", "simplejpeg", "serve", "sending JPEG frames to the viewer"),
@@ -61,7 +66,8 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
 #: what each extra is for (README and ``diaphane doctor`` say the same); ``all`` is
 #: every extra here.  A future ``sim`` extra (simgrid, built from source) stays out of ``all``.
 EXTRAS: dict[str, str] = {
-    "io": "readers for HDF5, Zarr, NIfTI, NRRD and DICOM",
+    "io": "readers for HDF5, Zarr and OME-Zarr, NIfTI, NRRD, DICOM, TIFF, MRC and NetCDF",
+    "itk": "the MetaImage (.mha, .mhd) reader, through SimpleITK",
     "mpi": "mpi4py and the MPICH wheel, which puts mpiexec next to the interpreter",
     "serve": "the browser viewer's server (aiohttp) and its JPEG encoder (simplejpeg)",
     "video": "animate to .mp4 and other video files (imageio-ffmpeg, which ships ffmpeg)",

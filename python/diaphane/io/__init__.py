@@ -27,15 +27,21 @@ from .den import DenSource
 from .dicom import DicomSource
 from .hdf5 import Hdf5Source
 from .inv3 import Inv3Source
+from .metaimage import MetaImageSource
+from .mrc import MrcSource
+from .netcdf import NetcdfSource
 from .nifti import NiftiSource
 from .npy import NpySource
 from .nrrd import NrrdSource
+from .omezarr import OmeZarrSource, is_ome_zarr
 from .raw import RawSource
+from .tiff import TiffSource, is_tiff_folder
 from .zarr import ZarrSource
 
 __all__ = ["FORMATS", "Format", "open_source", "open_volume", "detect_format", "Source", "Box",
            "check_box", "full_box", "DataWarning", "RawSource", "NpySource", "NrrdSource",
-           "NiftiSource", "Hdf5Source", "ZarrSource", "DicomSource", "Inv3Source", "DenSource"]
+           "NiftiSource", "Hdf5Source", "ZarrSource", "DicomSource", "Inv3Source", "DenSource", "OmeZarrSource",
+           "TiffSource", "NetcdfSource", "MrcSource", "MetaImageSource"]
 
 #: options every reader takes
 COMMON_OPTIONS = ("spacing", "origin")
@@ -112,11 +118,24 @@ FORMATS: dict[str, Format] = {f.name: f for f in (
     Format("hdf5", Hdf5Source, (".h5", ".hdf5", ".hdf", ".he5"), ("dataset",),
            "one dataset of an HDF5 file ('file.h5:/path' works too)", requires="h5py",
            aliases=("h5",)),
+    Format("ome-zarr", OmeZarrSource, (".ome.zarr",), ("level", "budget", "channel"),
+           "an OME-Zarr image (NGFF 0.4/0.5 multiscales on Zarr v2/v3): a level, channels, physical scale",
+           requires="zarr", aliases=("ngff", "omezarr"), folder=is_ome_zarr),
     Format("zarr", ZarrSource, (".zarr",), ("array",),
            "one array of a Zarr v2/v3 store ('store.zarr:/path' works too)", requires="zarr",
            folder=_is_zarr_folder),
     Format("dicom", DicomSource, (".dcm",), ("series",), "a folder of DICOM slices of one series",
            requires="pydicom", aliases=("dcm",), folder=_is_dicom_folder),
+    Format("tiff", TiffSource, (".tif", ".tiff"), ("channel",),
+           "a multi-page TIFF stack (ImageJ, OME-TIFF) or a folder of 2D TIFF slices", requires="tifffile",
+           aliases=("tif",), folder=is_tiff_folder),
+    Format("netcdf", NetcdfSource, (".nc", ".nc4", ".netcdf", ".cdf"), ("variable",),
+           "one variable of a NetCDF file ('file.nc:variable' works too), time as a series",
+           requires="xarray", aliases=("nc",)),
+    Format("mrc", MrcSource, (".mrc", ".map", ".ccp4", ".rec", ".mrcs"), (), "MRC/CCP4 map (cryo-EM)",
+           requires="mrcfile"),
+    Format("metaimage", MetaImageSource, (".mha", ".mhd"), (), "MetaImage (ITK), through SimpleITK",
+           requires="SimpleITK", aliases=("mha", "mhd")),
     Format("inv3", Inv3Source, (".inv3",), (), "InVesalius 3 project"),
     Format("den", DenSource, (".den",), (), "VolPack density file"),
 )}
@@ -148,13 +167,15 @@ def detect_format(path: str) -> Format:
                   key=lambda e: -len(e[0]))
     for ext, fmt in ends:
         if lower.endswith(ext) or (ext + ":") in lower and not os.path.exists(path):
+            if fmt.name == "zarr" and os.path.isdir(path) and is_ome_zarr(path):
+                return FORMATS["ome-zarr"]
             return fmt
     if os.path.isdir(path):
         for fmt in FORMATS.values():
             if fmt.folder is not None and fmt.folder(path):
                 return fmt
-        raise DataError(f"{path}: the folder holds no volume of a known format (Zarr metadata "
-                        "or DICOM files); give format=")
+        raise DataError(f"{path}: the folder holds no volume of a known format (Zarr metadata, "
+                        "DICOM files or TIFF slices); give format=")
     if not os.path.exists(path):
         raise DataFileNotFound(f"{path}: file does not exist")
     known = ", ".join(e for e, _ in sorted(ends))
