@@ -22,7 +22,7 @@ from typing import Any, Callable
 from ..errors import DataError, DataFileNotFound
 from ..model.volume import Volume
 from ._common import DataWarning
-from .base import Box, Source, check_box, full_box
+from .base import Box, Source, check_box, full_box, library_errors
 from .den import DenSource
 from .dicom import DicomSource
 from .hdf5 import Hdf5Source
@@ -216,7 +216,8 @@ def open_source(path: str | os.PathLike, format: str | None = None, **options: A
     if unknown:
         raise DataError(f"{path}: format {fmt.name!r} takes no option {', '.join(unknown)} "
                         f"(it takes {', '.join(fmt.all_options)})")
-    return fmt.reader(path, **{k: v for k, v in options.items() if v is not None})
+    with library_errors(path, f"{fmt.name} file"):
+        return fmt.reader(path, **{k: v for k, v in options.items() if v is not None})
 
 
 def open_volume(path: str | os.PathLike, format: str | None = None, *, t: int = 0,

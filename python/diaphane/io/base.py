@@ -9,15 +9,34 @@ back indexed ``[z, y, x]``.
 
 from __future__ import annotations
 
-from typing import Sequence
+import contextlib
+from typing import Iterator, Sequence
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, DiaphaneError
 from ..model.orientation import IDENTITY
 from ..model.volume import Volume
 
 Box = tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
+
+
+@contextlib.contextmanager
+def library_errors(path: str, what: str) -> Iterator[None]:
+    """Whatever a format's library raises on a damaged file (a tokenizer error, a
+    decompression error, a KeyError from a broken index) becomes one
+    :class:`DataError` naming the file; diaphane's own errors pass unchanged."""
+    try:
+        yield
+    except DiaphaneError:
+        raise
+    except MemoryError:
+        raise DataError(f"{path}: not enough memory to read this {what} (a damaged header may claim "
+                        "absurd sizes)") from None
+    except Exception as exc:  # noqa: BLE001 - the last line of defence against damaged files
+        text = " ".join(str(exc).split())[:300] or type(exc).__name__
+        raise DataError(f"{path}: cannot read this {what} (damaged or unsupported): "
+                        f"{type(exc).__name__}: {text}") from None
 
 
 def full_box(dims: Sequence[int]) -> Box:
@@ -77,12 +96,15 @@ class Source:
         b = check_box(box, self.dims, self.path)
         if not 0 <= int(t) < self.n_steps:
             raise DataError(f"{self.path}: time step {t} out of range (0..{self.n_steps - 1})")
-        return self._read(b, int(t))
+        with library_errors(self.path, f"{self.format} file"):
+            return self._read(b, int(t))
 
     def read_brick(self, box: Sequence[Sequence[int]] | None = None, t: int = 0) -> np.ndarray:
         """Read a sub-box into a compact array of its own (what a rank of a
         distributed run keeps): its memory is about the box, not the volume."""
-        return np.ascontiguousarray(self.read(box, t))
+        arr = self.read(box, t)
+        with library_errors(self.path, f"{self.format} file"):
+            return np.ascontiguousarray(arr)
 
     def _read(self, box: Box, t: int) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError

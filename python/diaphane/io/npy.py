@@ -10,6 +10,7 @@ is mapped, so a corrupt header fails at once.
 from __future__ import annotations
 
 import os
+import tokenize
 from typing import Any
 
 import numpy as np
@@ -32,7 +33,8 @@ def read_npy_header(path: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
             else:
                 shape, fortran, dtype = fmt._read_array_header(f, version)
             offset = f.tell()
-    except (ValueError, SyntaxError, TypeError, EOFError) as exc:
+    except (ValueError, SyntaxError, TypeError, EOFError, tokenize.TokenError) as exc:
+        # a damaged header dict reaches numpy's literal parser, which may fail in the tokenizer
         raise DataError(f"{path}: not a valid .npy file: {exc}") from None
     return tuple(shape), bool(fortran), np.dtype(dtype), offset
 

@@ -13,6 +13,8 @@ else 1.  Reads decode only the pages (slices) of the box.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import re
 import xml.etree.ElementTree as ET
@@ -36,10 +38,23 @@ def is_tiff_folder(path: str) -> bool:
     return len(names) >= 2
 
 
+@contextlib.contextmanager
+def _quiet():
+    """tifffile logs what it finds odd in a file to stderr; the errors here say it once."""
+    log = logging.getLogger("tifffile")
+    level = log.level
+    log.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
 def _open(path: str):
     tifffile = need("tifffile", "TIFF")
     try:
-        return tifffile.TiffFile(path)
+        with _quiet():
+            return tifffile.TiffFile(path)
     except Exception as exc:  # tifffile raises many types for a broken file
         raise DataError(f"{path}: not a readable TIFF file: {exc}") from None
 
@@ -113,7 +128,7 @@ class TiffSource(ReaderSource):
         if len(names) < 2:
             raise DataError(f"{path}: a folder of TIFF slices needs at least 2 files, found {len(names)}")
         files = [os.path.join(path, n) for n in names]
-        with _open(files[0]) as tif:
+        with _open(files[0]) as tif, _quiet():
             s = tif.series[0]
             shape, dt, size = tuple(s.shape), np.dtype(s.dtype), _voxel_size(tif)
         if len(shape) != 2:
@@ -125,7 +140,7 @@ class TiffSource(ReaderSource):
         self._files, self._layout = files, None
 
     def _init_file(self, path: str, channel, spacing, origin) -> None:
-        with _open(path) as tif:
+        with _open(path) as tif, _quiet():
             if not tif.series:
                 raise DataError(f"{path}: the TIFF file holds no image")
             s = tif.series[0]
@@ -174,7 +189,8 @@ class TiffSource(ReaderSource):
             tifffile = need("tifffile", "TIFF")
             for k in range(z0, z1):
                 try:
-                    img = tifffile.imread(self._files[k])
+                    with _quiet():
+                        img = tifffile.imread(self._files[k])
                 except Exception as exc:
                     raise DataError(f"{self._files[k]}: not a readable TIFF slice: {exc}") from None
                 if img.shape != (self.dims[1], self.dims[0]) or img.dtype != self.dtype:
@@ -183,7 +199,7 @@ class TiffSource(ReaderSource):
                 out[k - z0] = img[y0:y1, x0:x1]
                 self.fetched += 1
             return out
-        with _open(self.path) as tif:
+        with _open(self.path) as tif, _quiet():
             pages = tif.series[0].pages
             for k in range(z0, z1):
                 try:
