@@ -13,13 +13,15 @@ from __future__ import annotations
 from . import datasets
 from .errors import DataError, DiaphaneError, SceneError
 from .io import open_volume
-from .model import Brick, Camera, Domain, Image, Scene, Shading, TransferFunction, Volume, method_names
+from .model import (Brick, Camera, ChannelTransfer, Domain, Image, Labels, MultiChannel, Scene, Shading,
+                    TransferFunction, Volume, method_names)
 from .render import render, render_partial
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Brick", "Camera", "DataError", "DiaphaneError", "Domain", "Image", "Scene", "SceneError", "Shading",
+    "Brick", "Camera", "ChannelTransfer", "DataError", "DiaphaneError", "Domain", "Image", "Labels",
+    "MultiChannel", "Scene", "SceneError", "Shading",
     "TransferFunction", "Volume", "datasets", "method_names", "open_volume", "render",
     "render_partial",
 ]

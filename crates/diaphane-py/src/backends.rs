@@ -20,6 +20,7 @@ use diaphane_core::scene::transfer::Table;
 use diaphane_core::Error;
 
 use crate::args::{camera_of, method_of, rect_of, table_of, CameraArg, TfArg};
+use crate::channels::{ChannelArg, ChannelSpec};
 use crate::gpu;
 use crate::handle::{with_view, VolumeHandle};
 use crate::images::partial_dict;
@@ -36,6 +37,8 @@ pub(crate) struct Request<'a, 'py> {
     pub progress: Option<&'a Bound<'py, PyAny>>,
     pub gpu_budget: Option<u64>,
     pub gpu_format: Option<&'a str>,
+    /// Several channels or labels (the CPU only).
+    pub channels: Option<&'a ChannelSpec>,
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -65,7 +68,7 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None, direction=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None, direction=None, channels=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -90,6 +93,7 @@ pub(crate) fn render<'py>(
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
     direction: Option<[[f64; 3]; 3]>,
+    channels: Option<Vec<ChannelArg>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -120,6 +124,17 @@ pub(crate) fn render<'py>(
             IndexBox::new(s, [s[0] + volume.shape[0], s[1] + volume.shape[1], s[2] + volume.shape[2]])
         }
     };
+    let spec = match channels {
+        Some(list) if backend.name != "cpu" => {
+            return Err(SceneError::new_err(format!(
+                "renderer {}: several channels and labels render on the cpu only ({} channels given)",
+                backend.name,
+                list.len()
+            )))
+        }
+        Some(list) => Some(ChannelSpec::new(py, list, table_size, step, params.shading)?),
+        None => None,
+    };
     let request = Request {
         volume,
         owned,
@@ -129,6 +144,7 @@ pub(crate) fn render<'py>(
         progress: progress.as_ref(),
         gpu_budget,
         gpu_format,
+        channels: spec.as_ref(),
     };
     (backend.render)(py, &request)
 }
@@ -138,14 +154,18 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let pool = pool(req.threads)?;
     let control = Control::default();
     let start = Instant::now();
-    let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
+    let (volume, owned, table, params, channels) = (req.volume, req.owned, req.table, req.params, req.channels);
     let cells_ready = volume.cells.get().is_some();
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
         let prep = Prepared { cells: volume.cells(), table, classes: &classes };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
-            cpu::render(&brick, &prep, params, &control).map(|r| (r, classified))
+            match channels {
+                None => cpu::render(&brick, &prep, params, &control),
+                Some(spec) => spec.render(&brick, &prep, params, &control),
+            }
+            .map(|r| (r, classified))
         })
     };
     let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;

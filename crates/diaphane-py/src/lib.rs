@@ -8,6 +8,7 @@
 
 mod args;
 mod backends;
+mod channels;
 mod gpu;
 mod handle;
 mod hostcpu;

@@ -128,6 +128,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    "mr-brain, mr-angio, mr-mip), a transfer function or preset JSON file, or a colour map with "
                    "--opacity (grayscale, viridis, magma, inferno, plasma, cool-warm, bone, hot); default: chosen "
                    "from the data's histogram")
+    g.add_argument("--channel-tf", action="append", default=None, metavar="C:SPEC",
+                   help="several channels (an OME-Zarr image with a channel axis): channel C's transfer function, "
+                        "a preset or colour map name, a JSON file, 'off' or 'default'; repeat per channel")
     g.add_argument("--modality", type=str.upper, choices=("CT", "MR", "OTHER"), default=None,
                    help="what the default transfer function assumes (default: from the file, or a CT heuristic)")
     g.add_argument("--opacity", default="ramp", help="opacity shape: ramp, linear, flat, bands, high")
@@ -232,9 +235,51 @@ def load_input(args: argparse.Namespace) -> Any:
     if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
         return open_series(inputs if len(inputs) > 1 else inputs[0], format=args.format, **options)
     src = open_source(inputs[0], format=args.format, **options)
+    if getattr(args, "channel_tf", None):
+        return multichannel_of(src)
     if src.n_steps > 1:
         return Series([src], src.path)
     return src
+
+
+def multichannel_of(src: Any):
+    """Every channel of a source as a :class:`~diaphane.MultiChannel` in memory (step 0)."""
+    from ..model.channels import MultiChannel
+    if not hasattr(src, "read_channels"):
+        raise SceneError(f"{src.path}: --channel-tf needs an image with a channel axis (OME-Zarr); "
+                         f"this is a {src.format} file")
+    return MultiChannel.from_array(src.read_channels(), 0, src.spacing, src.origin, src.direction,
+                                   name=os.path.basename(src.path.rstrip("/")))
+
+
+def channel_transfer(args: argparse.Namespace, volume: Any):
+    """The :class:`~diaphane.ChannelTransfer` that ``--channel-tf C:SPEC`` options describe."""
+    from ..model.channels import ChannelTransfer
+    from ..model.presets import PRESETS, load_transfer
+    from ..model.transfer import TransferFunction
+    tfs = [TransferFunction.default_for(c) for c in volume.channels]
+    for item in args.channel_tf or []:
+        c, sep, spec = item.partition(":")
+        try:
+            c = int(c)
+        except ValueError:
+            c = -1
+        if not sep or not 0 <= c < len(tfs):
+            raise SceneError(f"--channel-tf {item!r}: give C:SPEC with C in 0..{len(tfs) - 1}")
+        ch = volume.channels[c]
+        if spec == "off":
+            tfs[c] = TransferFunction([(0, 0, 0, 0)], [(0, 0.0)], (0, 1))
+        elif spec == "default":
+            continue
+        elif spec.lower() in PRESETS:
+            tfs[c] = TransferFunction.preset(spec, ch, max_opacity=args.max_opacity)
+        elif spec.lower().endswith(".json"):
+            tfs[c] = load_transfer(spec, ch, args.max_opacity)[0]
+        else:
+            lo, hi = ch.value_range
+            tfs[c] = TransferFunction.preset(spec, (lo, hi if hi > lo else lo + 1), args.opacity,
+                                             0.15 if args.max_opacity is None else args.max_opacity)
+    return ChannelTransfer(tfs)
 
 
 def is_series(source: Any) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from .options import build_scene, check_output, load_input, open_for, run_ranks
+from .options import build_scene, channel_transfer, check_output, load_input, open_for, run_ranks
 from .progress import Progress
 
 
@@ -24,6 +24,8 @@ def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
         driver.progress = bar
     try:
         scene = build_scene(args, driver.domain)
+        if getattr(args, "channel_tf", None):
+            scene = scene.replace(transfer_function=channel_transfer(args, source))
         if args.renderer == "auto" and not args.quiet and comm.rank == 0:
             _say_renderer(scene.renderer)
         try:

@@ -26,6 +26,7 @@ import numpy as np
 from ..errors import SceneError
 from . import orientation
 from .camera import Camera
+from .channels import ChannelTransfer
 from .methods import method_info
 from .transfer import TransferFunction
 
@@ -191,7 +192,8 @@ class Scene:
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
             raise SceneError(f"camera must be a diaphane.Camera, got {type(self.camera).__name__}")
-        if self.transfer_function is not None and not isinstance(self.transfer_function, TransferFunction):
+        if self.transfer_function is not None and not isinstance(self.transfer_function,
+                                                                 (TransferFunction, ChannelTransfer)):
             raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(self.transfer_function).__name__}")
         w, h = image_size(self.width, self.height)
         info = method_info(self.method)
@@ -304,7 +306,9 @@ class Scene:
             if key not in d:
                 raise SceneError(f"missing field {key!r}")
         cam = Camera.from_dict(d["camera"])
-        tf = TransferFunction.from_dict(d["transfer_function"])
+        t = d["transfer_function"]
+        tf = ChannelTransfer.from_dict(t) if isinstance(t, dict) and "channels" in t else \
+            TransferFunction.from_dict(t)
         s = d.get("settings", {})
         if not isinstance(s, dict):
             raise SceneError("field 'settings' must be an object")

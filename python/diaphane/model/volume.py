@@ -324,6 +324,9 @@ class Brick:
         arr = as_native_array(array, "brick")
         #: the whole volume's orientation; ``bounds`` stay in its index frame
         self.direction = orientation.as_direction(direction, "brick")
+        #: a brick of a label volume: its colours; of several channels: a brick of each
+        self.label_colors: list | None = None
+        self.channels: list | None = None
         self._array = arr
         self.stored = tuple((int(a), int(b)) for a, b in stored)
         self.owned = tuple((int(a), int(b)) for a, b in owned)
@@ -344,8 +347,13 @@ class Brick:
         """A brick of an in-memory volume: a view of its array, never a copy."""
         stored = grow_box(owned, volume.dims, shading)
         (x0, x1), (y0, y1), (z0, z1) = stored
-        return cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
-                   volume.spacing, volume.origin, volume.direction)
+        b = cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
+                volume.spacing, volume.origin, volume.direction)
+        b.label_colors = getattr(volume, "label_colors", None)
+        members = getattr(volume, "channels", None)
+        if members is not None:
+            b.channels = [cls.of(c, owned, shading) for c in members]
+        return b
 
     @property
     def array(self) -> np.ndarray:

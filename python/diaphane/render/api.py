@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import DataWarning, SceneError
 from ..model.camera import Camera
+from ..model.channels import ChannelTransfer, Labels, MultiChannel, channel_args
 from ..model.image import Image, Partial
 from ..model.orientation import is_identity
 from ..model.scene import Scene, crop_arg, shading_arg
@@ -76,8 +77,12 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
     info = scene.method_info
     backend = resolve_renderer(renderer if renderer is not None else scene.renderer)
     from .. import _native
+    chans = channel_args(target, scene.transfer_function, bool(scene.shading))
+    tf = scene.transfer_function
+    if chans is not None:  # the primary's table is not sampled: any one does
+        tf = next((t for t in getattr(tf, "tfs", []) if t is not None), None) or TransferFunction.default((0, 1))
     out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
-                         scene.transfer_function.native(), rect=rect,
+                         tf.native(), rect=rect, channels=chans,
                          owned=target.owned if isinstance(target, Brick) else None, step=scene.step,
                          method=info["name"], shading=shading_arg(scene.shading) if info["uses_opacity"] else None,
                          early_termination=scene.early_termination,
@@ -114,6 +119,13 @@ def render_scene(volume: Volume, scene: Scene, **options: Any) -> Image:
     volume); ``options`` are the backend options of :func:`render_scene_partial`."""
     if not isinstance(volume, Volume):
         raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+    if isinstance(volume, MultiChannel):
+        tf = scene.transfer_function
+        tf = ChannelTransfer.default_for(volume) if tf is None else \
+            tf.filled(volume) if isinstance(tf, ChannelTransfer) else tf
+        scene = scene.replace(transfer_function=tf)
+    elif isinstance(volume, Labels) and scene.transfer_function is None:  # labels take their colours
+        scene = scene.replace(transfer_function=TransferFunction.default((0, 1)))
     scene = scene.resolved(_DefaultsOf(volume))
     if volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) and volume.nan_count:
         volume._nan_warned = True
@@ -149,6 +161,8 @@ def default_transfer_function(volume: Volume) -> TransferFunction:
 
 
 def _scene_of(camera, tf, width, height, **settings) -> Scene:
+    if isinstance(tf, (list, tuple)):  # one transfer function per channel
+        tf = ChannelTransfer(tf)
     if camera is not None and not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
     return Scene(camera, tf, width, height, **settings)
@@ -166,7 +180,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     """
     if not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
-    if not isinstance(tf, TransferFunction):
+    if not isinstance(tf, (TransferFunction, ChannelTransfer, list, tuple)):
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                       early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)

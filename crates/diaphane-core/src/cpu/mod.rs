@@ -23,6 +23,8 @@
 //! stealing; each tile checks a cancel flag so a long render can be stopped.
 
 mod accumulate;
+pub mod channels;
+pub mod labels;
 mod lattice;
 mod sampling;
 #[cfg(target_arch = "x86_64")]
@@ -123,6 +125,32 @@ pub fn render<T: Voxel>(
     prepared: &Prepared<'_>,
     params: &RenderParams,
     control: &Control,
+) -> Result<(PartialImage, RenderStats)> {
+    render_with(brick, prepared, params, control, None)
+}
+
+/// Render the channels of one brick (`channels.rs`); `brick` gives the lattice
+/// and ownership and every channel is a brick of its stored box.
+pub fn render_channels<T: Voxel>(
+    brick: &Brick<'_, T>,
+    prepared: &Prepared<'_>,
+    params: &RenderParams,
+    control: &Control,
+    channels: &channels::Channels<'_>,
+) -> Result<(PartialImage, RenderStats)> {
+    channels.check(brick.data.shape())?;
+    if !matches!(params.method, crate::scene::methods::Method::Composite) {
+        return invalid(format!("several channels and labels render with composite, not {:?}", params.method));
+    }
+    render_with(brick, prepared, params, control, Some(channels))
+}
+
+fn render_with<T: Voxel>(
+    brick: &Brick<'_, T>,
+    prepared: &Prepared<'_>,
+    params: &RenderParams,
+    control: &Control,
+    channels: Option<&channels::Channels<'_>>,
 ) -> Result<(PartialImage, RenderStats)> {
     let shade = params.shading.is_some() && params.method.info().uses_opacity;
     brick.check_ghosts(shade)?;
@@ -236,7 +264,7 @@ pub fn render<T: Voxel>(
     let shading = params.shading.unwrap_or_default();
 
     let cull = ray_bounds(&ctx.frame, &region, g, r);
-    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading };
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, channels };
     let isa = isa();
     // Tiles are taken in scan order from one shared counter, so the tiles being
     // rendered at any moment are neighbours and share the voxels they touch in

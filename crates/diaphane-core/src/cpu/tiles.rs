@@ -25,6 +25,8 @@ pub(super) struct TileJob<'a, T> {
     pub(super) shade: bool,
     pub(super) threshold: f32,
     pub(super) shading: Shading,
+    /// Several channels (`channels.rs`) instead of the brick's own values.
+    pub(super) channels: Option<&'a super::channels::Channels<'a>>,
 }
 
 // SAFETY: Out points into disjoint pixels per tile; the rest is shared read-only.
@@ -58,6 +60,9 @@ impl<T: Voxel> TileJob<'_, T> {
     /// One tile; `V`: compiled for 0 the baseline, 1 AVX2, 2 AVX-512 (see [`Ctx::step`]).
     #[inline(always)]
     fn tile<const V: u8>(&self, tile: &Rect) -> (u64, u64) {
+        if let Some(set) = self.channels {
+            return self.channel_tile(set, tile);
+        }
         let out = self.out;
         let (shade, threshold, shading) = (self.shade, self.threshold, self.shading);
         // SAFETY (stores): every index passed to a store is a pixel of this
