@@ -291,8 +291,8 @@ def test_format_option_and_aliases(tmp_path):
     if importlib.util.find_spec("nibabel"):
         nii = write_nifti(tmp_path / "v.nii", a)
         assert open_source(nii, format="nii").format == "nifti"
-    with pytest.raises(DataError, match="unknown format 'tiff'"):
-        open_volume(path, format="tiff")
+    with pytest.raises(DataError, match="unknown format 'gif'"):
+        open_volume(path, format="gif")
 
 
 def test_unknown_option_names_the_accepted_ones(tmp_path):
@@ -562,7 +562,8 @@ def test_nrrd_written_by_pynrrd(tmp_path):
                        "space origin": np.array(ORIGIN),
                        "space directions": np.diag(SPACING)})
     vol = open_volume(tmp_path / "p.nrrd")
-    check_volume(vol, a)
+    check_volume(vol, a, origin=(-ORIGIN[0], -ORIGIN[1], ORIGIN[2]))     # LPS in RAS+
+    assert vol.direction == ((-1, 0, 0), (0, -1, 0), (0, 0, 1))
     assert backed_by_mmap(vol.array)
 
 

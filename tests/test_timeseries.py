@@ -113,8 +113,8 @@ def test_real_4d_nifti():
     path = os.path.join(spec.submodule_search_locations[0], "tests", "data", "example4d.nii.gz")
     if not os.path.exists(path):
         pytest.skip(f"{path} is not there")
-    with pytest.warns(UserWarning):
-        ser = open_series(path)
+    ser = open_series(path)          # its oblique affine is the series' orientation
+    assert ser.direction != ((1, 0, 0), (0, 1, 0), (0, 0, 1))
     assert ser.n_steps == 2 and ser.dims == (128, 96, 24)
     lo, hi = ser.value_range()
     tf = diaphane.TransferFunction.preset("grayscale", (lo, hi), "ramp", 0.2)
@@ -124,7 +124,7 @@ def test_real_4d_nifti():
     run_threads(2, ts.render_series, ser, cam, tf, 48, 40, groups=2, frame_format="rgb",
                 write=lambda t, d: frames.__setitem__(t, np.frombuffer(d, np.uint8)))
     for t in range(2):
-        vol = diaphane.Volume(ser.read(None, t), ser.spacing, ser.origin)
+        vol = diaphane.Volume(ser.read(None, t), ser.spacing, ser.origin, ser.direction)
         assert np.array_equal(frames[t], diaphane.render(vol, cam, tf, 48, 40).to_uint8().reshape(-1))
 
 

@@ -20,7 +20,7 @@ use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
 use super::labels::LabelChannel;
-use super::sampling::trilinear;
+use super::sampling::value_in;
 use super::tiles::TileJob;
 use super::{Ctx, Loc};
 
@@ -91,23 +91,11 @@ struct ScalarChannel<'a, T> {
 impl<T: Voxel> Channel for ScalarChannel<'_, T> {
     #[inline]
     fn sample(&self, loc: &Loc, _g: [i64; 3], _light: [f32; 3]) -> Option<([f32; 3], f32)> {
-        let [sx, sy, sz] = self.data.strides();
-        let off = loc.l[0] as isize * sx + loc.l[1] as isize * sy + loc.l[2] as isize * sz;
+        let s = self.data.strides();
+        let off = loc.l[0] as isize * s[0] + loc.l[1] as isize * s[1] + loc.l[2] as isize * s[2];
         // SAFETY: `loc` is a stored cell of the primary brick, whose stored box this
         // channel shares, so its 8 corners are stored here too.
-        let c = unsafe {
-            [
-                self.data.at_offset(off),
-                self.data.at_offset(off + sx),
-                self.data.at_offset(off + sy),
-                self.data.at_offset(off + sx + sy),
-                self.data.at_offset(off + sz),
-                self.data.at_offset(off + sx + sz),
-                self.data.at_offset(off + sy + sz),
-                self.data.at_offset(off + sx + sy + sz),
-            ]
-        };
-        let v = trilinear(c, loc.f);
+        let v = unsafe { value_in(&self.data, s, off, loc.f) };
         if v.is_nan() {
             return None;
         }

@@ -3,7 +3,7 @@
 //! central-difference gradient (one-sided only at the faces of the domain).
 
 use crate::geom::Vec3;
-use crate::grid::volume::Voxel;
+use crate::grid::volume::{StridedView, Voxel};
 
 use super::{Ctx, Loc, VoxelRay};
 
@@ -67,21 +67,8 @@ impl<T: Voxel> Ctx<'_, T> {
 
     #[inline(always)]
     pub(super) fn value_at(&self, off: isize, f: [f32; 3]) -> f32 {
-        let [sx, sy, sz] = self.strides;
         // SAFETY: `off` addresses a stored cell, whose 8 corners are stored.
-        let c = unsafe {
-            [
-                self.data.at_offset(off),
-                self.data.at_offset(off + sx),
-                self.data.at_offset(off + sy),
-                self.data.at_offset(off + sx + sy),
-                self.data.at_offset(off + sz),
-                self.data.at_offset(off + sx + sz),
-                self.data.at_offset(off + sy + sz),
-                self.data.at_offset(off + sx + sy + sz),
-            ]
-        };
-        trilinear(c, f)
+        unsafe { value_in(&self.data, self.strides, off, f) }
     }
 
     /// Central-difference gradient at a stored voxel (global index `g`, local
@@ -126,6 +113,26 @@ impl<T: Voxel> Ctx<'_, T> {
         out
     }
 
+}
+
+/// Trilinear value of the cell at element offset `off` of `data` (strides `s`).
+///
+/// # Safety
+/// The cell's 8 corners must be stored in `data`.
+#[inline(always)]
+pub(super) unsafe fn value_in<T: Voxel>(data: &StridedView<'_, T>, s: [isize; 3], off: isize, f: [f32; 3]) -> f32 {
+    let [sx, sy, sz] = s;
+    let c = [
+        data.at_offset(off),
+        data.at_offset(off + sx),
+        data.at_offset(off + sy),
+        data.at_offset(off + sx + sy),
+        data.at_offset(off + sz),
+        data.at_offset(off + sx + sz),
+        data.at_offset(off + sy + sz),
+        data.at_offset(off + sx + sy + sz),
+    ];
+    trilinear(c, f)
 }
 
 #[inline(always)]
