@@ -148,6 +148,27 @@ def test_channels_and_labels_in_parallel_equal_serial(artifacts, shading):
             raise AssertionError(f"camera {i}: parallel differs by {err:.3g} ({folder})")
 
 
+def test_cli_picks_an_ome_zarr_level_and_channel(tmp_path, capsys):
+    pytest.importorskip("ome_zarr")
+    from diaphane.cli import main
+    from test_formats import write_ome
+    a = (np.stack([smooth_field((10, 9, 8), seed=1), smooth_field((10, 9, 8), seed=2)]) * 1000).astype(np.uint16)
+    path = write_ome(tmp_path / "two.ome.zarr", [a, np.ascontiguousarray(a[:, ::2, ::2, ::2])], "0.5",
+                     axes="czyx")
+    assert main(["info", path, "--channel", "1", "--level", "1", "--json"]) == 0
+    import json
+    info = json.loads(capsys.readouterr().out)
+    assert info["dims"] == [5, 5, 4] and info["format"] == "ome-zarr"      # level 1 of (10, 9, 8)
+    assert main(["info", path]) == 2
+    assert "choose one with channel=" in capsys.readouterr().err
+
+
+def test_a_channel_transfer_needs_several_channels():
+    vol = diaphane.Volume(smooth_field((8, 8, 8), seed=1))
+    with pytest.raises(SceneError, match="needs a diaphane.MultiChannel"):
+        diaphane.render(vol, None, [ramp_tf(*vol.value_range)], 16, 16)
+
+
 def test_label_input_checks():
     with pytest.raises(diaphane.DataError, match="integers"):
         diaphane.Labels(np.zeros((4, 4, 4), np.float32))

@@ -101,6 +101,9 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
     p.add_argument("--format", help="input format when the extension does not tell")
     p.add_argument("--dataset", help="dataset / array path inside an HDF5 file or Zarr group")
+    p.add_argument("--level", type=int, default=None, metavar="K",
+                   help="OME-Zarr: resolution level (default: the finest that fits the memory budget)")
+    p.add_argument("--channel", type=int, default=None, metavar="C", help="OME-Zarr, TIFF: the channel to read")
     p.add_argument("--dims", type=_ints(3, "dims"), metavar="X,Y,Z", help="raw: voxels per axis")
     p.add_argument("--dtype", help="raw: voxel type (uint8, uint16, int16, float32, ...)")
     p.add_argument("--byte-order", choices=("little", "big"), help="raw: byte order")
@@ -195,7 +198,7 @@ SERIES_DEMOS = ("time-varying", "blobs")
 
 def _reader_options(args: argparse.Namespace) -> dict:
     options: dict[str, Any] = {}
-    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
+    for key in ("dims", "dtype", "spacing", "origin", "byte_order", "level", "channel"):
         v = getattr(args, key, None)
         if v is not None:
             options[key] = v

@@ -81,6 +81,9 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
     tf = scene.transfer_function
     if chans is not None:  # the primary's table is not sampled: any one does
         tf = next((t for t in getattr(tf, "tfs", []) if t is not None), None) or TransferFunction.default((0, 1))
+    elif isinstance(tf, ChannelTransfer):
+        raise SceneError(f"one transfer function per channel ({len(tf.tfs)} given) needs a diaphane.MultiChannel, "
+                         f"got {target!r}")
     out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
                          tf.native(), rect=rect, channels=chans,
                          owned=target.owned if isinstance(target, Brick) else None, step=scene.step,
