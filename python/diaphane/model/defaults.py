@@ -5,7 +5,8 @@ it, the values up to the upper edge of the histogram's *background peaks* get
 no opacity: the narrow peaks at the low end where air, a scanner's padding
 outside its field of view or a zero background pile up, each taken up to
 where it falls below 5% of its height.  The rest gets a gentle grayscale ramp
-over robust percentiles of what remains (the 2nd to the 99.5th), at most
+over robust percentiles of what remains (the 2nd to the 99.5th; convex, a
+quarter of the peak half way), at most
 :data:`DEFAULT_MAX_OPACITY` per voxel step, so interior structure shows.
 
 Which peaks are background depends on the modality: for CT (Hounsfield
@@ -167,7 +168,9 @@ def default_transfer_function(target: Any, modality: str | None = None):
     if not p_hi > ramp_lo:  # everything is background: show the ramp over the range
         return TransferFunction.default_for_range((lo, hi), what)
     m = DEFAULT_MAX_OPACITY
-    opacities = [(lo, 0.0), (a.cut, 0.0), (ramp_lo, 0.0), (p_hi, m), (hi, m)]
+    # convex: the lower half of the ramp (most tissue) a quarter of the peak, so denser
+    # structure shows through what surrounds it
+    opacities = [(lo, 0.0), (a.cut, 0.0), (ramp_lo, 0.0), (0.5 * (ramp_lo + p_hi), 0.25 * m), (p_hi, m), (hi, m)]
     colors = [(lo, 0.0, 0.0, 0.0), (ramp_lo, 0.0, 0.0, 0.0), (p_hi, 1.0, 1.0, 1.0), (hi, 1.0, 1.0, 1.0)]
     name = "default" + (f" ({a.modality})" if a.modality else "")
     return TransferFunction(colors, opacities, (lo, hi), name=name)
