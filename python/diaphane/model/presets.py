@@ -127,17 +127,19 @@ def _write_json(path, payload: dict) -> str:
     return p
 
 
-def _read_json(path) -> Any:
+def read_json(path, what: str = "file") -> Any:
+    """The JSON value in ``path``; a missing or unreadable file or bad JSON is a
+    :class:`SceneError` naming the file (scenes, transfer functions, presets)."""
     p = os.fspath(path)
     try:
         with open(p) as fh:
             return json.load(fh)
     except FileNotFoundError:
-        raise SceneError(f"{p}: file not found") from None
+        raise SceneError(f"{p}: {what} not found") from None
     except json.JSONDecodeError as exc:
         raise SceneError(f"{p}: not valid JSON ({exc})") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{p}: cannot read the file ({exc})") from None
+        raise SceneError(f"{p}: cannot read the {what} ({exc})") from None
 
 
 def save_transfer_function(tf: TransferFunction, path: str | os.PathLike) -> str:
@@ -150,7 +152,7 @@ def load_transfer(path: str | os.PathLike, target: Any = None,
     """A transfer function file, or a preset file built for ``target``; with the
     method the preset suggests (or None)."""
     p = os.fspath(path)
-    d = _read_json(p)
+    d = read_json(p)
     if isinstance(d, dict) and "diaphane_preset" in d:
         preset = Preset.from_dict(d, p)
         if target is None:

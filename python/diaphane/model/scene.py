@@ -336,17 +336,9 @@ class Scene:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Scene":
+        from .presets import read_json
         p = os.fspath(path)
-        try:
-            with open(p) as fh:
-                d = json.load(fh)
-        except FileNotFoundError:
-            raise SceneError(f"{p}: scene file not found") from None
-        except json.JSONDecodeError as exc:
-            raise SceneError(f"{p}: not valid JSON ({exc})") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise SceneError(f"{p}: cannot read the scene file ({exc})") from None
-        return cls.from_dict(d, where=p)
+        return cls.from_dict(read_json(p, "scene file"), where=p)
 
 
 _SETTINGS = {
