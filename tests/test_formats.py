@@ -153,8 +153,10 @@ def test_tiff_ome_channels_and_time(tmp_path):
     src = open_source(path, channel=1)
     assert src.n_steps == 2 and src.spacing == pytest.approx(SPACING)
     np.testing.assert_array_equal(src.read(BOX, t=1), sub(a[1, :, 1]))
+    both = open_source(path)
+    np.testing.assert_array_equal(both.read_channels(BOX, t=1), np.stack([sub(a[1, :, c]) for c in range(2)]))
     with pytest.raises(DataError) as ei:
-        open_source(path)
+        both.read(BOX)
     check_error(ei, path, "2 channels", "channel=")
 
 

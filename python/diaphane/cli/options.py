@@ -249,7 +249,7 @@ def multichannel_of(src: Any):
     """Every channel of a source as a :class:`~diaphane.MultiChannel` in memory (step 0)."""
     from ..model.channels import MultiChannel
     if not hasattr(src, "read_channels"):
-        raise SceneError(f"{src.path}: --channel-tf needs an image with a channel axis (OME-Zarr); "
+        raise SceneError(f"{src.path}: --channel-tf needs an image with a channel axis (OME-Zarr, TIFF); "
                          f"this is a {src.format} file")
     return MultiChannel.from_array(src.read_channels(), 0, src.spacing, src.origin, src.direction,
                                    name=os.path.basename(src.path.rstrip("/")))

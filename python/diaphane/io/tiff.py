@@ -169,20 +169,34 @@ class TiffSource(ReaderSource):
                 raise DataError(f"{path}: channel must be an integer, got {channel!r}") from None
             if not 0 <= channel < n_channels:
                 raise DataError(f"{path}: no channel {channel}: the stack has {n_channels} channel(s)")
-        elif n_channels > 1:
-            raise DataError(f"{path}: the stack has {n_channels} channels; choose one with channel=")
         super().__init__(path, dims, dt, size, (0.0, 0.0, 0.0), n_steps, spacing_override=spacing,
                          origin_override=origin, info={"axes": axes, "pages": n_pages, "channels": n_channels})
-        self.channel = channel
+        self.channel, self.n_channels = channel, n_channels
         self._files = None
         self._layout = (lead, [ax[a] for a in lead], zs[0])
 
-    def _page_index(self, t: int, k: int) -> int:
+    def _page_index(self, t: int, k: int, c: int) -> int:
         lead, sizes, z = self._layout
-        pick = {"T": t, "C": self.channel or 0, z: k}
+        pick = {"T": t, "C": c, z: k}
         return int(np.ravel_multi_index([pick[a] for a in lead], sizes))
 
+    def read_channels(self, box=None, t: int = 0) -> np.ndarray:
+        """Every channel of a box, ``[c, z, y, x]``."""
+        from ._common import box_nbytes, guard_memory
+        from .base import check_box, library_errors
+        b = check_box(box, self.dims, self.path)
+        n = getattr(self, "n_channels", 1)
+        guard_memory(self.path, box_nbytes(b, self.dtype) * n, f"reading box {b} of every channel")
+        with library_errors(self.path, "TIFF file"):
+            return np.stack([self._pages(b, t, c) for c in range(n)])
+
     def _read(self, box, t):
+        if getattr(self, "n_channels", 1) > 1 and self.channel is None:
+            raise DataError(f"{self.path}: the stack has {self.n_channels} channels; choose one with channel= "
+                            "(or render them all with --channel-tf)")
+        return self._pages(box, t, self.channel or 0)
+
+    def _pages(self, box, t: int, c: int) -> np.ndarray:
         (x0, x1), (y0, y1), (z0, z1) = box
         out = np.empty((z1 - z0, y1 - y0, x1 - x0), self.dtype)
         if self._files is not None:
@@ -203,7 +217,7 @@ class TiffSource(ReaderSource):
             pages = tif.series[0].pages
             for k in range(z0, z1):
                 try:
-                    img = pages[self._page_index(t, k)].asarray()
+                    img = pages[self._page_index(t, k, c)].asarray()
                 except Exception as exc:
                     raise DataError(f"{self.path}: cannot decode slice {k}: {exc}") from None
                 out[k - z0] = to_native(np.asarray(img))[y0:y1, x0:x1]
