@@ -163,6 +163,21 @@ def test_cli_picks_an_ome_zarr_level_and_channel(tmp_path, capsys):
     assert "choose one with channel=" in capsys.readouterr().err
 
 
+def test_cli_draws_a_label_volume_over_the_volume(tmp_path, capsys):
+    from diaphane.cli import main
+    np.save(tmp_path / "v.npy", smooth_field((12, 12, 12), seed=3))
+    np.save(tmp_path / "seg.npy", two_labels())
+    out = tmp_path / "o.png"
+    assert main(["render", str(tmp_path / "v.npy"), "--labels", str(tmp_path / "seg.npy"), "-o", str(out),
+                 "--size", "24x24", "-q"]) == 0
+    with_labels = out.read_bytes()
+    assert main(["render", str(tmp_path / "v.npy"), "-o", str(out), "--size", "24x24", "-q"]) == 0
+    assert out.read_bytes() != with_labels
+    np.save(tmp_path / "small.npy", np.zeros((4, 4, 4), np.uint8))
+    assert main(["render", str(tmp_path / "v.npy"), "--labels", str(tmp_path / "small.npy"), "-o", str(out)]) == 2
+    assert "must share its grid" in capsys.readouterr().err
+
+
 def test_a_channel_transfer_needs_several_channels():
     vol = diaphane.Volume(smooth_field((8, 8, 8), seed=1))
     with pytest.raises(SceneError, match="needs a diaphane.MultiChannel"):

@@ -134,6 +134,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--channel-tf", action="append", default=None, metavar="C:SPEC",
                    help="several channels (an OME-Zarr image with a channel axis): channel C's transfer function, "
                         "a preset or colour map name, a JSON file, 'off' or 'default'; repeat per channel")
+    g.add_argument("--labels", metavar="FILE",
+                   help="a label volume on the same grid (a segmentation), drawn over the volume in a palette "
+                        "(label 0 transparent)")
     g.add_argument("--modality", type=str.upper, choices=("CT", "MR", "OTHER"), default=None,
                    help="what the default transfer function assumes (default: from the file, or a CT heuristic)")
     g.add_argument("--opacity", default="ramp", help="opacity shape: ramp, linear, flat, bands, high")
@@ -240,6 +243,8 @@ def load_input(args: argparse.Namespace) -> Any:
     src = open_source(inputs[0], format=args.format, **options)
     if getattr(args, "channel_tf", None):
         return multichannel_of(src)
+    if getattr(args, "labels", None):
+        return with_labels(src, args.labels)
     if src.n_steps > 1:
         return Series([src], src.path)
     return src
@@ -253,6 +258,17 @@ def multichannel_of(src: Any):
                          f"this is a {src.format} file")
     return MultiChannel.from_array(src.read_channels(), 0, src.spacing, src.origin, src.direction,
                                    name=os.path.basename(src.path.rstrip("/")))
+
+
+def with_labels(src: Any, path: str):
+    """The source's volume and the label volume in ``path`` as one :class:`~diaphane.MultiChannel`."""
+    from ..io import open_volume
+    from ..model.channels import Labels, MultiChannel
+    vol = src.volume(0)
+    lab = open_volume(path)
+    if lab.dims != vol.dims:
+        raise SceneError(f"{path}: the labels have dims {lab.dims}, the volume {vol.dims}; they must share its grid")
+    return MultiChannel([vol, Labels(lab.array, None, vol.spacing, vol.origin, vol.direction, name=lab.name)])
 
 
 def channel_transfer(args: argparse.Namespace, volume: Any):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from ..model.channels import ChannelTransfer
 from .options import build_scene, channel_transfer, check_output, load_input, open_for, run_ranks
 from .progress import Progress
 
@@ -26,6 +27,8 @@ def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
         scene = build_scene(args, driver.domain)
         if getattr(args, "channel_tf", None):
             scene = scene.replace(transfer_function=channel_transfer(args, source))
+        elif getattr(args, "labels", None):  # the volume's transfer function, the labels' palette
+            scene = scene.replace(transfer_function=ChannelTransfer([scene.transfer_function, None]))
         if args.renderer == "auto" and not args.quiet and comm.rank == 0:
             _say_renderer(scene.renderer)
         try:
