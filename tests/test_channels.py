@@ -58,6 +58,17 @@ def test_a_channel_with_zero_opacity_renders_as_the_other_alone(artifacts):
     assert np.abs(other.rgba - ref.rgba).max() <= 1e-6
 
 
+def test_a_shaded_channel_is_shaded_as_the_volume_alone():
+    va, vb, mc = two_channels()
+    cam = diaphane.Camera.fit(va, azimuth=60)
+    tfa = ramp_tf(*va.value_range)
+    alone = diaphane.render(va, cam, tfa, W, H, early_termination=None, shading=True)
+    both = diaphane.render(mc, cam, [tfa, zero_tf(*vb.value_range)], W, H, early_termination=None, shading=True)
+    flat = diaphane.render(va, cam, tfa, W, H, early_termination=None)
+    assert np.abs(alone.rgba - flat.rgba).max() > 0.05
+    assert np.abs(both.rgba - alone.rgba).max() <= 1e-6
+
+
 def test_constant_channels_compose_in_closed_form():
     n = 9
     ones = np.ones((n, n, n), np.float32)
@@ -128,8 +139,8 @@ def test_channels_and_labels_in_parallel_equal_serial(artifacts, shading):
     seg = two_labels(13)
     scalar = diaphane.Volume(smooth_field((13, 13, 13), seed=6), (1.0, 0.9, 1.1), (0, 0, 0))
     labels = diaphane.Labels(seg, colors={1: (1, 0.2, 0, 0.5), 2: (0, 0.3, 1, 0.4)}, spacing=(1.0, 0.9, 1.1))
-    vol = labels if shading else diaphane.MultiChannel([scalar, labels])
-    tf = None if shading else diaphane.ChannelTransfer([ramp_tf(*scalar.value_range, alpha=0.15), None])
+    vol = diaphane.MultiChannel([scalar, labels])
+    tf = diaphane.ChannelTransfer([ramp_tf(*scalar.value_range, alpha=0.15), None])
     c = np.array(vol.center)
     cams = [diaphane.Camera(tuple(c + 30 * np.array(v) / np.linalg.norm(v)), tuple(c), (0, 0, 1), fov=35)
             for v in ((0.3, -1, 0.4), (-1, 0.3, -0.2))]

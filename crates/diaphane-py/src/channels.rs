@@ -70,7 +70,7 @@ impl ChannelSpec {
                 )));
             }
             match kind {
-                Kind::Scalar(table) => with_view!(h, v => set.push_scalar(v, table)),
+                Kind::Scalar(table) => with_view!(h, v => set.push_scalar(v, table, &brick.grid, self.shading)),
                 Kind::Labels(lut) => with_view!(h, v => set.push_labels(v, lut, &brick.grid, brick.stored.lo, self.shading)),
             }
         }

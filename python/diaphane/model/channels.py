@@ -189,7 +189,7 @@ class ChannelTransfer:
         return f"<ChannelTransfer {len(self.tfs)} channels>"
 
 
-def channel_args(target: Any, tf: Any, shading: bool) -> list | None:
+def channel_args(target: Any, tf: Any) -> list | None:
     """The binding's ``channels=`` for a target (a volume or a brick of one):
     None for a plain scalar volume."""
     members = getattr(target, "channels", None)
@@ -209,8 +209,5 @@ def channel_args(target: Any, tf: Any, shading: bool) -> list | None:
         elif t is None:
             raise SceneError(f"channel {i} is scalar and has no transfer function")
         else:
-            if shading:
-                raise SceneError("shading of scalar channels is not supported with several channels; "
-                                 "render without shading (label boundaries shade alone)")
             out.append(("scalar", m.native(), t.native()))
     return out

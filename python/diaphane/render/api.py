@@ -77,7 +77,7 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
     info = scene.method_info
     backend = resolve_renderer(renderer if renderer is not None else scene.renderer)
     from .. import _native
-    chans = channel_args(target, scene.transfer_function, bool(scene.shading))
+    chans = channel_args(target, scene.transfer_function)
     tf = scene.transfer_function
     if chans is not None:  # the primary's table is not sampled: any one does
         tf = next((t for t in getattr(tf, "tfs", []) if t is not None), None) or TransferFunction.default((0, 1))

@@ -11,7 +11,8 @@
 //! ownership of samples and the cell a sample falls in come from the primary
 //! brick's context; each channel reads its own voxels there (through its own
 //! strides).  Empty-space skipping is off on this path: a macrocell would have
-//! to be transparent for every channel at once.
+//! to be transparent for every channel at once.  With shading, each scalar
+//! channel is shaded by its own gradient before the channels are combined.
 
 use crate::error::{invalid, Error, Result};
 use crate::geom::Vec3;
@@ -20,7 +21,7 @@ use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
 use super::labels::LabelChannel;
-use super::sampling::value_in;
+use super::sampling::{gradient_in, value_in};
 use super::tiles::TileJob;
 use super::{Ctx, Loc};
 
@@ -40,10 +41,13 @@ pub struct Channels<'a> {
 }
 
 impl<'a> Channels<'a> {
-    /// A scalar channel: `data` through its baked transfer function `table`.
-    pub fn push_scalar<T: Voxel>(&mut self, data: StridedView<'a, T>, table: &'a Table) {
+    /// A scalar channel: `data` through its baked transfer function `table`,
+    /// shaded by its own gradient when `shading` is given.
+    pub fn push_scalar<T: Voxel>(&mut self, data: StridedView<'a, T>, table: &'a Table, grid: &Grid,
+                                 shading: Option<Shading>) {
         self.shapes.push(data.shape());
-        self.list.push(Box::new(ScalarChannel { data, table }));
+        let grad_scale = grid.spacing.map(|s| (0.5 / s) as f32);
+        self.list.push(Box::new(ScalarChannel { data, table, shading, dims: grid.dims.map(|v| v as i64), grad_scale }));
     }
 
     /// A label channel (see `labels.rs`); `table` from [`super::labels::label_table`].
@@ -86,11 +90,14 @@ impl<'a> Channels<'a> {
 struct ScalarChannel<'a, T> {
     data: StridedView<'a, T>,
     table: &'a Table,
+    shading: Option<Shading>,
+    dims: [i64; 3],
+    grad_scale: [f32; 3],
 }
 
 impl<T: Voxel> Channel for ScalarChannel<'_, T> {
     #[inline]
-    fn sample(&self, loc: &Loc, _g: [i64; 3], _light: [f32; 3]) -> Option<([f32; 3], f32)> {
+    fn sample(&self, loc: &Loc, g: [i64; 3], light: [f32; 3]) -> Option<([f32; 3], f32)> {
         let s = self.data.strides();
         let off = loc.l[0] as isize * s[0] + loc.l[1] as isize * s[1] + loc.l[2] as isize * s[2];
         // SAFETY: `loc` is a stored cell of the primary brick, whose stored box this
@@ -101,7 +108,16 @@ impl<T: Voxel> Channel for ScalarChannel<'_, T> {
         }
         let x = self.table.coord(v);
         let a = self.table.alpha_at(x);
-        (a > 0.0).then(|| (self.table.rgb_at(x), a))
+        if a <= 0.0 {
+            return None;
+        }
+        let mut c = self.table.rgb_at(x);
+        if let Some(sh) = &self.shading {
+            // SAFETY: the channel's brick has the primary's stored box and ghost layers.
+            let grad = unsafe { gradient_in(&self.data, s, self.dims, self.grad_scale, g, off, loc.f) };
+            sh.apply(&mut c, grad, light);
+        }
+        Some((c, a))
     }
 }
 

@@ -71,48 +71,77 @@ impl<T: Voxel> Ctx<'_, T> {
         unsafe { value_in(&self.data, self.strides, off, f) }
     }
 
-    /// Central-difference gradient at a stored voxel (global index `g`, local
-    /// offset `off`); one-sided only at the faces of the whole domain.
-    #[inline(always)]
-    pub(super) fn voxel_gradient(&self, g: [i64; 3], off: isize) -> [f32; 3] {
-        let mut out = [0.0f32; 3];
-        for a in 0..3 {
-            let s = self.strides[a];
-            // SAFETY: the ghost check guarantees the neighbours inside the domain are stored.
-            unsafe {
-                out[a] = if g[a] == 0 {
-                    (self.data.at_offset(off + s) - self.data.at_offset(off)) * 2.0
-                } else if g[a] == self.dims[a] - 1 {
-                    (self.data.at_offset(off) - self.data.at_offset(off - s)) * 2.0
-                } else {
-                    self.data.at_offset(off + s) - self.data.at_offset(off - s)
-                } * self.grad_scale[a];
-            }
-        }
-        out
-    }
-
+    /// Central-difference gradient at a sample (cell at global index `g`, local
+    /// offset `off`, fraction `f`); one-sided only at the faces of the whole domain.
     pub(super) fn gradient(&self, g: [i64; 3], off: isize, f: [f32; 3]) -> [f32; 3] {
-        let [sx, sy, sz] = self.strides;
-        let mut corners = [[0.0f32; 3]; 8];
-        for (n, c) in corners.iter_mut().enumerate() {
-            let (dx, dy, dz) = ((n & 1) as i64, ((n >> 1) & 1) as i64, ((n >> 2) & 1) as i64);
-            let o = off + dx as isize * sx + dy as isize * sy + dz as isize * sz;
-            *c = self.voxel_gradient([g[0] + dx, g[1] + dy, g[2] + dz], o);
-        }
-        let mut out = [0.0f32; 3];
-        for (a, o) in out.iter_mut().enumerate() {
-            *o = trilinear(
-                [
-                    corners[0][a], corners[1][a], corners[2][a], corners[3][a],
-                    corners[4][a], corners[5][a], corners[6][a], corners[7][a],
-                ],
-                f,
-            );
-        }
-        out
+        // SAFETY: the ghost check guarantees the neighbours inside the domain are stored.
+        unsafe { gradient_in(&self.data, self.strides, self.dims, self.grad_scale, g, off, f) }
     }
 
+}
+
+/// Central-difference gradient of `data` (strides `s`) at a stored voxel
+/// (global index `g` in a domain of `dims`, element offset `off`), scaled by
+/// `scale` = 1 / (2 spacing); one-sided only at the faces of the whole domain.
+///
+/// # Safety
+/// The voxel's neighbours inside the domain must be stored (the ghost layers).
+#[inline(always)]
+pub(super) unsafe fn voxel_gradient_in<T: Voxel>(
+    data: &StridedView<'_, T>,
+    strides: [isize; 3],
+    dims: [i64; 3],
+    scale: [f32; 3],
+    g: [i64; 3],
+    off: isize,
+) -> [f32; 3] {
+    let mut out = [0.0f32; 3];
+    for a in 0..3 {
+        let s = strides[a];
+        out[a] = if g[a] == 0 {
+            (data.at_offset(off + s) - data.at_offset(off)) * 2.0
+        } else if g[a] == dims[a] - 1 {
+            (data.at_offset(off) - data.at_offset(off - s)) * 2.0
+        } else {
+            data.at_offset(off + s) - data.at_offset(off - s)
+        } * scale[a];
+    }
+    out
+}
+
+/// The gradient at a sample: the voxel gradients of its cell's 8 corners,
+/// interpolated trilinearly.
+///
+/// # Safety
+/// As [`voxel_gradient_in`], for the 8 corners of the cell at `off`.
+#[inline(always)]
+pub(super) unsafe fn gradient_in<T: Voxel>(
+    data: &StridedView<'_, T>,
+    strides: [isize; 3],
+    dims: [i64; 3],
+    scale: [f32; 3],
+    g: [i64; 3],
+    off: isize,
+    f: [f32; 3],
+) -> [f32; 3] {
+    let [sx, sy, sz] = strides;
+    let mut corners = [[0.0f32; 3]; 8];
+    for (n, c) in corners.iter_mut().enumerate() {
+        let (dx, dy, dz) = ((n & 1) as i64, ((n >> 1) & 1) as i64, ((n >> 2) & 1) as i64);
+        let o = off + dx as isize * sx + dy as isize * sy + dz as isize * sz;
+        *c = voxel_gradient_in(data, strides, dims, scale, [g[0] + dx, g[1] + dy, g[2] + dz], o);
+    }
+    let mut out = [0.0f32; 3];
+    for (a, o) in out.iter_mut().enumerate() {
+        *o = trilinear(
+            [
+                corners[0][a], corners[1][a], corners[2][a], corners[3][a],
+                corners[4][a], corners[5][a], corners[6][a], corners[7][a],
+            ],
+            f,
+        );
+    }
+    out
 }
 
 /// Trilinear value of the cell at element offset `off` of `data` (strides `s`).
