@@ -175,3 +175,17 @@ def test_cli_presets_files_and_modality(tmp_path, capsys):
     assert main(["render", str(tmp_path / "ct.npy"), "-o", out, "--preset", str(tmp_path / "nope.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("diaphane: error: ") and "nope.json" in err[-1]
+
+
+CRANIUM = "/usr/share/doc/invesalius-examples/examples/Cranium.inv3"
+
+
+@pytest.mark.skipif(not __import__("os").path.exists(CRANIUM), reason="apt-get install invesalius-examples")
+def test_real_head_ct_default():
+    """The InVesalius head CT (HU −1024 .. 2986): recognised as CT, air transparent, bone opaque."""
+    vol = diaphane.open_volume(CRANIUM)
+    a = Analysis(vol.histogram(512), vol.value_range)
+    assert a.modality == "CT" and -1000 < a.cut < -800
+    tf = diaphane.TransferFunction.default_for(vol)
+    assert opacity_at(tf, -1024) == 0 and opacity_at(tf, -1000) == 0
+    assert opacity_at(tf, 40) > 0 and opacity_at(tf, 1500) > opacity_at(tf, 40)
