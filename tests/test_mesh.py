@@ -336,8 +336,8 @@ def test_sort_first_renders_a_replicated_mesh_bit_for_bit():
                 with open_driver(comm, mesh, "sort-first", division=division, tile=(16, 12)) as d:
                     return d.frames(scenes)
             images = run_threads(n, body)[0]
-            for img, ref in zip(images, refs):
-                assert np.array_equal(img.rgba, ref.rgba), (n, division)
+            for img, want in zip(images, refs):
+                assert np.array_equal(img.rgba, want.rgba), (n, division)
     with pytest.raises(diaphane.DiaphaneError, match="sort-last splits a voxel grid"):
         run_threads(2, lambda c: open_driver(c, mesh, "sort-last"))
 

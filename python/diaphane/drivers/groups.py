@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import ParallelError, SceneError
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
-from .base import STOP, Driver, Frame, Piece, Source
+from .base import STOP, Driver, Frame, Piece, Source, whole_stats
 
 TAG_REQUEST, TAG_ANSWER, TAG_HEAD, TAG_BODY = 21, 22, 23, 24
 REQUEST_BYTES = 64
@@ -39,12 +39,14 @@ ANSWER_BYTES = 1 << 20
 INNER = ("sort-last", "sort-first")
 
 
-def series_domain(source: Any, value_range: tuple[float, float]) -> Domain:
-    """The domain of a series with its value range (a mesh series knows its own box)."""
+def series_domain(source: Any, value_range: tuple[float, float], histogram: Any = None) -> Domain:
+    """The domain of a series with its value range and histogram (a mesh series
+    knows its own box)."""
     if not hasattr(source, "dims"):
         return source.domain
-    return Domain(source.dims, source.spacing, source.origin, value_range, getattr(source, "path", None),
-                  int(source.n_steps))
+    return Domain(source.dims, source.spacing, source.origin, tuple(value_range), getattr(source, "path", None),
+                  int(source.n_steps), getattr(source, "direction", None), histogram,
+                  getattr(source, "modality", None))
 
 
 class _Feed:
@@ -140,13 +142,15 @@ class GroupsDriver(Driver):
         vr = value_range
         if vr is None:
             vr = comm.bcast(source.value_range() if comm.rank == 0 else None, 0)
-        super().__init__(comm, series_domain(source, tuple(vr)), telemetry=telemetry)
+        vr = tuple(vr)
+        hist = comm.bcast(whole_stats(source, vr)[1] if comm.rank == 0 else None, 0)
+        super().__init__(comm, series_domain(source, vr, hist), telemetry=telemetry)
         self.groups, self.inner_mode, self.window = L, inner, window
         self.group_index = comm.rank % L
         # group g: the ranks r with r % L == g, ordered by rank, so its leader is rank g
         self.group = comm.split(self.group_index, comm.rank)
         from . import MODES
-        self.inner = MODES[inner].driver(self.group, source, value_range=vr, **inner_options)
+        self.inner = MODES[inner].driver(self.group, source, value_range=vr, histogram=hist, **inner_options)
         self.feed: _Feed | None = None
 
     @property

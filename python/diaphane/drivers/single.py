@@ -53,7 +53,7 @@ class SingleDriver(Driver):
     def _wrap(self, arr, t: int) -> Volume:
         if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
             return arr
-        return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
+        return Volume(arr, self.domain.spacing, self.domain.origin, self.domain.direction, name=f"step {t}")
 
     def histogram(self, bins: int):
         if not isinstance(self.source, Volume) and not hasattr(self.source, "read_brick"):
