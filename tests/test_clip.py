@@ -193,3 +193,27 @@ def test_planes_move_into_an_oriented_volume_s_index_frame():
         assert np.isclose(np.dot(n2, p_index - np.array(q2)), world)
     assert clip_arg(SimpleNamespace(direction=None, origin=(0, 0, 0)), (plane,)) == [plane]
     assert clip_arg(vol, ()) is None
+
+
+def test_a_rotated_volume_is_cut_by_world_planes():
+    """The half disk of the first test, for a volume whose index axes are turned
+    90° about z in the world (direction = Rz(90°)): the world plane x = 0 still
+    keeps the world's x >= 0 half, whatever the index frame's axes are."""
+    d = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))  # columns: index x -> world +y, index y -> world -x
+    centre = np.full(3, (N - 1) / 2)
+    origin = tuple(-(np.array(d) @ centre))                    # the sphere's centre at the world origin
+    vol = diaphane.Volume(sphere_array(), SPACING, origin, d)
+    assert np.allclose(np.mean(vol.bounds, axis=0), 0.0)
+    W = H = 48
+    view = 16.0
+    cam = diaphane.Camera((0, 0, 30), (0, 0, 0), (0, 1, 0), projection="orthographic", view_height=view)
+    img = diaphane.render(vol, cam, opaque_inside(), W, H, step=0.25, early_termination=None,
+                          clip_planes=[((0.0, 0.0, 0.0), (1.0, 0.0, 0.0))])
+    px = (np.arange(W) + 0.5) / W * view - view / 2
+    py = view / 2 - (np.arange(H) + 0.5) / H * view
+    x, y = np.meshgrid(px, py)
+    r = np.hypot(x, y)
+    certain = (np.abs(r - R) > 0.6) & (np.abs(x) > 0.6)
+    expected = (r < R) & (x >= 0)
+    assert np.count_nonzero(expected & certain) > 200
+    assert np.array_equal((img.rgba[..., 3] > 0.5)[certain], expected[certain])

@@ -6,6 +6,7 @@ sources, :class:`~diaphane.Scene` values and drivers."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -111,6 +112,9 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
     p.add_argument("--format", help="input format when the extension does not tell")
     p.add_argument("--dataset", help="dataset / array path inside an HDF5 file or Zarr group")
+    p.add_argument("--level", type=int, default=None, metavar="K",
+                   help="OME-Zarr: resolution level (default: the finest that fits the memory budget)")
+    p.add_argument("--channel", type=int, default=None, metavar="C", help="OME-Zarr, TIFF: the channel to read")
     p.add_argument("--dims", type=_ints(3, "dims"), metavar="X,Y,Z", help="raw: voxels per axis")
     p.add_argument("--dtype", help="raw: voxel type (uint8, uint16, int16, float32, ...)")
     p.add_argument("--byte-order", choices=("little", "big"), help="raw: byte order")
@@ -134,8 +138,19 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--focal-point", type=_floats(3, "focal point"), metavar="X,Y,Z")
     g.add_argument("--view-up", type=_floats(3, "view up"), metavar="X,Y,Z", default=(0.0, 0.0, 1.0))
     g = p.add_argument_group("transfer function")
-    g.add_argument("--preset", default=None, help="colour map: grayscale, viridis, magma, inferno, plasma, "
-                   "cool-warm, bone, hot")
+    g.add_argument("--preset", default=None, metavar="NAME|FILE.json",
+                   help="a modality preset (ct-bone, ct-soft-tissue, ct-lung, ct-angio, ct-skin, ct-mip, mr-default, "
+                   "mr-brain, mr-angio, mr-mip), a transfer function or preset JSON file, or a colour map with "
+                   "--opacity (grayscale, viridis, magma, inferno, plasma, cool-warm, bone, hot); default: chosen "
+                   "from the data's histogram")
+    g.add_argument("--channel-tf", action="append", default=None, metavar="C:SPEC",
+                   help="several channels (an OME-Zarr image with a channel axis): channel C's transfer function, "
+                        "a preset or colour map name, a JSON file, 'off' or 'default'; repeat per channel")
+    g.add_argument("--labels", metavar="FILE",
+                   help="a label volume on the same grid (a segmentation), drawn over the volume in a palette "
+                        "(label 0 transparent)")
+    g.add_argument("--modality", type=str.upper, choices=("CT", "MR", "OTHER"), default=None,
+                   help="what the default transfer function assumes (default: from the file, or a CT heuristic)")
     g.add_argument("--opacity", default="ramp", help="opacity shape: ramp, linear, flat, bands, high")
     g.add_argument("--max-opacity", type=float, default=None, help="peak opacity per voxel step (default 0.15)")
     g.add_argument("--domain", type=_floats(2, "domain"), metavar="LO,HI",
@@ -216,7 +231,7 @@ SERIES_DEMOS = ("time-varying", "blobs")
 
 def _reader_options(args: argparse.Namespace) -> dict:
     options: dict[str, Any] = {}
-    for key in ("dims", "dtype", "spacing", "origin", "byte_order"):
+    for key in ("dims", "dtype", "spacing", "origin", "byte_order", "level", "channel"):
         v = getattr(args, key, None)
         if v is not None:
             options[key] = v
@@ -253,28 +268,79 @@ def load_input(args: argparse.Namespace) -> Any:
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     from ..mesh import is_mesh_path, open_mesh
-    if len(inputs) == 1 and (args.format == "mesh" or (args.format is None and is_mesh_path(inputs[0]))):
+    from ..mesh.series import open_mesh_series
+    if args.format == "mesh" or (args.format is None and is_mesh_path(inputs[0])):
+        if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
+            return open_mesh_series(inputs if len(inputs) > 1 else inputs[0], field=args.field)
         return open_mesh(inputs[0], field=args.field)
     options = _reader_options(args)
     if len(inputs) > 1 or any(ch in inputs[0] for ch in "*?["):
         return open_series(inputs if len(inputs) > 1 else inputs[0], format=args.format, **options)
     src = open_source(inputs[0], format=args.format, **options)
+    if getattr(args, "channel_tf", None):
+        return multichannel_of(src)
+    if getattr(args, "labels", None):
+        return with_labels(src, args.labels)
     if src.n_steps > 1:
         return Series([src], src.path)
     return src
 
 
+def multichannel_of(src: Any):
+    """Every channel of a source as a :class:`~diaphane.MultiChannel` in memory (step 0)."""
+    from ..model.channels import MultiChannel
+    if not hasattr(src, "read_channels"):
+        raise SceneError(f"{src.path}: --channel-tf needs an image with a channel axis (OME-Zarr, TIFF); "
+                         f"this is a {src.format} file")
+    return MultiChannel.from_array(src.read_channels(), 0, src.spacing, src.origin, src.direction,
+                                   name=os.path.basename(src.path.rstrip("/")))
+
+
+def with_labels(src: Any, path: str):
+    """The source's volume and the label volume in ``path`` as one :class:`~diaphane.MultiChannel`."""
+    from ..io import open_volume
+    from ..model.channels import Labels, MultiChannel
+    vol = src.volume(0)
+    lab = open_volume(path)
+    if lab.dims != vol.dims:
+        raise SceneError(f"{path}: the labels have dims {lab.dims}, the volume {vol.dims}; they must share its grid")
+    return MultiChannel([vol, Labels(lab.array, None, vol.spacing, vol.origin, vol.direction, name=lab.name)])
+
+
+def channel_transfer(args: argparse.Namespace, volume: Any):
+    """The :class:`~diaphane.ChannelTransfer` that ``--channel-tf C:SPEC`` options describe."""
+    from ..model.channels import ChannelTransfer
+    from ..model.presets import PRESETS, load_transfer
+    from ..model.transfer import TransferFunction
+    tfs = [TransferFunction.default_for(c) for c in volume.channels]
+    for item in args.channel_tf or []:
+        c, sep, spec = item.partition(":")
+        try:
+            c = int(c)
+        except ValueError:
+            c = -1
+        if not sep or not 0 <= c < len(tfs):
+            raise SceneError(f"--channel-tf {item!r}: give C:SPEC with C in 0..{len(tfs) - 1}")
+        ch = volume.channels[c]
+        if spec == "off":
+            tfs[c] = TransferFunction([(0, 0, 0, 0)], [(0, 0.0)], (0, 1))
+        elif spec == "default":
+            continue
+        elif spec.lower() in PRESETS:
+            tfs[c] = TransferFunction.preset(spec, ch, max_opacity=args.max_opacity)
+        elif spec.lower().endswith(".json"):
+            tfs[c] = load_transfer(spec, ch, args.max_opacity)[0]
+        else:
+            lo, hi = ch.value_range
+            tfs[c] = TransferFunction.preset(spec, (lo, hi if hi > lo else lo + 1), args.opacity,
+                                             0.15 if args.max_opacity is None else args.max_opacity)
+    return ChannelTransfer(tfs)
+
+
 def is_series(source: Any) -> bool:
-    return getattr(source, "n_steps", 1) > 1 and hasattr(source, "value_range") and callable(source.value_range)
+    return getattr(source, "n_steps", 1) > 1 and (hasattr(source, "read_brick") or callable(
+        getattr(source, "value_range", None)))
 
-
-def domain_of(source: Any):
-    """The domain of an input without reading its voxels (value range unknown)."""
-    from ..model.volume import Domain, Volume
-    if isinstance(source, Volume):
-        return Domain(source.dims, source.spacing, source.origin, name=source.name)
-    return Domain(source.dims, source.spacing, source.origin, name=getattr(source, "path", None),
-                  n_steps=getattr(source, "n_steps", 1))
 
 
 # -- the scene ------------------------------------------------------------------
@@ -307,19 +373,36 @@ def build_scene(args: argparse.Namespace, domain):
     driver's: its value range is the whole volume's) gives the fitted camera
     and the transfer function's default domain."""
     from ..model.methods import method_info
+    from ..model.presets import PRESETS, load_transfer
     from ..model.scene import Scene
     from ..model.transfer import TransferFunction
     w, h = args.size
     scene = Scene.load(args.scene) if args.scene else None
     camera = _camera(args, domain, scene.camera if scene is not None else None)
     tf = scene.transfer_function if scene is not None else None
-    if tf is None or args.preset or args.domain or args.max_opacity is not None or args.opacity != "ramp":
-        lo_hi = args.domain or TransferFunction.default_for_range(domain.value_range, domain.name).domain
+    suggested = None
+    modality = getattr(args, "modality", None)
+    if modality is not None:
+        domain = dataclasses.replace(domain, modality=None if modality == "OTHER" else modality)
+    if args.preset and (args.preset.lower() in PRESETS or args.preset.lower().endswith(".json")):
+        if args.preset.lower() in PRESETS:
+            tf, suggested = TransferFunction.preset(args.preset, domain, max_opacity=args.max_opacity), \
+                PRESETS[args.preset.lower()].method
+        else:
+            tf, suggested = load_transfer(args.preset, domain, args.max_opacity)
+        if args.domain:
+            tf = tf.rescaled(args.domain)
+    elif tf is None or args.preset or args.domain or args.max_opacity is not None or args.opacity != "ramp":
         if args.preset or args.max_opacity is not None or args.opacity != "ramp":
+            lo_hi = args.domain or TransferFunction.default_for_range(domain.value_range, domain.name).domain
             tf = TransferFunction.preset(args.preset or "grayscale", lo_hi, args.opacity,
                                          0.15 if args.max_opacity is None else args.max_opacity)
+        elif args.domain:
+            tf = TransferFunction.default(args.domain)
         else:
-            tf = TransferFunction.default(lo_hi)
+            tf = TransferFunction.default_for(domain)
+    if suggested is not None and args.method is None:
+        args.method = suggested
     if scene is None:
         scene = Scene(camera, tf, w, h)
     changes: dict[str, Any] = {"camera": camera, "transfer_function": tf}

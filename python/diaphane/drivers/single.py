@@ -39,7 +39,7 @@ class SingleDriver(Driver):
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, **_: Any) -> None:
         if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
-            source = source.volume(0)  # memory-mapped where the format allows
+            source = source.volume(0)  # memory-mapped where the format allows (a mesh series: the mesh)
         super().__init__(comm, volume_domain(source), telemetry=telemetry)
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
@@ -53,7 +53,7 @@ class SingleDriver(Driver):
     def _wrap(self, arr, t: int) -> Volume:
         if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
             return arr
-        return Volume(arr, self.domain.spacing, self.domain.origin, name=f"step {t}")
+        return Volume(arr, self.domain.spacing, self.domain.origin, self.domain.direction, name=f"step {t}")
 
     def histogram(self, bins: int):
         if not isinstance(self.source, Volume) and not hasattr(self.source, "read_brick"):

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from ..errors import SceneError
+from . import orientation
 from .camera import _vec
 
 #: the most planes a scene may have (the renderer's limit)
@@ -52,16 +51,15 @@ def clip_value(planes: Any) -> tuple[Plane, ...]:
 def clip_arg(volume: Any, planes: tuple[Plane, ...]) -> list[Plane] | None:
     """The planes as the renderer takes them, in the frame its rays are cast in:
     world space, or for a volume with a ``direction`` (its index axes rotated in
-    the world) that volume's index frame ``origin + directionᵀ (p - origin)``."""
+    the world) that volume's index frame ``origin + directionᵀ (p - origin)``
+    (:mod:`.orientation`, where the renderer carries its rays)."""
     if not planes:
         return None
     direction = getattr(volume, "direction", None)
-    if direction is None or np.array_equal(np.asarray(direction, np.float64), np.eye(3)):
+    if orientation.is_identity(direction):
         return list(planes)
-    d = np.asarray(direction, np.float64)
-    o = np.asarray(volume.origin, np.float64)
-    return [(tuple(map(float, o + d.T @ (np.asarray(p) - o))), tuple(map(float, d.T @ np.asarray(n))))
-            for p, n in planes]
+    return [(tuple(map(float, orientation.to_index_frame(p, volume.origin, direction))),
+             tuple(map(float, orientation.vector_to_index_frame(n, direction)))) for p, n in planes]
 
 
 def clip_to_json(planes: tuple[Plane, ...]) -> list:

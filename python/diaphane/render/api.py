@@ -15,8 +15,10 @@ import numpy as np
 
 from ..errors import DataWarning, SceneError
 from ..model.camera import Camera
+from ..model.channels import ChannelTransfer, Labels, MultiChannel, channel_args
 from ..model.clip import clip_arg
 from ..model.image import Image, Partial
+from ..model.orientation import is_identity
 from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
@@ -87,8 +89,15 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
         raise SceneError(f"the ray casters render a diaphane.Volume or Brick, got {type(target).__name__}")
     info = scene.method_info
     from .. import _native
+    chans = channel_args(target, scene.transfer_function)
+    tf = scene.transfer_function
+    if chans is not None:  # the primary's table is not sampled: any one does
+        tf = next((t for t in getattr(tf, "tfs", []) if t is not None), None) or TransferFunction.default((0, 1))
+    elif isinstance(tf, ChannelTransfer):
+        raise SceneError(f"one transfer function per channel ({len(tf.tfs)} given) needs a diaphane.MultiChannel, "
+                         f"got {target!r}")
     out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
-                         scene.transfer_function.native(), rect=rect,
+                         tf.native(), rect=rect, channels=chans,
                          owned=target.owned if isinstance(target, Brick) else None, step=scene.step,
                          method=info["name"], shading=shading_arg(scene.shading) if info["uses_opacity"] else None,
                          early_termination=scene.early_termination,
@@ -96,7 +105,8 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          clip_planes=clip_arg(target, scene.clip_planes),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
-                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         direction=None if is_identity(target.direction) else target.direction)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -126,6 +136,13 @@ def render_scene(volume: Any, scene: Scene, **options: Any) -> Image:
     from ..mesh import Mesh
     if not isinstance(volume, (Volume, Mesh)):
         raise SceneError(f"volume must be a diaphane.Volume or Mesh, got {type(volume).__name__}")
+    if isinstance(volume, MultiChannel):
+        tf = scene.transfer_function
+        tf = ChannelTransfer.default_for(volume) if tf is None else \
+            tf.filled(volume) if isinstance(tf, ChannelTransfer) else tf
+        scene = scene.replace(transfer_function=tf)
+    elif isinstance(volume, Labels) and scene.transfer_function is None:  # labels take their colours
+        scene = scene.replace(transfer_function=TransferFunction.default((0, 1)))
     scene = scene.resolved(_DefaultsOf(volume))
     if isinstance(volume, Volume) and volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) \
             and volume.nan_count:
@@ -148,13 +165,22 @@ class _DefaultsOf:
     def value_range(self):
         return self.volume.value_range
 
+    @property
+    def modality(self):
+        return self.volume.modality
+
+    def histogram(self, bins: int):
+        return self.volume.histogram(bins)
+
 
 def default_transfer_function(volume: Volume) -> TransferFunction:
-    """The default: grayscale semi-transparent ramp over the volume's finite range."""
-    return TransferFunction.default_for_range(volume.value_range, repr(volume))
+    """The default: the data-aware one of :meth:`TransferFunction.default_for`."""
+    return TransferFunction.default_for(volume)
 
 
 def _scene_of(camera, tf, width, height, **settings) -> Scene:
+    if isinstance(tf, (list, tuple)):  # one transfer function per channel
+        tf = ChannelTransfer(tf)
     if camera is not None and not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
     return Scene(camera, tf, width, height, **settings)
@@ -172,7 +198,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     """
     if not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
-    if not isinstance(tf, TransferFunction):
+    if not isinstance(tf, (TransferFunction, ChannelTransfer, list, tuple)):
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                       early_termination=early_termination, crop=crop, crop_space=crop_space,

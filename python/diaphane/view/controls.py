@@ -14,6 +14,7 @@ from typing import Any
 
 from ..errors import SceneError
 from ..model.clip import clip_to_json, clip_value
+from ..model import orientation, presets
 from ..model.colormaps import COLORMAPS
 from ..model.scene import Scene
 from ..model.transfer import OPACITY_SHAPES, TransferFunction
@@ -21,8 +22,9 @@ from ..model.transfer import OPACITY_SHAPES, TransferFunction
 #: the longest side of a frame unless ``serve --max-size`` says otherwise
 MAX_SIZE = 2048
 
-#: readers whose world space is RAS+ (DESIGN §6: +x right, +y anterior, +z superior)
-ANATOMICAL_FORMATS = ("nifti",)
+#: readers whose world space is RAS+ (DESIGN §6: +x right, +y anterior, +z superior;
+#: DICOM's and ITK's LPS converted by the readers)
+ANATOMICAL_FORMATS = ("nifti", "dicom", "metaimage")
 
 #: message types whose change every viewer must see (a preset or a loaded scene
 #: replaces what the editors show)
@@ -50,13 +52,8 @@ def message_tf(msg: dict, current: TransferFunction) -> TransferFunction:
 def preset_names() -> list[str]:
     """The presets the viewer's menu offers: the opacity shapes of
     :meth:`TransferFunction.preset` (with the chosen colour map), then the
-    modality presets where the package has them (:mod:`diaphane.model.presets`)."""
-    names = list(OPACITY_SHAPES)
-    try:
-        from ..model import presets  # type: ignore[attr-defined]
-    except ImportError:
-        return names
-    return names + [n for n in presets.preset_names() if n not in names]
+    modality presets (:mod:`diaphane.model.presets`)."""
+    return list(OPACITY_SHAPES) + [n for n in presets.preset_names() if n not in OPACITY_SHAPES]
 
 
 def preset_tf(name: str, cmap: str | None, current: TransferFunction, domain: Any) -> TransferFunction:
@@ -93,7 +90,8 @@ def apply_more(state, msg: dict, n_steps: int, domain: Any = None):
         return replace(state, scene=s.replace(clip_planes=planes), seq=seq), msg.get("interacting", False)
     if kind == "preset":
         tf = preset_tf(msg["name"], msg.get("colormap"), s.transfer_function, domain)
-        return replace(state, scene=s.replace(transfer_function=tf), seq=seq), False
+        method = getattr(presets.PRESETS.get(msg["name"]), "method", None)  # ct-mip, mr-mip
+        return replace(state, scene=s.replace(transfer_function=tf, method=method or s.method), seq=seq), False
     if kind == "scene":
         return replace(state, scene=loaded_scene(msg["scene"], s, n_steps), seq=seq), False
     return state, False
@@ -120,4 +118,4 @@ def orientation_info(domain: Any, source: Any = None) -> dict:
         fmt = getattr(source.steps[0][0], "format", None)
     anatomical = fmt in ANATOMICAL_FORMATS
     return {"anatomical": anatomical, "direction": rows, "space": "RAS" if anatomical else None,
-            "units": "mm" if anatomical else ""}
+            "units": "mm" if anatomical else "", "axes": orientation.describe(rows) if anatomical else None}
