@@ -12,6 +12,7 @@ import os
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -32,11 +33,12 @@ from diaphane.view.state import domain_info, initial_state  # noqa: E402
 class Served:
     """A server for ``source`` in a thread, and a Chromium page on it."""
 
-    def __init__(self, source, viewport=(1280, 800), size=(256, 256)):
+    def __init__(self, source, viewport=(1280, 800), size=(256, 256), dpr=1, max_size=2048):
         driver = open_driver(SelfComm(), source)
         dom = driver.domain
         hist = driver.histogram(64)
-        self.server = Server(driver, initial_state(dom, size), domain_info(dom, hist, source), port=0, token="tk")
+        state = replace(initial_state(dom, size), max_size=max_size)
+        self.server = Server(driver, state, domain_info(dom, hist, source), port=0, token="tk")
         ready = threading.Event()
         self.thread = threading.Thread(target=lambda: asyncio.run(self.server.run(ready, announce=lambda m: None)),
                                        daemon=True)
@@ -44,7 +46,8 @@ class Served:
         assert ready.wait(10)
         self.pw = sync_api.sync_playwright().start()
         self.browser = self.pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-        self.page = self.browser.new_page(viewport={"width": viewport[0], "height": viewport[1]}, accept_downloads=True)
+        self.page = self.browser.new_page(viewport={"width": viewport[0], "height": viewport[1]}, accept_downloads=True,
+                                          device_scale_factor=dpr)
         self.errors: list[str] = []
         self.page.on("pageerror", lambda e: self.errors.append(str(e)))
         self.page.goto(self.server.url())
@@ -76,6 +79,14 @@ class Served:
                     return f
             self.page.wait_for_timeout(50)
         raise AssertionError(f"no still frame as expected within {timeout} s; last: {self.frames()[-3:]}")
+
+    def click(self, selector: str, pred=lambda f: True, settle: int = 300) -> dict:
+        """Click ``selector`` and wait for the still frame that follows (drawn)."""
+        n = self.count()
+        self.page.click(selector)
+        f = self.wait_frame(pred, since=n)
+        self.page.wait_for_timeout(settle)
+        return f
 
     def stage(self) -> tuple[float, float]:
         b = self.page.locator("#stage").bounding_box()
@@ -135,38 +146,23 @@ def test_a_clip_plane_cuts_away_its_half():
     s = Served(two_materials(), viewport=(1000, 700))
     try:
         page = s.page
-        n = s.count()
-        page.click("#views button[data-view='−y']")       # +x to the right of the screen
-        s.wait_frame(lambda f: f["seq"] >= 1, since=n)
-        page.wait_for_timeout(500)
+        s.click("#views button[data-view='−y']", lambda f: f["seq"] >= 1, settle=500)  # +x to the right of the screen
         before = s.pixels()
         left, right = material_sides(before)
         assert left > 0.1 and right > 0.1, (left, right)
-        n = s.count()
-        page.click("#clip-add")                            # a plane through the centre, facing the view
-        s.wait_frame(lambda f: True, since=n)
-        page.wait_for_timeout(300)
+        s.click("#clip-add")  # a plane through the centre, facing the view
         added = s.pixels()
         assert np.abs(added.astype(int) - before.astype(int)).max() > 30, "adding a plane changes the image"
         assert page.locator("#clip-list .plane").count() == 1
-        n = s.count()
-        page.click("#clip-list .plane button[data-n='x']")  # keep x >= 0: the left material goes
-        s.wait_frame(lambda f: True, since=n)
-        page.wait_for_timeout(300)
+        s.click("#clip-list .plane button[data-n='x']")  # keep x >= 0: the left material goes
         left, right = material_sides(s.pixels())
         assert left < 0.005 and right > 0.1, (left, right)
         planes = s.server.state.scene.clip_planes
         assert len(planes) == 1 and np.allclose(planes[0][1], (1, 0, 0)) and np.allclose(planes[0][0], 0, atol=1e-9)
-        n = s.count()
-        page.click("#clip-list .plane .flip")               # now the right one goes
-        s.wait_frame(lambda f: True, since=n)
-        page.wait_for_timeout(300)
+        s.click("#clip-list .plane .flip")  # now the right one goes
         left, right = material_sides(s.pixels())
         assert left > 0.1 and right < 0.005, (left, right)
-        n = s.count()
-        page.click("#clip-list .plane .remove")
-        s.wait_frame(lambda f: True, since=n)
-        page.wait_for_timeout(300)
+        s.click("#clip-list .plane .remove")
         assert s.server.state.scene.clip_planes == ()
         left, right = material_sides(s.pixels())
         assert left > 0.1 and right > 0.1
@@ -198,7 +194,9 @@ def test_orientation_labels_for_a_nifti_volume(tmp_path):
     nib = pytest.importorskip("nibabel", reason="pip install nibabel to write a NIfTI file")
     arr = diaphane.datasets.ct_phantom(32).array.transpose(2, 1, 0)  # nibabel's (x, y, z)
     path = tmp_path / "head.nii"
-    nib.save(nib.Nifti1Image(np.ascontiguousarray(arr), np.diag([1.5, 1.5, 2.0, 1.0])), str(path))
+    affine = np.diag([-1.5, 1.5, 2.0, 1.0])                       # index x runs toward the patient's left
+    affine[0, 3] = 31 * 1.5
+    nib.save(nib.Nifti1Image(np.ascontiguousarray(arr), affine), str(path))
     s = Served(diaphane.io.open_source(str(path)), viewport=(900, 600))
     try:
         labels = s.page.eval_on_selector_all("#axes text", "ts => ts.map(t => t.textContent)")
@@ -206,6 +204,7 @@ def test_orientation_labels_for_a_nifti_volume(tmp_path):
         buttons = s.page.eval_on_selector_all("#views button", "bs => bs.map(b => b.textContent)")
         assert buttons == list("RLAPSI")
         assert s.page.locator("#scalebar .label").inner_text().endswith(" mm")
+        assert s.page.locator("#volume-name").inner_text().endswith(" · LAS (x flipped)")  # the index axes
         n = s.count()
         s.page.click("#views button[data-view='A']")       # from the front: looking toward posterior
         s.wait_frame(lambda f: f["seq"] >= 1, since=n)
@@ -330,3 +329,95 @@ def test_the_docs_screenshot_on_the_head_ct(tmp_path):
     png = open(out, "rb").read()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(png[16:20], "big") == 900
     assert len(png) > 50_000  # a picture, not an empty page
+
+
+def test_frames_take_the_device_pixel_ratio_up_to_the_server_maximum():
+    s = Served(diaphane.datasets.ct_phantom(32), viewport=(1280, 800), dpr=2, max_size=1200)
+    try:
+        w, h = s.stage()                                    # 950 x 800 CSS pixels: 1900 x 1600 device pixels
+        f = s.wait_frame(lambda f: f["w"] > 512, since=0)
+        assert f["w"] == 1200 and abs(f["h"] - 1200 * h / w) <= 1, f   # the long side capped, aspect kept
+        assert s.server.state.scene.size == (f["w"], f["h"])
+        # the canvas fills the view at its CSS size, whatever its pixel count
+        box = s.page.locator("#view").bounding_box()
+        assert (round(box["width"]), round(box["height"])) == (round(w), round(h))
+        # the scale bar: its length in CSS pixels times the world size of one is its label
+        cam = s.server.state.camera
+        dist = np.linalg.norm(np.subtract(cam.position, cam.focal_point))
+        world_per_css = 2 * dist * np.tan(np.radians(cam.fov) / 2) / h
+        bar = s.page.locator("#scalebar .bar").bounding_box()["width"]
+        label = float(s.page.locator("#scalebar .label").inner_text().split()[0])
+        assert abs(bar * world_per_css - label) <= 0.02 * label, (bar, world_per_css, label)
+    finally:
+        s.close()
+
+
+def test_moving_frames_use_the_interaction_scale(phantom):
+    s = phantom
+    page = s.page
+    full = s.wait_frame(lambda f: f["w"] > 512, since=0)
+    page.evaluate("""() => { const e = document.getElementById('scale'); e.value = 0.5;
+                             e.dispatchEvent(new Event('input')); }""")
+    page.wait_for_timeout(300)
+    n = s.count()
+    box = page.locator("#view").bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(x, y)
+    page.mouse.down()
+    moving = []
+    for i in range(40):                                     # a slow drag: about 2 s of motion
+        page.mouse.move(x + 4 * i, y + i)
+        page.wait_for_timeout(50)
+        moving = [f for f in s.frames() if f["n"] > n and f["level"] == 0]
+        if len(moving) >= 2:
+            break
+    page.mouse.up()
+    assert moving, "frames while moving are coarse"
+    for f in moving:
+        assert (f["w"], f["h"]) == (round(full["w"] * 0.5), round(full["h"] * 0.5)), (f, full)
+    still = s.wait_frame(lambda f: True, since=moving[-1]["n"])   # and the still frame after it is full size
+    assert (still["w"], still["h"]) == (full["w"], full["h"])
+
+
+def test_a_clip_plane_moves_along_its_normal_and_turns_with_the_view():
+    s = Served(two_materials(), viewport=(1000, 700))
+    try:
+        page = s.page
+        s.click("#views button[data-view='−y']", lambda f: f["seq"] >= 1)  # +x to the right of the screen
+        s.click("#clip-add")
+        s.click("#clip-list .plane button[data-n='x']")  # keep x >= 0
+        _, right0 = material_sides(s.pixels())
+        # alt-drag to the right: the plane moves along +x by about the dragged world length
+        box = page.locator("#view").bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        cam = s.server.state.camera
+        dist = np.linalg.norm(np.subtract(cam.position, cam.focal_point))
+        world_per_css = 2 * dist * np.tan(np.radians(cam.fov) / 2) / box["height"]
+        n = s.count()
+        page.keyboard.down("Alt")
+        page.mouse.move(x, y)
+        page.mouse.down()
+        page.mouse.move(x + 60, y, steps=6)
+        page.mouse.up()
+        page.keyboard.up("Alt")
+        s.wait_frame(lambda f: True, since=n)
+        page.wait_for_timeout(300)
+        ((point, normal),) = s.server.state.scene.clip_planes
+        assert np.allclose(normal, (1, 0, 0)) and s.server.state.camera == cam, "a drag on a plane does not turn"
+        assert abs(point[0] - 60 * world_per_css) <= 0.05 * 60 * world_per_css and abs(point[1]) + abs(point[2]) < 1e-9
+        _, right1 = material_sides(s.pixels())
+        assert right1 < 0.9 * right0, (right0, right1)   # less of the kept material is left
+        # "view": the plane turns to face along the view direction, at the same offset from the centre
+        page.locator("#stage").focus()
+        for _ in range(6):
+            page.keyboard.press("ArrowLeft")
+        page.wait_for_timeout(300)
+        s.click("#clip-list .plane button[data-n='view']")
+        cam = s.server.state.camera
+        f = np.subtract(cam.focal_point, cam.position)
+        f /= np.linalg.norm(f)
+        ((point2, normal2),) = s.server.state.scene.clip_planes
+        assert np.allclose(normal2, f, atol=1e-9), (normal2, f)
+        assert np.isclose(np.dot(point2, f), point[0], atol=1e-9)   # the centre is the world origin
+    finally:
+        s.close()

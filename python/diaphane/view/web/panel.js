@@ -22,7 +22,8 @@ export class Panel {
   // -- from the server -----------------------------------------------------------
   setup() {
     const { info } = this.app;
-    $("volume-name").textContent = `${info.name} · ${info.dims.join("×")}`;
+    const axes = info.orientation && info.orientation.axes;  // "RAS", "LPS (x, y flipped)", ...
+    $("volume-name").textContent = `${info.name} · ${info.dims.join("×")}` + (axes ? ` · ${axes}` : "");
     const cm = $("colormap"); cm.innerHTML = "";
     for (const name of Object.keys(info.colormaps)) cm.add(new Option(name, name));
     const me = $("method"); me.innerHTML = "";
