@@ -310,7 +310,18 @@ def test_scene_and_transfer_function_files_round_trip(phantom, tmp_path):
     assert s.server.state.scene.transfer_function == tf
     with page.expect_download() as dl:
         page.click("#tf-save")
-    assert diaphane.TransferFunction.from_dict(json.load(open(dl.value.path()))) == tf
+    assert diaphane.TransferFunction.load(dl.value.path()) == tf   # what `--preset FILE.json` reads
+    # a preset file: the server builds it for the data (a percentile preset needs its histogram)
+    from diaphane.model.presets import Preset
+    preset = Preset("warm-mip", "", "percentile", [(0, 1, 0.5, 0), (100, 1, 1, 1)], [(0, 0), (100, 1)], method="mip")
+    preset.save(tmp_path / "preset.json")
+    n = s.count()
+    with page.expect_file_chooser() as fc:
+        page.click("#tf-load")
+    fc.value.set_files(str(tmp_path / "preset.json"))
+    s.wait_frame(lambda f: True, since=n)
+    assert s.server.state.scene.transfer_function == preset.build(s.server.driver.domain)
+    assert s.server.state.scene.method == "mip"
     os.makedirs(ARTIFACTS, exist_ok=True)
     page.screenshot(path=os.path.join(ARTIFACTS, "viewer-controls.png"))
 

@@ -57,6 +57,20 @@ def test_clip_preset_and_tf_messages_change_the_scene():
             assert new.colormap == "magma" and len(new.scene.transfer_function.opacities) == 11
     with pytest.raises(SceneError, match="unknown preset 'nope'; choose one of ramp"):
         st.apply(protocol.parse(json.dumps({"type": "preset", "name": "nope"})), 1, vol)
+    assert {"ct-bone", "mr-brain"} <= set(preset_names())
+    new, _ = st.apply(protocol.parse(json.dumps({"type": "preset", "name": "ct-mip"})), 1, vol)
+    assert new.scene.method == "mip" and new.scene.transfer_function == diaphane.TransferFunction.preset("ct-mip", vol)
+    # a preset file, built for the data as `--preset FILE.json` builds it
+    from diaphane.model.presets import Preset
+    mine = Preset("mine", "", "percentile", [(0, 1, 0, 0), (100, 0, 0, 1)], [(0, 0), (50, 0), (100, 0.5)],
+                  method="mip")
+    new, _ = st.apply(protocol.parse(json.dumps({"type": "preset", "file": mine.to_dict()})), 1, vol)
+    assert new.scene.transfer_function == mine.build(vol) and new.scene.method == "mip"
+    with pytest.raises(SceneError, match="preset file: missing field 'units'"):
+        st.apply(protocol.parse(json.dumps({"type": "preset", "file": {"diaphane_preset": 1, "name": "x"}})), 1, vol)
+    for both in ({}, {"name": "ramp", "file": mine.to_dict()}):
+        with pytest.raises(protocol.ProtocolError, match="give a name or a file"):
+            protocol.parse(json.dumps({"type": "preset", **both}))
     colors = [[-1, 1, 0, 0], [0.5, 0, 1, 0], [2, 0, 0, 1]]
     new, _ = st.apply(protocol.parse(json.dumps({"type": "tf", "colors": colors, "opacities": [[-1, 0], [2, 0.4]],
                                                  "domain": [-1, 2], "name": "mine"})), 1)
@@ -116,7 +130,7 @@ async def recv_until(ws, pred, timeout=30.0):
             return got
 
 
-def test_export_snapshot_and_the_state_echo(running):
+def test_export_snapshot_and_the_state_echo(running, tmp_path):
     async def body():
         a = await websockets.connect(running.url, max_size=None)
         b = await websockets.connect(running.url, max_size=None)
@@ -143,7 +157,8 @@ def test_export_snapshot_and_the_state_echo(running):
     st = running.server.state
     loaded = diaphane.Scene.from_dict(scene["data"])
     assert loaded.camera == initial_state(running.volume, (96, 64)).camera and loaded.size == (96, 64)
-    assert diaphane.TransferFunction.from_dict(tf["data"]) == loaded.transfer_function
+    (tmp_path / "tf.json").write_text(json.dumps(tf["data"]))   # the file the command line reads
+    assert diaphane.TransferFunction.load(tmp_path / "tf.json") == loaded.transfer_function
     assert (snap["full_w"], snap["full_h"], snap["codec"], snap["pieces"]) == (160, 120, "png", 1)
     ref = diaphane.render(running.volume, scene=loaded.replace(width=160, height=120))
     # the PNG encoder is deterministic: the same bytes are the same pixels

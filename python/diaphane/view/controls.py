@@ -81,7 +81,8 @@ def loaded_scene(data: Any, current: Scene, n_steps: int) -> Scene:
 
 
 def apply_more(state, msg: dict, n_steps: int, domain: Any = None):
-    """The state after a ``clip``, ``preset`` or ``scene`` message (others change nothing)."""
+    """The state after a ``clip``, ``preset`` (a name or a preset file) or ``scene``
+    message (others change nothing)."""
     kind = msg["type"]
     seq = msg.get("seq", state.seq)
     s = state.scene
@@ -89,12 +90,24 @@ def apply_more(state, msg: dict, n_steps: int, domain: Any = None):
         planes = clip_value([(p[:3], p[3:]) for p in msg["planes"]])
         return replace(state, scene=s.replace(clip_planes=planes), seq=seq), msg.get("interacting", False)
     if kind == "preset":
-        tf = preset_tf(msg["name"], msg.get("colormap"), s.transfer_function, domain)
-        method = getattr(presets.PRESETS.get(msg["name"]), "method", None)  # ct-mip, mr-mip
+        if "file" in msg:  # a preset file's object, built for the data as --preset FILE.json builds it
+            preset = presets.Preset.from_dict(msg["file"], "preset file")
+            tf, method = preset.build(domain), preset.method
+        else:
+            tf = preset_tf(msg["name"], msg.get("colormap"), s.transfer_function, domain)
+            method = getattr(presets.PRESETS.get(msg["name"]), "method", None)  # ct-mip, mr-mip
         return replace(state, scene=s.replace(transfer_function=tf, method=method or s.method), seq=seq), False
     if kind == "scene":
         return replace(state, scene=loaded_scene(msg["scene"], s, n_steps), seq=seq), False
     return state, False
+
+
+def exported(scene: Scene, what: str) -> dict:
+    """The object of a scene or transfer-function file of ``scene``, as the
+    command line reads it (``--scene``, ``--preset FILE.json``)."""
+    if what == "scene":
+        return scene.to_dict()
+    return {"diaphane_transfer_function": presets.FORMAT_VERSION, **scene.transfer_function.to_dict()}
 
 
 def state_extras(state) -> dict:

@@ -141,7 +141,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "play": {"seq": (SEQ, False), "playing": (_boolean, True), "fps": (_number(0.1, 120), False),
              "loop": (_boolean, False)},
     "clip": {"seq": (SEQ, False), "planes": (_planes, True), "interacting": (_boolean, False)},
-    "preset": {"seq": (SEQ, False), "name": (_string(40), True), "colormap": (_string(40), False)},
+    "preset": {"seq": (SEQ, False), "name": (_string(40), False), "colormap": (_string(40), False),
+               "file": (_object, False)},
     "scene": {"seq": (SEQ, False), "scene": (_object, True)},
     "export": {"seq": (SEQ, False), "what": (_choice("scene", "transfer_function"), True)},
     "snapshot": {"seq": (SEQ, False), "width": (SIDE, True), "height": (SIDE, True)},
@@ -179,6 +180,8 @@ def parse(raw: str | bytes) -> dict:
         raise ProtocolError("tf.domain needs low < high")
     if kind == "tf" and "colormap" not in out and "colors" not in out:
         raise ProtocolError("tf: give colormap or colors")
+    if kind == "preset" and ("name" in out) == ("file" in out):
+        raise ProtocolError("preset: give a name or a file")
     return out
 
 

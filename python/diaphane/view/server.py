@@ -32,7 +32,7 @@ from ..drivers.base import Frame
 from ..errors import DiaphaneError, SceneError
 from ..model.methods import method_names
 from . import protocol
-from .controls import ECHOED
+from .controls import ECHOED, exported
 from .frames import FrameTag, ViewerSource, encode_piece
 from .state import ViewState, domain_info, initial_state
 
@@ -268,7 +268,7 @@ class Server:
             if msg["type"] == "export":
                 with self.lock:
                     scene = self.state.scene
-                data = scene.to_dict() if msg["what"] == "scene" else scene.transfer_function.to_dict()
+                data = exported(scene, msg["what"])
                 await ws.send_str(json.dumps({"type": "export", "what": msg["what"], "data": data}))
                 return
             if msg["type"] == "snapshot":

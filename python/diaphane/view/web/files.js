@@ -34,9 +34,11 @@ export function pickJSON(input) {
   });
 }
 
-// What a file holds: "scene" (a diaphane scene file), "transfer_function", or null.
+// What a file holds: "scene" (a diaphane scene file), "preset" (a preset file,
+// built for the data by the server), "transfer_function", or null.
 export function kindOf(obj) {
   if (obj && typeof obj === "object" && "diaphane_scene" in obj) return "scene";
+  if (obj && typeof obj === "object" && "diaphane_preset" in obj) return "preset";
   if (obj && typeof obj === "object" && Array.isArray(obj.colors) && Array.isArray(obj.opacities)) return "transfer_function";
   return null;
 }

@@ -118,6 +118,7 @@ export class Panel {
     try { obj = await pickJSON($("file")); } catch (e) { this.app.showMessage(e.message); return; }
     const kind = kindOf(obj);
     if (kind === "scene" && expect === "scene") this.app.send({ type: "scene", scene: obj });
+    else if (kind === "preset" && expect === "transfer_function") this.app.send({ type: "preset", file: obj });
     else if (kind === "transfer_function" && expect === "transfer_function") {
       const lo = obj.domain ? obj.domain[0] : Math.min(...obj.colors.map((p) => p[0]), ...obj.opacities.map((p) => p[0]));
       const hi = obj.domain ? obj.domain[1] : Math.max(...obj.colors.map((p) => p[0]), ...obj.opacities.map((p) => p[0]));
