@@ -167,10 +167,10 @@ def test_export_snapshot_and_the_state_echo(running, tmp_path):
     assert not stray
 
 
-def test_serve_caps_frames_at_its_max_size():
+def test_serve_caps_frames_at_its_max_size_and_takes_clip_planes():
     import subprocess
     p = subprocess.Popen([sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb", "--demo-size", "24",
-                          "--port", "0", "--max-size", "300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          "--port", "0", "--max-size", "300", "--clip", "0,0,0.1,0,0,-1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     try:
         url = p.stdout.readline().split()[-1]
@@ -185,6 +185,7 @@ def test_serve_caps_frames_at_its_max_size():
             return info, f
         info, f = asyncio.run(body())
         assert info["state"]["max_size"] == 300 and (f["full_w"], f["full_h"]) == (300, 150)
+        assert info["state"]["clip_planes"] == [[[0.0, 0.0, 0.1], [0.0, 0.0, -1.0]]]   # serve --clip
     finally:
         p.terminate()
         p.wait(10)
