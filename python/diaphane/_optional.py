@@ -55,6 +55,8 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("mpi4py", "mpi4py", "mpi", "running under mpiexec"),
     Optional("aiohttp", "aiohttp", "serve", "serving the browser viewer"),
     Optional("simplejpeg", "simplejpeg", "serve", "sending JPEG frames to the viewer"),
+    Optional("lz4", "lz4", "serve", "lz4 compression of frames and compositing messages"),
+    Optional("zstandard", "zstandard", "serve", "zstd compression of frames and compositing messages"),
     Optional("imageio_ffmpeg", "imageio-ffmpeg", "video", "writing video files"),
 )}
 
@@ -63,7 +65,8 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
 EXTRAS: dict[str, str] = {
     "io": "readers for HDF5, Zarr, NIfTI, NRRD and DICOM",
     "mpi": "mpi4py and the MPICH wheel, which puts mpiexec next to the interpreter",
-    "serve": "the browser viewer's server (aiohttp) and its JPEG encoder (simplejpeg)",
+    "serve": "the browser viewer's server and relay (aiohttp), its JPEG encoder (simplejpeg) and the lz4 and "
+             "zstd compressors (lz4, zstandard)",
     "video": "animate to .mp4 and other video files (imageio-ffmpeg, which ships ffmpeg)",
 }
 

@@ -1,5 +1,5 @@
 //! Image kernels for Python: partial images to numpy, the projections' colour
-//! map, 8-bit conversion, PNG, blending of rectangles, run-length coding, and
+//! map, 8-bit conversion, PNG (both ways), byte shuffling, blending of rectangles, run-length coding, and
 //! the screen rectangle of a box.
 
 use numpy::{IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyReadwriteArray3,
@@ -109,6 +109,28 @@ pub(crate) fn encode_png<'py>(py: Python<'py>, pixels: PyReadonlyArray3<'py, u8>
         .detach(|| dimage::encode_png(s, shape[1] as u32, shape[0] as u32, shape[2] as u8, fast))
         .map_err(to_py)?;
     Ok(pyo3::types::PyBytes::new(py, &data))
+}
+
+/// Decode an 8-bit PNG to an H×W×C uint8 array (checksums verified).
+#[pyfunction]
+pub(crate) fn decode_png<'py>(py: Python<'py>, data: &[u8]) -> PyResult<Bound<'py, PyAny>> {
+    let (px, w, h, c) = py.detach(|| dimage::decode_png(data)).map_err(to_py)?;
+    Ok(px.into_pyarray(py).reshape([h as usize, w as usize, c as usize])?.into_any())
+}
+
+/// Byte-shuffle `src` (elements of `elem` bytes) into `dst`, or undo it (`inverse`).
+#[pyfunction]
+pub(crate) fn byte_shuffle(
+    py: Python<'_>,
+    src: numpy::PyReadonlyArray1<'_, u8>,
+    elem: usize,
+    mut dst: numpy::PyReadwriteArray1<'_, u8>,
+    inverse: bool,
+) -> PyResult<()> {
+    let s = src.as_slice().map_err(|_| ShapeError::new_err("shuffle input must be contiguous"))?;
+    let d = dst.as_slice_mut().map_err(|_| ShapeError::new_err("shuffle output must be contiguous"))?;
+    py.detach(|| if inverse { dimage::shuffle::unshuffle(s, elem, d) } else { dimage::shuffle::shuffle(s, elem, d) })
+        .map_err(to_py)
 }
 
 /// `over` of premultiplied RGBA `src` (covering `src_rect`) into `dst` (covering

@@ -43,6 +43,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(images::to_rgb8, m)?)?;
     m.add_function(wrap_pyfunction!(images::to_rgba8, m)?)?;
     m.add_function(wrap_pyfunction!(images::encode_png, m)?)?;
+    m.add_function(wrap_pyfunction!(images::decode_png, m)?)?;
+    m.add_function(wrap_pyfunction!(images::byte_shuffle, m)?)?;
     m.add_function(wrap_pyfunction!(images::blend_color, m)?)?;
     m.add_function(wrap_pyfunction!(images::blend_scalar, m)?)?;
     m.add_function(wrap_pyfunction!(images::runs_of, m)?)?;

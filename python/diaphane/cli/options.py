@@ -165,6 +165,10 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    help="serial, direct-send, binary-swap, radix-k, tree or auto (default)")
     g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
     g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
+    g.add_argument("--wire-codec", default="none", metavar="CODEC",
+                   help="sort-last: how partial images travel while compositing: none (float32), lz4 or zstd "
+                        "(byte-shuffled float32, bit-exact), f16, f16+lz4, f16+zstd (float16 colour: lossy, "
+                        "bounded; docs/transport.md)")
     g.add_argument("--ranks", type=_positive_int, default=1,
                    help="without mpiexec: run this many ranks as threads of one process")
     g.add_argument("--scheme", choices=("simple", "preassign", "pipelined"), default="pipelined",
@@ -357,7 +361,7 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
     elif kind == "sort-last":
         opts = dict(split=args.split, strategy=args.composite, renderer=backend, gpu_budget=budget,
                     options={"k": args.radix_k} if args.radix_k else None,
-                    in_flight=args.frames_in_flight or 1)
+                    in_flight=args.frames_in_flight or 1, wire_codec=getattr(args, "wire_codec", None))
     elif kind == "sort-first":
         opts = dict(render_tile=args.tile, renderer=backend if comm.rank else None,
                     scheme=args.scheme, frames_in_flight=args.frames_in_flight or 2, division=args.mode,

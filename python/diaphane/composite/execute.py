@@ -4,7 +4,8 @@ Receives are posted before anything is sent and blended as they arrive (the
 Rust blend kernels release the GIL, so the transport keeps moving): a piece is
 merged as soon as its span is adjacent to what the rank already holds, in front
 or behind, and pieces that arrive early wait for the gap to fill.  Pixels
-travel in the wire format of :mod:`diaphane.transport.wire`.
+travel in the wire format of :mod:`diaphane.transport.wire`, through the wire
+codec ``codec`` (``--wire-codec``: none, or shuffled lz4/zstd, or float16).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ class OrderedMerge:
         return (self.lo, self.hi)
 
 
-def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None) -> Partial | None:
+def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
+            codec: str | None = None) -> Partial | None:
     """Run this rank's part of ``plan`` starting from its rendered ``partial``;
     returns its piece of the final image (None where it holds none)."""
     scratch = scratch or Scratch()
@@ -75,7 +77,8 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None) 
         for i, t in enumerate(outgoing):
             if cur is None:
                 raise ParallelError(f"rank {me}: plan {plan.strategy} sends from an empty image")
-            msg = encode(cur, t.rect, t.span, scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)))
+            msg = encode(cur, t.rect, t.span, scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)),
+                         codec, scratch)
             send_reqs.append(comm.isend(msg, t.dst, tag))
         keep = rnd.keep.get(me, EMPTY)
         if is_empty(keep):
@@ -115,7 +118,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None) 
 
 
 def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
-           scratch: Scratch | None = None) -> Partial | None:
+           scratch: Scratch | None = None, codec: str | None = None) -> Partial | None:
     """Collect every rank's piece on ``root`` into a full-frame partial (None elsewhere)."""
     scratch = scratch or Scratch()
     kind = "color" if method == "composite" else "scalar"
@@ -141,7 +144,8 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
         return out
     if piece is not None:
         rect = tuple(piece.rect)
-        msg = encode(piece, rect, (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)))
+        msg = encode(piece, rect, (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)),
+                     codec, scratch)
         comm.waitall([comm.isend(msg, root, TAG_GATHER)])
     return None
 

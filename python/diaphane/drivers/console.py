@@ -21,6 +21,11 @@ The console lives as long as its driver: the balancer's estimate, the cost
 per row of the last frame and the buffers carry over from frame to frame (and
 from one call to the next, e.g. across the frames of an interactive session).
 
+When the run encodes its frames (a viewer, ``animate``), each worker
+compresses the strip or tile it rendered and the console collects the pieces
+as they are: the frame leaves rank 0 as the workers' pieces, drawn at their
+offsets, and rank 0 never touches a pixel.
+
 A worker answers its subtasks in the order it got them, so the console knows
 what the next answer of each worker is and posts one receive per worker with
 a buffer of that size.  A worker that stops answering (``worker_timeout``
@@ -45,11 +50,13 @@ from ..model.image import Image, Partial
 from ..model.scene import Scene
 from ..render import finish
 from ..transport.wire import Scratch, decode, max_message_bytes
-from .base import STOP
+from .base import STOP, Piece
 
 TAG_CONTROL, TAG_RESULT = 11, 12
 CONTROL_BYTES = 1 << 20
-PREFIX = 4  # float64: frame, task, seconds, samples
+PREFIX = 5  # float64: frame, task, seconds, samples, encode seconds
+#: the tag of a frame whose subtasks come back as pixels (not encoded on the workers)
+NOT_ENCODED = "not-encoded"
 
 SCHEMES = {
     "simple": {"depth": 1, "pipelined": False},
@@ -57,6 +64,13 @@ SCHEMES = {
     "pipelined": {"depth": 2, "pipelined": True},
 }
 MODES = ("strips", "tiles")
+
+
+def answer_bytes(rect) -> int:
+    """Bound of a worker's answer for ``rect``: its pixels on the wire, or an
+    encoded piece (8-bit RGB through any codec of the table stays below it)."""
+    npix = (rect[2] - rect[0]) * (rect[3] - rect[1])
+    return max(max_message_bytes(rect, "color"), 4 * npix + (1 << 16))
 
 
 def control(comm, dest: int, msg: dict) -> Any:
@@ -82,6 +96,9 @@ class _Frame:
     nbytes: dict[int, int] = field(default_factory=dict)    # worker -> bytes of its answers
     strips: list | None = None
     finished: float | None = None
+    #: the workers' encoded pieces (task -> Piece) when the frame is encoded on them
+    pieces: dict[int, Any] | None = None
+    enc: dict[int, float] = field(default_factory=dict)     # worker -> encode seconds
 
     @property
     def complete(self) -> bool:
@@ -134,11 +151,14 @@ class Console:
         self.t_start = time.perf_counter()
 
     # -- subtasks -------------------------------------------------------------------
-    def _open(self, fid: int, scene: Scene, tag: Any, ahead: list, queues: dict, shared: deque) -> _Frame:
+    def _open(self, fid: int, scene: Scene, tag: Any, ahead: list, queues: dict, shared: deque,
+              encoded: bool = False) -> _Frame:
         w, h = scene.size
-        fr = _Frame(fid, scene, tag, empty_partial(scene.method, (w, h)), time.perf_counter())
+        fr = _Frame(fid, scene, tag, None if encoded else empty_partial(scene.method, (w, h)), time.perf_counter(),
+                    pieces={} if encoded else None)
         for wk in sorted(self.alive):
-            control(self.comm, wk, {"op": "frame", "id": fid, "scene": scene, "ahead": ahead})
+            control(self.comm, wk, {"op": "frame", "id": fid, "scene": scene, "ahead": ahead,
+                                    "tag": tag if encoded else NOT_ENCODED})
         if self.mode == "strips":
             if self.balance:
                 cost = self._row_cost if self._row_cost is not None and self._row_cost.size == h else None
@@ -166,13 +186,15 @@ class Console:
     def _fastest_alive(self) -> int:
         return max(self.alive, key=lambda wk: self.balancer.p[self.index[wk]])
 
-    def run(self, next_frame: Callable[[bool], Any], deliver: Callable[[int, Scene, Any, Image, dict], Any]) -> None:
+    def run(self, next_frame: Callable[[bool], Any], deliver: Callable[[int, Scene, Any, Any, dict], Any],
+            encoded: bool = False) -> None:
         """Render frames until ``next_frame(idle)`` answers :data:`STOP`.
 
         ``next_frame(idle)`` gives ``(frame id, scene, tag, upcoming time steps)``
         (the workers read those ahead), or None when there
         is nothing new (``idle``: no frame is in flight, so it may wait a
-        little); ``deliver(id, scene, tag, image, record)`` gets the frames in order.
+        little); ``deliver(id, scene, tag, image, record)`` gets the frames in order
+        (with ``encoded``, the list of the workers' encoded pieces instead of the image).
         """
         comm = self.comm
         queues: dict[int, deque] = {wk: deque() for wk in self.workers}
@@ -190,7 +212,7 @@ class Console:
                     stopping = True
                 elif nxt is not None:
                     fid, scene, tag, ahead = nxt
-                    frames[fid] = self._open(fid, scene, tag, ahead, queues, shared)
+                    frames[fid] = self._open(fid, scene, tag, ahead, queues, shared, encoded)
                     order.append(fid)
                 if nxt is None or nxt is STOP:
                     break
@@ -200,7 +222,7 @@ class Console:
             for wk in self.alive:
                 if outstanding[wk] and wk not in reqs:
                     fid, t = outstanding[wk][0]
-                    size = PREFIX * 8 + max_message_bytes(frames[fid].tasks[t], "color")
+                    size = PREFIX * 8 + answer_bytes(frames[fid].tasks[t])
                     reqs[wk] = comm.irecv(self.scratch.get(("res", wk), size), wk, TAG_RESULT)
             live = [wk for wk in sorted(self.alive) if wk in reqs]
             got = comm.waitany([reqs[wk] for wk in live], timeout=0.5) if live else None
@@ -220,9 +242,12 @@ class Console:
             self._receive(wk, self.scratch.get(("res", wk), nbytes), outstanding, frames, now)
             while order and frames[order[0]].complete:
                 fr = frames.pop(order.popleft())
-                img = finish(fr.image, fr.scene.transfer_function)
                 record = self._record(fr)
-                img.stats["sort_first"] = record
+                if fr.pieces is not None:
+                    img = [fr.pieces[t] for t in sorted(fr.pieces)]
+                else:
+                    img = finish(fr.image, fr.scene.transfer_function)
+                    img.stats["sort_first"] = record
                 deliver(fr.id, fr.scene, fr.tag, img, record)
 
     def _assign(self, frames, queues, shared, outstanding, last_heard) -> None:
@@ -242,15 +267,19 @@ class Console:
                 outstanding[wk].append((fid, t))
 
     def _receive(self, wk: int, data: np.ndarray, outstanding, frames, now: float) -> None:
-        fid, t, secs, samples = data[:PREFIX * 8].view(np.float64)
+        fid, t, secs, samples, enc_s = data[:PREFIX * 8].view(np.float64)
         fid, t = int(fid), int(t)
         if (fid, t) in outstanding[wk]:
             outstanding[wk].remove((fid, t))
         fr = frames.get(fid)
         if fr is None or t in fr.done:
             return  # a late answer for a subtask done elsewhere
-        piece, _ = decode(data[PREFIX * 8:], fr.scene.method, fr.image.size, self.scratch, ("dec", wk))
-        blend_into(fr.image, piece, src_in_front=True)
+        if fr.pieces is not None:
+            fr.pieces[t] = Piece(tuple(fr.tasks[t]), data[PREFIX * 8:].tobytes(), float(enc_s))
+            fr.enc[wk] = fr.enc.get(wk, 0.0) + float(enc_s)
+        else:
+            piece, _ = decode(data[PREFIX * 8:], fr.scene.method, fr.image.size, self.scratch, ("dec", wk))
+            blend_into(fr.image, piece, src_in_front=True)
         fr.done.add(t)
         fr.work[wk] = fr.work.get(wk, 0.0) + samples
         fr.secs[wk] = fr.secs.get(wk, 0.0) + secs
@@ -294,6 +323,7 @@ class Console:
             "share_pixels": {wk: fr.pixels.get(wk, 0) / total_px for wk in self.workers},
             "share_work": {wk: fr.work.get(wk, 0.0) / total_work for wk in self.workers},
             "seconds": {wk: fr.secs.get(wk, 0.0) for wk in self.workers},
+            "encode": {wk: fr.enc.get(wk, 0.0) for wk in self.workers},
             "samples": {wk: fr.work.get(wk, 0.0) for wk in self.workers},
             "bytes": {wk: fr.nbytes.get(wk, 0) for wk in self.workers},
             "estimate": {wk: float(self.balancer.p[self.index[wk]]) for wk in self.workers},

@@ -15,7 +15,8 @@ the pipeline back instead of piling frames up.  Each answer carries the time
 steps the group will render next, which every rank of the group reads ahead
 within its memory budget (:class:`~.steps.StepData`).  With ``encode``, the
 ranks owning the pieces of a frame compress them (in parallel) before they
-travel.
+travel: every rank of a group that owns a piece of the frame (a sort-last
+band, a sort-first strip) compresses it, and the leader forwards the pieces.
 """
 
 from __future__ import annotations
@@ -158,9 +159,11 @@ class GroupsDriver(Driver):
             service.start()
         try:
             sender = _Sender(self, local, encode) if self.leader else None
+            # the inner driver's tags are (index, id, the source's tag): its ranks encode with the latter
+            inner_encode = None if encode is None else (lambda img, scene, tag: encode(img, scene, tag[2]))
             try:
                 self.inner.follow(_FeedSource(self) if self.leader else None,
-                                  sender.put if sender is not None else None)
+                                  sender.put if sender is not None else None, encode=inner_encode)
             finally:
                 if sender is not None:
                     sender.finish()
@@ -186,8 +189,8 @@ class GroupsDriver(Driver):
 
 
 class _Sender(threading.Thread):
-    """A group leader's thread: encodes its finished frames (whole, when the run
-    encodes) and sends them to rank 0 while the group renders the next one."""
+    """A group leader's thread: sends its group's finished frames (the pieces its
+    ranks encoded) to rank 0 while the group renders the next one."""
 
     def __init__(self, driver: GroupsDriver, local: queue.Queue, encode) -> None:
         super().__init__(name="groups-send", daemon=True)

@@ -24,10 +24,11 @@ from ..model.camera import Camera
 from ..model.image import Image
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
-from ..render import render_scene_partial, resolve_renderer
+from ..render import finish, render_scene_partial, resolve_renderer
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
-from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
+from .console import CONTROL_BYTES, MODES, NOT_ENCODED as _NOT_ENCODED, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT
+from .console import Console
 from .steps import StepData
 
 __all__ = ["Console", "MODES", "SCHEMES", "SortFirstDriver", "orbit", "render_sort_first"]
@@ -62,6 +63,8 @@ class Worker:
         self.slowdown, self.threads, self.tile = slowdown, threads, tile
         self.die_after, self.sleep_per_sample, self.renderer = die_after, sleep_per_sample, renderer
         self.scenes: dict[int, Scene] = {}
+        self.tags: dict[int, Any] = {}
+        self.encode = None
         self.buf = np.empty(CONTROL_BYTES, np.uint8)
         self.scratch = Scratch()
         self.sends: deque = deque()
@@ -69,8 +72,11 @@ class Worker:
         self.dead = False
         self.stopped = False
 
-    def serve(self) -> dict:
-        """Answer the console until it pauses or stops the run; returns the statistics."""
+    def serve(self, encode=None) -> dict:
+        """Answer the console until it pauses or stops the run; returns the statistics.
+        With ``encode``, the subtasks of frames the console marks as encoded go back
+        as compressed 8-bit pieces (this worker compresses its strip), not as pixels."""
+        self.encode = encode
         comm = self.comm
         while not self.dead and not self.stopped:
             t0 = time.perf_counter()
@@ -80,9 +86,11 @@ class Worker:
             op = msg["op"]
             if op == "frame":
                 self.scenes[msg["id"]] = msg["scene"]
+                self.tags[msg["id"]] = msg.get("tag", _NOT_ENCODED)
                 self.plan([msg["scene"].time_step] + list(msg["ahead"]))
                 for old in [f for f in self.scenes if f < msg["id"] - 64]:
                     del self.scenes[old]
+                    self.tags.pop(old, None)
             elif op == "task":
                 if self.die_after is not None and self.stats["tasks"] >= self.die_after:
                     # stop answering, as a hung or lost worker would (test hook)
@@ -96,7 +104,9 @@ class Worker:
                 for s in self.sends:
                     s.wait()
                 payload = np.frombuffer(pickle.dumps(self.stats), np.uint8)
-                head = np.array([-1.0, -1.0, 0.0, 0.0], np.float64).view(np.uint8)
+                head = np.zeros(PREFIX, np.float64)
+                head[:2] = -1.0
+                head = head.view(np.uint8)
                 comm.isend(np.concatenate([head, payload]), 0, TAG_RESULT).wait()
                 self.stopped = True
             else:
@@ -124,10 +134,22 @@ class Worker:
             self.sends.popleft().wait()
         slot = self.stats["tasks"] % 2
         rect = tuple(part.rect)
-        out = self.scratch.get(("result", slot), PREFIX * 8 + max_message_bytes(rect, part.kind))
-        out[:PREFIX * 8].view(np.float64)[:] = (msg["frame"], msg["task"], secs, samples)
-        encode_piece(part, rect, (msg["frame"], msg["task"]), out[PREFIX * 8:])
-        n_body = encoded_size(out[PREFIX * 8:])
+        tag = self.tags.get(msg["frame"], _NOT_ENCODED)
+        enc_s = 0.0
+        if tag is not _NOT_ENCODED and self.encode is not None:
+            # the worker compresses its own strip: the console only forwards the bytes
+            t2 = time.perf_counter()
+            data = self.encode(finish(part, scene.transfer_function), scene, tag)
+            enc_s = time.perf_counter() - t2
+            self.stats["encode"] = self.stats.get("encode", 0.0) + enc_s
+            out = self.scratch.get(("result", slot), PREFIX * 8 + len(data))
+            out[PREFIX * 8:] = np.frombuffer(data, np.uint8)
+            n_body = len(data)
+        else:
+            out = self.scratch.get(("result", slot), PREFIX * 8 + max_message_bytes(rect, part.kind))
+            encode_piece(part, rect, (msg["frame"], msg["task"]), out[PREFIX * 8:])
+            n_body = encoded_size(out[PREFIX * 8:])
+        out[:PREFIX * 8].view(np.float64)[:] = (msg["frame"], msg["task"], secs, samples, enc_s)
         self.sends.append(self.comm.isend(out[:PREFIX * 8 + n_body], 0, TAG_RESULT))
 
 
@@ -199,7 +221,7 @@ class SortFirstDriver(Driver):
             return self._alone.run(source, lambda fr: self.emit(fr, deliver), encode=encode, follow=follow)
         if self.worker is not None:
             if not self.worker.dead:
-                self.worker.serve()
+                self.worker.serve(encode)
             return None
 
         def next_frame(idle: bool):
@@ -209,27 +231,23 @@ class SortFirstDriver(Driver):
             return self.next_id(), self.resolve(s), source.tag(s), ahead_of(source)
 
         def done(fid, scene, tag, img, rec):
-            self.emit(self._frame(fid, scene, tag, img, rec, encode), deliver)
+            self.emit(self._frame(fid, scene, tag, img, rec), deliver)
 
-        self.console.run(next_frame, done)
+        self.console.run(next_frame, done, encoded=encode is not None)
         self.console.pause()
 
-    def _frame(self, fid, scene, tag, img: Image, rec: dict, encode) -> Frame:
-        pieces = None
-        enc_s = 0.0
-        if encode is not None:
-            t0 = time.perf_counter()
-            data = encode(img, scene, tag)
-            enc_s = time.perf_counter() - t0
-            pieces = [Piece((0, 0, scene.width, scene.height), data, enc_s)]
+    def _frame(self, fid, scene, tag, img: Image | list[Piece], rec: dict) -> Frame:
+        pieces = img if isinstance(img, list) else None
+        img = None if pieces is not None else img
         workers = self.console.workers
         shares = [rec["share_pixels"][w] for w in workers]
         base = {"frame": fid, "mode": self.mode, "ranks": self.comm.size, "time_step": scene.time_step,
                 "shares": shares, "composite": 0.0, "gather": 0.0}
-        records = [dict(base, rank=0, render=0.0, encode=enc_s, samples=0, bytes_sent=0,
+        records = [dict(base, rank=0, render=0.0, encode=0.0, samples=0, bytes_sent=0,
                         response=rec["response"], scheme=self.console.scheme, work_division=self.console.mode)]
         for w in workers:
-            records.append(dict(base, rank=w, render=rec["seconds"][w], encode=0.0, samples=int(rec["samples"][w]),
+            records.append(dict(base, rank=w, render=rec["seconds"][w], encode=rec["encode"][w],
+                                samples=int(rec["samples"][w]),
                                 bytes_sent=rec["bytes"][w], share=rec["share_pixels"][w], estimate=rec["estimate"][w]))
         self.records.append(records[0])
         return Frame(fid, scene, image=img, pieces=pieces, records=records, tag=tag)

@@ -41,6 +41,7 @@ from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..transport.wire import wire_codec as wire_codec_of
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .steps import StepData
 
@@ -105,6 +106,8 @@ class SortLastDriver(Driver):
     in_flight : 2 renders frame k+1 while frame k is composited
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
+    wire_codec : how partial images travel while compositing
+        (:data:`~diaphane.transport.wire.WIRE_CODECS`: none, lz4, zstd, f16, ...)
     t : the first time step (a one-step file is read when the driver opens)
     """
 
@@ -115,7 +118,7 @@ class SortLastDriver(Driver):
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None) -> None:
+                 value_range: tuple[float, float] | None = None, wire_codec: str | None = None) -> None:
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
         if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
@@ -125,6 +128,7 @@ class SortLastDriver(Driver):
         self.gpu_budget, self.threads = gpu_budget, threads
         self.strategy, self.options = strategy, dict(options or {})
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
+        self.wire_codec = wire_codec_of(wire_codec).name
         self.weights = None if weights is None else list(weights)
         self.comm = comm
         self.tree = self._tree(self.weights)
@@ -272,7 +276,8 @@ class SortLastDriver(Driver):
 
     def agree(self, scene: Scene | None, extra: dict | None = None) -> None:
         strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
-        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
+        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options,
+                              "wire_codec": self.wire_codec})
 
     def _submit(self, scene: Scene, tag: Any) -> _Rendered:
         fid = self.next_id()
@@ -323,12 +328,12 @@ class SortLastDriver(Driver):
                 # of the final image is a band it can compress alone (JPEG MCUs never straddle)
                 strat = resolve("direct-send", comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, align=16, full=True)
-            piece = execute(comm, plan, part, self.scratch)
+            piece = execute(comm, plan, part, self.scratch, self.wire_codec)
         cc = comm.counters.snapshot()
         image, pieces, enc_s = None, None, 0.0
         if encode is None:
             with tl.stage("gather"):
-                final = gather(comm, plan, piece, scene.method, self.root, self.scratch)
+                final = gather(comm, plan, piece, scene.method, self.root, self.scratch, self.wire_codec)
             if comm.rank == self.root:
                 with tl.stage("finish"):
                     image = finish(final, scene.transfer_function)
@@ -346,7 +351,7 @@ class SortLastDriver(Driver):
         c1 = comm.counters.snapshot()
         record = {
             "frame": r.id, "mode": self.mode, "rank": comm.rank, "ranks": comm.size, "time_step": scene.time_step,
-            "strategy": strat.name, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
+            "strategy": strat.name, "wire_codec": self.wire_codec, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
             "composite": tl.seconds("composite"), "sync": tl.seconds("wait"), "gather": tl.seconds("gather"),
             "encode": enc_s, "wait": c1["wait_seconds"] - c0["wait_seconds"], "total": time.perf_counter() - tl.t0,
             "bytes_sent": c1["bytes_sent"] - c0["bytes_sent"], "bytes_recv": c1["bytes_recv"] - c0["bytes_recv"],

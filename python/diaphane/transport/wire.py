@@ -1,18 +1,27 @@
 """The wire format of partial images: a small header and either dense pixels or,
 where most of the rectangle is empty, run-length coded runs of empty /
 non-empty pixels (raw bytes, never pickled), and the named scratch buffers they
-are encoded into and decoded from (reused from frame to frame)."""
+are encoded into and decoded from (reused from frame to frame).
+
+The pixels may travel compressed (:data:`WIRE_CODECS`, ``--wire-codec``): the
+arrays byte-shuffled (byte k of every element together, so the slowly varying
+exponent bytes of neighbouring floats line up) and then LZ4 or Zstandard —
+bit-exact; or, opt-in, colour as float16 (lossy, bounded below), alone or
+followed by the same lossless stage.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from ..errors import ParallelError
+from ..errors import ParallelError, SceneError
 from ..model.image import Partial
 
 Rect = tuple[int, int, int, int]
 
-HEADER_INTS = 12
+HEADER_INTS = 16
 MAGIC = 0x44494150  # "DIAP"
 KIND = {"color": 0, "scalar": 1}
 DENSE, RUNS = 0, 1
@@ -34,9 +43,57 @@ class Scratch:
         return b[:nbytes]
 
 
+@dataclass(frozen=True)
+class WireCodec:
+    """How the pixels of a compositing message travel.
+
+    ``half``: premultiplied colour as float16 — each channel's rounding error is
+    at most 2^-12 in absolute terms for values in [0, 1] (half the spacing of
+    float16 just below 1) and 2^-11 relative; a pixel crosses the wire once per
+    round that moves it and once more when gathered, and each crossing adds at
+    most 2^-12 to a channel plus, through its alpha, 2^-12 times the colour
+    behind it (≤ 1): so the final image is within (rounds + 1) · 2^-11 of the
+    float32 one per channel (tests/test_transport.py checks it).  Scalar
+    partials (MIP, MinIP, average: values in data units) always travel as float32.
+    ``stage``: the lossless byte compressor after shuffling (None: as they are).
+    """
+
+    name: str
+    id: int
+    half: bool
+    stage: str | None
+
+    @property
+    def lossless(self) -> bool:
+        return not self.half
+
+
+WIRE_CODECS: dict[str, WireCodec] = {c.name: c for c in (
+    WireCodec("none", 0, False, None),
+    WireCodec("lz4", 1, False, "lz4"),
+    WireCodec("zstd", 2, False, "zstd"),
+    WireCodec("f16", 3, True, None),
+    WireCodec("f16+lz4", 4, True, "lz4"),
+    WireCodec("f16+zstd", 5, True, "zstd"),
+)}
+_WIRE_BY_ID = {c.id: c for c in WIRE_CODECS.values()}
+#: the bound of the float16 wire's error per channel, per crossing of the wire
+HALF_ERROR_PER_CROSSING = 2.0 ** -11
+
+
+def wire_codec(name: str | None) -> WireCodec:
+    """The entry of :data:`WIRE_CODECS` for ``name`` (None: uncompressed)."""
+    c = WIRE_CODECS.get(str(name or "none").strip().lower())
+    if c is None:
+        raise SceneError(f"unknown wire codec {name!r}; choose one of {', '.join(WIRE_CODECS)}")
+    return c
+
+
 def max_message_bytes(rect: Rect, kind: str) -> int:
-    """Upper bound of an encoded piece (run coding is used only when smaller than dense)."""
-    return HEADER_INTS * 4 + (rect[2] - rect[0]) * (rect[3] - rect[1]) * (16 if kind == "color" else 8)
+    """Upper bound of an encoded piece (run coding is used only when smaller than
+    dense; a compressed payload may exceed its input by the compressors' bound)."""
+    n = (rect[2] - rect[0]) * (rect[3] - rect[1]) * (16 if kind == "color" else 8)
+    return HEADER_INTS * 4 + n + (n + 4 * n // 3) // 64 + 1024
 
 
 def _view(p: Partial, rect: Rect):
@@ -58,8 +115,10 @@ def _runs(mask: np.ndarray) -> np.ndarray:
     return runs
 
 
-def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray) -> np.ndarray:
-    """Encode the pixels of ``rect`` of ``p`` into the byte buffer ``out``; returns the used part."""
+def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray, codec: str | None = None,
+           scratch: Scratch | None = None) -> np.ndarray:
+    """Encode the pixels of ``rect`` of ``p`` into the byte buffer ``out`` (through
+    the wire codec ``codec``, default none); returns the used part."""
     arrays = _view(p, rect)
     h, w = rect[3] - rect[1], rect[2] - rect[0]
     npix = h * w
@@ -80,6 +139,9 @@ def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray) -> np
     else:
         hdr[10] = nfull
         parts = [hdr.view(np.uint8)] + [np.ascontiguousarray(a).view(np.uint8).reshape(-1) for a in arrays]
+    wc = wire_codec(codec)
+    if wc.id:
+        parts = _compress(wc, hdr, parts, p.kind, scratch or Scratch())
     n = sum(x.nbytes for x in parts)
     if n > out.nbytes:
         raise ParallelError(f"encoded piece of {n} bytes exceeds its {out.nbytes}-byte buffer")
@@ -95,6 +157,9 @@ def decode(buf: np.ndarray, method: str, size: tuple[int, int], scratch: Scratch
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
     if hdr[0] != MAGIC:
         raise ParallelError("corrupt compositing message (bad magic number)")
+    if hdr[11]:
+        buf = _decompress(buf, scratch, key)
+        hdr = buf[:HEADER_INTS * 4].view(np.int32)
     kind = "color" if hdr[1] == 0 else "scalar"
     rect = tuple(int(v) for v in hdr[3:7])
     span = (int(hdr[7]), int(hdr[8]))
@@ -128,6 +193,8 @@ def decode(buf: np.ndarray, method: str, size: tuple[int, int], scratch: Scratch
 def encoded_size(buf: np.ndarray) -> int:
     """Length of the piece encoded at the start of ``buf`` (from its header)."""
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
+    if hdr[11]:
+        return HEADER_INTS * 4 + int(hdr[12])
     x0, y0, x1, y1 = (int(v) for v in hdr[3:7])
     npix = (x1 - x0) * (y1 - y0)
     color = hdr[1] == 0
@@ -135,3 +202,78 @@ def encoded_size(buf: np.ndarray) -> int:
         return HEADER_INTS * 4 + npix * (16 if color else 8)
     nruns, nfull = int(hdr[9]), int(hdr[10])
     return HEADER_INTS * 4 + nruns * 4 + nfull * (16 if color else 8)
+
+
+# -- compressed payloads ------------------------------------------------------------
+# header ints: [11] the wire codec's id, [12] bytes of the compressed payload,
+# [13] bytes of the shuffled payload before compression.  The payload is the
+# arrays after the header (runs, pixels), each byte-shuffled by its element size.
+
+def _compress(wc: WireCodec, hdr: np.ndarray, parts: list, kind: str, scratch: Scratch) -> list:
+    from .. import _native
+    from .codecs import BYTE_CODECS, DEFAULT_LEVEL
+    arrays = parts[1:]
+    if wc.half and kind == "color":
+        pix = arrays[-1].view(np.float32)
+        half = scratch.get(("wire-half",), pix.size * 2).view(np.float16)
+        np.copyto(half, pix, casting="same_kind")
+        arrays = arrays[:-1] + [half.view(np.uint8)]
+    total = sum(a.nbytes for a in arrays)
+    shuffled = scratch.get(("wire-shuffled",), total)
+    o = 0
+    elems = _elements(kind, wc.half, len(arrays))
+    for a, e in zip(arrays, elems):
+        _native.byte_shuffle(a.reshape(-1), e, shuffled[o:o + a.nbytes], False)
+        o += a.nbytes
+    if wc.stage is None:
+        body = shuffled
+    else:
+        body = np.frombuffer(BYTE_CODECS[wc.stage].compress(shuffled, DEFAULT_LEVEL[wc.stage]), np.uint8)
+    hdr[11], hdr[12], hdr[13] = wc.id, body.nbytes, total
+    return [hdr.view(np.uint8), body]
+
+
+def _elements(kind: str, half: bool, n_arrays: int) -> list[int]:
+    """Element sizes of the payload's arrays (runs first when run-coded)."""
+    pix = [2 if half and kind == "color" else 4] if kind == "color" else [4, 4]
+    return [4] * (n_arrays - len(pix)) + pix
+
+
+def _decompress(buf: np.ndarray, scratch: Scratch, key: tuple) -> np.ndarray:
+    """The message as it would have travelled uncompressed (float32 pixels)."""
+    from .. import _native
+    from .codecs import BYTE_CODECS
+    hdr = buf[:HEADER_INTS * 4].view(np.int32)
+    wc = _WIRE_BY_ID.get(int(hdr[11]))
+    if wc is None:
+        raise ParallelError(f"compositing message with unknown wire codec id {int(hdr[11])}")
+    stored, total = int(hdr[12]), int(hdr[13])
+    body = buf[HEADER_INTS * 4:HEADER_INTS * 4 + stored]
+    if wc.stage is not None:
+        body = np.frombuffer(BYTE_CODECS[wc.stage].decompress(body, total), np.uint8)
+    if body.nbytes != total:
+        raise ParallelError(f"compositing message decompresses to {body.nbytes} bytes, expected {total}")
+    color = hdr[1] == 0
+    npix = (int(hdr[5]) - int(hdr[3])) * (int(hdr[6]) - int(hdr[4]))
+    if hdr[2] == DENSE:
+        sizes = [npix * 16] if color else [npix * 4, npix * 4]
+    else:
+        nruns, nfull = int(hdr[9]), int(hdr[10])
+        sizes = [nruns * 4] + ([nfull * 16] if color else [nfull * 4, nfull * 4])
+    half = wc.half and color
+    wire_sizes = sizes[:-1] + [sizes[-1] // 2] if half else sizes
+    out = scratch.get(key + ("wire-raw",), HEADER_INTS * 4 + sum(sizes))
+    out[:HEADER_INTS * 4] = buf[:HEADER_INTS * 4]
+    out[:HEADER_INTS * 4].view(np.int32)[11:14] = 0
+    o_in, o_out = 0, HEADER_INTS * 4
+    for i, (n_in, e) in enumerate(zip(wire_sizes, _elements("color" if color else "scalar", half, len(sizes)))):
+        seg = body[o_in:o_in + n_in]
+        if half and i == len(sizes) - 1:
+            tmp = scratch.get(key + ("wire-half",), n_in)
+            _native.byte_shuffle(seg, e, tmp, True)
+            np.copyto(out[o_out:o_out + sizes[i]].view(np.float32), tmp.view(np.float16))
+        else:
+            _native.byte_shuffle(seg, e, out[o_out:o_out + n_in], True)
+        o_in += n_in
+        o_out += sizes[i]
+    return out

@@ -9,6 +9,7 @@
 pub mod blend;
 pub mod finish;
 pub mod png;
+pub mod shuffle;
 pub mod sparse;
 
 use crate::error::{Error, Result};
@@ -17,7 +18,7 @@ use crate::scene::methods::{Blend, Method};
 
 pub use blend::{blend_color_rect, blend_scalar_rect, identity, over_back_into, over_front_into, scalar_into};
 pub use finish::{finish_projection, to_rgb8, to_rgba8};
-pub use png::encode_png;
+pub use png::{decode_png, encode_png};
 
 /// Half-open pixel rectangle `[x0, x1) × [y0, y1)` in full-image coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]

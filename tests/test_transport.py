@@ -1,0 +1,210 @@
+"""Image transport: every codec of the table round-trips (the lossless ones bit
+for bit), the compositing wire's codecs give the float32 image bit for bit
+(float16 within its stated bound), pieces are compressed where the pixels are
+(sort-first workers, sort-last ranks, group members), and PNG frames joined
+from bands deflated on different ranks are valid PNGs of the whole frame."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+import diaphane
+from diaphane import _native
+from diaphane.drivers import open_driver
+from diaphane.errors import SceneError
+from diaphane.model.image import Partial
+from diaphane.transport import run_threads
+from diaphane.transport import wire
+from diaphane.transport.pngstrips import assemble, encode_band
+
+from conftest import smooth_field
+
+codecs = pytest.importorskip("diaphane.transport.codecs")
+for _mod in ("lz4", "zstandard", "simplejpeg"):
+    pytest.importorskip(_mod, reason=f"pip install 'diaphane[serve]' for the {_mod} codecs")
+
+
+def frame_like(h=72, w=88, seed=0):
+    """8-bit RGB with smooth structure and an empty (background) border, like a rendered frame."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = np.hypot((xx - w / 2) / w, (yy - h / 2) / h)
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.float64)
+    img[..., 0] = 200 * np.exp(-8 * r * r)
+    img[..., 1] = 120 + 80 * np.sin(xx / 7.0) * (r < 0.4)
+    img[..., 2] = 60 * (r < 0.35) + rng.normal(0, 2, (h, w))
+    img[r > 0.45] = (13, 15, 20)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("name", list(codecs.CODECS))
+def test_every_codec_round_trips(name):
+    c = codecs.CODECS[name]
+    rgb = frame_like()
+    data = codecs.encode(name, rgb, quality=90, level=None)
+    back = codecs.decode(name, data, rgb.shape[1], rgb.shape[0])
+    assert back.shape == rgb.shape and back.dtype == np.uint8
+    if c.lossless:
+        assert np.array_equal(back, rgb), f"{name} is lossless: the rows come back bit for bit"
+    else:
+        # JPEG q90 of this frame (sharp rim, noise, 4:2:0 chroma): PSNR ≈ 30 dB, q50 ≈ 28 dB;
+        # the bound says "a faithful picture", and lower quality must cost fidelity
+        psnr = 10 * np.log10(255.0 ** 2 / ((back.astype(float) - rgb) ** 2).mean())
+        low = codecs.decode(name, codecs.encode(name, rgb, quality=50), rgb.shape[1], rgb.shape[0])
+        psnr_low = 10 * np.log10(255.0 ** 2 / ((low.astype(float) - rgb) ** 2).mean())
+        assert 28.5 < psnr < 60 and psnr_low < psnr, (name, psnr, psnr_low)
+    assert codecs.BY_ID[c.id] is c
+    shown, payload = codecs.for_browser(name, data, rgb.shape[1], rgb.shape[0])
+    assert codecs.CODECS[shown].browser
+    assert np.array_equal(codecs.decode(shown, payload, rgb.shape[1], rgb.shape[0]), back)
+
+
+def test_two_phase_codecs_hold_the_jpeg_inside_and_levels_matter():
+    rgb = frame_like(128, 128)
+    jpeg = codecs.encode("jpeg", rgb, quality=80)
+    for name in ("jpeg+lz4", "jpeg+zstd"):
+        data = codecs.encode(name, rgb, quality=80)
+        assert codecs.for_browser(name, data, 128, 128) == ("jpeg", jpeg)
+    fast, small = codecs.encode("zstd", rgb, level=1), codecs.encode("zstd", rgb, level=19)
+    assert len(small) <= len(fast)
+    assert len(codecs.encode("zstd", rgb)) < rgb.nbytes / 2, "a frame with a flat background compresses"
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda: codecs.codec("lzo"), "unknown codec 'lzo'"),
+    (lambda: codecs.encode("jpeg", frame_like(), quality=0), "quality"),
+    (lambda: codecs.encode("zstd", frame_like(), level=99), "level"),
+    (lambda: codecs.encode("png", np.zeros((4, 4), np.uint8)), "H×W×3"),
+    (lambda: codecs.decode("raw", b"123", 2, 2), "raw piece"),
+])
+def test_bad_codec_arguments_are_named(call, words):
+    with pytest.raises(SceneError, match=words):
+        call()
+
+
+def test_byte_shuffle_is_inverted_exactly():
+    src = np.random.default_rng(3).integers(0, 256, 4 * 1001, dtype=np.uint8)
+    sh, back = np.empty_like(src), np.empty_like(src)
+    _native.byte_shuffle(src, 4, sh, False)
+    assert np.array_equal(sh[:1001], src[0::4]) and np.array_equal(sh[1001:2002], src[1::4])
+    _native.byte_shuffle(sh, 4, back, True)
+    assert np.array_equal(back, src)
+    with pytest.raises(SceneError):
+        _native.byte_shuffle(src[:7], 4, back[:7], False)
+
+
+# -- the compositing wire ------------------------------------------------------------
+
+def partial(kind, fill, seed=1, size=(40, 30)):
+    w, h = size
+    rng = np.random.default_rng(seed)
+    mask = rng.random((h, w)) < fill
+    if kind == "color":
+        a = (rng.random((h, w, 1)) * 0.9).astype(np.float32)
+        rgba = np.concatenate([rng.random((h, w, 3)).astype(np.float32) * a, a], axis=2) * mask[..., None]
+        return Partial("composite", "color", (3, 2, 3 + w, 2 + h), (50, 40), None, rgba=rgba.astype(np.float32))
+    value = (rng.normal(100, 30, (h, w)) * mask).astype(np.float32)
+    count = (mask * rng.integers(1, 9, (h, w))).astype(np.uint32)
+    return Partial("mip", "scalar", (3, 2, 3 + w, 2 + h), (50, 40), None, value=value, count=count)
+
+
+@pytest.mark.parametrize("codec", list(wire.WIRE_CODECS))
+@pytest.mark.parametrize("kind", ["color", "scalar"])
+@pytest.mark.parametrize("fill", [0.2, 0.95])  # run-coded and dense
+def test_wire_codecs_round_trip(codec, kind, fill):
+    p = partial(kind, fill)
+    rect = (5, 4, 40, 31)
+    out = np.empty(wire.max_message_bytes(rect, kind), np.uint8)
+    msg = wire.encode(p, rect, (1, 3), out, codec, wire.Scratch())
+    assert wire.encoded_size(out) == msg.nbytes
+    q, span = wire.decode(msg.copy(), p.method, p.size, wire.Scratch(), ("t",))
+    assert span == (1, 3) and tuple(q.rect) == rect
+    sl = (slice(2, 29), slice(2, 37))
+    if kind == "color":
+        got, want = q.rgba, p.rgba[sl]
+        if wire.WIRE_CODECS[codec].half:
+            assert np.abs(got - want).max() <= 2.0 ** -12  # one rounding to float16 of values in [0, 1]
+            return
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    else:  # scalar partials always travel as float32; an empty pixel is count 0 (its value is not sent)
+        assert np.array_equal(q.count, p.count[sl])
+        hit = p.count[sl] > 0
+        assert np.array_equal(q.value[hit].view(np.uint32), p.value[sl][hit].view(np.uint32))
+
+
+def test_unknown_wire_codec_is_refused():
+    with pytest.raises(SceneError, match="wire codec 'gzip'"):
+        wire.wire_codec("gzip")
+
+
+W, H = 45, 37
+
+
+@pytest.fixture(scope="module")
+def vol():
+    return diaphane.Volume(smooth_field((19, 17, 15), seed=4), spacing=(1.0, 0.9, 1.1))
+
+
+@pytest.mark.parametrize("n", [4, 5])
+@pytest.mark.parametrize("strategy", ["binary-swap", "radix-k", "direct-send"])
+def test_compressed_compositing_equals_float32(vol, n, strategy):
+    cams = [diaphane.Camera.fit(vol, azimuth=a, elevation=15) for a in (10, 130)]
+    scenes = [diaphane.Scene(c, None, W, H, early_termination=None, method=m) for c in cams
+              for m in ("composite", "mip")]
+
+    def body(comm, codec):
+        with open_driver(comm, vol, "sort-last", strategy=strategy, wire_codec=codec) as d:
+            out = d.frames(scenes)
+            return out, [r["rounds"] for r in d.records]
+
+    ref, _ = run_threads(n, body, "none")[0]
+    for codec, c in wire.WIRE_CODECS.items():
+        got, rounds = run_threads(n, body, codec)[0]
+        for k, (a, b) in enumerate(zip(got, ref)):
+            if c.half and scenes[k].method == "composite":
+                bound = (rounds[k] + 1) * wire.HALF_ERROR_PER_CROSSING
+                err = np.abs(a.rgba - b.rgba).max()
+                assert err <= bound, f"{codec} N={n}: {err:.3g} > {bound:.3g}"
+                assert err > 0, "float16 is lossy: a zero error means it did not travel as float16"
+            elif strategy == "binary-swap":  # one piece per round: the same operations in the same order
+                assert np.array_equal(a.rgba, b.rgba), f"{codec} N={n} {scenes[k].method}: not bit-exact"
+            else:  # pieces merge in arrival order: float32 rounding differs run to run, codec or not
+                assert np.abs(a.rgba - b.rgba).max() <= 1e-6, f"{codec} N={n} {scenes[k].method}"
+
+
+# -- PNG from bands ---------------------------------------------------------------------
+
+def png_chunks(data: bytes) -> dict:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    o, out = 8, {}
+    while o < len(data):
+        n, = struct.unpack(">I", data[o:o + 4])
+        kind, body = data[o + 4:o + 8], data[o + 8:o + 8 + n]
+        assert struct.unpack(">I", data[o + 8 + n:o + 12 + n])[0] == zlib.crc32(kind + body), kind
+        out[kind] = body
+        o += 12 + n
+    return out
+
+
+def test_png_joined_from_bands_is_the_frame():
+    rgb = frame_like(70, 53)
+    cuts = [0, 16, 32, 48, 70]
+    bands = [(a, encode_band(rgb[a:b])) for a, b in zip(cuts, cuts[1:])]
+    png = assemble(53, 70, bands[::-1])  # any order
+    zlib.decompress(png_chunks(png)[b"IDAT"])  # the joined stream and its Adler-32 are valid zlib
+    assert np.array_equal(_native.decode_png(png), rgb)
+
+
+def test_png_rows_no_band_covers_are_background():
+    rgb = frame_like(40, 20)
+    png = assemble(20, 40, [(8, encode_band(rgb[8:24]))], background=(1, 2, 3))
+    want = rgb.copy()
+    want[:8] = (1, 2, 3)
+    want[24:] = (1, 2, 3)
+    assert np.array_equal(_native.decode_png(png), want)
+    with pytest.raises(SceneError, match="overlap"):
+        assemble(20, 40, [(0, encode_band(rgb[0:16])), (8, encode_band(rgb[8:24]))])
