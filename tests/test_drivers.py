@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import diaphane
+from diaphane import _native
 from diaphane.drivers import MODES, STOP, Source, open_driver
 from diaphane.io.series import ArraySeries
 from diaphane.telemetry import FIELDS, JsonlWriter, read_jsonl
@@ -183,7 +184,8 @@ def test_animate_takes_a_scene_file_and_a_camera_path(tmp_path):
     assert rc == 0, se
     assert sorted(os.listdir(out)) == [f"frame_{t:05d}.png" for t in (2, 3, 4)]
     ref = diaphane.render(diaphane.Volume(arr[2], (s, s, s), (-1, -1, -1)), scene=scene)
-    assert (out / "frame_00002.png").read_bytes() == ref.png_bytes(scene.background, fast=True)
+    # the frame's PNG is joined from bands deflated where they were rendered: compare its pixels
+    assert np.array_equal(_native.decode_png((out / "frame_00002.png").read_bytes()), ref.to_uint8(scene.background))
     assert {line["time_step"] for line in read_jsonl(tmp_path / "a.jsonl")} == {2, 3, 4}
     rc, so, se = run_cli("animate", "--demo", "time-varying", "--demo-size", n, "--demo-steps", steps, "-o",
                          tmp_path / "zoom", "--camera-path", "zoom-in", "-q")

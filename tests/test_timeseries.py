@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import diaphane
+from diaphane import _native
 from diaphane.io.series import ArraySeries, open_series
 from diaphane.drivers import series as ts
 from diaphane.parallel.comm import run_threads
@@ -222,4 +223,6 @@ def test_animate_under_mpiexec_equals_one_process(tmp_path):
         assert r.returncode == 0, r.stderr
         for t in range(6):
             name = f"frame_{t:05d}.png"
-            assert (out / name).read_bytes() == (tmp_path / "one" / name).read_bytes(), (groups, parallel, t)
+            # the same pixels (the PNG bytes differ: each rank deflates its own band)
+            got, want = (_native.decode_png((d / name).read_bytes()) for d in (out, tmp_path / "one"))
+            assert np.array_equal(got, want), (groups, parallel, t)

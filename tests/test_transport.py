@@ -208,3 +208,87 @@ def test_png_rows_no_band_covers_are_background():
     assert np.array_equal(_native.decode_png(png), want)
     with pytest.raises(SceneError, match="overlap"):
         assemble(20, 40, [(0, encode_band(rgb[0:16])), (8, encode_band(rgb[8:24]))])
+
+
+# -- pieces compressed where the pixels are -------------------------------------------
+
+def raw_encoder(img, scene, tag):
+    assert tag == "t", "the source's tag reaches the rank that encodes"
+    return codecs.encode("zstd", img.to_uint8(scene.background))
+
+
+class Tagged(diaphane.drivers.ListSource):
+    def tag(self, scene):
+        return "t"
+
+
+def pieces_of(n, source, mode, scenes, **options):
+    """Every rank encodes what it owns; rank 0's frames (pieces and records)."""
+    def body(comm):
+        frames = []
+        with open_driver(comm, source, mode, **options) as d:
+            d.follow(Tagged(scenes) if comm.rank == 0 else None, frames.append, encode=raw_encoder)
+        return frames
+    return run_threads(n, body)[0]
+
+
+def assembled(frame):
+    w, h = frame.scene.size
+    out = np.zeros((h, w, 3), np.uint8)
+    covered = np.zeros((h, w), int)
+    for p in frame.pieces:
+        x0, y0, x1, y1 = p.rect
+        out[y0:y1, x0:x1] = codecs.decode("zstd", p.data, x1 - x0, y1 - y0)
+        covered[y0:y1, x0:x1] += 1
+    assert (covered == 1).all(), "the pieces tile the frame, each pixel once"
+    return out
+
+
+@pytest.mark.parametrize("mode, n, options", [
+    ("sort-first", 3, {}), ("sort-first", 4, {"division": "tiles", "tile": (16, 16)}), ("sort-last", 3, {}),
+])
+def test_each_rank_compresses_its_own_piece(vol, mode, n, options):
+    scenes = [diaphane.Scene(diaphane.Camera.fit(vol, azimuth=a), None, W, H, early_termination=None)
+              for a in (0, 70)]
+    frames = pieces_of(n, vol, mode, scenes, **options)
+    assert len(frames) == 2
+    for fr, sc in zip(frames, scenes):
+        ref = diaphane.render(vol, scene=sc)
+        assert np.array_equal(assembled(fr), ref.to_uint8(sc.background))
+        assert len(fr.pieces) >= n - 1
+        enc = {r["rank"]: r.get("encode", 0.0) for r in fr.records}
+        if mode == "sort-first":  # the console only forwards: the workers encoded
+            assert enc[0] == 0.0 and all(enc[w] > 0 for w in range(1, n))
+        else:
+            assert all(enc[r] > 0 for r in range(n))
+
+
+def test_group_members_compress_their_group_pieces():
+    arr = diaphane.datasets.time_varying_array(20, 4)
+    from diaphane.io.series import ArraySeries
+    ser = ArraySeries(arr, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    v0 = diaphane.Volume(arr[0])
+    scenes = [diaphane.Scene(diaphane.Camera.fit(v0, azimuth=20 * t), None, W, H, time_step=t,
+                             early_termination=None) for t in range(4)]
+    frames = pieces_of(4, ser, "groups", scenes, groups=2, inner="sort-last")
+    assert [f.scene.time_step for f in frames] == [0, 1, 2, 3]
+    for fr in frames:
+        assert len(fr.pieces) == 2, "both ranks of the frame's group sent a band"
+        ref = diaphane.render(diaphane.Volume(arr[fr.scene.time_step]),
+                              scene=fr.scene.replace(transfer_function=frames[0].scene.transfer_function))
+        assert np.array_equal(assembled(fr), ref.to_uint8(fr.scene.background))
+
+
+def test_animate_video_from_pieces_compressed_on_the_ranks(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="pip install 'diaphane[video]'")
+    import subprocess
+    import sys
+    out = tmp_path / "movie.mp4"
+    r = subprocess.run([sys.executable, "-m", "diaphane", "animate", "--demo", "time-varying", "--demo-size", "20",
+                        "--demo-steps", "6", "--size", "48x32", "--ranks", "3", "--parallel", "sort-first", "-o",
+                        str(out), "-q"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    reader = imageio_ffmpeg.read_frames(str(out))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (48, 32)
+    assert sum(1 for _ in reader) == 6

@@ -52,12 +52,58 @@ class SeriesResult:
 
 
 def frame_encoder(fmt: str) -> Callable[[Image, Scene, Any], bytes]:
-    """``png``: PNG bytes over the scene's background; ``rgb``: raw 8-bit RGB rows."""
-    if fmt == "png":
-        return lambda img, scene, tag: img.png_bytes(scene.background, fast=True)
-    if fmt == "rgb":
-        return lambda img, scene, tag: np.ascontiguousarray(img.to_uint8(scene.background)).tobytes()
-    raise SceneError(f"frame format must be png or rgb, got {fmt!r}")
+    """The encoder the ranks owning a frame's pieces run (over the scene's background).
+
+    ``png``: a piece of whole rows is a PNG band, deflated where it was rendered
+    (:mod:`~diaphane.transport.pngstrips`: rank 0 joins the bands without
+    compressing again); a tile is raw RGB.  ``rgb`` (for a video encoder): each
+    piece's rows through LZ4 when it is installed, else raw.
+    """
+    from ..transport import codecs as cd
+    from ..transport.pngstrips import encode_band
+    if fmt not in ("png", "rgb"):
+        raise SceneError(f"frame format must be png or rgb, got {fmt!r}")
+    lossless = "lz4" if _has("lz4") else "raw"
+
+    def encode(img: Image, scene: Scene, tag: Any) -> bytes:
+        rgb = img.to_uint8(scene.background)
+        if fmt == "png" and img.rect[0] == 0 and img.rect[2] == scene.width:
+            return encode_band(rgb)
+        return bytes([cd.CODECS[lossless].id]) + cd.encode(lossless, rgb)
+
+    return encode
+
+
+def _has(module: str) -> bool:
+    from .._optional import installed
+    return installed(module)
+
+
+def join_frame(pieces, fmt: str, scene: Scene) -> bytes:
+    """One frame's bytes on rank 0 from its encoded pieces: a PNG (``png``) or the
+    RGB rows (``rgb``) of the whole frame."""
+    from .. import _native
+    from ..transport import codecs as cd
+    from ..transport.pngstrips import MAGIC, assemble
+    w, h = scene.size
+    # rows no piece covers: the background exactly as the ranks' 8-bit conversion gives it
+    bg = tuple(int(v) for v in _native.to_rgb8(np.zeros((1, 1, 4), np.float32), _background_rgb(scene.background))[0, 0])
+    bands = [(p.rect[1], p.data) for p in pieces if p.data[:4] == MAGIC]
+    if fmt == "png" and bands and len(bands) == len(pieces):
+        return assemble(w, h, bands, bg)
+    if bands:
+        raise SceneError("a frame's pieces mix PNG bands and tiles")
+    frame = np.empty((h, w, 3), np.uint8)
+    frame[:] = bg
+    for p in pieces:
+        x0, y0, x1, y1 = p.rect
+        frame[y0:y1, x0:x1] = cd.decode(cd.BY_ID[p.data[0]].name, p.data[1:], x1 - x0, y1 - y0)
+    return _native.encode_png(frame, True) if fmt == "png" else frame.tobytes()
+
+
+def _background_rgb(background) -> tuple[float, float, float]:
+    from ..model.image import _background
+    return _background(background)
 
 
 def series_scenes(steps: Sequence[int], camera: Camera | Callable[[int], Camera] | None,
@@ -102,7 +148,7 @@ def render_scenes(comm, series, scenes: Sequence[Scene], *, groups: int = 1, par
     result = SeriesResult(groups=int(groups)) if comm.rank == 0 else None
 
     def on_frame(fr) -> None:
-        data = fr.pieces[0].data
+        data = join_frame(fr.pieces, frame_format, fr.scene)
         t = fr.scene.time_step
         if write is not None:
             write(t, data)
