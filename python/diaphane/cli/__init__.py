@@ -1,5 +1,5 @@
-"""The ``diaphane`` command line: ``render``, ``info``, ``bench``, ``animate`` and
-``serve``, one module per command; every command that renders goes through
+"""The ``diaphane`` command line: ``render``, ``info``, ``bench``, ``animate``,
+``serve`` and ``relay``, one module per command; every command that renders goes through
 a driver (:mod:`diaphane.drivers`).
 
 Errors a user can cause end the command with one line on stderr naming the
@@ -18,6 +18,7 @@ from ..errors import DiaphaneError
 from .animate import cmd_animate
 from .bench import cmd_bench
 from .info import cmd_info
+from .relay import cmd_relay
 from .render import cmd_render
 from .serve import cmd_serve
 
@@ -27,12 +28,15 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "relay": (cmd_relay, "a display daemon: viewers attach to it, a rendering job connects out to it"),
     "doctor": (doctor.cmd_doctor, "report what this installation can do and how to install what is missing"),
 }
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from .options import _Parser, _positive_int, _size, add_input_options, add_render_options, add_series_options
+    from .options import (_Parser, _positive_float, _positive_int, _size, add_input_options, add_render_options,
+                          add_series_options)
+    from .relay import add_relay_parser
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--version", action="version", version=f"diaphane {__version__}")
@@ -67,8 +71,16 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("--series", action="store_true",
                    help="accepted for older scripts: several files, a glob pattern or a 4D file are a series anyway")
     v.add_argument("-q", "--quiet", action="store_true")
+    v.add_argument("--relay", metavar="HOST:PORT", help="serve no page here: connect out to a relay "
+                   "(diaphane relay) that the viewers attach to")
+    v.add_argument("--secret-file", metavar="FILE", help="the relay's job secret (the file diaphane relay "
+                   "created); or set DIAPHANE_RELAY_SECRET")
+    v.add_argument("--target-fps", type=_positive_float, default=None, metavar="F",
+                   help="adaptive quality: choose codec, JPEG quality and moving resolution from the measured "
+                        "link and encode times to hold F frames/s while moving (lossless when still)")
     add_render_options(v)
     add_series_options(v)
+    add_relay_parser(sub)
     doctor.add_options(sub.add_parser("doctor", help=COMMANDS["doctor"][1], description=COMMANDS["doctor"][1]))
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],

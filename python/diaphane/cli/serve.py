@@ -1,5 +1,7 @@
 """``diaphane serve``: the browser viewer over any driver, on one process or
-every rank of an MPI run (rank 0 serves; every rank renders)."""
+every rank of an MPI run (rank 0 serves; every rank renders).  With
+``--relay HOST:PORT`` rank 0 serves no page: it connects out to a relay
+(``diaphane relay``) that the viewers attach to."""
 
 from __future__ import annotations
 
@@ -20,6 +22,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def _serve_rank(comm, args: argparse.Namespace) -> int:
     from ..view.frames import encode_piece
+    link, err = None, None
+    if args.relay and comm.rank == 0:  # authenticate before reading anything: a wrong secret ends the job at once
+        link, err = _connect(args)
+    err = comm.bcast(err, 0) if comm.size > 1 else err
+    if err:
+        if comm.rank == 0:
+            print(f"diaphane: error: {err}", file=sys.stderr, flush=True)
+        return 2
     source = load_input(args)
     driver = open_for(args, comm, source)
     try:
@@ -31,14 +41,30 @@ def _serve_rank(comm, args: argparse.Namespace) -> int:
                     return 0
                 except DiaphaneError:
                     continue  # rank 0 reports it to the viewer; the next change renders again
-        return _serve(comm, args, driver, histogram)
+        return _serve(comm, args, driver, histogram, link)
     finally:
+        if link is not None:
+            link.close()
         driver.close()
         if driver.telemetry is not None:
             driver.telemetry.close()
 
 
-def _serve(comm, args: argparse.Namespace, driver, histogram) -> int:
+def _connect(args: argparse.Namespace):
+    from ..view.joblink import RelayLink
+    from ..view.relay import read_secret
+    try:
+        link = RelayLink(args.relay, read_secret(args.secret_file))
+    except DiaphaneError as exc:
+        return None, str(exc)
+    err = link.connect()
+    if err:
+        link.close()
+        return None, err
+    return link, None
+
+
+def _serve(comm, args: argparse.Namespace, driver, histogram, link=None) -> int:
     from ..view.server import Server, make_token
     from ..view.state import default_view, domain_info, initial_state
     domain = driver.domain
@@ -49,11 +75,24 @@ def _serve(comm, args: argparse.Namespace, driver, histogram) -> int:
                               background=base.background if args.background is None else scene.background)
     state = initial_state(domain, args.size, scene)
     token = None if args.no_token else make_token()
+    adaptive = None
+    if args.target_fps:
+        from ..view.adaptive import Adaptive
+        adaptive = Adaptive(args.target_fps)
     server = Server(driver, state, domain_info(domain, histogram), host=args.host, port=args.port,
-                    token=token)
+                    token=token, adaptive=adaptive)
+    where = f"  ({comm.size} ranks, {driver.mode})" if comm.size > 1 else ""
+    if link is not None:
+        server.out = link
+        link.attach(server)
+        print(f"diaphane: serving through the relay at {link.address}{where}", flush=True)
+        server.render_loop()
+        if link.error:
+            print(f"diaphane: error: {link.error}", file=sys.stderr, flush=True)
+            return 2
+        return 0
     if args.host not in ("127.0.0.1", "localhost", "::1") and token is None:
         print("diaphane: warning: serving without a token on a public address", file=sys.stderr)
-    where = f"  ({comm.size} ranks, {driver.mode})" if comm.size > 1 else ""
     try:
         asyncio.run(server.run(announce=lambda m: print(m + where, flush=True)))
     except OSError as exc:

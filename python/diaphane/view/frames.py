@@ -17,9 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .._optional import require
 from ..drivers.base import STOP, Source
-from ..errors import SceneError
 from ..model.image import Image
 from ..model.scene import Scene
 
@@ -35,17 +33,9 @@ class FrameTag:
 
 
 def encode_rgb(rgb: np.ndarray, codec: str, quality: int) -> bytes:
-    """8-bit RGB rows to bytes: JPEG (simplejpeg, 4:2:0), PNG, or raw RGB."""
-    if codec == "jpeg":
-        simplejpeg = require("simplejpeg")
-        return simplejpeg.encode_jpeg(np.ascontiguousarray(rgb), quality=int(quality), colorspace="RGB",
-                                      colorsubsampling="420", fastdct=True)
-    if codec == "png":
-        from .. import _native
-        return _native.encode_png(np.ascontiguousarray(rgb), True)
-    if codec == "raw":
-        return np.ascontiguousarray(rgb).tobytes()
-    raise SceneError(f"unknown codec {codec!r}")
+    """8-bit RGB rows to bytes in a codec of :data:`diaphane.transport.codecs.CODECS`."""
+    from ..transport.codecs import encode
+    return encode(codec, rgb, quality=quality)
 
 
 def encode_piece(image: Image, scene: Scene, tag: FrameTag) -> bytes:
@@ -92,12 +82,16 @@ class ViewerSource(Source):
             return None
         interactive = moving and st.refine
         scene = st.scene
+        codec = st.codec if st.codec != "auto" else ("jpeg" if interactive else "png")
+        quality, s = st.jpeg_quality, st.interaction_scale
+        adaptive = getattr(srv, "adaptive", None)
+        if interactive and adaptive is not None:  # --target-fps: the link and the encoders decide
+            choice = adaptive.choose(scene.size, srv.link())
+            codec, quality, s = choice.codec, choice.quality, choice.scale
         if interactive:
-            s = st.interaction_scale
             scene = scene.replace(width=max(16, int(round(scene.width * s))),
                                   height=max(16, int(round(scene.height * s))))
-        codec = st.codec if st.codec != "auto" else ("jpeg" if interactive else "png")
-        self.last_tag = FrameTag(st.seq, 0 if interactive else 1, codec, st.jpeg_quality)
+        self.last_tag = FrameTag(st.seq, 0 if interactive else 1, codec, quality)
         self.done_version, self.refined = version, not interactive
         return scene
 

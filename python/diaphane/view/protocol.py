@@ -20,11 +20,14 @@ import math
 import struct
 from typing import Any
 
+from ..transport import codecs as _codecs
+
 MAX_MESSAGE = 64 * 1024
 MAX_POINTS = 64
 
-#: codec ids in the frame header
-CODECS = {"jpeg": 0, "png": 1, "raw": 2}
+#: codec ids in the frame header (the table of :mod:`diaphane.transport.codecs`; a
+#: browser draws 0..2, the others are turned into those before they reach it)
+CODECS = {c.name: c.id for c in _codecs.CODECS.values()}
 
 # magic, version, codec, frame id, seq, full w, full h, x, y, w, h, pieces, piece, level, pad,
 # render ms, composite ms, encode ms, time step, bytes of payload
@@ -114,8 +117,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
            "domain": (_vector(2, -1e30, 1e30), True)},
     "settings": {"seq": (SEQ, False), "method": (_string(20), False), "shading": (_boolean, False),
                  "step": (_number(0.05, 4.0), False), "jpeg_quality": (_number(10, 100, True), False),
-                 "interaction_scale": (_number(0.1, 1.0), False), "codec": (_choice("auto", "jpeg", "png", "raw"),
-                                                                             False),
+                 "interaction_scale": (_number(0.1, 1.0), False), "codec": (_choice("auto", *CODECS), False),
                  "size": (_vector(2, 16, 4096), False), "background": (_vector(3, 0, 1), False),
                  "refine": (_boolean, False)},
     "time": {"seq": (SEQ, False), "step": (_number(0, 10**7, True), True)},
@@ -165,6 +167,31 @@ def pack_frame(*, codec: str, frame: int, seq: int, full: tuple[int, int], rect:
     return head.ljust(HEADER_BYTES, b"\0") + payload
 
 
+def check_piece(data: bytes) -> dict:
+    """A frame piece's header, checked as the relay checks what a job sends: the
+    piece lies inside its frame, its index inside the frame's count, and its
+    payload is exactly as long as the header says."""
+    if len(data) < HEADER_BYTES:
+        raise ProtocolError(f"frame piece of {len(data)} bytes is shorter than its header")
+    d = unpack_frame(data)
+    if d["version"] != VERSION:
+        raise ProtocolError(f"frame version {d['version']}, expected {VERSION}")
+    if not 0 <= d["piece"] < d["pieces"]:
+        raise ProtocolError(f"piece {d['piece']} of a frame of {d['pieces']} pieces")
+    if d["x"] + d["w"] > d["full_w"] or d["y"] + d["h"] > d["full_h"] or d["w"] == 0 or d["h"] == 0:
+        raise ProtocolError(f"piece {d['x']},{d['y']} {d['w']}×{d['h']} outside its {d['full_w']}×{d['full_h']} frame")
+    if len(data) != HEADER_BYTES + d["nbytes"]:
+        raise ProtocolError(f"piece payload of {len(data) - HEADER_BYTES} bytes, header says {d['nbytes']}")
+    return d
+
+
+def repack_frame(data: bytes, codec: str, payload: bytes) -> bytes:
+    """The same frame piece with another codec and payload (the header's other fields kept)."""
+    f = list(FRAME_HEADER.unpack_from(data))
+    f[2], f[-1] = CODECS[codec], len(payload)
+    return FRAME_HEADER.pack(*f).ljust(HEADER_BYTES, b"\0") + payload
+
+
 def unpack_frame(data: bytes) -> dict:
     f = FRAME_HEADER.unpack_from(data)
     if f[0] != MAGIC:
@@ -172,6 +199,8 @@ def unpack_frame(data: bytes) -> dict:
     keys = ("magic", "version", "codec", "frame", "seq", "full_w", "full_h", "x", "y", "w", "h", "pieces", "piece",
             "level", "pad", "render_ms", "composite_ms", "encode_ms", "time_step", "nbytes")
     d = dict(zip(keys, f))
-    d["codec"] = {v: k for k, v in CODECS.items()}[d["codec"]]
+    if d["codec"] not in _codecs.BY_ID:
+        raise ProtocolError(f"frame with unknown codec id {d['codec']}")
+    d["codec"] = _codecs.BY_ID[d["codec"]].name
     d["payload"] = data[HEADER_BYTES:HEADER_BYTES + d["nbytes"]]
     return d

@@ -1,4 +1,6 @@
-// The viewer side of diaphane/server/protocol.py: frame headers and control messages.
+// The viewer side of diaphane/view/protocol.py: frame headers and control messages.
+// A browser is sent only these codecs (ids 0..2); the others of the table are
+// turned into one of them before they reach it.
 export const HEADER_BYTES = 64;
 const CODECS = ["jpeg", "png", "raw"];
 

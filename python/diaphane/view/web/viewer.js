@@ -13,12 +13,13 @@ const sentAt = new Map();
 const times = [];
 let latency = null;
 
+// The server (or a relay) may go away and come back: reconnect without a reload.
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
   ws.binaryType = "arraybuffer";
   ws.onopen = () => { $("connection").textContent = "connected"; };
-  ws.onclose = () => { $("connection").textContent = "disconnected — reload to reconnect"; };
+  ws.onclose = () => { $("connection").textContent = "disconnected — reconnecting…"; setTimeout(connect, 2000); };
   ws.onmessage = (ev) => (typeof ev.data === "string" ? onText(JSON.parse(ev.data)) : onFrame(ev.data));
 }
 
@@ -36,10 +37,17 @@ function showMessage(text, kind) {
   clearTimeout(showMessage.t); showMessage.t = setTimeout(() => { m.hidden = true; }, 4000);
 }
 
+// A relay sends "waiting" until a job attaches, "info" again when one (re)attaches,
+// and statuses with `job` when the job leaves or comes back.
 function onText(msg) {
-  if (msg.type === "info") { info = msg; state = msg.state; setup(); }
+  if (msg.type === "info") { info = msg; state = msg.state; setup(); $("connection").textContent = "connected"; }
+  else if (msg.type === "waiting") $("connection").textContent = msg.message;
   else if (msg.type === "error") showMessage(msg.message);
-  else if (msg.type === "status") showMessage(msg.message, "info");
+  else if (msg.type === "status") {
+    showMessage(msg.message, "info");
+    if (msg.job === false) $("connection").textContent = msg.message;
+    else if (msg.job === true) $("connection").textContent = "connected";
+  }
 }
 
 // -- frames --------------------------------------------------------------------
@@ -93,7 +101,7 @@ function setup() {
   $("shading").checked = state.shading;
   $("dom-lo").value = state.domain[0]; $("dom-hi").value = state.domain[1];
   const [lo, hi] = state.domain;
-  tfEditor = new TFEditor($("tf"), () => scheduleTF());
+  if (!tfEditor) tfEditor = new TFEditor($("tf"), () => scheduleTF());
   tfEditor.set(state.opacities.map(([v, a]) => [(v - lo) / (hi - lo), a]), info.histogram || [], info.colormaps[state.colormap]);
   if (info.n_steps > 1) { $("time-section").hidden = false; $("time").max = info.n_steps - 1; }
 }
