@@ -318,3 +318,36 @@ def test_the_relay_refuses_a_job_that_cannot_prove_the_secret(relay):
         return answer
 
     assert run(body(), 30) == {"type": "refused", "message": "wrong job secret"}
+
+
+def test_target_fps_over_a_throttled_relay_fits_moving_frames_to_the_link(tmp_path):
+    """A 4 Mbit/s relay (token bucket) and --target-fps 8: once the link is
+    measured, every moving frame fits the link's budget per frame
+    (4e6 / 8 / 8 = 62.5 KB); the still frame is the lossless refinement at
+    full size."""
+    relay = RelayProcess(tmp_path / "secret", "--link-mbps", 4)
+    job = Job(relay, "--demo", "marschner-lobb", "--demo-size", 32, "--size", "384x384", "--target-fps", 8)
+    try:
+        async def body():
+            ws, info = await relay.connect()
+            await whole_frame(ws)
+            cam = diaphane.Camera.from_dict(info["state"]["camera"])
+            moving = []
+            for i in range(40):
+                cam = cam.orbit(2, 0)
+                await ws.send(camera_msg(cam, 10 + i))
+                moving.append(await whole_frame(ws, lambda f, s=10 + i: f["seq"] >= s))
+            still = await whole_frame(ws, lambda f: f["level"] == 1 and f["seq"] >= 49)
+            await ws.close()
+            return moving, still
+
+        moving, still = run(body())
+    finally:
+        job.kill()
+        relay.stop()
+    late = [m for m in moving[20:] if m[0]["level"] == 0]
+    assert late, "frames while moving are coarse"
+    budget = 4e6 / 8 / 8
+    sizes = [sum(p["nbytes"] + protocol.HEADER_BYTES for p in m) for m in late]
+    assert max(sizes) <= budget, (sizes, [(m[0]["codec"], m[0]["full_w"]) for m in late])
+    assert (still[0]["codec"], still[0]["full_w"], still[0]["full_h"]) == ("png", 384, 384)

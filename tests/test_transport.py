@@ -292,3 +292,40 @@ def test_animate_video_from_pieces_compressed_on_the_ranks(tmp_path):
     meta = next(reader)
     assert tuple(meta["size"]) == (48, 32)
     assert sum(1 for _ in reader) == 6
+
+
+# -- adaptive quality -------------------------------------------------------------------
+
+class _Tag:
+    def __init__(self, codec, quality=80, level=0):
+        self.codec, self.quality, self.level = codec, quality, level
+
+
+class _Frame:
+    def __init__(self, codec, quality, size, render, encode):
+        self.tag = _Tag(codec, quality)
+        self.scene = diaphane.Scene(None, None, *size)
+        self.stage_seconds = {"render": render, "composite": 0.0, "encode": encode}
+
+
+def test_adaptive_quality_follows_the_link():
+    from diaphane.view.adaptive import Adaptive
+    size = (512, 512)
+    mbit = lambda m: {"bytes_per_s": m * 1e6 / 8}  # noqa: E731
+    a = Adaptive(15)
+    a.observe(_Frame("jpeg", 80, (256, 256), 0.004, 0.0002), 9000)     # cheap renders, ~0.14 B/px JPEG
+    a.observe(_Frame("png", 0, (512, 512), 0.016, 0.008), 180000)
+    fast, mid, slow, crawl = (a.choose(size, mbit(m)) for m in (1000, 100, 10, 1))
+    assert (fast.codec, fast.scale) == ("png", 1.0), "a fast link gets lossless frames even while moving"
+    assert slow.codec == "jpeg" and slow.predicted_fps >= 15
+    assert crawl.scale < slow.scale or crawl.quality < slow.quality
+    order = [(c.scale ** 2) * {"png": 1.0}.get(c.codec, c.quality / 100) for c in (fast, mid, slow, crawl)]
+    assert order == sorted(order, reverse=True), "a slower link never gets a better picture"
+    # JPEG turns out four times larger than thought: the choice at 10 Mbit/s gets cheaper
+    b = Adaptive(15)
+    b.observe(_Frame("jpeg", 80, (256, 256), 0.004, 0.0002), 36000)
+    b.observe(_Frame("png", 0, (512, 512), 0.016, 0.008), 180000)
+    heavy = b.choose(size, mbit(10))
+    assert heavy.scale ** 2 * heavy.quality < slow.scale ** 2 * slow.quality
+    # without any link measurement the job's own speed decides
+    assert a.choose(size, {"bytes_per_s": None}).predicted_fps >= 15
