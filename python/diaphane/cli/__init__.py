@@ -95,6 +95,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--series", action="store_true",
                    help="time series: overall time, start-up latency and inter-frame delay against the groups L "
                         "(--frames steps; with --parallel the strategy inside a group)")
+    b.add_argument("--transport", action="store_true",
+                   help="codecs on a turning view and a time series, frame rate and latency through a throttled "
+                        "relay, compositing with compressed wire pixels (docs/transport.md)")
+    b.add_argument("--quick", action="store_true", help="--transport: fewer frames, one size, short drags")
+    b.add_argument("--input", metavar="FILE", help="--transport: the volume to turn (default: a built-in CT phantom)")
     b.add_argument("--profile", action="store_true",
                    help="execution profile of the render workers for each task shape (tile, scanline, pixel)")
     b.add_argument("--frames", type=_positive_int, default=24, help="sort-first: frames of the orbit")

@@ -78,7 +78,29 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_transport(args: argparse.Namespace) -> int:
+    from .. import bench_transport as bt
+    from ..transport import world
+    comm = world()
+    if comm.size > 1:  # under mpiexec: the compositing part, on these ranks
+        from .. import datasets
+        from ..io import open_volume
+        vol = open_volume(args.input) if args.input else datasets.demo("ct-phantom", 96 if args.quick else 160)
+        res = {"machine": bt.machine(), "quick": args.quick, "composite": bt.composite_rows(
+            vol, (256, 256) if args.quick else (512, 512), 4 if args.quick else 10), "codecs": []}
+        if comm.rank != 0:
+            return 0
+    else:
+        res = bt.run(args.input, quick=args.quick)
+    print(bt.markdown(res), end="")
+    if args.json:
+        write_json(args.json, dict(res, kind="transport"))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.transport:
+        return _bench_transport(args)
     if args.series:
         from ..transport import guarded, run_threads, world
         comm = world()
