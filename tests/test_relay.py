@@ -126,12 +126,6 @@ async def text_where(ws, pred, timeout=30.0):
             return json.loads(m)
 
 
-def camera_msg(cam, seq, interacting=True):
-    return json.dumps({"type": "camera", "seq": seq, "position": list(cam.position),
-                       "focal_point": list(cam.focal_point), "view_up": list(cam.view_up), "fov": cam.fov,
-                       "interacting": interacting})
-
-
 def run(coro, timeout=240):
     return asyncio.run(asyncio.wait_for(coro, timeout))
 
@@ -173,7 +167,7 @@ def test_two_viewers_get_whole_frames_and_a_stalled_one_does_not_hold_the_other(
             cam = diaphane.Camera.from_dict(info["state"]["camera"])
             for i in range(60):
                 cam = cam.orbit(3, 0)
-                await b.send(camera_msg(cam, 10 + i, interacting=False))
+                await b.send(protocol.camera_message(cam, 10 + i, interacting=False))
                 got = await whole_frame(b, lambda f, s=10 + i: f["seq"] >= s)
                 assert got[0]["seq"] == 10 + i
             await b.send(json.dumps({"type": "ping", "seq": 99}))
@@ -335,7 +329,7 @@ def test_target_fps_over_a_throttled_relay_fits_moving_frames_to_the_link(tmp_pa
             moving = []
             for i in range(40):
                 cam = cam.orbit(2, 0)
-                await ws.send(camera_msg(cam, 10 + i))
+                await ws.send(protocol.camera_message(cam, 10 + i))
                 moving.append(await whole_frame(ws, lambda f, s=10 + i: f["seq"] >= s))
             still = await whole_frame(ws, lambda f: f["level"] == 1 and f["seq"] >= 49)
             await ws.close()

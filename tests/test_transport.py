@@ -166,7 +166,7 @@ def test_compressed_compositing_equals_float32(vol, n, strategy):
         got, rounds = run_threads(n, body, codec)[0]
         for k, (a, b) in enumerate(zip(got, ref)):
             if c.half and scenes[k].method == "composite":
-                bound = (rounds[k] + 1) * wire.HALF_ERROR_PER_CROSSING
+                bound = wire.half_error_bound(rounds[k])
                 err = np.abs(a.rgba - b.rgba).max()
                 assert err <= bound, f"{codec} N={n}: {err:.3g} > {bound:.3g}"
                 assert err > 0, "float16 is lossy: a zero error means it did not travel as float16"

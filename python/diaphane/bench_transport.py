@@ -153,9 +153,7 @@ async def drag(port: int, token: str, seconds: float, hz: float = 30.0, warmup: 
             cam = cam.orbit(2.0, 0.0)
             seq += 1
             sent[seq] = time.perf_counter()
-            await ws.send_str(json.dumps({"type": "camera", "seq": seq, "position": list(cam.position),
-                                          "focal_point": list(cam.focal_point), "view_up": list(cam.view_up),
-                                          "fov": cam.fov, "interacting": True}))
+            await ws.send_str(protocol.camera_message(cam, seq))
             await asyncio.sleep(1.0 / hz)
         t_end = time.perf_counter()
         await asyncio.sleep(0.5)
@@ -283,30 +281,31 @@ def machine() -> dict:
             "load": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
 
 
+def _table(header: list[str], align: str, rows: list[list[str]]) -> list[str]:
+    return ["", "| " + " | ".join(header) + " |", "|" + "|".join("---:" if a == "r" else "---" for a in align) + "|"] + \
+        ["| " + " | ".join(r) + " |" for r in rows]
+
+
 def markdown(res: dict) -> str:
     """The tables, as docs/transport.md shows them."""
     lines = [f"Machine: {res['machine']['cpus']} CPUs, load {res['machine']['load']:.1f} at the start; "
-             f"{'quick' if res['quick'] else 'full'} run.", "",
-             "| frames | size | codec | lossless | bytes/frame | ratio | compress ms | decompress ms |",
-             "|---|---|---|---|---:|---:|---:|---:|"]
-    for r in res["codecs"]:
-        lines.append(f"| {r['sequence']} | {r['width']}×{r['height']} | {r['codec']} | "
-                     f"{'yes' if r['lossless'] else 'no'} | {r['bytes_per_frame']:.0f} | {r['ratio']:.1f} | "
-                     f"{r['compress_ms']:.2f} | {r['decompress_ms']:.2f} |")
+             f"{'quick' if res['quick'] else 'full'} run."]
+    lines += _table(["frames", "size", "codec", "lossless", "bytes/frame", "ratio", "compress ms", "decompress ms"],
+                    "llllrrrr", [[r["sequence"], f"{r['width']}×{r['height']}", r["codec"],
+                                  "yes" if r["lossless"] else "no", f"{r['bytes_per_frame']:.0f}", f"{r['ratio']:.1f}",
+                                  f"{r['compress_ms']:.2f}", f"{r['decompress_ms']:.2f}"] for r in res["codecs"]])
     if res.get("relay"):
-        lines += ["", "| link Mbit/s | --target-fps | frames/s moving | latency ms (median / p90) | bytes/frame | "
-                      "moving frames as |", "|---:|---:|---:|---:|---:|---|"]
-        for r in res["relay"]:
-            lines.append(f"| {r['link_mbps']:g} | {r['target_fps'] or '–'} | {r['fps']:.1f} | "
-                         f"{r['latency_ms']:.0f} / {r['latency_p90_ms']:.0f} | {r['bytes_per_frame']:.0f} | "
-                         f"{', '.join(r['moving_as'])} |")
+        lines += _table(["link Mbit/s", "--target-fps", "frames/s moving", "latency ms (median / p90)", "bytes/frame",
+                         "moving frames as"], "rrrrrl",
+                        [[f"{r['link_mbps']:g}", f"{r['target_fps'] or '–'}", f"{r['fps']:.1f}",
+                          f"{r['latency_ms']:.0f} / {r['latency_p90_ms']:.0f}", f"{r['bytes_per_frame']:.0f}",
+                          ", ".join(r["moving_as"])] for r in res["relay"]])
     if res.get("composite"):
-        lines += ["", "| wire codec | N | strategy | size | composite ms | × float32 time | bytes/frame | "
-                      "÷ float32 bytes |", "|---|---:|---|---|---:|---:|---:|---:|"]
-        for r in res["composite"]:
-            lines.append(f"| {r['wire_codec']} | {r['ranks']} | {r['strategy']} | {r['width']}×{r['height']} | "
-                         f"{r['composite_ms']:.1f} | {r['time_ratio']:.2f} | {r['bytes_per_frame']:.0f} | "
-                         f"{r['bytes_ratio']:.2f} |")
+        lines += _table(["wire codec", "N", "strategy", "size", "composite ms", "× float32 time", "bytes/frame",
+                         "÷ float32 bytes"], "lrllrrrr",
+                        [[r["wire_codec"], str(r["ranks"]), r["strategy"], f"{r['width']}×{r['height']}",
+                          f"{r['composite_ms']:.1f}", f"{r['time_ratio']:.2f}", f"{r['bytes_per_frame']:.0f}",
+                          f"{r['bytes_ratio']:.2f}"] for r in res["composite"]])
     return "\n".join(lines) + "\n"
 
 

@@ -47,13 +47,16 @@ class Scratch:
 class WireCodec:
     """How the pixels of a compositing message travel.
 
-    ``half``: premultiplied colour as float16 — each channel's rounding error is
-    at most 2^-12 in absolute terms for values in [0, 1] (half the spacing of
-    float16 just below 1) and 2^-11 relative; a pixel crosses the wire once per
-    round that moves it and once more when gathered, and each crossing adds at
-    most 2^-12 to a channel plus, through its alpha, 2^-12 times the colour
-    behind it (≤ 1): so the final image is within (rounds + 1) · 2^-11 of the
-    float32 one per channel (tests/test_transport.py checks it).  Scalar
+    ``half``: premultiplied colour as float16, each value rounded with a relative
+    error of at most u = 2^-11.  In one round, the operands merged into a pixel
+    by "over" each carry that error in colour and alpha; since premultiplied
+    colour never exceeds alpha, the colour errors add up to at most u·C and the
+    alpha errors, through the transmittance of what lies behind, to at most u·A
+    (C, A: the pixel's composite colour and alpha, ≤ 1), so a round adds at
+    most 2u and the errors of earlier rounds pass through "over" with factors
+    ≤ 1; the gather rounds the final piece once more (u).  Hence the final
+    image is within (2 · rounds + 1) · 2^-11 of the float32 one per channel, to
+    first order (docs/transport.md; tests/test_transport.py checks it).  Scalar
     partials (MIP, MinIP, average: values in data units) always travel as float32.
     ``stage``: the lossless byte compressor after shuffling (None: as they are).
     """
@@ -77,8 +80,13 @@ WIRE_CODECS: dict[str, WireCodec] = {c.name: c for c in (
     WireCodec("f16+zstd", 5, True, "zstd"),
 )}
 _WIRE_BY_ID = {c.id: c for c in WIRE_CODECS.values()}
-#: the bound of the float16 wire's error per channel, per crossing of the wire
-HALF_ERROR_PER_CROSSING = 2.0 ** -11
+#: float16's unit roundoff: the float16 wire's error per channel is at most (2 · rounds + 1) times this
+HALF_UNIT_ROUNDOFF = 2.0 ** -11
+
+
+def half_error_bound(rounds: int) -> float:
+    """The float16 wire's bound on a final channel's error after ``rounds`` rounds and the gather."""
+    return (2 * rounds + 1) * HALF_UNIT_ROUNDOFF
 
 
 def wire_codec(name: str | None) -> WireCodec:

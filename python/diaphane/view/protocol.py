@@ -167,6 +167,13 @@ def pack_frame(*, codec: str, frame: int, seq: int, full: tuple[int, int], rect:
     return head.ljust(HEADER_BYTES, b"\0") + payload
 
 
+def camera_message(camera, seq: int, interacting: bool = True) -> str:
+    """The ``camera`` control message a viewer sends for ``camera`` (a perspective view)."""
+    return json.dumps({"type": "camera", "seq": seq, "position": list(camera.position),
+                       "focal_point": list(camera.focal_point), "view_up": list(camera.view_up), "fov": camera.fov,
+                       "interacting": interacting})
+
+
 def check_piece(data: bytes) -> dict:
     """A frame piece's header, checked as the relay checks what a job sends: the
     piece lies inside its frame, its index inside the frame's count, and its
