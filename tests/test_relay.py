@@ -20,7 +20,6 @@ import time
 import urllib.error
 import urllib.request
 
-import numpy as np
 import pytest
 
 websockets = pytest.importorskip("websockets", reason="pip install websockets for the protocol tests")

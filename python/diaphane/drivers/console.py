@@ -46,7 +46,7 @@ import numpy as np
 from ..composite.blend import blend_into, empty_partial
 from ..decompose.balance import DEFAULT_ALPHA, Balancer, equal_strips, row_costs
 from ..errors import ParallelError, SceneError
-from ..model.image import Image, Partial
+from ..model.image import Partial
 from ..model.scene import Scene
 from ..render import finish
 from ..transport.wire import Scratch, decode, max_message_bytes

@@ -134,6 +134,9 @@ class StepData:
                         self.cond.acquire()
                     continue
                 self.cond.wait(0.05)
+                # a later step the reader loaded meanwhile (the plan changed under it) must not
+                # keep the budget from the step asked for now
+                self._make_room()
             self.pinned[t] = self.pinned.get(t, 0) + 1
             if t in self.planned:
                 self.planned.remove(t)

@@ -23,7 +23,7 @@ import json
 import os
 import secrets
 import time
-from typing import Any, Protocol
+from typing import Protocol
 
 from .._optional import require
 from ..errors import DiaphaneError, SceneError
