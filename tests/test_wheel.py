@@ -99,7 +99,7 @@ def test_wheel_is_abi3_manylinux_and_holds_the_viewer(wheel):
         for f in files:
             if f.endswith((".py", ".js", ".html", ".css", ".svg")):
                 assert os.path.relpath(os.path.join(folder, f), src) in names, f
-    assert {f"diaphane/web/{f}" for f in os.listdir(os.path.join(src, "diaphane", "web"))} <= names
+    assert {f"diaphane/view/web/{f}" for f in os.listdir(os.path.join(src, "diaphane", "view", "web"))} <= names
     dev_native = os.path.join(src, "diaphane", "_native.abi3.so")
     if os.path.exists(dev_native):  # the wheel links its own module, never packs the development one
         with open(dev_native, "rb") as fh:
