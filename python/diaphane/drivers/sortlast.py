@@ -42,6 +42,7 @@ from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..transport.wire import wire_codec as wire_codec_of
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .rebalance import Balancing, check_balance, move_brick
 from .steps import StepData
@@ -115,6 +116,8 @@ class SortLastDriver(Driver):
         rank's render take ``factor`` times as long (it sleeps the difference)
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
+    wire_codec : how partial images travel while compositing
+        (:data:`~diaphane.transport.wire.WIRE_CODECS`: none, lz4, zstd, f16, ...)
     t : the first time step (a one-step file is read when the driver opens)
     """
 
@@ -127,7 +130,8 @@ class SortLastDriver(Driver):
                  slow: dict[int, float] | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None) -> None:
+                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None,
+                 wire_codec: str | None = None) -> None:
         if not isinstance(source, Volume) and not hasattr(source, "read_brick"):
             raise SceneError(f"sort-last splits a voxel grid into bricks; {type(source).__name__} data renders "
                              "in one process or sort-first")
@@ -141,6 +145,7 @@ class SortLastDriver(Driver):
         self.gpu_budget, self.threads = gpu_budget, threads
         self.strategy, self.options = strategy, dict(options or {})
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
+        self.wire_codec = wire_codec_of(wire_codec).name
         self.weights = None if weights is None else list(weights)
         self.comm = comm
         self.tree = self._tree(self.weights)
@@ -319,7 +324,8 @@ class SortLastDriver(Driver):
 
     def agree(self, scene: Scene | None, extra: dict | None = None) -> None:
         strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
-        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
+        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options,
+                              "wire_codec": self.wire_codec})
 
     def _submit(self, scene: Scene, tag: Any, fid: int, note: dict) -> _Rendered:
         if self.in_flight > 1:
@@ -379,12 +385,12 @@ class SortLastDriver(Driver):
                 # of the final image is a band it can compress alone (JPEG MCUs never straddle)
                 strat = resolve("direct-send", comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, align=16, full=True)
-            piece = execute(comm, plan, part, self.scratch)
+            piece = execute(comm, plan, part, self.scratch, self.wire_codec)
         cc = comm.counters.snapshot()
         image, pieces, enc_s = None, None, 0.0
         if encode is None:
             with tl.stage("gather"):
-                final = gather(comm, plan, piece, scene.method, self.root, self.scratch)
+                final = gather(comm, plan, piece, scene.method, self.root, self.scratch, self.wire_codec)
             if comm.rank == self.root:
                 with tl.stage("finish"):
                     image = finish(final, scene.transfer_function)
@@ -402,7 +408,7 @@ class SortLastDriver(Driver):
         c1 = comm.counters.snapshot()
         record = {
             "frame": r.id, "mode": self.mode, "rank": comm.rank, "ranks": comm.size, "time_step": scene.time_step,
-            "strategy": strat.name, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
+            "strategy": strat.name, "wire_codec": self.wire_codec, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
             "composite": tl.seconds("composite"), "sync": tl.seconds("wait"), "gather": tl.seconds("gather"),
             "encode": enc_s, "wait": c1["wait_seconds"] - c0["wait_seconds"], "total": time.perf_counter() - tl.t0,
             "bytes_sent": c1["bytes_sent"] - c0["bytes_sent"], "bytes_recv": c1["bytes_recv"] - c0["bytes_recv"],
