@@ -421,7 +421,8 @@ fn method_of(name: &str) -> PyResult<Method> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
+    opacity_unit=None))]
 #[allow(clippy::too_many_arguments)]
 fn render<'py>(
     py: Python<'py>,
@@ -445,13 +446,21 @@ fn render<'py>(
     renderer: &str,
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
+    opacity_unit: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cam = camera_of(&camera)?;
     let method = method_of(method)?;
     if !(step > 0.0 && step.is_finite()) {
         return Err(SceneError::new_err(format!("step must be a positive number of voxel spacings, got {step}")));
     }
-    let table = table_of(&tf, table_size, step)?;
+    // opacity is given per `opacity_unit` world units (a pyramid level keeps level 0's
+    // min(spacing), DESIGN §6); by default per min(spacing) of this grid, i.e. per `step`
+    let ratio = match opacity_unit {
+        None => step,
+        Some(u) if u > 0.0 && u.is_finite() => step * volume.grid.min_spacing() / u,
+        Some(u) => return Err(SceneError::new_err(format!("opacity_unit must be a positive length, got {u}"))),
+    };
+    let table = table_of(&tf, table_size, ratio)?;
     let mut params = RenderParams::new(cam, width, height);
     params.rect = rect.map(rect_of).unwrap_or(Rect::new(0, 0, width, height));
     params.step = step;

@@ -17,6 +17,7 @@ from ..errors import DiaphaneError
 from .animate import cmd_animate
 from .bench import cmd_bench
 from .info import cmd_info
+from .pyramid import cmd_pyramid
 from .render import cmd_render
 from .serve import cmd_serve
 
@@ -26,6 +27,7 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "pyramid": (cmd_pyramid, "write a multiscale pyramid (OME-Zarr) of a volume, for --level and the viewer"),
 }
 
 
@@ -66,6 +68,10 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("-q", "--quiet", action="store_true")
     add_render_options(v)
     add_series_options(v)
+    from .pyramid import add_arguments as pyramid_arguments
+    y = sub.add_parser("pyramid", help=COMMANDS["pyramid"][1], description=COMMANDS["pyramid"][1])
+    add_input_options(y)
+    pyramid_arguments(y)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")

@@ -74,6 +74,16 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _level(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"level must be an integer >= 0, got {text!r}")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"level must be an integer >= 0 (0: full resolution), got {text!r}")
+    return v
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -107,6 +117,8 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--origin", type=_floats(3, "origin"), metavar="OX,OY,OZ", help="override the origin")
     p.add_argument("-t", "--time-step", type=int, default=None, metavar="T",
                    help="time step of a series (default 0, or the scene's)")
+    p.add_argument("--level", type=_level, default=None, metavar="N",
+                   help="level of a multiscale pyramid (0: full resolution; see `diaphane pyramid`)")
 
 
 def add_render_options(p: argparse.ArgumentParser) -> None:
@@ -146,6 +158,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
                    help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
+    g.add_argument("--memory-budget", type=_positive_float, default=None, metavar="MiB",
+                   help="render out of core: hold at most this much of the volume (per rank) in memory, reading "
+                        "it brick by brick from chunked storage (Zarr, HDF5)")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="sort-last: every rank renders its brick, partial images are composited; "
@@ -192,6 +207,8 @@ def _reader_options(args: argparse.Namespace) -> dict:
             options[key] = v
     if getattr(args, "dataset", None):
         options["dataset"] = args.dataset
+    if getattr(args, "level", None):
+        options["level"] = args.level
     return options
 
 
@@ -219,7 +236,11 @@ def load_input(args: argparse.Namespace) -> Any:
             arr = datasets.time_varying_array(n, steps)
             s = 2.0 / (n - 1)
             return ArraySeries(arr, (s, s, s), (-1.0, -1.0, -1.0), name=f"time-varying-{n}x{steps}")
-        return datasets.demo(args.demo, args.demo_size)
+        vol = datasets.demo(args.demo, args.demo_size)
+        if getattr(args, "level", None):
+            from ..io.pyramid import level_volume
+            vol = level_volume(vol, args.level)
+        return vol
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     options = _reader_options(args)
@@ -351,6 +372,10 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
                     tile=args.subtask, alpha=args.alpha)
     if hasattr(args, "budget"):
         opts["budget"] = int(args.budget * 2**20)
+    if getattr(args, "memory_budget", None) is not None:
+        if kind not in ("single", "sort-last"):
+            raise SceneError(f"--memory-budget renders single-process or sort-last, not {kind}")
+        opts["memory_budget"] = int(args.memory_budget * 2**20)
     if mode == "groups":
         return dict(common, groups=int(args.groups), inner=inner, **opts)
     return dict(common, **opts)

@@ -10,9 +10,11 @@ from __future__ import annotations
 import time
 from typing import Any, Callable, Sequence
 
-from ..model.volume import Volume
-from ..render import render_scene, resolve_renderer
+from ..model.scene import Scene
+from ..model.volume import Domain, Volume
+from ..render import finish, render_scene, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, pull
+from .levels import LevelData
 from .sortfirst import volume_domain
 from .steps import StepData
 
@@ -27,6 +29,10 @@ class SingleDriver(Driver):
     threads, tile, renderer, gpu_budget, progress : backend options of
         :func:`diaphane.render`
     budget, prefetch, read_delay : how a series' steps are read ahead
+    memory_budget : bytes of voxels to hold at once: the data is rendered out of
+        core, brick by brick through a cache (:mod:`diaphane.render.bricked`),
+        instead of being read whole
+    brick : side of those bricks in voxels (default: from the chunks and the budget)
     """
 
     mode = "single"
@@ -35,10 +41,14 @@ class SingleDriver(Driver):
                  renderer: str | None = None, gpu_budget: int | None = None,
                  progress: Callable[[int, int], Any] | None = None, budget: int = 1 << 30,
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
-                 telemetry: Any = None, **_: Any) -> None:
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+                 telemetry: Any = None, memory_budget: int | None = None, brick: int | None = None,
+                 **_: Any) -> None:
+        if memory_budget is None and not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             source = source.volume(0)  # memory-mapped where the format allows
-        super().__init__(comm, volume_domain(source), telemetry=telemetry)
+        #: every level of the data (out of core with a memory budget)
+        self.pyramid = LevelData(source, memory_budget=memory_budget, brick=brick)
+        domain = volume_domain(source) if memory_budget is None else out_of_core_domain(source, self.pyramid)
+        super().__init__(comm, domain, telemetry=telemetry)
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
         self.renderer = None if renderer is None else resolve_renderer(renderer)
@@ -59,13 +69,19 @@ class SingleDriver(Driver):
         self._vol = (t, vol)
         return vol
 
+    @property
+    def level_count(self) -> int:
+        return self.pyramid.count
+
     def histogram(self, bins: int):
         lo, hi = self.domain.value_range
+        if self.pyramid.ooc is not None:
+            return self.pyramid.histogram(lo, hi if hi > lo else lo + 1.0, bins)
         return self.volume_at(0).native().histogram(lo, hi if hi > lo else lo + 1.0, bins)
 
     def ready(self, t: int) -> bool:
         """Whether step ``t`` can render without waiting for its data."""
-        return self.data.in_memory or t in self.data.loaded or (self._vol is not None and self._vol[0] == t)
+        return self.pyramid.ooc is not None or self.data.in_memory or t in self.data.loaded or (self._vol is not None and self._vol[0] == t)
 
     def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
         while True:
@@ -76,14 +92,19 @@ class SingleDriver(Driver):
                 continue
             scene, fid, tag = self.resolve(s), self.next_id(), source.tag(s)
             t0 = time.perf_counter()
-            read0 = self.data.read_seconds.get(scene.time_step, 0.0) if self._vol is None or \
-                self._vol[0] != scene.time_step else 0.0
-            vol = self.volume_at(scene.time_step)
-            if self.n_steps > 1:
-                self.data.plan([t for t in (source.ahead(k) for k in (1, 2, 3)) if t is not None])
-            t1 = time.perf_counter()
-            img = render_scene(vol, scene, threads=self.threads, tile=self.tile, renderer=self.renderer,
-                               gpu_budget=self.gpu_budget, progress=self.progress)
+            options = dict(threads=self.threads, tile=self.tile, renderer=self.renderer, gpu_budget=self.gpu_budget,
+                           progress=self.progress)
+            if self.pyramid.ooc is not None or scene.level > 0:
+                read0, t1 = 0.0, t0
+                img = self._render_level(scene, options)
+            else:
+                read0 = self.data.read_seconds.get(scene.time_step, 0.0) if self._vol is None or \
+                    self._vol[0] != scene.time_step else 0.0
+                vol = self.volume_at(scene.time_step)
+                if self.n_steps > 1:
+                    self.data.plan([t for t in (source.ahead(k) for k in (1, 2, 3)) if t is not None])
+                t1 = time.perf_counter()
+                img = render_scene(vol, scene, **options)
             t2 = time.perf_counter()
             pieces, enc = None, 0.0
             if encode is not None:
@@ -97,6 +118,27 @@ class SingleDriver(Driver):
             self.records.append(rec)
             self.emit(Frame(fid, scene, image=img, pieces=pieces, records=[rec], tag=tag), deliver)
 
+    def _render_level(self, scene: Scene, options: dict):
+        """A frame out of core, or of a coarser level of the data."""
+        self.pyramid.levels.check(scene.level)
+        if self.pyramid.ooc is None:
+            return render_scene(self.pyramid.volume(scene.level, scene.time_step), scene, **options)
+        options.pop("progress", None)
+        part = self.pyramid.partial(scene, rect=(0, 0, scene.width, scene.height), **options)
+        img = finish(part, scene.transfer_function)
+        img.stats = dict(part.stats)
+        return img
+
     def close(self) -> None:
         self.data.close()
+        self.pyramid.close()
         super().close()
+
+
+def out_of_core_domain(source: Any, data: LevelData) -> Domain:
+    """The domain of a source rendered out of core: its value range from one pass
+    over the bricks (a series: sampled over its steps)."""
+    n = int(getattr(source, "n_steps", 1))
+    vr = source.value_range() if n > 1 and callable(getattr(source, "value_range", None)) else data.value_range(0)
+    return Domain(source.dims, source.spacing, source.origin, vr,
+                  getattr(source, "name", None) or getattr(source, "path", None), n)

@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from ..errors import ParallelError
+from ..io.pyramid import level_volume
 from ..model.camera import Camera
 from ..model.image import Image
 from ..model.scene import Scene
@@ -106,7 +107,8 @@ class Worker:
     def _task(self, msg: dict) -> None:
         scene = self.scenes[msg["frame"]]
         t1 = time.perf_counter()
-        part = render_scene_partial(self.volume_at(scene.time_step), scene, rect=msg["rect"],
+        part = render_scene_partial(level_volume(self.volume_at(scene.time_step), scene.level, scene.time_step),
+                                    scene, rect=msg["rect"],
                                     threads=self.threads, tile=self.tile, renderer=self.renderer)
         secs = time.perf_counter() - t1
         samples = int(part.stats["samples"])
@@ -249,7 +251,8 @@ class SortFirstDriver(Driver):
             scene, fid = self.resolve(s), self.next_id()
             self._plan([scene.time_step] + ahead_of(source))
             t0 = time.perf_counter()
-            img = render_scene(self._volume_at(scene.time_step), scene, threads=self.threads, tile=self.render_tile,
+            vol = level_volume(self._volume_at(scene.time_step), scene.level, scene.time_step)
+            img = render_scene(vol, scene, threads=self.threads, tile=self.render_tile,
                                renderer=self.renderer)
             rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
                    "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,

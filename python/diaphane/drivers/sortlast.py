@@ -42,6 +42,7 @@ from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .levels import LevelData
 from .steps import StepData
 
 TAG_PIECE = 31
@@ -107,6 +108,10 @@ class SortLastDriver(Driver):
         time measures compositing alone (for benchmarks; frames are faster without)
     t, brick : the first time step, and this rank's stored voxels of it when
         already read (the time-series prefetcher reads ahead)
+    memory_budget : bytes of voxels this rank holds at once: its brick is
+        rendered out of core, in smaller bricks through a cache
+        (:mod:`diaphane.render.bricked`), instead of being read whole
+    brick_size : side of those bricks in voxels (default: from the chunks and the budget)
     """
 
     mode = "sort-last"
@@ -116,7 +121,8 @@ class SortLastDriver(Driver):
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None) -> None:
+                 value_range: tuple[float, float] | None = None, memory_budget: int | None = None,
+                 brick_size: int | None = None) -> None:
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
         if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
@@ -130,9 +136,12 @@ class SortLastDriver(Driver):
         self.comm = comm
         self.tree = self._tree(self.weights)
         self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
+        self._memory_budget, self._brick_size = memory_budget, brick_size
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
-        if brick is not None:
+        if self.pyramid.ooc is not None:
+            pass  # bricks are read per frame, within the budget
+        elif brick is not None:
             self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin)
         elif not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             self._brick_at(t)  # read it now, as a rank's run starts
@@ -160,7 +169,11 @@ class SortLastDriver(Driver):
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True)
         self._bricks: dict[int, Brick] = {}
-        self.data = None if isinstance(self.source, Volume) else StepData(
+        #: every level of the data, split for the ranks (out of core with a memory budget)
+        self.pyramid = LevelData(self.source, n=self.comm.size, rank=self.comm.rank, split=self.split,
+                                 weights=self.weights, memory_budget=self._memory_budget, brick=self._brick_size,
+                                 trees={0: self.tree})
+        self.data = None if isinstance(self.source, Volume) or self.pyramid.ooc is not None else StepData(
             self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
 
     def _brick_at(self, t: int) -> Brick:
@@ -191,7 +204,10 @@ class SortLastDriver(Driver):
                 and hasattr(self.source, "value_range"):
             vr = self.source.value_range() if self.comm.rank == 0 else None
             return tuple(self.comm.bcast(vr, 0))
-        lo, hi, _ = self._brick_at(t).native().value_range()
+        if self.pyramid.ooc is not None:
+            lo, hi = self.pyramid.value_range(t)
+        else:
+            lo, hi, _ = self._brick_at(t).native().value_range()
         ranges = self.comm.allgather((lo, hi))
         los = [a for a, _ in ranges if math.isfinite(a)]
         his = [b for _, b in ranges if math.isfinite(b)]
@@ -208,13 +224,17 @@ class SortLastDriver(Driver):
     def histogram(self, bins: int):
         """The whole volume's histogram: every rank counts the voxels it owns."""
         lo, hi = self.domain.value_range
-        b = self.brick
-        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
-        own = np.asarray(b.array[z0:z1, y0:y1, x0:x1])
-        if own.dtype.kind == "f":
-            own = own[np.isfinite(own)]
-        counts = np.histogram(own, bins, (lo, hi if hi > lo else lo + 1.0))[0] if math.isfinite(lo) else \
-            np.zeros(bins, np.int64)
+        if not math.isfinite(lo):
+            counts = np.zeros(bins, np.int64)
+        elif self.pyramid.ooc is not None:
+            counts = self.pyramid.histogram(lo, hi if hi > lo else lo + 1.0, bins)
+        else:
+            b = self.brick
+            (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
+            own = np.asarray(b.array[z0:z1, y0:y1, x0:x1])
+            if own.dtype.kind == "f":
+                own = own[np.isfinite(own)]
+            counts = np.histogram(own, bins, (lo, hi if hi > lo else lo + 1.0))[0]
         total = np.sum(self.comm.allgather(counts), axis=0)
         return total if self.comm.rank == self.root else None
 
@@ -242,6 +262,7 @@ class SortLastDriver(Driver):
         self.tree = self._tree(self.weights)
         if self.data is not None:
             self.data.close()
+        self.pyramid.close()
         self._open_data()
         return self.weights
 
@@ -296,15 +317,22 @@ class SortLastDriver(Driver):
     def _render(self, scene: Scene) -> tuple[Partial, Timeline, float]:
         tl = Timeline()
         self.read_seconds = self.read_wait = 0.0
+        leveled = self.pyramid.ooc is not None or scene.level > 0
         with tl.stage("read"):
-            brick = self._brick_at(scene.time_step)
+            if leveled:
+                self.pyramid.levels.check(scene.level)
+                self.pyramid.drop(scene.time_step)
+                brick = self.pyramid.brick(scene.level, scene.time_step) if self.pyramid.ooc is None else None
+            else:
+                brick = self._brick_at(scene.time_step)
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):
-            lo, hi = brick.bounds
+            lo, hi = brick.bounds if brick is not None else self._level_bounds(scene.level)
             rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
             if rect[2] > rect[0] and rect[3] > rect[1]:
-                part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
-                                            gpu_budget=self.gpu_budget)
+                options = dict(threads=self.threads, renderer=self.renderer, gpu_budget=self.gpu_budget)
+                part = self.pyramid.partial(scene, rect=rect, **options) if leveled else \
+                    render_scene_partial(brick, scene, rect=rect, **options)
             else:
                 info = scene.method_info
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), scene.size, None,
@@ -323,7 +351,7 @@ class SortLastDriver(Driver):
         size = scene.size
         with tl.stage("composite"):
             rects = [g if g is not None else (0, 0, 0, 0) for g in comm.allgather(part.bbox)]
-            order = self.tree.visibility_order(scene.camera, self.origin)
+            order = self.pyramid.tree(scene.level).visibility_order(scene.camera, self.pyramid.origin(scene.level))
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, root=self.root, **self.options)
@@ -399,12 +427,25 @@ class SortLastDriver(Driver):
             out.append(Piece(tuple(pr), pdata, secs))
         return out
 
+    def _level_bounds(self, k: int):
+        """World box of this rank's owned region of level ``k``."""
+        d = self.pyramid.data(k)
+        owned = self.pyramid.owned(k)
+        lo = tuple(o + b[0] * s for o, b, s in zip(d.origin, owned, d.spacing))
+        hi = tuple(o + min(b[1], n - 1) * s for o, b, s, n in zip(d.origin, owned, d.spacing, d.dims))
+        return lo, hi
+
+    @property
+    def level_count(self) -> int:
+        return self.pyramid.count
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
         if self.data is not None:
             self.data.close()
+        self.pyramid.close()
         super().close()
 
     # -- the keyword form (one frame) ------------------------------------------------------

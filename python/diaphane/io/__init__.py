@@ -112,7 +112,7 @@ FORMATS: dict[str, Format] = {f.name: f for f in (
     Format("hdf5", Hdf5Source, (".h5", ".hdf5", ".hdf", ".he5"), ("dataset",),
            "one dataset of an HDF5 file ('file.h5:/path' works too)", requires="h5py",
            aliases=("h5",)),
-    Format("zarr", ZarrSource, (".zarr",), ("array",),
+    Format("zarr", ZarrSource, (".zarr",), ("array", "level"),
            "one array of a Zarr v2/v3 store ('store.zarr:/path' works too)", requires="zarr",
            folder=_is_zarr_folder),
     Format("dicom", DicomSource, (".dcm",), ("series",), "a folder of DICOM slices of one series",
@@ -191,6 +191,8 @@ def open_source(path: str | os.PathLike, format: str | None = None, **options: A
     """
     path = os.fspath(path)
     fmt = _lookup(format) if format is not None else detect_format(path)
+    if options.get("level") in (None, 0) and "level" not in fmt.options:
+        options.pop("level", None)  # every format has its full-resolution level 0
     unknown = sorted(set(options) - set(fmt.all_options))
     if unknown:
         raise DataError(f"{path}: format {fmt.name!r} takes no option {', '.join(unknown)} "

@@ -45,6 +45,8 @@ class Source:
 
     #: short format name, e.g. ``"raw"``, ``"npy"``, ``"nifti"``
     format: str = "?"
+    #: the length opacity is given per (None: ``min(spacing)``; a coarse pyramid level: level 0's)
+    opacity_unit: float | None = None
 
     def __init__(self, path: str, dims: Sequence[int], dtype: np.dtype,
                  spacing: Sequence[float] = (1.0, 1.0, 1.0),
@@ -85,7 +87,7 @@ class Source:
         """The whole time step ``t`` as a :class:`Volume` (memory-mapped where possible)."""
         import os
         return Volume(self.read(None, t), self.spacing, self.origin, source=self,
-                      name=os.path.basename(self.path.rstrip("/")) or self.path)
+                      name=os.path.basename(self.path.rstrip("/")) or self.path, opacity_unit=self.opacity_unit)
 
     def __repr__(self) -> str:
         return (f"<{type(self).__name__} {self.path!r} dims={self.dims} dtype={self.dtype} "

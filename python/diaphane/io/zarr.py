@@ -3,8 +3,10 @@
 The volume is one array, ``[z, y, x]`` or ``[t, z, y, x]``.  A store that is a
 group needs ``array=`` (or ``"store.zarr:/path"``) unless it holds exactly one
 3D/4D array (at any depth); otherwise a :class:`DataError` lists the
-candidates (an OME-Zarr pyramid lists its levels: pick one).  Spacing and
-origin come from the array's attributes as for HDF5.
+candidates.  An OME-Zarr (NGFF) multiscale image opens at ``level=`` (default
+0, full resolution), placed by its coordinate transformations; the other levels
+stay reachable (:mod:`.pyramid`).  Spacing and origin of a plain array come
+from its attributes as for HDF5.
 
 Reads slice the array, so only the chunks of the box are decompressed.
 """
@@ -17,6 +19,7 @@ from typing import Any
 from ..errors import DataError, DataFileNotFound
 from ._common import (ReaderSource, check_dtype, dims_from_shape, geometry_from_attrs, need,
                       pick_array, split_inner_path, to_native)
+from .pyramid import multiscales
 
 EXTENSIONS = (".zarr",)
 
@@ -30,12 +33,22 @@ def _members(group) -> list:
     return found
 
 
-def _open(path: str, array: str | None):
+def _open(path: str, array: str | None, level: int | None = None):
+    """The array node, and the store's pyramid levels (None for a plain array)."""
     zarr = need("zarr", "Zarr")
     try:
         node = zarr.open(path, mode="r")
     except Exception as exc:  # zarr raises many types for a broken store
         raise DataError(f"{path}: not a readable Zarr store: {exc}") from None
+    levels = multiscales(path, node.attrs) if isinstance(node, zarr.Group) else None
+    if levels is not None and array is None:
+        k = 0 if level is None else int(level)
+        if not 0 <= k < len(levels):
+            raise DataError(f"{path}: level {level} out of range: the pyramid has levels 0..{len(levels) - 1}")
+        array = levels[k].path
+    elif level not in (None, 0):
+        raise DataError(f"{path}: level={level} needs an OME-Zarr multiscale image; this store has no "
+                        "multiscales metadata (write one with `diaphane pyramid`)")
     if isinstance(node, zarr.Group):
         if array is None:
             found = {name: tuple(obj.shape) for name, obj in _members(node)
@@ -49,7 +62,7 @@ def _open(path: str, array: str | None):
             raise DataError(f"{path}: {array!r} is a group, not an array")
     elif array not in (None, "", "/"):
         raise DataError(f"{path}: the store is a single array; array={array!r} does not apply")
-    return node
+    return node, levels
 
 
 class ZarrSource(ReaderSource):
@@ -61,25 +74,35 @@ class ZarrSource(ReaderSource):
         The store folder, or ``"store.zarr:/path/in/store"``.
     array : str, optional
         Path of the array inside a group.
+    level : int, optional
+        Level of an NGFF multiscale image (0: full resolution).
     spacing, origin : (x, y, z), optional
         Override the attributes.
     """
 
     format = "zarr"
 
-    def __init__(self, path: str, *, array: str | None = None, spacing: Any = None,
+    def __init__(self, path: str, *, array: str | None = None, level: int | None = None, spacing: Any = None,
                  origin: Any = None) -> None:
         path, inner = split_inner_path(os.fspath(path), EXTENSIONS)
         array = array if array is not None else inner
         if not os.path.exists(path):
             raise DataFileNotFound(f"{path}: store does not exist")
-        node = _open(path, array)
+        node, levels = _open(path, array, level)
         check_dtype(path, node.dtype)
         dims, n_steps = dims_from_shape(path, node.shape)
         sp, org = geometry_from_attrs(path, node.attrs)
+        #: the store's NGFF levels (finest first) and the one this source reads
+        self.pyramid, self.level = levels, 0
+        if levels is not None:
+            self.level = next((i for i, lv in enumerate(levels) if lv.path.strip("/") == node.path.strip("/")), 0)
+            sp, org = levels[self.level].spacing, levels[self.level].origin
+            if self.level > 0:  # a coarse level is as opaque as level 0 (DESIGN §6)
+                self.opacity_unit = float(min(levels[0].spacing))
         super().__init__(path, dims, node.dtype, sp or (1.0, 1.0, 1.0), org or (0.0, 0.0, 0.0),
                          n_steps, spacing_override=spacing, origin_override=origin,
-                         info={"array": node.path or "/"})
+                         info={"array": node.path or "/",
+                               **({"level": f"{self.level} of 0..{len(levels) - 1}"} if levels else {})})
         self.array_path = node.path
         self._four_d = len(node.shape) == 4
         self._cache["node"] = node
@@ -87,8 +110,14 @@ class ZarrSource(ReaderSource):
     def _node(self):
         node = self._cache.get("node")
         if node is None:
-            node = self._cache["node"] = _open(self.path, self.array_path or None)
+            node = self._cache["node"] = _open(self.path, self.array_path or None)[0]
         return node
+
+    def at_level(self, k: int) -> "ZarrSource":
+        """Level ``k`` of this source's pyramid, as a source of its own."""
+        if self.pyramid is None:
+            raise DataError(f"{self.path}: not a multiscale image; it has level 0 only")
+        return ZarrSource(self.path, level=k)
 
     def _read(self, box, t):
         (x0, x1), (y0, y1), (z0, z1) = box

@@ -169,6 +169,8 @@ class Scene:
     background: Any = field(default=(0.0, 0.0, 0.0))
     time_step: int = 0
     renderer: str = "cpu"
+    #: level of the data's pyramid to sample (0: full resolution; DESIGN §6)
+    level: int = 0
 
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
@@ -193,6 +195,8 @@ class Scene:
             raise SceneError(f"time_step must be an integer >= 0, got {self.time_step!r}")
         if self.renderer not in RENDERERS:
             raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
+        if isinstance(self.level, bool) or not isinstance(self.level, int) or self.level < 0:
+            raise SceneError(f"level must be an integer >= 0 (0: full resolution), got {self.level!r}")
 
     # -- derived values ------------------------------------------------------------
     @property
@@ -238,7 +242,8 @@ class Scene:
                 "crop": [list(self.crop[0]), list(self.crop[1])] if self.crop is not None else None,
                 "crop_space": self.crop_space,
                 "background": self.background if isinstance(self.background, str) else list(self.background),
-                "time_step": self.time_step, "renderer": self.renderer}
+                "time_step": self.time_step, "renderer": self.renderer,
+                **({"level": self.level} if self.level else {})}
 
     def to_dict(self) -> dict[str, Any]:
         """The scene file's object (camera and transfer function must be set)."""
@@ -329,5 +334,5 @@ class Scene:
 _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
     "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
-    "background": (list, str), "time_step": int, "renderer": str,
+    "background": (list, str), "time_step": int, "renderer": str, "level": int,
 }

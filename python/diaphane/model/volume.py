@@ -127,6 +127,9 @@ class Volume:
         Distance between voxel centres along x, y, z in world units (e.g. mm).
     origin : (ox, oy, oz)
         World position of voxel ``(0, 0, 0)``.
+    opacity_unit : float, optional
+        The length opacity is given per (default ``min(spacing)``); a coarse level
+        of a pyramid keeps level 0's (DESIGN §6).
 
     Examples
     --------
@@ -138,7 +141,7 @@ class Volume:
 
     def __init__(self, array: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0),
                  origin: Sequence[float] = (0.0, 0.0, 0.0), *, source: Any = None,
-                 name: str | None = None) -> None:
+                 name: str | None = None, opacity_unit: float | None = None) -> None:
         what = name or "volume"
         arr = as_native_array(array, what)
         nz, ny, nx = arr.shape
@@ -148,6 +151,7 @@ class Volume:
         self._array = arr
         self._spacing = _triple(spacing, f"{what}: spacing", positive=True)
         self._origin = _triple(origin, f"{what}: origin", positive=False)
+        self.opacity_unit = opacity_unit_value(opacity_unit, what)
         self.source = source
         self.name = name
         self._native = None
@@ -228,6 +232,19 @@ class Volume:
                 f"spacing=({sx:g}, {sy:g}, {sz:g})>")
 
 
+def opacity_unit_value(unit: Any, what: str) -> float | None:
+    """A positive finite length, or None (opacity per ``min(spacing)``)."""
+    if unit is None:
+        return None
+    try:
+        u = float(unit)
+    except (TypeError, ValueError):
+        u = math.nan
+    if not (math.isfinite(u) and u > 0):
+        raise DataError(f"{what}: opacity_unit must be a positive length, got {unit!r}")
+    return u
+
+
 def ghost_layers(shading: bool) -> tuple[int, int]:
     """Ghost planes a brick needs beyond its owned box: (low side, high side).
 
@@ -254,8 +271,10 @@ class Brick:
     """
 
     def __init__(self, array: Any, stored, owned, dims: Sequence[int],
-                 spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+                 spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0),
+                 opacity_unit: float | None = None) -> None:
         arr = as_native_array(array, "brick")
+        self.opacity_unit = opacity_unit_value(opacity_unit, "brick")
         self._array = arr
         self.stored = tuple((int(a), int(b)) for a, b in stored)
         self.owned = tuple((int(a), int(b)) for a, b in owned)
@@ -277,7 +296,7 @@ class Brick:
         stored = grow_box(owned, volume.dims, shading)
         (x0, x1), (y0, y1), (z0, z1) = stored
         return cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
-                   volume.spacing, volume.origin)
+                   volume.spacing, volume.origin, volume.opacity_unit)
 
     @property
     def array(self) -> np.ndarray:

@@ -83,7 +83,8 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          crop=crop_arg(target, scene.crop, scene.crop_space),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
-                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         opacity_unit=getattr(target, "opacity_unit", None))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:

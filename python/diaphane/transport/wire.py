@@ -39,6 +39,16 @@ def max_message_bytes(rect: Rect, kind: str) -> int:
     return HEADER_INTS * 4 + (rect[2] - rect[0]) * (rect[3] - rect[1]) * (16 if kind == "color" else 8)
 
 
+def message_bytes(npix: int, nfull: int, nruns: int, kind: str = "color") -> int:
+    """Bytes :func:`encode` produces for ``npix`` pixels of which ``nfull`` are
+    non-empty, in ``nruns`` alternating runs (starting with an empty one): the
+    message sizes a simulated schedule sends."""
+    per = 16 if kind == "color" else 8
+    if nfull < RLE_BELOW * npix:
+        return HEADER_INTS * 4 + nruns * 4 + nfull * per
+    return HEADER_INTS * 4 + npix * per
+
+
 def _view(p: Partial, rect: Rect):
     x0, y0 = p.rect[0], p.rect[1]
     sl = (slice(rect[1] - y0, rect[3] - y0), slice(rect[0] - x0, rect[2] - x0))

@@ -2,7 +2,9 @@
 thread feeds the driver, and the encoder of the pieces it sends.
 
 The source hands out the latest state's scene — at reduced resolution while
-the view moves (coarse JPEG frames), then once more at full resolution,
+the view moves (coarse JPEG frames), and from a coarser level of the data's
+pyramid when that is what holds the interaction frame rate
+(:class:`LevelChooser`), then once more at full resolution and level 0,
 losslessly, when it has been still for ``idle`` seconds (progressive
 refinement) — and advances the time step at the playback rate, looping.
 Each scene is tagged with the control sequence number it reflects and the
@@ -53,6 +55,41 @@ def encode_piece(image: Image, scene: Scene, tag: FrameTag) -> bytes:
     return encode_rgb(image.to_uint8(scene.background), tag.codec, tag.quality)
 
 
+class LevelChooser:
+    """The pyramid level of each moving frame: the finest whose frame time,
+    measured (an average of the last frames at that level) or predicted from a
+    measured level (a level has half the samples per ray of the one below it),
+    fits the frame time of the target rate."""
+
+    def __init__(self, count: int) -> None:
+        self.count = max(1, int(count))
+        self.seconds: dict[int, float] = {}
+
+    def observe(self, level: int, seconds: float) -> None:
+        old = self.seconds.get(level)
+        self.seconds[level] = seconds if old is None else 0.5 * (old + seconds)
+
+    def predict(self, level: int) -> float | None:
+        if level in self.seconds:
+            return self.seconds[level]
+        if not self.seconds:
+            return None
+        j = min(self.seconds, key=lambda k: abs(k - level))
+        return self.seconds[j] * 2.0 ** (j - level)
+
+    def choose(self, fps: float) -> int:
+        if self.count == 1:
+            return 0
+        budget = 1.0 / fps
+        for k in range(self.count):
+            t = self.predict(k)
+            if t is None:
+                return min(1, self.count - 1)  # nothing measured yet: one level down
+            if t <= budget:
+                return k
+        return self.count - 1
+
+
 class ViewerSource(Source):
     """The scenes a viewer's state asks for, as the render thread's driver pulls them."""
 
@@ -64,11 +101,17 @@ class ViewerSource(Source):
         self.last_advance = time.monotonic()
         self.last_tag: FrameTag | None = None
         self.playing_from: int | None = None
+        self.levels = LevelChooser(getattr(server.driver, "level_count", 1))
+        #: (when, level) of the moving frame handed out last, until the driver asks again
+        self._handed: tuple[float, int] | None = None
 
     def next(self):
         srv = self.server
         if srv.stop.is_set():
             return STOP
+        if self._handed is not None:  # the driver finished the last moving frame: time it
+            self.levels.observe(self._handed[1], time.monotonic() - self._handed[0])
+            self._handed = None
         n_steps = srv.n_steps
         with srv.lock:
             st, version = srv.state, srv.version
@@ -94,7 +137,9 @@ class ViewerSource(Source):
         if interactive:
             s = st.interaction_scale
             scene = scene.replace(width=max(16, int(round(scene.width * s))),
-                                  height=max(16, int(round(scene.height * s))))
+                                  height=max(16, int(round(scene.height * s))),
+                                  level=self.levels.choose(st.interaction_fps))
+            self._handed = (time.monotonic(), scene.level)
         codec = st.codec if st.codec != "auto" else ("jpeg" if interactive else "png")
         self.last_tag = FrameTag(st.seq, 0 if interactive else 1, codec, st.jpeg_quality)
         self.done_version, self.refined = version, not interactive

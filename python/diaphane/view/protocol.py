@@ -26,7 +26,7 @@ MAX_POINTS = 64
 #: codec ids in the frame header
 CODECS = {"jpeg": 0, "png": 1, "raw": 2}
 
-# magic, version, codec, frame id, seq, full w, full h, x, y, w, h, pieces, piece, level, pad,
+# magic, version, codec, frame id, seq, full w, full h, x, y, w, h, pieces, piece, level, data level,
 # render ms, composite ms, encode ms, time step, bytes of payload
 FRAME_HEADER = struct.Struct("<4sHHIIHHHHHHHHBBfffII")
 HEADER_BYTES = 64
@@ -117,7 +117,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
                  "interaction_scale": (_number(0.1, 1.0), False), "codec": (_choice("auto", "jpeg", "png", "raw"),
                                                                              False),
                  "size": (_vector(2, 16, 4096), False), "background": (_vector(3, 0, 1), False),
-                 "refine": (_boolean, False)},
+                 "refine": (_boolean, False), "interaction_fps": (_number(1, 240), False)},
     "time": {"seq": (SEQ, False), "step": (_number(0, 10**7, True), True)},
     "play": {"seq": (SEQ, False), "playing": (_boolean, True), "fps": (_number(0.1, 120), False)},
     "ping": {"seq": (SEQ, False), "t": (_number(-1e15, 1e15), False)},
@@ -157,10 +157,12 @@ def parse(raw: str | bytes) -> dict:
 
 def pack_frame(*, codec: str, frame: int, seq: int, full: tuple[int, int], rect: tuple[int, int, int, int],
                pieces: int, piece: int, level: int, render_ms: float, composite_ms: float, encode_ms: float,
-               time_step: int, payload: bytes) -> bytes:
+               time_step: int, payload: bytes, data_level: int = 0) -> bytes:
+    """``level``: 0 coarse (moving), 1 full resolution; ``data_level``: the pyramid
+    level the frame sampled (0: full resolution)."""
     x0, y0, x1, y1 = rect
     head = FRAME_HEADER.pack(MAGIC, VERSION, CODECS[codec], frame & 0xFFFFFFFF, seq & 0xFFFFFFFF, full[0],
-                             full[1], x0, y0, x1 - x0, y1 - y0, pieces, piece, level, 0, render_ms, composite_ms,
+                             full[1], x0, y0, x1 - x0, y1 - y0, pieces, piece, level, data_level, render_ms, composite_ms,
                              encode_ms, time_step, len(payload))
     return head.ljust(HEADER_BYTES, b"\0") + payload
 
@@ -170,7 +172,7 @@ def unpack_frame(data: bytes) -> dict:
     if f[0] != MAGIC:
         raise ProtocolError("not a diaphane frame")
     keys = ("magic", "version", "codec", "frame", "seq", "full_w", "full_h", "x", "y", "w", "h", "pieces", "piece",
-            "level", "pad", "render_ms", "composite_ms", "encode_ms", "time_step", "nbytes")
+            "level", "data_level", "render_ms", "composite_ms", "encode_ms", "time_step", "nbytes")
     d = dict(zip(keys, f))
     d["codec"] = {v: k for k, v in CODECS.items()}[d["codec"]]
     d["payload"] = data[HEADER_BYTES:HEADER_BYTES + d["nbytes"]]

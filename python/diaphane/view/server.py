@@ -128,7 +128,7 @@ class Server:
         st = fr.stage_seconds
         pieces = fr.pieces or []
         frame = [protocol.pack_frame(codec=tag.codec, frame=fr.id, seq=tag.seq, full=fr.scene.size, rect=p.rect,
-                                     pieces=len(pieces), piece=i, level=tag.level,
+                                     pieces=len(pieces), piece=i, level=tag.level, data_level=fr.scene.level,
                                      render_ms=st.get("render", 0.0) * 1e3, composite_ms=st.get("composite", 0.0) * 1e3,
                                      encode_ms=st.get("encode", 0.0) * 1e3, time_step=fr.scene.time_step,
                                      payload=p.data)

@@ -40,6 +40,8 @@ class ViewState:
     fps: float = 10.0
     loop: bool = True
     refine: bool = True
+    #: frames per second to hold while the view moves (coarser pyramid levels when needed)
+    interaction_fps: float = 15.0
     seq: int = 0
 
     # -- the scene's fields, as the viewer names them ------------------------------------
@@ -82,7 +84,8 @@ class ViewState:
                 "interaction_scale": self.interaction_scale, "codec": self.codec, "size": list(s.size),
                 "background": list(s.background) if not isinstance(s.background, str) else s.background,
                 "time": s.time_step, "playing": self.playing, "fps": self.fps, "loop": self.loop,
-                "refine": self.refine, "early_termination": s.early_termination}
+                "refine": self.refine, "interaction_fps": self.interaction_fps,
+                "early_termination": s.early_termination}
 
     # -- control messages -----------------------------------------------------------------
     def apply(self, msg: dict, n_steps: int) -> tuple["ViewState", bool]:

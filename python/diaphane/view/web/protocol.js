@@ -13,9 +13,9 @@ export function parseFrame(buffer) {
   const version = u16(), codec = CODECS[u16()], frame = u32(), seq = u32();
   const fullW = u16(), fullH = u16(), x = u16(), y = u16(), w = u16(), h = u16();
   const pieces = u16(), piece = u16();
-  const level = v.getUint8(o); o += 2;
+  const level = v.getUint8(o), dataLevel = v.getUint8(o + 1); o += 2;
   const renderMs = f32(), compositeMs = f32(), encodeMs = f32(), timeStep = u32(), nbytes = u32();
-  return { version, codec, frame, seq, fullW, fullH, x, y, w, h, pieces, piece, level, renderMs, compositeMs,
+  return { version, codec, frame, seq, fullW, fullH, x, y, w, h, pieces, piece, level, dataLevel, renderMs, compositeMs,
            encodeMs, timeStep, nbytes, payload: new Uint8Array(buffer, HEADER_BYTES, nbytes) };
 }
 

@@ -67,7 +67,8 @@ async function onFrame(buffer) {
   $("stat-render").textContent = f.renderMs.toFixed(1);
   $("stat-encode").textContent = f.encodeMs.toFixed(1);
   $("stat-bytes").textContent = `${(buffer.byteLength / 1024).toFixed(1)} KiB`;
-  $("stat-res").textContent = `${f.fullW}×${f.fullH} ${f.level ? f.codec + " (still)" : f.codec + " (moving)"}`;
+  const lv = f.dataLevel ? `, level ${f.dataLevel}` : "";
+  $("stat-res").textContent = `${f.fullW}×${f.fullH} ${f.level ? f.codec + " (still)" : f.codec + " (moving" + lv + ")"}`;
   if (info && info.n_steps > 1) { $("time").value = f.timeStep; $("time-v").textContent = f.timeStep; }
   canvas.dataset.frames = String((+canvas.dataset.frames || 0) + 1);
 }
