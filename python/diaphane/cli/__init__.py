@@ -20,6 +20,7 @@ from .info import cmd_info
 from .pyramid import cmd_pyramid
 from .render import cmd_render
 from .serve import cmd_serve
+from .simulate import cmd_simulate
 
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
@@ -27,6 +28,7 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "simulate": (cmd_simulate, "simulate frames of every strategy on a cluster to thousands of ranks (SimGrid)"),
     "pyramid": (cmd_pyramid, "write a multiscale pyramid (OME-Zarr) of a volume, for --level and the viewer"),
 }
 
@@ -72,6 +74,9 @@ def make_parser() -> argparse.ArgumentParser:
     y = sub.add_parser("pyramid", help=COMMANDS["pyramid"][1], description=COMMANDS["pyramid"][1])
     add_input_options(y)
     pyramid_arguments(y)
+    from .simulate import add_arguments as simulate_arguments
+    m = sub.add_parser("simulate", help=COMMANDS["simulate"][1], description=COMMANDS["simulate"][1])
+    simulate_arguments(m)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
@@ -97,6 +102,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
     b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
     b.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank")
+    b.add_argument("--calibrate", action="store_true",
+                   help="measure the simulator's compute costs and MPI latency/bandwidth here and write them "
+                        "(--json FILE, default the calibration `diaphane simulate` reads)")
     return p
 
 

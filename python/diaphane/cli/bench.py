@@ -79,6 +79,13 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.calibrate:
+        from ..simulate.calibrate import calibrate, describe
+        from ..simulate.model import save
+        costs, measured = calibrate(args.reps)
+        print(describe(costs, measured))
+        print(f"wrote {save(costs, args.json, measured)}")
+        return 0
     if args.series:
         from ..transport import guarded, run_threads, world
         comm = world()

@@ -1,0 +1,150 @@
+"""Measure the cost model's constants on this machine (``diaphane bench
+--calibrate``): the real kernels, timed on their own (medians of repeated runs,
+one thread), and MPI's latency and bandwidth between two ranks here when
+``mpiexec`` is available."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform as _platform
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from .model import Costs
+
+
+def _median(fn: Callable[[], object], reps: int) -> float:
+    fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _partial(w: int, h: int, fill: float, seed: int = 0):
+    from ..model.image import Partial
+    rng = np.random.default_rng(seed)
+    a = (rng.random((h, w, 1)) < fill).astype(np.float32) * rng.uniform(0.2, 0.9, (h, w, 1)).astype(np.float32)
+    rgba = np.ascontiguousarray(np.concatenate([rng.random((h, w, 3)).astype(np.float32) * a, a], axis=2))
+    return Partial("composite", "color", (0, 0, w, h), (w, h), (0, 0, w, h), rgba=rgba)
+
+
+def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128) -> dict:
+    """Seconds per unit of every compute constant (see :mod:`.model`)."""
+    from .. import datasets
+    from ..composite.blend import blend_into, empty_partial
+    from ..composite.execute import _bbox
+    from ..model.camera import Camera
+    from ..model.scene import Scene
+    from ..model.transfer import TransferFunction
+    from ..render.api import render_scene_partial
+    from ..transport.wire import Scratch, decode, encode, max_message_bytes
+    out: dict[str, float] = {}
+    vol = datasets.marschner_lobb(volume_size)
+    scene = Scene(Camera.fit(vol, 30, 20), TransferFunction.default_for_range(vol.value_range), 256, 256,
+                  early_termination=None)
+    samples = render_scene_partial(vol, scene, threads=1).stats["samples"]
+    out["render_sample"] = _median(lambda: render_scene_partial(vol, scene, threads=1), max(3, reps // 2)) / samples
+    w = h = int(size)
+    npix = w * h
+    dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
+    dst = empty_partial("composite", (w, h))
+    out["blend_pixel"] = _median(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
+    out["clear_pixel"] = _median(lambda: empty_partial("composite", (w, h)), reps) / npix
+    scratch = Scratch()
+    buf = np.empty(max_message_bytes((0, 0, w, h), "color"), np.uint8)
+    rect = (0, 0, w, h)
+    out["encode_pixel"] = _median(lambda: encode(dense, rect, (0, 1), buf), reps) / npix
+    msg = encode(dense, rect, (0, 1), buf).copy()
+    out["decode_pixel"] = max(_median(lambda: decode(msg, "composite", (w, h), scratch, ("d",)), reps) / npix, 1e-12)
+    out["encode_sparse_pixel"] = _median(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
+    smsg = encode(sparse, rect, (0, 1), buf).copy()
+    out["decode_sparse_pixel"] = _median(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
+    out["bbox_pixel"] = _median(lambda: _bbox(dense), reps) / npix
+    one = _partial(1, 1, 1.0, 3)
+    small = np.empty(max_message_bytes((0, 0, 1, 1), "color"), np.uint8)
+    tiny = empty_partial("composite", (1, 1))
+
+    def message():
+        m = encode(one, (0, 0, 1, 1), (0, 1), small)
+        pc, _ = decode(m, "composite", (1, 1), scratch, ("m",))
+        blend_into(tiny, pc, src_in_front=True)
+
+    out["message"] = _median(lambda: [message() for _ in range(200)], reps) / 200 / 2
+    return out
+
+
+PINGPONG = r"""
+import sys, time, numpy as np
+from mpi4py import MPI
+c = MPI.COMM_WORLD; r = c.Get_rank()
+out = {}
+for n, reps in ((8, 2000), (4 << 20, 40)):
+    b = np.zeros(n, np.uint8)
+    c.Barrier(); t0 = time.perf_counter()
+    for _ in range(reps):
+        if r == 0:
+            c.Send(b, 1); c.Recv(b, 1)
+        else:
+            c.Recv(b, 0); c.Send(b, 0)
+    out[n] = (time.perf_counter() - t0) / reps / 2
+if r == 0:
+    lat = out[8]
+    print(lat, (4 << 20) / max(out[4 << 20] - lat, 1e-9))
+"""
+
+
+def measure_network(timeout: float = 120.0) -> tuple[float, float] | None:
+    """(latency seconds, bandwidth bytes/s) between two MPI ranks here, or None
+    when there is no ``mpiexec`` beside this Python (or mpi4py)."""
+    mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+    if not os.path.exists(mpiexec):
+        mpiexec = shutil.which("mpiexec") or ""
+    if not mpiexec:
+        return None
+    try:
+        res = subprocess.run([mpiexec, "-n", "2", sys.executable, "-c", PINGPONG], capture_output=True, text=True,
+                             timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    try:
+        lat, bw = (float(v) for v in res.stdout.split()[-2:])
+    except ValueError:
+        return None
+    return lat, bw
+
+
+def calibrate(reps: int = 7) -> tuple[Costs, dict]:
+    """The constants measured here, and what was measured."""
+    k = measure_kernels(reps)
+    net = measure_network()
+    measured = dict(k)
+    fields = {name: k[name] for name in ("render_sample", "blend_pixel", "clear_pixel", "encode_pixel",
+                                         "decode_pixel", "encode_sparse_pixel", "decode_sparse_pixel", "message",
+                                         "bbox_pixel")}
+    if net is not None:
+        fields["net_latency"], fields["net_bandwidth"] = net
+        measured["mpi_latency"], measured["mpi_bandwidth"] = net
+    when = time.strftime("%Y-%m-%d")
+    src = f"measured on {_platform.node()} ({os.cpu_count()} cores, {_platform.processor() or _platform.machine()}) {when}"
+    return Costs(**fields, source=src), measured
+
+
+def describe(costs: Costs, measured: dict) -> str:
+    rows = [f"{'constant':<22} {'value':>12}"]
+    for key, value in costs.to_dict().items():
+        if key == "source":
+            continue
+        unit = "B/s" if key == "net_bandwidth" else "s"
+        rows.append(f"{key:<22} {value:>12.4g} {unit}")
+    rows.append(f"({costs.source})")
+    return "\n".join(rows) + ("\n" + json.dumps({"raw": measured}) if os.environ.get("DIAPHANE_DEBUG") else "")

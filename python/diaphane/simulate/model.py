@@ -1,0 +1,114 @@
+"""The cost model of a simulated frame: compute costs per sample and per pixel,
+calibrated by measuring the real kernels on this machine (``diaphane bench
+--calibrate``), and the network of the machine the calibration ran on.
+
+Every cost is seconds on one core of the calibrating machine; a simulated host
+of speed ``1 Gf`` per core runs ``seconds × 1e9`` flops of it, so a cluster
+node is assumed to have cores as fast as this machine's (say otherwise with
+``core_speed``).  What each constant stands for:
+
+* ``render_sample``: ray casting, per interpolated and composited sample;
+* ``blend_pixel``: ``over`` of one premultiplied RGBA pixel into another
+  (the Rust blend kernel);
+* ``clear_pixel``: a pixel of a new region of identities (transparent);
+* ``encode_pixel`` / ``decode_pixel``: the wire format's dense copy, per pixel;
+* ``encode_sparse_pixel`` / ``decode_sparse_pixel``: the run-length path, per
+  pixel of the rectangle scanned;
+* ``message``: the fixed software cost of one message on each side (Python,
+  the wire header, the transport's request), measured with one-pixel pieces;
+* ``bbox_pixel``: finding the bounding box of the final image, per pixel;
+* ``net_latency`` / ``net_bandwidth``: a message between two ranks of this
+  machine (MPI ping-pong), used by the platform of this machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, fields
+
+from ..errors import SceneError
+
+#: flops per second of one core of a simulated host
+CORE_FLOPS = 1e9
+
+CALIBRATION_ENV = "DIAPHANE_CALIBRATION"
+
+
+@dataclass(frozen=True)
+class Costs:
+    render_sample: float = 6.0e-9
+    blend_pixel: float = 2.0e-9
+    clear_pixel: float = 1.0e-9
+    encode_pixel: float = 2.5e-9
+    decode_pixel: float = 2.5e-9
+    encode_sparse_pixel: float = 6.0e-9
+    decode_sparse_pixel: float = 8.0e-9
+    message: float = 3.0e-5
+    bbox_pixel: float = 1.0e-9
+    net_latency: float = 2.0e-6
+    net_bandwidth: float = 8.0e9
+    #: where the numbers come from (a machine, a date), for the reports
+    source: str = "package defaults (not measured here: run `diaphane bench --calibrate`)"
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name == "source":
+                continue
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise SceneError(f"calibration {f.name} must be a positive number, got {v!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "calibration") -> "Costs":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known - {"diaphane_calibration", "measured"})
+        if unknown:
+            raise SceneError(f"{where}: unknown calibration field(s) {', '.join(unknown)}")
+        return cls(**{k: (v if k == "source" else float(v)) for k, v in d.items() if k in known})
+
+    def flops(self, seconds: float) -> float:
+        """Flops of a simulated core for ``seconds`` of this machine."""
+        return max(0.0, seconds) * CORE_FLOPS
+
+
+def default_path() -> str:
+    """Where ``bench --calibrate`` writes and ``simulate`` reads the calibration."""
+    env = os.environ.get(CALIBRATION_ENV)
+    if env:
+        return env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "diaphane", "calibration.json")
+
+
+def load(path: str | None = None) -> Costs:
+    """The calibration at ``path`` (default :func:`default_path`); the package
+    defaults when no file was written yet and none was asked for."""
+    p = path or default_path()
+    if not os.path.exists(p):
+        if path is not None:
+            raise SceneError(f"{path}: calibration file not found (write one with `diaphane bench --calibrate`)")
+        return Costs()
+    try:
+        with open(p) as fh:
+            d = json.load(fh)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SceneError(f"{p}: cannot read the calibration ({exc})") from None
+    if not isinstance(d, dict):
+        raise SceneError(f"{p}: a calibration is a JSON object")
+    return Costs.from_dict(d, p)
+
+
+def save(costs: Costs, path: str | None = None, measured: dict | None = None) -> str:
+    p = path or default_path()
+    os.makedirs(os.path.dirname(os.path.abspath(p)), exist_ok=True)
+    d = {"diaphane_calibration": 1, **costs.to_dict()}
+    if measured:
+        d["measured"] = measured
+    with open(p, "w") as fh:
+        json.dump(d, fh, indent=2)
+        fh.write("\n")
+    return p
