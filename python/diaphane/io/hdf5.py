@@ -8,7 +8,9 @@ candidates.  Spacing and origin come from the dataset's attributes
 dataset's (z, y, x) order.
 
 Each read opens the file and slices the dataset, so only the chunks of the
-box are read and decompressed.
+box are read and decompressed.  gzip chunks need nothing more; zstd, blosc and
+lz4 chunks need the ``hdf5plugin`` package, which registers those filters when
+it is installed.
 """
 
 from __future__ import annotations
@@ -25,10 +27,19 @@ EXTENSIONS = (".h5", ".hdf5", ".hdf", ".he5")
 
 def _open(path: str):
     h5py = need("h5py", "HDF5")
+    _filters()
     try:
         return h5py.File(path, "r")
     except OSError as exc:
         raise DataError(f"{path}: not a readable HDF5 file: {exc}") from None
+
+
+def _filters() -> None:
+    """Register the compression filters of ``hdf5plugin`` (zstd, blosc, lz4) when installed."""
+    try:
+        import hdf5plugin  # noqa: F401 - importing it registers the filters with HDF5
+    except ImportError:
+        pass
 
 
 class Hdf5Source(ReaderSource):

@@ -1,0 +1,186 @@
+"""The simulator: message sizes are the wire encoder's, the schedules walk the
+real plans and reproduce the in-process communicator's counted traffic byte for
+byte at every N of the traffic tables (to 256), the SimGrid actors send exactly
+those messages, and a small simulation gives times that follow the platform
+(a faster network composites faster; a closed form for two ranks)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from diaphane.composite import STRATEGIES
+from diaphane.composite.traffic import _partial, simulate as counted
+from diaphane.errors import SceneError
+from diaphane.model.image import Partial
+from diaphane.simulate import model
+from diaphane.simulate.actors import simgrid_reason
+from diaphane.simulate.geometry import FrameGeometry, Opaque, chords, traffic_frame
+from diaphane.simulate.schedule import build, plan_for
+from diaphane.transport.threads import run_threads
+from diaphane.transport.wire import _runs, encode, max_message_bytes, message_bytes
+
+RANKS = (2, 3, 4, 5, 7, 8, 16, 64, 256)
+needs_simgrid = pytest.mark.skipif(simgrid_reason() is not None, reason=simgrid_reason() or "")
+
+
+@pytest.mark.parametrize("fill", [0.0, 0.1, 0.59, 0.61, 1.0])
+@pytest.mark.parametrize("kind", ["color", "scalar"])
+def test_message_bytes_is_what_the_encoder_writes(fill, kind):
+    rng = np.random.default_rng(int(fill * 100))
+    h, w = 23, 31
+    mask = rng.random((h, w)) < fill
+    if kind == "color":
+        rgba = np.zeros((h, w, 4), np.float32)
+        rgba[mask] = 0.5
+        p = Partial("composite", "color", (0, 0, w, h), (w, h), None, rgba=rgba)
+    else:
+        p = Partial("mip", "scalar", (0, 0, w, h), (w, h), None, value=np.where(mask, 1.0, -np.inf).astype(np.float32),
+                    count=mask.astype(np.uint32))
+    rect = (3, 2, 29, 20)
+    out = encode(p, rect, (0, 1), np.empty(max_message_bytes(rect, kind), np.uint8))
+    sub = mask[2:20, 3:29].reshape(-1)
+    assert out.nbytes == message_bytes(sub.size, int(sub.sum()), _runs(sub).size, kind)
+
+
+def _thread_counts(strategy, n):
+    """Per-rank counts of the compositing and the gather, by the in-process communicator."""
+    rects, order = traffic_frame(n)
+    plan = STRATEGIES[strategy].plan(rects, order, (32, 512))
+    for rnd in plan.rounds:
+        rnd.sends(0)
+    from diaphane.composite import Scratch as S, execute, gather
+
+    def body(comm):
+        piece = execute(comm, plan, _partial(comm.rank, (32, 512)), S())
+        before = comm.counters.snapshot()
+        gather(comm, plan, piece, "composite", 0, S())
+        return before, comm.counters.snapshot()
+
+    return run_threads(n, body)
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_schedules_reproduce_the_counted_traffic(strategy):
+    """Bytes and messages per rank (headers included) of every strategy at every N
+    of the traffic tables, and what the display rank receives in the gather."""
+    for n in RANKS:
+        rects, order = traffic_frame(n)
+        plan, _ = plan_for(strategy, rects, order, (32, 512))
+        sched = build(plan, Opaque(), model.Costs())
+        want = _thread_counts(strategy, n)
+        got = sched.counts()
+        for r in range(n):
+            before, after = want[r]
+            for key in ("bytes_sent", "bytes_recv", "messages_sent", "messages_recv"):
+                assert got[r][key] == before[key], (n, r, key)
+        assert got[0]["gather_recv_bytes"] == want[0][1]["bytes_recv"] - want[0][0]["bytes_recv"], n
+        total = counted(strategy, n)
+        assert sum(c["messages_sent"] for c in got) == total["messages"]
+
+
+def test_geometry_counts_samples_and_pixels():
+    starts = np.array([[-1.0, 0.5, 0.5], [0.5, -1.0, 0.5], [0.5, 0.5, 0.5], [-1.0, 2.0, 0.5]])
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    c = chords(starts, dirs, (0, 0, 0), (2, 1, 1))
+    assert c == pytest.approx([2.0, 1.0, np.sqrt(2) / 2, 0.0])  # through, across, from inside, a miss
+    g = FrameGeometry((64, 64, 64), 8, (256, 256))
+    whole = FrameGeometry((64, 64, 64), 1, (256, 256))
+    # the bricks take the samples of the whole (within the ray grid's sampling error)
+    assert g.samples.sum() == pytest.approx(whole.samples.sum(), rel=0.08)
+    assert 0 < g.active.max() <= 256 * 256
+    assert g.covered((0, 8), (0, 0, 0, 0)) == (0, 0)
+
+
+@needs_simgrid
+def test_simgrid_actors_send_the_counted_messages():
+    from diaphane.simulate.run import traffic
+    names = list(STRATEGIES)
+    for n in (5, 8):
+        rows = traffic(n, names)
+        for row in rows:
+            want = _thread_counts(row["strategy"], n)
+            for c in row["counts"]:
+                before, after = want[c["rank"]]
+                for key in ("bytes_sent", "bytes_recv", "messages_sent", "messages_recv"):
+                    assert c[key] == before[key], (row["strategy"], n, c["rank"], key)
+            root = next(c for c in row["counts"] if c["rank"] == 0)
+            assert root["gather_recv_bytes"] == want[0][1]["bytes_recv"] - want[0][0]["bytes_recv"]
+
+
+@needs_simgrid
+def test_a_small_simulation_follows_the_platform(tmp_path):
+    """Two ranks, serial compositing on a one-host platform: the composite time
+    holds the message at the link's bandwidth; ten times the bandwidth saves
+    what the closed form says; the renders share the host's two cores."""
+    from diaphane.simulate.platforms import local
+    from diaphane.simulate.run import in_process, sort_last_phase
+    times = []
+    for bw in (1e9, 1e10):
+        c = model.Costs(net_bandwidth=bw, net_latency=1e-5)
+        plat = local(c, 2, str(tmp_path))
+        geom = FrameGeometry((64, 64, 64), 2, (256, 256))
+        phase = sort_last_phase(geom, "serial", c, "serial")
+        res = in_process(_run_one, plat.path, list(plat.hosts), c, phase)
+        times.append(res)
+    slow, fast = times
+    msg = sum(m.nbytes for st in phase.schedule.steps[1] for m in st.sends)
+    assert msg > 0
+    assert slow["composite"] >= msg / 1e9
+    assert fast["composite"] < slow["composite"]
+    assert slow["composite"] - fast["composite"] == pytest.approx(msg / 1e9 - msg / 1e10, rel=0.2)
+    # both ranks render on the host's 2 cores at once: their work shares them
+    assert max(phase.render) / 2 <= slow["render"] <= sum(phase.render) / 2 * 1.01
+
+
+def _run_one(path, hosts, costs, phase):
+    from diaphane.simulate.actors import Simulation
+    return Simulation(path, hosts, costs, 2).run([phase])[0].stages
+
+
+@needs_simgrid
+def test_simulate_command(tmp_path):
+    out, svg = str(tmp_path / "sim.json"), str(tmp_path / "sim.svg")
+    r = subprocess.run([sys.executable, "-m", "diaphane", "simulate", "--ranks", "4,16", "--size", "256x256",
+                        "--volume", "64", "--strategies", "radix-k,binary-swap,tree", "--json", out, "--plot", svg,
+                        "--platform", "10gbe"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "best sort-last strategy" in r.stdout
+    rows = json.load(open(out))["rows"]
+    modes = {row["mode"] for row in rows}
+    assert modes == {"sort-last", "sort-first", "groups"}
+    assert all(row["frame_s"] > 0 for row in rows)
+    assert {row["ranks"] for row in rows} == {4, 16}
+    assert open(svg).read().startswith("<svg")
+    r = subprocess.run([sys.executable, "-m", "diaphane", "simulate", "--platform", "nowhere"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "unknown platform 'nowhere'" in r.stderr
+
+
+def test_calibration_files(tmp_path):
+    c = model.Costs(render_sample=1e-8, source="test")
+    p = model.save(c, str(tmp_path / "cal.json"), {"raw": 1})
+    assert model.load(p) == c
+    with open(p, "w") as fh:
+        json.dump({"render_sample": -1}, fh)
+    with pytest.raises(SceneError, match="render_sample must be a positive number"):
+        model.load(p)
+    with open(p, "w") as fh:
+        json.dump({"speed": 1}, fh)
+    with pytest.raises(SceneError, match="unknown calibration field"):
+        model.load(p)
+    with pytest.raises(SceneError, match="calibration file not found"):
+        model.load(str(tmp_path / "none.json"))
+
+
+def test_calibrate_measures_positive_costs(tmp_path):
+    from diaphane.simulate.calibrate import measure_kernels
+    k = measure_kernels(reps=1, size=128, volume_size=32)
+    assert all(v > 0 for v in k.values()) and set(k) >= {"render_sample", "blend_pixel", "encode_pixel"}
+    assert os.path.basename(model.default_path()) == "calibration.json"
