@@ -176,7 +176,7 @@ def test_render_command_takes_a_memory_budget(zstore, tmp_path):
 
 
 RSS_SCRIPT = r"""
-import resource, sys, numpy as np, diaphane
+import sys, numpy as np, diaphane
 from diaphane.drivers import SingleDriver
 from diaphane.io import open_source
 from diaphane.model.scene import Scene
@@ -188,7 +188,9 @@ with SingleDriver(SelfComm(), src, memory_budget=budget) as d:
     tf = diaphane.TransferFunction.preset("viridis", d.domain.value_range, "ramp", 0.05)
     img = d.frame(Scene(cam, tf, 256, 256, early_termination=None))
     np.save(out, img.rgba)
-    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, d.pyramid.ooc.cache.peak)
+    # VmHWM: this process's own peak (ru_maxrss would include the parent's pages at the fork)
+    hwm = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0]) * 1024
+    print(hwm, d.pyramid.ooc.cache.peak)
 """
 
 
@@ -221,3 +223,15 @@ def test_a_volume_four_times_the_budget_renders_within_it(tmp_path):
     ref = diaphane.render(vol, cam, tf, 256, 256, early_termination=None)
     got = np.load(out)
     assert np.abs(got - ref.rgba).max() <= 1 / 255
+
+
+def test_render_api_takes_a_memory_budget(zstore):
+    vol = open_source(zstore).volume(0)
+    scene = scene_for(vol)
+    ref = diaphane.render(vol, scene=scene)
+    for data in (open_source(zstore), vol):  # a source, or a volume read from one: its source is used
+        img = diaphane.render(data, scene=scene, memory_budget=300_000)
+        assert np.abs(img.rgba - ref.rgba).max() <= 2e-5
+        assert img.stats["brick_reads"] > 0 and img.stats["memory_budget"] == 300_000
+    with pytest.raises(SceneError, match="volume must be a diaphane.Volume"):
+        diaphane.render(open_source(zstore), scene=scene)

@@ -243,3 +243,12 @@ def test_viewer_moves_on_a_coarse_level_and_refines_to_the_full_level(smooth):
     ref = diaphane.render(smooth, st.camera, st.transfer_function(), 128, 128, step=st.step)
     got = np.frombuffer(still["payload"], np.uint8).reshape(128, 128, 3)
     assert np.array_equal(got, ref.to_uint8(st.background))
+
+
+def test_render_api_takes_a_level(store, smooth):
+    scene = _scene(smooth)
+    want = SingleDriver(SelfComm(), open_source(store)).frame(scene.replace(level=1))
+    got = diaphane.render(open_volume(store), scene=scene, level=1)
+    assert np.abs(got.rgba - want.rgba).max() <= 1e-6
+    mem = diaphane.render(smooth, scene=scene, level=1)  # an in-memory volume's own level 1
+    assert np.abs(mem.rgba - want.rgba).max() <= 1e-6

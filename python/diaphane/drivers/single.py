@@ -122,7 +122,8 @@ class SingleDriver(Driver):
         """A frame out of core, or of a coarser level of the data."""
         self.pyramid.levels.check(scene.level)
         if self.pyramid.ooc is None:
-            return render_scene(self.pyramid.volume(scene.level, scene.time_step), scene, **options)
+            # the level's own volume, with a scene that asks for no further level
+            return render_scene(self.pyramid.volume(scene.level, scene.time_step), scene.replace(level=0), **options)
         options.pop("progress", None)
         part = self.pyramid.partial(scene, rect=(0, 0, scene.width, scene.height), **options)
         img = finish(part, scene.transfer_function)

@@ -252,7 +252,7 @@ class SortFirstDriver(Driver):
             self._plan([scene.time_step] + ahead_of(source))
             t0 = time.perf_counter()
             vol = level_volume(self._volume_at(scene.time_step), scene.level, scene.time_step)
-            img = render_scene(vol, scene, threads=self.threads, tile=self.render_tile,
+            img = render_scene(vol, scene.replace(level=0), threads=self.threads, tile=self.render_tile,
                                renderer=self.renderer)
             rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
                    "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,

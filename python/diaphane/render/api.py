@@ -110,9 +110,13 @@ def finish(partial: Partial, tf: TransferFunction) -> Image:
 
 def render_scene(volume: Volume, scene: Scene, **options: Any) -> Image:
     """Render a whole volume with ``scene`` (its defaults filled in from the
-    volume); ``options`` are the backend options of :func:`render_scene_partial`."""
+    volume) at the scene's level of the volume's pyramid; ``options`` are the
+    backend options of :func:`render_scene_partial`."""
     if not isinstance(volume, Volume):
         raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+    if scene.level:
+        from ..io.pyramid import level_volume
+        volume = level_volume(volume, scene.level, scene.time_step)
     scene = scene.resolved(_DefaultsOf(volume))
     if volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) and volume.nan_count:
         volume._nan_warned = True
@@ -171,7 +175,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None) -> Image:
+           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None,
+           level: int = 0, memory_budget: int | None = None) -> Image:
     """Render a volume.
 
     Parameters
@@ -217,6 +222,14 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
+    level : int
+        Level of the data's pyramid to sample (0: full resolution; an OME-Zarr
+        store's levels, or levels computed from an in-memory volume).
+    memory_budget : int, optional
+        Bytes of voxels to hold at once: render out of core, brick by brick from
+        the volume's chunked source (``volume`` may then be a source, e.g.
+        ``open_source("big.zarr")``); early termination is per brick, so with
+        it off the image is the in-core image.
 
     Returns
     -------
@@ -230,10 +243,20 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     >>> img.rgba.shape
     (48, 64, 4)
     """
-    if not isinstance(volume, Volume):
+    if memory_budget is None and not isinstance(volume, Volume):
         raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
-                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
+                          level=level)
+    elif level:
+        scene = scene.replace(level=level)
+    if memory_budget is not None:
+        from ..drivers.single import SingleDriver
+        from ..transport import SelfComm
+        data = volume.source if isinstance(volume, Volume) and volume.source is not None else volume
+        with SingleDriver(SelfComm(), data, memory_budget=int(memory_budget), threads=threads,
+                          renderer=None if renderer == "cpu" else renderer) as driver:
+            return driver.frame(scene)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
                         progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)

@@ -65,7 +65,7 @@ def brick_cuts(box: Box, dims: Sequence[int], itemsize: int, budget: int,
     shape (so a brick decompresses whole chunks), as large as fit
     :data:`BRICK_SHARE` of ``budget`` with their ghost layers (or ``brick``
     voxels per side)."""
-    chunks = tuple(chunks or (32, 32, 32))
+    chunks = tuple(chunks or (8, 8, 8))  # no chunks (memory, a raw file): any multiple of 8 planes
     ext = [hi - lo for lo, hi in box]
     if brick is not None:
         sides = [max(2, int(brick))] * 3
@@ -325,11 +325,30 @@ class BrickCache:
                 self.used -= self.sizes.pop(k)
 
 
+def return_large_frees() -> None:
+    """Make the C allocator give freed bricks back to the system at once.
+
+    glibc raises its mmap threshold to the size of the first large block freed,
+    so later bricks come from the heap, where fragmentation keeps their pages
+    resident after they are evicted (measured here: 1.4x the budget instead of
+    1.2x).  A fixed threshold of 1 MiB keeps every brick in its own mapping."""
+    import ctypes
+    import sys
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no dynamic adjustment)
+    except (OSError, AttributeError):
+        pass
+
+
 class OutOfCore:
     """What a driver keeps to render its box of a source within ``budget`` bytes:
     the brick grid of every level it renders and one cache for all of them."""
 
     def __init__(self, budget: int, box: Box | None = None, *, brick: int | None = None, prefetch: int = 2) -> None:
+        return_large_frees()
         self.budget, self.box, self.brick = int(budget), box, brick
         self.cache = BrickCache(budget, prefetch=prefetch)
         self.grids: dict[int, BrickGrid] = {}

@@ -1,0 +1,138 @@
+"""The simulator against real runs here, then at scale (docs/simulation.md).
+
+    .venv/bin/python benches/bench_simulation.py compare --ranks 2,3,4 --sizes 512,1024 --reps 5 --rounds 2
+    .venv/bin/python benches/bench_simulation.py scale --ranks 64,256,1024,4096 --sizes 1024,4096
+
+``compare``: measure the cost constants (``diaphane bench --calibrate``: the
+kernels and MPI's latency and bandwidth between two ranks), run
+``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and simulate
+the same frames (the ranks' real rectangles, covered pixels and samples) on
+this machine's platform.  Calibration and real runs alternate ``--rounds``
+times (this machine's speed drifts under load); the table gives the median
+over rounds of the real composite time and of the simulated one.
+
+``scale``: every strategy on both cluster platforms for the given rank counts
+and image sizes (one SimGrid engine per platform and N), written as JSON, a
+markdown table and an SVG plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "python"))
+
+
+def compare(args) -> int:
+    from diaphane.simulate import compare as cmp
+    from diaphane.simulate.calibrate import calibrate
+    from diaphane.simulate.model import save
+    ns = [int(n) for n in args.ranks.split(",")]
+    sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
+    names = args.strategies.split(",")
+    rounds = []
+    for k in range(args.rounds):
+        costs, measured = calibrate(args.reps)
+        save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
+        real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
+        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
+        rows = cmp.join(real, sim)
+        rounds.append(rows)
+        print(f"round {k}:\n{cmp.markdown(rows)}\n", flush=True)
+    merged = []
+    for i, r in enumerate(rounds[0]):
+        real_s = statistics.median(rr[i]["real_s"] for rr in rounds)
+        sim_s = statistics.median(rr[i]["sim_s"] for rr in rounds)
+        merged.append(dict(r, real_s=real_s, sim_s=sim_s, ratio=sim_s / real_s))
+    text = cmp.markdown(merged)
+    worst = max(abs(r["ratio"] - 1) for r in merged)
+    print(f"median over {args.rounds} rounds:\n{text}\nlargest deviation {worst * 100:.0f} %")
+    with open(os.path.join(args.out, "compare.json"), "w") as fh:
+        json.dump({"rounds": rounds, "median": merged}, fh, indent=2)
+    with open(os.path.join(args.out, "compare.md"), "w") as fh:
+        fh.write(text + "\n")
+    return 0
+
+
+def scale(args) -> int:
+    from diaphane.cli.simulate import plot
+    from diaphane.simulate import model
+    from diaphane.simulate.platforms import platform
+    from diaphane.simulate.run import best, crossovers, simulate, strategies
+    costs = model.load(args.calibration)
+    ns = [int(n) for n in args.ranks.split(",")]
+    sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
+    rows = []
+    for name in args.platforms.split(","):
+        plat = platform(name)
+        for n in ns:
+            got = simulate(plat, [n], sizes, strategies(args.strategies), costs, (args.volume,) * 3,
+                           tuple(args.modes.split(",")), (4,))
+            rows += got
+            print(f"{name} N={n}: {len(got)} rows", flush=True)
+            with open(os.path.join(args.out, "scale.json"), "w") as fh:
+                json.dump({"costs": costs.to_dict(), "rows": rows}, fh, indent=2)
+    lines = ["| platform | image | N | " + " | ".join(strategies(args.strategies)) + " | best | sort-first | "
+             "groups L=4 (interval) |", "|" + "---|" * (len(strategies(args.strategies)) + 6)]
+    keyed = {}
+    for r in rows:
+        keyed.setdefault((r["platform"], tuple(r["size"]), r["ranks"]), []).append(r)
+    bests = best(rows)
+    for (p, size, n), rs in sorted(keyed.items()):
+        sl = {r["strategy"]: r for r in rs if r["mode"] == "sort-last"}
+        cells = []
+        for s in strategies(args.strategies):
+            r = sl.get(s)
+            cells.append("–" if r is None else f"{r['composite_s'] * 1e3:.1f} ({r['exchange_s'] * 1e3:.1f})")
+        sf = next((r for r in rs if r["mode"] == "sort-first"), None)
+        gr = next((r for r in rs if r["mode"] == "groups"), None)
+        lines.append(f"| {p} | {size[0]}² | {n} | " + " | ".join(cells) + f" | {bests[(p, size, n)]['strategy']} | "
+                     + (f"{sf['frame_s'] * 1e3:.1f}" if sf else "–") + " | "
+                     + (f"{gr['frame_interval_s'] * 1e3:.1f}" if gr else "–") + " |")
+    cross = [f"- {a} / {b}, {p}, {size[0]}²: between N = {n0} and {n1}, {w} is faster above"
+             for a, b in (("binary-swap", "radix-k"), ("tree", "radix-k"), ("direct-send", "radix-k"))
+             for p, size, n0, n1, w in crossovers(rows, a, b)]
+    cross_x = [f"- exchange only, {a} / {b}, {p}, {size[0]}²: between N = {n0} and {n1}, {w} is faster above"
+               for a, b in (("binary-swap", "radix-k"), ("tree", "radix-k"))
+               for p, size, n0, n1, w in crossovers(rows, a, b, "exchange_s")]
+    text = "\n".join(lines) + "\n\n" + "\n".join(cross + cross_x) + "\n"
+    print(text)
+    with open(os.path.join(args.out, "scale.md"), "w") as fh:
+        fh.write(text)
+    with open(os.path.join(args.out, "scale.svg"), "w") as fh:
+        fh.write(plot(rows))
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="what", required=True)
+    c = sub.add_parser("compare")
+    c.add_argument("--ranks", default="2,3,4")
+    c.add_argument("--sizes", default="512,1024")
+    c.add_argument("--strategies", default="serial,direct-send,binary-swap,radix-k,tree")
+    c.add_argument("--reps", type=int, default=5)
+    c.add_argument("--rounds", type=int, default=2)
+    c.add_argument("--volume-size", type=int, default=256)
+    s = sub.add_parser("scale")
+    s.add_argument("--ranks", default="64,256,1024,4096")
+    s.add_argument("--sizes", default="1024,4096")
+    s.add_argument("--platforms", default="10gbe,infiniband")
+    s.add_argument("--strategies", default="all")
+    s.add_argument("--modes", default="sort-last,sort-first,groups")
+    s.add_argument("--volume", type=int, default=1024)
+    s.add_argument("--calibration", default=None)
+    for p in (c, s):
+        p.add_argument("--out", default=os.path.join(ROOT, "bench-results", "simulation"))
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    return compare(args) if args.what == "compare" else scale(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
