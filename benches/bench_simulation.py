@@ -37,7 +37,7 @@ def compare(args) -> int:
     names = args.strategies.split(",")
     rounds = []
     for k in range(args.rounds):
-        costs, measured = calibrate(args.reps)
+        costs, measured = calibrate(args.reps, clock="wall")  # timed like the real runs beside it
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
         real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
         sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
@@ -68,15 +68,14 @@ def scale(args) -> int:
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
     rows = []
-    for name in args.platforms.split(","):
-        plat = platform(name)
-        for n in ns:
-            got = simulate(plat, [n], sizes, strategies(args.strategies), costs, (args.volume,) * 3,
-                           tuple(args.modes.split(",")), (4,))
-            rows += got
-            print(f"{name} N={n}: {len(got)} rows", flush=True)
-            with open(os.path.join(args.out, "scale.json"), "w") as fh:
-                json.dump({"costs": costs.to_dict(), "rows": rows}, fh, indent=2)
+    plats = [platform(name) for name in args.platforms.split(",")]
+    for n in ns:  # the plans of each N built once, simulated on every platform
+        got = simulate(plats, [n], sizes, strategies(args.strategies), costs, (args.volume,) * 3,
+                       tuple(args.modes.split(",")), (4,))
+        rows += got
+        print(f"N={n}: {len(got)} rows", flush=True)
+        with open(os.path.join(args.out, "scale.json"), "w") as fh:
+            json.dump({"costs": costs.to_dict(), "rows": rows}, fh, indent=2)
     lines = ["| platform | image | N | " + " | ".join(strategies(args.strategies)) + " | best | sort-first | "
              "groups L=4 (interval) |", "|" + "---|" * (len(strategies(args.strategies)) + 6)]
     keyed = {}

@@ -6,7 +6,8 @@ every actor takes part in every phase (idle where the phase has fewer ranks)
 and a barrier separates phases, so each phase starts on a quiet network.
 
 * ``sort-last`` (:class:`diaphane.drivers.SortLastDriver`): render the brick
-  (the node's cores in parallel), allgather the rectangles, build the plan,
+  (the node's cores in parallel), wait for every rank (the benchmarks' ``sync``,
+  so composite times are the compositing's own), allgather the rectangles, build the plan,
   carry out its rounds — receives posted first, each send encoded then sent,
   the kept region prepared, each piece decoded and blended as it arrives —
   and gather the pieces on the display rank (the driver's bookkeeping
@@ -77,7 +78,9 @@ class SortLastPhase:
     #: per rank: seconds of rendering on one core (divided over the node's cores)
     render: list[float]
     name: str = ""
-    ranks: list[int] | None = None  # hosts of the ranks (default 0..n-1)
+    #: set when the simulation starts: the barrier after rendering (composite times
+    #: then measure compositing alone, as ``sync=True`` does in the benchmarks)
+    sync: Any = None
 
 
 @dataclass
@@ -109,10 +112,15 @@ def _stage(res: Result, key: str, seconds: float) -> None:
 
 
 class Simulation:
-    """Run ``phases`` on the platform file ``platform`` with ``hosts`` actors."""
+    """Run ``phases`` on the platform file ``platform`` with ``hosts`` actors.
 
-    def __init__(self, platform: str, hosts: list[str], costs: Costs, cores: int) -> None:
+    ``polling``: a rank waiting for a message keeps a core busy, as MPICH's
+    blocking waits poll; it matters only where ranks share a host's cores (this
+    machine's platform), where the pollers slow the ranks that compute."""
+
+    def __init__(self, platform: str, hosts: list[str], costs: Costs, cores: int, polling: bool = False) -> None:
         self.platform, self.hosts, self.costs, self.cores = platform, hosts, costs, max(1, int(cores))
+        self.polling = bool(polling)
 
     def run(self, phases: list[Any]) -> list[Result]:
         sg = load_simgrid()
@@ -122,6 +130,9 @@ class Simulation:
         if n > len(self.hosts):
             raise DiaphaneError(f"{self.platform}: {n} ranks need {n} hosts, the platform has {len(self.hosts)}")
         barrier = sg.Barrier(n)
+        for p in phases:  # the barrier between rendering and compositing (the benchmarks' sync)
+            for sub in (p.groups if isinstance(p, GroupsPhase) else [p] if isinstance(p, SortLastPhase) else []):
+                sub.sync = sg.Barrier(sub.schedule.n)
         results = [Result(getattr(p, "name", "")) for p in phases]
         for r in range(n):
             sg.Host.by_name(self.hosts[r]).add_actor(f"rank-{r}", _Rank(self, sg, r, phases, results, barrier))
@@ -161,6 +172,27 @@ class _Rank:
         acts = self.sg.ActivitySet([self.sg.this_actor.exec_async(self.c.flops(seconds / k)) for _ in range(k)])
         acts.wait_all()
 
+    def wait_any(self, acts):
+        """The first of the activity set ``acts`` to complete (polling: on a busy core)."""
+        if not self.sim.polling:
+            return acts.wait_any()
+        spin = self.sg.this_actor.exec_async(1e18)
+        acts.push(spin)
+        done = acts.wait_any()
+        acts.erase(spin)
+        spin.cancel()
+        return done
+
+    def wait_all(self, acts) -> None:
+        while not acts.empty():
+            self.wait_any(acts)
+
+    def wait(self, act) -> None:
+        if self.sim.polling:
+            self.wait_all(self.sg.ActivitySet([act]))
+        else:
+            act.wait()
+
     def box(self, tag: str, rank: int):
         return self.sg.Mailbox.by_name(f"{tag}>{rank}")
 
@@ -184,8 +216,8 @@ class _Rank:
             cnt = min(k, n - k)
             got = self.box(f"{tag}/{k}", self.me).get_async()
             sent = self.box(f"{tag}/{k}", members[(p - k) % n]).put_async(cnt, max(1, cnt * nbytes))
-            got.wait()
-            sent.wait()
+            self.wait(got)
+            self.wait(sent)
             k *= 2
         self.compute(self.c.message + n * nbytes * self.c.encode_pixel / 16)
 
@@ -210,6 +242,8 @@ class _Rank:
         before = dict(self.counts)
         t1 = self.clock()
         self.parallel(ph.render[me])
+        t2r = self.clock()
+        ph.sync.wait()
         t2 = self.clock()
         self.allgather(f"{tag}/rects", ranks, RECT_BYTES)
         self.compute(sch.plan_seconds)
@@ -224,11 +258,11 @@ class _Rank:
             self.compute(st.prepare)
             pending = self.sg.ActivitySet(gets)
             while not pending.empty():
-                done = pending.wait_any()
+                done = self.wait_any(pending)
                 m: Message = done.get_payload()
                 self.got(m.nbytes)
                 self.compute(recv_cost(m, self.c))
-            self.sg.ActivitySet(puts).wait_all()
+            self.wait_all(self.sg.ActivitySet(puts))
         self.compute(sch.final_cost[me])
         comp = dict(self.counts)
         t3 = self.clock()
@@ -237,19 +271,19 @@ class _Rank:
             self.compute(sch.gather_root_cost)
             gets = self.sg.ActivitySet([self.box(gtag, self.me).get_async() for _ in sch.gather])
             while not gets.empty():
-                m = gets.wait_any().get_payload()
+                m = self.wait_any(gets).get_payload()
                 self.got(m.nbytes)
                 self.compute(recv_cost(m, self.c))
         else:
             mine = next((m for m in sch.gather if m.src == me), None)
             if mine is not None:
                 self.compute(send_cost(mine, self.c))
-                self.put(gtag, ranks[sch.root], mine, mine.nbytes).wait()
+                self.wait(self.put(gtag, ranks[sch.root], mine, mine.nbytes))
         t4 = self.clock()
         if deliver is not None and me == sch.root and self.me != deliver:
             self.put(f"{tag}/deliver", deliver, "frame", ph_image_bytes(sch)).wait()
         t5 = self.clock()
-        _stage(res, "render", t2 - t1)
+        _stage(res, "render", t2r - t1)
         _stage(res, "composite", t3 - t2)
         _stage(res, "gather", t4 - t3)
         _stage(res, "frame", t5 - t1)

@@ -1,7 +1,13 @@
 """Measure the cost model's constants on this machine (``diaphane bench
 --calibrate``): the real kernels, timed on their own (medians of repeated runs,
 one thread), and MPI's latency and bandwidth between two ranks here when
-``mpiexec`` is available."""
+``mpiexec`` is available.
+
+The kernels are timed in CPU seconds of this process by default (``clock="cpu"``):
+what the work costs a core, whatever else the machine runs, which is what a
+simulated cluster node gets.  ``clock="wall"`` times them as the real runs
+beside them are timed, for comparing with those runs on a shared machine.
+"""
 
 from __future__ import annotations
 
@@ -20,13 +26,16 @@ import numpy as np
 from .model import Costs
 
 
-def _median(fn: Callable[[], object], reps: int) -> float:
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+
+
+def _median(fn: Callable[[], object], reps: int, clock: Callable[[], float] = time.process_time) -> float:
     fn()
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times)
 
 
@@ -38,8 +47,16 @@ def _partial(w: int, h: int, fill: float, seed: int = 0):
     return Partial("composite", "color", (0, 0, w, h), (w, h), (0, 0, w, h), rgba=rgba)
 
 
-def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128) -> dict:
+def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clock: str = "cpu") -> dict:
     """Seconds per unit of every compute constant (see :mod:`.model`)."""
+    from ..errors import SceneError
+    if clock not in CLOCKS:
+        raise SceneError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+    tick = CLOCKS[clock]
+
+    def _median_of(fn, n):
+        return _median(fn, n, tick)
+
     from .. import datasets
     from ..composite.blend import blend_into, empty_partial
     from ..composite.execute import _bbox
@@ -53,23 +70,23 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128) -> 
     scene = Scene(Camera.fit(vol, 30, 20), TransferFunction.default_for_range(vol.value_range), 256, 256,
                   early_termination=None)
     samples = render_scene_partial(vol, scene, threads=1).stats["samples"]
-    out["render_sample"] = _median(lambda: render_scene_partial(vol, scene, threads=1), max(3, reps // 2)) / samples
+    out["render_sample"] = _median_of(lambda: render_scene_partial(vol, scene, threads=1), max(3, reps // 2)) / samples
     w = h = int(size)
     npix = w * h
     dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
     dst = empty_partial("composite", (w, h))
-    out["blend_pixel"] = _median(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
-    out["clear_pixel"] = _median(lambda: empty_partial("composite", (w, h)), reps) / npix
+    out["blend_pixel"] = _median_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
+    out["clear_pixel"] = _median_of(lambda: empty_partial("composite", (w, h)), reps) / npix
     scratch = Scratch()
     buf = np.empty(max_message_bytes((0, 0, w, h), "color"), np.uint8)
     rect = (0, 0, w, h)
-    out["encode_pixel"] = _median(lambda: encode(dense, rect, (0, 1), buf), reps) / npix
+    out["encode_pixel"] = _median_of(lambda: encode(dense, rect, (0, 1), buf), reps) / npix
     msg = encode(dense, rect, (0, 1), buf).copy()
-    out["decode_pixel"] = max(_median(lambda: decode(msg, "composite", (w, h), scratch, ("d",)), reps) / npix, 1e-12)
-    out["encode_sparse_pixel"] = _median(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
+    out["decode_pixel"] = max(_median_of(lambda: decode(msg, "composite", (w, h), scratch, ("d",)), reps) / npix, 1e-12)
+    out["encode_sparse_pixel"] = _median_of(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
     smsg = encode(sparse, rect, (0, 1), buf).copy()
-    out["decode_sparse_pixel"] = _median(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
-    out["bbox_pixel"] = _median(lambda: _bbox(dense), reps) / npix
+    out["decode_sparse_pixel"] = _median_of(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
+    out["bbox_pixel"] = _median_of(lambda: _bbox(dense), reps) / npix
     one = _partial(1, 1, 1.0, 3)
     small = np.empty(max_message_bytes((0, 0, 1, 1), "color"), np.uint8)
     tiny = empty_partial("composite", (1, 1))
@@ -79,7 +96,7 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128) -> 
         pc, _ = decode(m, "composite", (1, 1), scratch, ("m",))
         blend_into(tiny, pc, src_in_front=True)
 
-    out["message"] = _median(lambda: [message() for _ in range(200)], reps) / 200 / 2
+    out["message"] = _median_of(lambda: [message() for _ in range(200)], reps) / 200 / 2
     return out
 
 
@@ -123,9 +140,9 @@ def measure_network(timeout: float = 120.0) -> tuple[float, float] | None:
     return lat, bw
 
 
-def calibrate(reps: int = 7) -> tuple[Costs, dict]:
+def calibrate(reps: int = 7, clock: str = "cpu") -> tuple[Costs, dict]:
     """The constants measured here, and what was measured."""
-    k = measure_kernels(reps)
+    k = measure_kernels(reps, clock=clock)
     net = measure_network()
     measured = dict(k)
     fields = {name: k[name] for name in ("render_sample", "blend_pixel", "clear_pixel", "encode_pixel",
@@ -135,7 +152,8 @@ def calibrate(reps: int = 7) -> tuple[Costs, dict]:
         fields["net_latency"], fields["net_bandwidth"] = net
         measured["mpi_latency"], measured["mpi_bandwidth"] = net
     when = time.strftime("%Y-%m-%d")
-    src = f"measured on {_platform.node()} ({os.cpu_count()} cores, {_platform.processor() or _platform.machine()}) {when}"
+    src = (f"measured on {_platform.node()} ({os.cpu_count()} cores, {_platform.processor() or _platform.machine()}), "
+           f"{clock} clock, {when}")
     return Costs(**fields, source=src), measured
 
 

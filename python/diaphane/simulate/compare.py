@@ -85,7 +85,7 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
             for s in strategies:
                 phases.append(sort_last_phase(geom, s, costs, s))
                 meta.append((s, tuple(size)))
-        results = Simulation(plat.path, list(plat.hosts), costs, plat.cores).run(phases)
+        results = Simulation(plat.path, list(plat.hosts), costs, plat.cores, polling=True).run(phases)
     for (s, size), res in zip(meta, results):
         st = res.stages
         rows.append({"strategy": s, "ranks": n, "width": size[0], "height": size[1],

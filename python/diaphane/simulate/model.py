@@ -37,19 +37,20 @@ CALIBRATION_ENV = "DIAPHANE_CALIBRATION"
 
 @dataclass(frozen=True)
 class Costs:
-    render_sample: float = 6.0e-9
-    blend_pixel: float = 2.0e-9
-    clear_pixel: float = 1.0e-9
-    encode_pixel: float = 2.5e-9
-    decode_pixel: float = 2.5e-9
-    encode_sparse_pixel: float = 6.0e-9
-    decode_sparse_pixel: float = 8.0e-9
-    message: float = 3.0e-5
-    bbox_pixel: float = 1.0e-9
-    net_latency: float = 2.0e-6
-    net_bandwidth: float = 8.0e9
+    render_sample: float = 1.53e-8
+    blend_pixel: float = 3.1e-9
+    clear_pixel: float = 6.2e-10
+    encode_pixel: float = 1.9e-9
+    decode_pixel: float = 4.4e-12
+    encode_sparse_pixel: float = 1.59e-8
+    decode_sparse_pixel: float = 1.34e-8
+    message: float = 5.8e-6
+    bbox_pixel: float = 6.8e-9
+    net_latency: float = 7.0e-6
+    net_bandwidth: float = 2.06e9
     #: where the numbers come from (a machine, a date), for the reports
-    source: str = "package defaults (not measured here: run `diaphane bench --calibrate`)"
+    source: str = ("the development machine's calibration (2 cores, x86_64, cpu clock, 2026-12-15); "
+                   "run `diaphane bench --calibrate` for this one's")
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -58,8 +58,10 @@ def sort_first_phase(geom: FrameGeometry, workers: int, costs: Costs, name: str)
     return SortFirstPhase(strips, geom.size, name)
 
 
-def _job(platform: Platform, n: int, sizes, names, costs: Costs, volume, modes, groups) -> list[dict]:
-    """One engine: every phase for ``n`` ranks on ``platform``; returns the rows."""
+def phases_for(n: int, sizes, names, costs: Costs, volume, modes, groups) -> tuple[list, list[dict]]:
+    """Every phase of a table for ``n`` ranks (the real plans, built and timed
+    here), and what each row is."""
+    import dataclasses
     phases, meta = [], []
     for size in sizes:
         geom = FrameGeometry(volume, n, size)
@@ -76,13 +78,19 @@ def _job(platform: Platform, n: int, sizes, names, costs: Costs, volume, modes, 
             meta.append({"mode": "sort-first", "strategy": "strips", "size": list(size)})
         if "groups" in modes:
             for L in groups:
-                if L < 2 or n % L or n // L < 1:
+                if L < 2 or n % L:
                     continue
                 sub = FrameGeometry(volume, n // L, size)
                 strat = "radix-k" if n // L > 2 else "direct-send"
-                gphases = [sort_last_phase(sub, strat, costs, f"group {g}") for g in range(L)]
+                one = sort_last_phase(sub, strat, costs, "group")
+                gphases = [dataclasses.replace(one, name=f"group {g}") for g in range(L)]
                 phases.append(GroupsPhase(gphases, 3 * size[0] * size[1], f"groups L={L}"))
                 meta.append({"mode": "groups", "strategy": f"L={L} {strat}", "size": list(size), "groups": L})
+    return phases, meta
+
+
+def run_phases(platform: Platform, n: int, phases: list, meta: list[dict], volume, costs: Costs) -> list[dict]:
+    """One engine: ``phases`` on ``platform``; returns the rows."""
     results = Simulation(platform.path, list(platform.hosts), costs, platform.cores).run(phases)
     rows = []
     for m, res in zip(meta, results):
@@ -95,6 +103,16 @@ def _job(platform: Platform, n: int, sizes, names, costs: Costs, volume, modes, 
         elif m["mode"] == "groups":
             row["frame_interval_s"] = st.get("group_frame", 0.0) / m["groups"]
         rows.append(row)
+    return rows
+
+
+def _job(platforms: list[Platform], n: int, sizes, names, costs: Costs, volume, modes, groups) -> list[dict]:
+    """Build the phases once; one engine (a process of its own) per platform."""
+    phases, meta = phases_for(n, sizes, names, costs, volume, modes, groups)
+    rows = []
+    for plat in platforms:
+        args = (plat, n, phases, meta, volume, costs)
+        rows += in_process(run_phases, *args) if len(platforms) > 1 else run_phases(*args)
     return rows
 
 
@@ -111,7 +129,7 @@ def in_process(fn, *args) -> Any:
     """``fn(*args)`` in a fresh process (a SimGrid engine is one per process)."""
     ctx = mp.get_context("spawn")
     a, b = ctx.Pipe(duplex=False)
-    p = ctx.Process(target=_child, args=(b, fn, args), daemon=True)
+    p = ctx.Process(target=_child, args=(b, fn, args))
     p.start()
     b.close()
     try:
@@ -125,15 +143,18 @@ def in_process(fn, *args) -> Any:
     return value
 
 
-def simulate(platform: Platform, ranks: Sequence[int], sizes: Sequence[tuple[int, int]],
+def simulate(platform: Platform | Sequence[Platform], ranks: Sequence[int], sizes: Sequence[tuple[int, int]],
              names: Sequence[str], costs: Costs, volume=(1024, 1024, 1024),
              modes=("sort-last", "sort-first", "groups"), groups=(4,), progress=None) -> list[dict]:
-    """Rows of simulated frames, one engine (process) per rank count."""
+    """Rows of simulated frames, one process per rank count (its plans built once,
+    one SimGrid engine per platform)."""
+    plats = [platform] if isinstance(platform, Platform) else list(platform)
     rows: list[dict] = []
     for n in ranks:
-        if n > len(platform.hosts):
-            raise SceneError(f"{n} ranks need {n} hosts; platform {platform.name} has {len(platform.hosts)}")
-        got = in_process(_job, platform, int(n), [tuple(s) for s in sizes], list(names), costs,
+        for plat in plats:
+            if n > len(plat.hosts):
+                raise SceneError(f"{n} ranks need {n} hosts; platform {plat.name} has {len(plat.hosts)}")
+        got = in_process(_job, plats, int(n), [tuple(s) for s in sizes], list(names), costs,
                          tuple(int(v) for v in volume), tuple(modes), tuple(groups))
         rows += got
         if progress is not None:

@@ -143,9 +143,10 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
 
 def plan_for(strategy: str, rects, order, size, root: int = 0, **options) -> tuple[Plan, float]:
     """The strategy's real plan for this frame, and the seconds it took to build
-    (every rank builds it each frame)."""
-    t0 = time.perf_counter()
+    (every rank builds it each frame): this thread's CPU time, so that other
+    work on a shared machine does not inflate it."""
+    t0 = time.thread_time()
     plan = STRATEGIES[strategy].plan(rects, order, size, root=root, **options)
     for rnd in plan.rounds:
         rnd.sends(0)
-    return plan, time.perf_counter() - t0
+    return plan, time.thread_time() - t0
