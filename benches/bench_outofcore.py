@@ -21,24 +21,14 @@ import statistics
 import sys
 import time
 
-import numpy as np
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "python"))
 
 
 def make_store(path: str, n: int) -> None:
-    import numcodecs
-    import zarr
-    if os.path.exists(os.path.join(path, ".zarray")):
-        return
-    a = zarr.open_array(path, mode="w", shape=(n, n, n), chunks=(64, 64, 64), dtype=np.uint16,
-                        compressor=numcodecs.Zstd(level=1), zarr_format=2)
-    x = np.linspace(-1, 1, n, dtype=np.float32)
-    for z0 in range(0, n, 64):
-        z = x[z0:z0 + 64, None, None]
-        f = np.sin(3 * x[None, None, :] + 1) * np.cos(2 * x[None, :, None]) + np.sin(4 * z) * 0.5 + z * 0.7
-        a[z0:z0 + 64] = np.rint((f + 2.2) * 12000).astype(np.uint16)
+    from diaphane.datasets import write_chunked_field
+    if not os.path.exists(os.path.join(path, ".zarray")):
+        write_chunked_field(path, n)
 
 
 def main() -> int:

@@ -199,16 +199,8 @@ def test_a_volume_four_times_the_budget_renders_within_it(tmp_path):
     """2 GiB of uint16 (1024^3) in zstd chunks of 64^3, a 512 MiB budget: the
     subprocess's peak resident memory stays under budget + 25 %, and the image
     equals the in-core render of the same data."""
-    import numcodecs
-    path = str(tmp_path / "big.zarr")
-    n = 1024
-    a = zarr.open_array(path, mode="w", shape=(n, n, n), chunks=(64, 64, 64), dtype=np.uint16,
-                        compressor=numcodecs.Zstd(level=1), zarr_format=2)
-    x = np.linspace(-1, 1, n, dtype=np.float32)
-    for z0 in range(0, n, 64):
-        z = x[z0:z0 + 64, None, None]
-        f = np.sin(3 * x[None, None, :] + 1) * np.cos(2 * x[None, :, None]) + np.sin(4 * z) * 0.5 + z * 0.7
-        a[z0:z0 + 64] = np.rint((f + 2.2) * 12000).astype(np.uint16)
+    from diaphane.datasets import write_chunked_field
+    path = write_chunked_field(str(tmp_path / "big.zarr"), 1024, 64)
     budget = 512 << 20
     out = str(tmp_path / "ooc.npy")
     r = subprocess.run([sys.executable, "-c", RSS_SCRIPT, path, str(budget), out], capture_output=True, text=True,

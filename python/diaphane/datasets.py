@@ -149,6 +149,22 @@ def time_varying(n: int = 32, steps: int = 8) -> list[Volume]:
             for t in range(arr.shape[0])]
 
 
+def write_chunked_field(path: str, n: int, chunks: int = 64) -> str:
+    """A smooth uint16 field of ``n``³ voxels written to a Zarr (format 2) array
+    in zstd chunks of ``chunks``³, slab by slab (memory: one slab), for
+    out-of-core tests and benchmarks; returns ``path``."""
+    import numcodecs
+    import zarr
+    a = zarr.open_array(path, mode="w", shape=(n, n, n), chunks=(chunks,) * 3, dtype=np.uint16,
+                        compressor=numcodecs.Zstd(level=1), zarr_format=2)
+    x = np.linspace(-1, 1, n, dtype=np.float32)
+    for z0 in range(0, n, chunks):
+        z = x[z0:z0 + chunks, None, None]
+        f = np.sin(3 * x[None, None, :] + 1) * np.cos(2 * x[None, :, None]) + np.sin(4 * z) * 0.5 + z * 0.7
+        a[z0:z0 + chunks] = np.rint((f + 2.2) * 12000).astype(np.uint16)
+    return path
+
+
 #: Demo volumes by name: (builder(size), default size, what it is)
 DEMOS: dict[str, tuple[Callable[[int], Volume], int, str]] = {
     "marschner-lobb": (marschner_lobb, 128, "Marschner–Lobb test signal, float32 on [-1, 1]³"),
