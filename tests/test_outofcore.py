@@ -66,12 +66,23 @@ def test_out_of_core_equals_in_core_and_reads_each_brick_at_most_once(zstore):
     scene = scene_for(vol, shading=True)
     ref = in_core(zstore, scene)
     budget = 400_000  # bytes: a few bricks of 16^3 chunks with their ghost layers, of 1.7 MB of voxels
-    with SingleDriver(SelfComm(), open_source(zstore), memory_budget=budget) as d:
+    src = open_source(zstore)
+    asked = []
+    read = src.read_brick
+    src.read_brick = lambda box, t=0: asked.append(box) or read(box, t)
+    with SingleDriver(SelfComm(), src, memory_budget=budget) as d:
         cache = d.pyramid.ooc.cache
+        grid = d.pyramid.ooc.grids[0]
         frames = []
         for _ in range(3):
+            asked.clear()
             img = d.frame(scene)
             frames.append(list(cache.frame_reads))
+            # most ghost layers come from the neighbours in the cache, not from the chunks again
+            owned = sum(np.prod([b - a for a, b in grid.owned[k[2]]]) for k in cache.frame_reads)
+            stored = sum(np.prod([b - a for a, b in grid.stored[k[2]]]) for k in cache.frame_reads)
+            got = sum(np.prod([b - a for a, b in box]) for box in asked)
+            assert owned <= got <= owned + 0.6 * (stored - owned)
             assert np.abs(img.rgba - ref.rgba).max() <= 2e-5
             assert np.abs(img.to_uint8().astype(int) - ref.to_uint8().astype(int)).max() <= 1
             assert cache.peak <= budget

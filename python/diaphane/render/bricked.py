@@ -119,13 +119,36 @@ class BrickGrid:
                                  for leaf in self.tree.leaves]
         self.stored: list[Box] = [grow_box(b, self.dims, shading) for b in self.owned]
         self.nbytes = [math.prod(hi - lo for lo, hi in s) * itemsize for s in self.stored]
+        self.owned_nbytes = [math.prod(hi - lo for lo, hi in b) * itemsize for b in self.owned]
         self.tree_origin = tuple(o + lo * s for o, lo, s in zip(self.origin, lo3, self.spacing))
+        self.dtype = np.dtype(source.dtype)
+        self.cuts = cuts
+        self._index = {tuple(a for a, _ in b): i for i, b in enumerate(self.owned)}
 
     def __len__(self) -> int:
         return len(self.owned)
 
     def order(self, camera) -> list[int]:
         return self.tree.visibility_order(camera, self.tree_origin)
+
+    def pieces(self, box: Box) -> list[tuple[int | None, Box]]:
+        """``box`` cut along the brick grid: ``(brick, part)`` for the parts inside
+        this grid's box, ``(None, part)`` for those outside it."""
+        per_axis = []
+        for (a, b), cuts, (lo, hi) in zip(box, self.cuts, self.box):
+            segs = []
+            edges = sorted({a, b, *[c for c in cuts if a < c < b], *[v for v in (lo, hi) if a < v < b]})
+            for s0, s1 in zip(edges, edges[1:]):
+                start = max((c for c in cuts[:-1] if c <= s0), default=None) if lo <= s0 < hi else None
+                segs.append((start, (s0, s1)))
+            per_axis.append(segs)
+        out = []
+        for sx, rx in per_axis[0]:
+            for sy, ry in per_axis[1]:
+                for sz, rz in per_axis[2]:
+                    inside = None not in (sx, sy, sz)
+                    out.append((self._index[(sx, sy, sz)] if inside else None, (rx, ry, rz)))
+        return out
 
     def bounds(self, i: int):
         lo = tuple(o + b[0] * s for o, b, s in zip(self.origin, self.owned[i], self.spacing))
@@ -167,7 +190,7 @@ class BrickCache:
     def _reserve(self, n: int) -> None:
         """Make room for ``n`` bytes, evicting the least recently used unpinned bricks."""
         if n > self.budget:
-            raise SceneError(f"one brick with its ghost layers ({n} bytes) exceeds the memory budget of "
+            raise SceneError(f"one brick with its ghost layers, as it is read, ({n} bytes) exceeds the memory budget of "
                              f"{self.budget} bytes; give a larger budget")
         while self.used + n > self.budget:
             victim = next((k for k in self.lru if not self.pins.get(k)), None)
@@ -199,14 +222,36 @@ class BrickCache:
 
     # -- reading --------------------------------------------------------------------
     def _load(self, grid: BrickGrid, key: tuple) -> None:
-        """Read brick ``key`` (its bytes already reserved), without the lock."""
-        _, t, i = key
+        """Read brick ``key`` (its bytes, and its owned box's while it is read,
+        already reserved), without the lock.  The owned box is read from the
+        source (its own chunks only, where the grid follows the chunks); the
+        ghost layers are copied from neighbour bricks in the cache, and read only
+        where the neighbour is not there — so a chunk is not decompressed again
+        for the ghost layers of the bricks around it."""
+        level, t, i = key
         t0 = time.perf_counter()
+        stored = grid.stored[i]
         if isinstance(grid.source, Volume):
-            (x0, x1), (y0, y1), (z0, z1) = grid.stored[i]
+            (x0, x1), (y0, y1), (z0, z1) = stored
             arr = grid.source.array[z0:z1, y0:y1, x0:x1]
         else:
-            arr = grid.source.read_brick(grid.stored[i], t)
+            arr = np.empty(tuple(hi - lo for lo, hi in stored)[::-1], grid.dtype)
+
+            def put(box, data):
+                (x0, x1), (y0, y1), (z0, z1) = ((a - s0, b - s0) for (a, b), (s0, _) in zip(box, stored))
+                arr[z0:z1, y0:y1, x0:x1] = data
+
+            put(grid.owned[i], grid.source.read_brick(grid.owned[i], t))
+            for j, part in grid.pieces(stored):
+                if j == i:
+                    continue
+                with self.cond:
+                    nb = self.lru.get((level, t, j)) if j is not None else None
+                if nb is not None:
+                    (x0, x1), (y0, y1), (z0, z1) = ((a - s0, b - s0) for (a, b), (s0, _) in zip(part, nb.stored))
+                    put(part, nb.array[z0:z1, y0:y1, x0:x1])
+                else:
+                    put(part, grid.source.read_brick(part, t))
         brick = Brick(arr, grid.stored[i], grid.owned[i], grid.dims, grid.spacing, grid.origin, grid.opacity_unit)
         with self.cond:
             self.stats["reads"] += 1
@@ -215,6 +260,9 @@ class BrickCache:
             self.frame_reads.append(key)
             self.lru[key] = brick
             self.loading.discard(key)
+            extra = self.sizes[key] - grid.nbytes[i]  # the owned box's copy while it was read
+            self.sizes[key] = grid.nbytes[i]
+            self.used -= extra
             self.cond.notify_all()
 
     def get(self, grid: BrickGrid, key: tuple) -> Brick:
@@ -236,7 +284,7 @@ class BrickCache:
                 if key not in self.loading:
                     break
                 self.cond.wait(0.05)
-            self._start(key, grid.nbytes[key[2]])
+            self._start(key, grid.nbytes[key[2]] + grid.owned_nbytes[key[2]])
             self.pins[key] = 1
         try:
             self._load(grid, key)
@@ -270,7 +318,7 @@ class BrickCache:
             for idx, key in enumerate(keys):
                 if idx == 0:
                     continue  # the frame reads its first brick itself
-                n = grid.nbytes[key[2]]
+                n = grid.nbytes[key[2]] + grid.owned_nbytes[key[2]]
                 with self.cond:
                     while not self._stop and (idx > self.position + self.prefetch or
                                               (self.position < idx and n > self.budget - self.used + self._evictable())):
