@@ -373,30 +373,11 @@ class BrickCache:
                 self.used -= self.sizes.pop(k)
 
 
-def return_large_frees() -> None:
-    """Make the C allocator give freed bricks back to the system at once.
-
-    glibc raises its mmap threshold to the size of the first large block freed,
-    so later bricks come from the heap, where fragmentation keeps their pages
-    resident after they are evicted (measured here: 1.4x the budget instead of
-    1.2x).  A fixed threshold of 1 MiB keeps every brick in its own mapping."""
-    import ctypes
-    import sys
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD (fixed: no dynamic adjustment)
-    except (OSError, AttributeError):
-        pass
-
-
 class OutOfCore:
     """What a driver keeps to render its box of a source within ``budget`` bytes:
     the brick grid of every level it renders and one cache for all of them."""
 
     def __init__(self, budget: int, box: Box | None = None, *, brick: int | None = None, prefetch: int = 2) -> None:
-        return_large_frees()
         self.budget, self.box, self.brick = int(budget), box, brick
         self.cache = BrickCache(budget, prefetch=prefetch)
         self.grids: dict[int, BrickGrid] = {}
