@@ -4,12 +4,14 @@
     .venv/bin/python benches/bench_simulation.py scale --ranks 64,256,1024,4096 --sizes 1024,4096
 
 ``compare``: measure the cost constants (``diaphane bench --calibrate``: the
-kernels and MPI's latency and bandwidth between two ranks), run
-``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and simulate
-the same frames (the ranks' real rectangles, covered pixels and samples) on
-this machine's platform.  Calibration and real runs alternate ``--rounds``
-times (this machine's speed drifts under load); the table gives the median
-over rounds of the real composite time and of the simulated one.
+kernels in CPU seconds, and MPI's latency and bandwidth between two ranks),
+run ``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and
+simulate the same frames (the ranks' real rectangles, covered pixels and
+samples) on this machine's platform, its cores at the share of them our
+processes got around the real runs (measured: CPU over wall seconds of a
+render on every core; on a shared machine it is well below 1).  Calibration
+and real runs alternate ``--rounds`` times; the table gives the median over
+rounds of the real composite time and of the simulated one.
 
 ``scale``: every strategy on both cluster platforms for the given rank counts
 and image sizes (one SimGrid engine per platform and N), written as JSON, a
@@ -30,17 +32,21 @@ sys.path.insert(0, os.path.join(ROOT, "python"))
 
 def compare(args) -> int:
     from diaphane.simulate import compare as cmp
-    from diaphane.simulate.calibrate import calibrate
+    from diaphane.simulate.calibrate import calibrate, measure_share
     from diaphane.simulate.model import save
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
     names = args.strategies.split(",")
-    rounds = []
+    rounds, shares = [], []
     for k in range(args.rounds):
-        costs, measured = calibrate(args.reps, clock="wall")  # timed like the real runs beside it
+        costs, measured = calibrate(args.reps)
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
+        before = measure_share()
         real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
-        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
+        share = 0.5 * (before + measure_share())
+        shares.append(share)
+        print(f"round {k}: the ranks got {share * 100:.0f} % of the cores", flush=True)
+        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size, share=share)
         rows = cmp.join(real, sim)
         rounds.append(rows)
         print(f"round {k}:\n{cmp.markdown(rows)}\n", flush=True)
@@ -53,7 +59,7 @@ def compare(args) -> int:
     worst = max(abs(r["ratio"] - 1) for r in merged)
     print(f"median over {args.rounds} rounds:\n{text}\nlargest deviation {worst * 100:.0f} %")
     with open(os.path.join(args.out, "compare.json"), "w") as fh:
-        json.dump({"rounds": rounds, "median": merged}, fh, indent=2)
+        json.dump({"rounds": rounds, "median": merged, "shares": shares}, fh, indent=2)
     with open(os.path.join(args.out, "compare.md"), "w") as fh:
         fh.write(text + "\n")
     return 0

@@ -72,13 +72,13 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
     return rows
 
 
-def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int) -> list[dict]:
+def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int, share: float) -> list[dict]:
     from .actors import Simulation
     from .platforms import local
     from .run import sort_last_phase
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        plat = local(costs, cores, tmp)
+        plat = local(costs, cores, tmp, share)
         phases, meta = [], []
         for size in sizes:
             geom = bench_frame(n, tuple(size), volume_size)
@@ -95,14 +95,15 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
 
 
 def simulated(costs: Costs, ns: Sequence[int], sizes, strategies, volume_size: int = 256,
-              cores: int | None = None) -> list[dict]:
-    """The same frames on this machine's platform (one engine per N, each in its own process)."""
+              cores: int | None = None, share: float = 1.0) -> list[dict]:
+    """The same frames on this machine's platform (one engine per N, each in its own
+    process), its cores at ``share`` of their speed (a shared machine)."""
     from .run import in_process
     cores = cores or os.cpu_count() or 1
     rows = []
     for n in ns:
         rows += in_process(_simulated, costs, int(n), [tuple(s) for s in sizes], list(strategies), volume_size,
-                           int(cores))
+                           int(cores), float(share))
     return rows
 
 
