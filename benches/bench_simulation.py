@@ -7,9 +7,10 @@
 kernels in CPU seconds, and MPI's latency and bandwidth between two ranks),
 run ``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and
 simulate the same frames (the ranks' real rectangles, covered pixels and
-samples) on this machine's platform, its cores at the share of them our
-processes got around the real runs (measured: CPU over wall seconds of a
-render on every core; on a shared machine it is well below 1).  Calibration
+samples) on this machine's platform, its cores at the share of them the
+ranks got in those runs (from their own renders, each on one thread before
+the compositing: samples times the scene's CPU seconds per sample, over the
+render's seconds; on a shared machine it is well below 1).  Calibration
 and real runs alternate ``--rounds`` times; the table gives the median over
 rounds of the real composite time and of the simulated one.
 
@@ -32,21 +33,25 @@ sys.path.insert(0, os.path.join(ROOT, "python"))
 
 def compare(args) -> int:
     from diaphane.simulate import compare as cmp
-    from diaphane.simulate.calibrate import calibrate, measure_share
+    from diaphane.simulate.calibrate import calibrate
     from diaphane.simulate.model import save
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
     names = args.strategies.split(",")
     rounds, shares = [], []
+    cores = os.cpu_count() or 1
     for k in range(args.rounds):
         costs, measured = calibrate(args.reps)
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
-        before = measure_share()
+        per_sample = cmp.bench_sample_seconds(args.volume_size)
         real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
-        share = 0.5 * (before + measure_share())
+        share = cmp.run_share(real, per_sample, cores)
         shares.append(share)
-        print(f"round {k}: the ranks got {share * 100:.0f} % of the cores", flush=True)
-        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size, share=share)
+        print(f"round {k}: the ranks got {', '.join(f'N={n}: {s * 100:.0f} %' for n, s in share.items())} "
+              "of the cores", flush=True)
+        sim = []
+        for n in ns:
+            sim += cmp.simulated(costs, [n], sizes, names, args.volume_size, share=share.get(n, 1.0))
         rows = cmp.join(real, sim)
         rounds.append(rows)
         print(f"round {k}:\n{cmp.markdown(rows)}\n", flush=True)

@@ -180,8 +180,7 @@ def test_calibration_files(tmp_path):
 
 
 def test_calibrate_measures_positive_costs(tmp_path):
-    from diaphane.simulate.calibrate import measure_kernels, measure_share
+    from diaphane.simulate.calibrate import measure_kernels
     k = measure_kernels(reps=1, size=128, volume_size=32)
     assert all(v > 0 for v in k.values()) and set(k) >= {"render_sample", "blend_pixel", "encode_pixel"}
-    assert 0 < measure_share(0.2, 32) <= 1
     assert os.path.basename(model.default_path()) == "calibration.json"

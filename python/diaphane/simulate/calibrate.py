@@ -100,26 +100,6 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
     return out
 
 
-def measure_share(seconds: float = 1.0, volume_size: int = 96) -> float:
-    """The fraction of this machine's cores this process gets now: CPU seconds
-    over wall seconds times cores, rendering on every core for about
-    ``seconds`` (1.0 on a quiet machine, less while other work runs)."""
-    from .. import datasets
-    from ..model.camera import Camera
-    from ..model.scene import Scene
-    from ..model.transfer import TransferFunction
-    from ..render.api import render_scene_partial
-    vol = datasets.marschner_lobb(volume_size)
-    scene = Scene(Camera.fit(vol, 30, 20), TransferFunction.default_for_range(vol.value_range), 192, 192,
-                  early_termination=None)
-    render_scene_partial(vol, scene)
-    cores = os.cpu_count() or 1
-    w0, c0 = time.perf_counter(), time.process_time()
-    while time.perf_counter() - w0 < seconds:
-        render_scene_partial(vol, scene)
-    return min(1.0, (time.process_time() - c0) / ((time.perf_counter() - w0) * cores))
-
-
 PINGPONG = r"""
 import sys, time, numpy as np
 from mpi4py import MPI

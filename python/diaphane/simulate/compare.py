@@ -67,9 +67,38 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
             with open(out) as fh:
                 got = json.load(fh)["rows"]
         for r in got:
-            r.pop("records", None)
+            # what each rank rendered in how long: how fast a core was for the ranks of this run
+            r["renders"] = [(rec["samples"], rec["render"]) for rec in r.pop("records", None) or []]
         rows += got
     return rows
+
+
+def bench_sample_seconds(volume_size: int = 256, size: tuple[int, int] = (512, 512)) -> float:
+    """CPU seconds per sample of the benchmark's scene on one core (one thread)."""
+    import time
+    from .. import datasets
+    from ..bench import ml_bands_tf, ml_camera
+    from ..model.scene import Scene
+    from ..render.api import render_scene_partial
+    vol = datasets.marschner_lobb(volume_size)
+    scene = Scene(ml_camera(), ml_bands_tf(), size[0], size[1])
+    render_scene_partial(vol, scene, threads=1)
+    c0 = time.process_time()
+    part = render_scene_partial(vol, scene, threads=1)
+    return (time.process_time() - c0) / max(1, part.stats["samples"])
+
+
+def run_share(rows: list[dict], sample_seconds: float, cores: int) -> dict[int, float]:
+    """Per N: the share of the cores the ranks got in the real runs, from their
+    renders (each rank renders with one thread before compositing): the mean
+    speed of a rank, samples × CPU seconds per sample over its render seconds,
+    times N over the cores."""
+    out: dict[int, list[float]] = {}
+    for r in rows:
+        for samples, secs in r.get("renders", []):
+            if secs > 0 and samples > 0:
+                out.setdefault(r["ranks"], []).append(samples * sample_seconds / secs)
+    return {n: min(1.0, sum(v) / len(v) * n / cores) for n, v in out.items()}
 
 
 def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int, share: float) -> list[dict]:
