@@ -2,17 +2,16 @@
 
     .venv/bin/python benches/bench_simulation.py compare --ranks 2,3,4 --sizes 512,1024 --reps 5 --rounds 2
     .venv/bin/python benches/bench_simulation.py scale --ranks 64,256,1024,4096 --sizes 1024,4096
+    .venv/bin/python benches/bench_simulation.py merge A/scale.json B/scale.json --out C
 
 ``compare``: measure the cost constants (``diaphane bench --calibrate``: the
-kernels in CPU seconds, and MPI's latency and bandwidth between two ranks),
-run ``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and
-simulate the same frames (the ranks' real rectangles, covered pixels and
-samples) on this machine's platform, its cores at the share of them the
-ranks got in those runs (from their own renders, each on one thread before
-the compositing: samples times the scene's CPU seconds per sample, over the
-render's seconds; on a shared machine it is well below 1).  Calibration
-and real runs alternate ``--rounds`` times; the table gives the median over
-rounds of the real composite time and of the simulated one.
+kernels, here in wall-clock seconds so that they see the load the real runs
+beside them see, and MPI's latency and bandwidth between two ranks), run
+``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and simulate
+the same frames (the ranks' real rectangles, covered pixels and samples) on
+this machine's platform.  Calibration and real runs alternate ``--rounds``
+times; the table gives the median over rounds of the real composite time and
+of the simulated one.
 
 ``scale``: every strategy on both cluster platforms for the given rank counts
 and image sizes (one SimGrid engine per platform and N), written as JSON, a
@@ -38,20 +37,13 @@ def compare(args) -> int:
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
     names = args.strategies.split(",")
-    rounds, shares = [], []
-    cores = os.cpu_count() or 1
+    rounds = []
     for k in range(args.rounds):
-        costs, measured = calibrate(args.reps)
+        # the kernels timed in wall seconds, beside the real runs: under the same load
+        costs, measured = calibrate(args.reps, clock="wall")
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
-        per_sample = cmp.bench_sample_seconds(args.volume_size)
         real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
-        share = cmp.run_share(real, per_sample, cores)
-        shares.append(share)
-        print(f"round {k}: the ranks got {', '.join(f'N={n}: {s * 100:.0f} %' for n, s in share.items())} "
-              "of the cores", flush=True)
-        sim = []
-        for n in ns:
-            sim += cmp.simulated(costs, [n], sizes, names, args.volume_size, share=share.get(n, 1.0))
+        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
         rows = cmp.join(real, sim)
         rounds.append(rows)
         print(f"round {k}:\n{cmp.markdown(rows)}\n", flush=True)
@@ -64,17 +56,16 @@ def compare(args) -> int:
     worst = max(abs(r["ratio"] - 1) for r in merged)
     print(f"median over {args.rounds} rounds:\n{text}\nlargest deviation {worst * 100:.0f} %")
     with open(os.path.join(args.out, "compare.json"), "w") as fh:
-        json.dump({"rounds": rounds, "median": merged, "shares": shares}, fh, indent=2)
+        json.dump({"rounds": rounds, "median": merged}, fh, indent=2)
     with open(os.path.join(args.out, "compare.md"), "w") as fh:
         fh.write(text + "\n")
     return 0
 
 
 def scale(args) -> int:
-    from diaphane.cli.simulate import plot
     from diaphane.simulate import model
     from diaphane.simulate.platforms import platform
-    from diaphane.simulate.run import best, crossovers, simulate, strategies
+    from diaphane.simulate.run import simulate, strategies
     costs = model.load(args.calibration)
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
@@ -87,18 +78,24 @@ def scale(args) -> int:
         print(f"N={n}: {len(got)} rows", flush=True)
         with open(os.path.join(args.out, "scale.json"), "w") as fh:
             json.dump({"costs": costs.to_dict(), "rows": rows}, fh, indent=2)
-    lines = ["| platform | image | N | " + " | ".join(strategies(args.strategies)) + " | best | sort-first | "
-             "groups L=4 (interval) |", "|" + "---|" * (len(strategies(args.strategies)) + 6)]
-    keyed = {}
+    report(rows, strategies(args.strategies), args.out)
+    return 0
+
+
+def report(rows: list[dict], names: list[str], out: str) -> str:
+    """The markdown table, crossovers and plot of simulated rows."""
+    from diaphane.cli.simulate import plot
+    from diaphane.simulate.run import best, crossovers
+    lines = ["| platform | image | N | " + " | ".join(names) + " | best | sort-first | groups L=4 (interval) |",
+             "|" + "---|" * (len(names) + 6)]
+    keyed: dict = {}
     for r in rows:
         keyed.setdefault((r["platform"], tuple(r["size"]), r["ranks"]), []).append(r)
     bests = best(rows)
     for (p, size, n), rs in sorted(keyed.items()):
         sl = {r["strategy"]: r for r in rs if r["mode"] == "sort-last"}
-        cells = []
-        for s in strategies(args.strategies):
-            r = sl.get(s)
-            cells.append("–" if r is None else f"{r['composite_s'] * 1e3:.1f} ({r['exchange_s'] * 1e3:.1f})")
+        cells = ["–" if sl.get(s) is None else f"{sl[s]['composite_s'] * 1e3:.1f} ({sl[s]['exchange_s'] * 1e3:.1f})"
+                 for s in names]
         sf = next((r for r in rs if r["mode"] == "sort-first"), None)
         gr = next((r for r in rs if r["mode"] == "groups"), None)
         lines.append(f"| {p} | {size[0]}² | {n} | " + " | ".join(cells) + f" | {bests[(p, size, n)]['strategy']} | "
@@ -112,10 +109,21 @@ def scale(args) -> int:
                for p, size, n0, n1, w in crossovers(rows, a, b, "exchange_s")]
     text = "\n".join(lines) + "\n\n" + "\n".join(cross + cross_x) + "\n"
     print(text)
-    with open(os.path.join(args.out, "scale.md"), "w") as fh:
+    with open(os.path.join(out, "scale.md"), "w") as fh:
         fh.write(text)
-    with open(os.path.join(args.out, "scale.svg"), "w") as fh:
+    with open(os.path.join(out, "scale.svg"), "w") as fh:
         fh.write(plot(rows))
+    return text
+
+
+def merge(args) -> int:
+    """One table from several ``scale`` runs' JSON files."""
+    from diaphane.simulate.run import strategies
+    rows = []
+    for path in args.files:
+        with open(path) as fh:
+            rows += json.load(fh)["rows"]
+    report(rows, strategies(args.strategies), args.out)
     return 0
 
 
@@ -137,11 +145,14 @@ def main() -> int:
     s.add_argument("--modes", default="sort-last,sort-first,groups")
     s.add_argument("--volume", type=int, default=1024)
     s.add_argument("--calibration", default=None)
-    for p in (c, s):
+    m = sub.add_parser("merge")
+    m.add_argument("files", nargs="+")
+    m.add_argument("--strategies", default="all")
+    for p in (c, s, m):
         p.add_argument("--out", default=os.path.join(ROOT, "bench-results", "simulation"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    return compare(args) if args.what == "compare" else scale(args)
+    return {"compare": compare, "scale": scale, "merge": merge}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -67,47 +67,18 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
             with open(out) as fh:
                 got = json.load(fh)["rows"]
         for r in got:
-            # what each rank rendered in how long: how fast a core was for the ranks of this run
-            r["renders"] = [(rec["samples"], rec["render"]) for rec in r.pop("records", None) or []]
+            r.pop("records", None)
         rows += got
     return rows
 
 
-def bench_sample_seconds(volume_size: int = 256, size: tuple[int, int] = (512, 512)) -> float:
-    """CPU seconds per sample of the benchmark's scene on one core (one thread)."""
-    import time
-    from .. import datasets
-    from ..bench import ml_bands_tf, ml_camera
-    from ..model.scene import Scene
-    from ..render.api import render_scene_partial
-    vol = datasets.marschner_lobb(volume_size)
-    scene = Scene(ml_camera(), ml_bands_tf(), size[0], size[1])
-    render_scene_partial(vol, scene, threads=1)
-    c0 = time.process_time()
-    part = render_scene_partial(vol, scene, threads=1)
-    return (time.process_time() - c0) / max(1, part.stats["samples"])
-
-
-def run_share(rows: list[dict], sample_seconds: float, cores: int) -> dict[int, float]:
-    """Per N: the share of the cores the ranks got in the real runs, from their
-    renders (each rank renders with one thread before compositing): the mean
-    speed of a rank, samples × CPU seconds per sample over its render seconds,
-    times N over the cores."""
-    out: dict[int, list[float]] = {}
-    for r in rows:
-        for samples, secs in r.get("renders", []):
-            if secs > 0 and samples > 0:
-                out.setdefault(r["ranks"], []).append(samples * sample_seconds / secs)
-    return {n: min(1.0, sum(v) / len(v) * n / cores) for n, v in out.items()}
-
-
-def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int, share: float) -> list[dict]:
+def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int) -> list[dict]:
     from .actors import Simulation
     from .platforms import local
     from .run import sort_last_phase
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        plat = local(costs, cores, tmp, share)
+        plat = local(costs, cores, tmp)
         phases, meta = [], []
         for size in sizes:
             geom = bench_frame(n, tuple(size), volume_size)
@@ -124,15 +95,14 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
 
 
 def simulated(costs: Costs, ns: Sequence[int], sizes, strategies, volume_size: int = 256,
-              cores: int | None = None, share: float = 1.0) -> list[dict]:
-    """The same frames on this machine's platform (one engine per N, each in its own
-    process), its cores at ``share`` of their speed (a shared machine)."""
+              cores: int | None = None) -> list[dict]:
+    """The same frames on this machine's platform (one engine per N, each in its own process)."""
     from .run import in_process
     cores = cores or os.cpu_count() or 1
     rows = []
     for n in ns:
         rows += in_process(_simulated, costs, int(n), [tuple(s) for s in sizes], list(strategies), volume_size,
-                           int(cores), float(share))
+                           int(cores))
     return rows
 
 

@@ -75,11 +75,10 @@ def platform(name_or_path: str | None) -> Platform:
                      "platform file")
 
 
-def local(costs: Costs, cores: int, folder: str, share: float = 1.0) -> Platform:
+def local(costs: Costs, cores: int, folder: str) -> Platform:
     """This machine: one host of ``cores`` cores; ranks on it talk over the
     loopback at the latency and bandwidth the calibration measured (MPI
-    ping-pong).  ``share``: the fraction of the cores the ranks get when the
-    machine is shared (its cores run at that fraction of their speed)."""
+    ping-pong)."""
     path = os.path.join(folder, "local.xml")
     with open(path, "w") as fh:
         fh.write(f"""<?xml version='1.0'?>
@@ -88,7 +87,7 @@ def local(costs: Costs, cores: int, folder: str, share: float = 1.0) -> Platform
 <platform version="4.1">
   <config><prop id="network/model" value="CM02"/></config>
   <zone id="local" routing="Full">
-    <host id="local" speed="{share:.6g}Gf" core="{cores}"/>
+    <host id="local" speed="1Gf" core="{cores}"/>
     <link id="loopback" bandwidth="{costs.net_bandwidth:.6g}Bps" latency="{costs.net_latency:.6g}s"
           sharing_policy="SHARED"/>
     <route src="local" dst="local"><link_ctn id="loopback"/></route>
