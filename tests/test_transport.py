@@ -157,7 +157,8 @@ def test_compressed_compositing_equals_float32(vol, n, strategy):
               for m in ("composite", "mip")]
 
     def body(comm, codec):
-        with open_driver(comm, vol, "sort-last", strategy=strategy, wire_codec=codec) as d:
+        # static planes: dynamic balancing by measured time would give each run its own bricks
+        with open_driver(comm, vol, "sort-last", strategy=strategy, wire_codec=codec, balance="static") as d:
             out = d.frames(scenes)
             return out, [r["rounds"] for r in d.records]
 

@@ -19,8 +19,10 @@ from .animate import cmd_animate
 from .bench import cmd_bench
 from .info import cmd_info
 from .relay import cmd_relay
+from .pyramid import cmd_pyramid
 from .render import cmd_render
 from .serve import cmd_serve
+from .simulate import cmd_simulate
 
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
@@ -30,6 +32,8 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
     "relay": (cmd_relay, "a display daemon: viewers attach to it, a rendering job connects out to it"),
     "doctor": (doctor.cmd_doctor, "report what this installation can do and how to install what is missing"),
+    "simulate": (cmd_simulate, "simulate frames of every strategy on a cluster to thousands of ranks (SimGrid)"),
+    "pyramid": (cmd_pyramid, "write a multiscale pyramid (OME-Zarr) of a volume, for --level and the viewer"),
 }
 
 
@@ -82,6 +86,13 @@ def make_parser() -> argparse.ArgumentParser:
     add_series_options(v)
     add_relay_parser(sub)
     doctor.add_options(sub.add_parser("doctor", help=COMMANDS["doctor"][1], description=COMMANDS["doctor"][1]))
+    from .pyramid import add_arguments as pyramid_arguments
+    y = sub.add_parser("pyramid", help=COMMANDS["pyramid"][1], description=COMMANDS["pyramid"][1])
+    add_input_options(y)
+    pyramid_arguments(y)
+    from .simulate import add_arguments as simulate_arguments
+    m = sub.add_parser("simulate", help=COMMANDS["simulate"][1], description=COMMANDS["simulate"][1])
+    simulate_arguments(m)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
@@ -119,6 +130,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--camera-path", default=None, metavar="PATH",
                    help="sort-last balancing experiments: zoom-in, zoom-out or orbit (with --balance, or both)")
     add_balance_options(b)
+    b.add_argument("--calibrate", action="store_true",
+                   help="measure the simulator's compute costs and MPI latency/bandwidth here and write them "
+                        "(--json FILE, default the calibration `diaphane simulate` reads)")
     return p
 
 

@@ -133,6 +133,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     if args.transport:
         return _bench_transport(args)
+    if args.calibrate:
+        from ..simulate.calibrate import calibrate, describe
+        from ..simulate.model import save
+        costs, measured = calibrate(args.reps)
+        print(describe(costs, measured))
+        print(f"wrote {save(costs, args.json, measured)}")
+        return 0
     if args.mesh:
         from ..mesh import open_mesh
         from ..mesh.bench import print_mesh_bench, run_mesh_bench

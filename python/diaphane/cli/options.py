@@ -75,6 +75,16 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _level(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"level must be an integer >= 0, got {text!r}")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"level must be an integer >= 0 (0: full resolution), got {text!r}")
+    return v
+
+
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -112,8 +122,9 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
     p.add_argument("--format", help="input format when the extension does not tell")
     p.add_argument("--dataset", help="dataset / array path inside an HDF5 file or Zarr group")
-    p.add_argument("--level", type=int, default=None, metavar="K",
-                   help="OME-Zarr: resolution level (default: the finest that fits the memory budget)")
+    p.add_argument("--level", type=_level, default=None, metavar="K",
+                   help="level of a multiscale pyramid, 0 the full resolution (OME-Zarr, e.g. written by "
+                        "`diaphane pyramid`: default the finest that fits the memory budget; a demo volume: 0)")
     p.add_argument("--channel", type=int, default=None, metavar="C", help="OME-Zarr, TIFF: the channel to read")
     p.add_argument("--dims", type=_ints(3, "dims"), metavar="X,Y,Z", help="raw: voxels per axis")
     p.add_argument("--dtype", help="raw: voxel type (uint8, uint16, int16, float32, ...)")
@@ -176,6 +187,9 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--unit-distance", type=_positive_float, default=None, metavar="U",
                    help="meshes: world length the opacity is given for (default: the median edge length)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
+    g.add_argument("--memory-budget", type=_positive_float, default=None, metavar="MiB",
+                   help="render out of core: hold at most this much of the volume (per rank) in memory, reading "
+                        "it brick by brick from chunked storage (Zarr, HDF5)")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="sort-last: every rank renders its brick, partial images are composited; "
@@ -265,7 +279,11 @@ def load_input(args: argparse.Namespace) -> Any:
             arr = datasets.time_varying_array(n, steps)
             s = 2.0 / (n - 1)
             return ArraySeries(arr, (s, s, s), (-1.0, -1.0, -1.0), name=f"time-varying-{n}x{steps}")
-        return datasets.demo(args.demo, args.demo_size)
+        vol = datasets.demo(args.demo, args.demo_size)
+        if getattr(args, "level", None):
+            from ..io.pyramid import level_volume
+            vol = level_volume(vol, args.level)
+        return vol
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     from ..mesh import is_mesh_path, open_mesh
@@ -473,6 +491,10 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
                     tile=args.subtask, alpha=args.alpha, slow=getattr(args, "slow", None))
     if hasattr(args, "budget"):
         opts["budget"] = int(args.budget * 2**20)
+    if getattr(args, "memory_budget", None) is not None:
+        if kind not in ("single", "sort-last"):
+            raise SceneError(f"--memory-budget renders single-process or sort-last, not {kind}")
+        opts["memory_budget"] = int(args.memory_budget * 2**20)
     if mode == "groups":
         return dict(common, groups=int(args.groups), inner=inner, **opts)
     return dict(common, **opts)

@@ -22,6 +22,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from ..errors import ParallelError
+from ..io.pyramid import level_volume
 from ..model.camera import Camera
 from ..model.image import Image
 from ..model.scene import Scene
@@ -124,7 +125,8 @@ class Worker:
     def _task(self, msg: dict) -> None:
         scene = self.scenes[msg["frame"]]
         t1 = time.perf_counter()
-        part = render_scene_partial(self.volume_at(scene.time_step), scene, rect=msg["rect"],
+        part = render_scene_partial(level_volume(self.volume_at(scene.time_step), scene.level, scene.time_step),
+                                    scene, rect=msg["rect"],
                                     threads=self.threads, tile=self.tile, renderer=self.renderer)
         secs = time.perf_counter() - t1
         samples = int(part.stats["samples"])

@@ -3,8 +3,9 @@
 The volume is one array, ``[z, y, x]`` or ``[t, z, y, x]``.  A store that is a
 group needs ``array=`` (or ``"store.zarr:/path"``) unless it holds exactly one
 3D/4D array (at any depth); otherwise a :class:`DataError` lists the
-candidates (an OME-Zarr pyramid lists its levels: pick one).  Spacing and
-origin come from the array's attributes as for HDF5.
+candidates.  An OME-Zarr (NGFF) multiscale image is read by :mod:`.omezarr`
+(its levels, channels and placement); ``level=`` other than 0 here says so.
+Spacing and origin of a plain array come from its attributes as for HDF5.
 
 Reads slice the array, so only the chunks of the box are decompressed.
 """
@@ -30,12 +31,16 @@ def _members(group) -> list:
     return found
 
 
-def _open(path: str, array: str | None):
+def _open(path: str, array: str | None, level: int | None = None):
+    """The array node (``level`` other than 0 is refused: a plain store has one)."""
     zarr = need("zarr", "Zarr")
     try:
         node = zarr.open(path, mode="r")
     except Exception as exc:  # zarr raises many types for a broken store
         raise DataError(f"{path}: not a readable Zarr store: {exc}") from None
+    if level not in (None, 0):
+        raise DataError(f"{path}: level={level} needs an OME-Zarr multiscale image; this store has no "
+                        "multiscales metadata (write one with `diaphane pyramid`)")
     if isinstance(node, zarr.Group):
         if array is None:
             found = {name: tuple(obj.shape) for name, obj in _members(node)
@@ -61,19 +66,21 @@ class ZarrSource(ReaderSource):
         The store folder, or ``"store.zarr:/path/in/store"``.
     array : str, optional
         Path of the array inside a group.
+    level : int, optional
+        Only 0 (a plain store has one level; NGFF images open with :mod:`.omezarr`).
     spacing, origin : (x, y, z), optional
         Override the attributes.
     """
 
     format = "zarr"
 
-    def __init__(self, path: str, *, array: str | None = None, spacing: Any = None,
+    def __init__(self, path: str, *, array: str | None = None, level: int | None = None, spacing: Any = None,
                  origin: Any = None) -> None:
         path, inner = split_inner_path(os.fspath(path), EXTENSIONS)
         array = array if array is not None else inner
         if not os.path.exists(path):
             raise DataFileNotFound(f"{path}: store does not exist")
-        node = _open(path, array)
+        node = _open(path, array, level)
         check_dtype(path, node.dtype)
         dims, n_steps = dims_from_shape(path, node.shape)
         sp, org = geometry_from_attrs(path, node.attrs)

@@ -157,6 +157,9 @@ class Volume:
         directions of the x, y, z index axes (identity by default):
         ``world = origin + direction @ ((i, j, k) * spacing)``.  The array is
         used as it is; rays are carried into its index frame.  Shear is refused.
+    opacity_unit : float, optional
+        The length opacity is given per (default ``min(spacing)``); a coarse level
+        of a pyramid keeps level 0's (DESIGN §6).
 
     Examples
     --------
@@ -168,7 +171,7 @@ class Volume:
 
     def __init__(self, array: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0),
                  origin: Sequence[float] = (0.0, 0.0, 0.0), direction: Any = None, *, source: Any = None,
-                 name: str | None = None, modality: str | None = None) -> None:
+                 name: str | None = None, modality: str | None = None, opacity_unit: float | None = None) -> None:
         what = name or "volume"
         arr = as_native_array(array, what)
         nz, ny, nx = arr.shape
@@ -179,6 +182,7 @@ class Volume:
         self._spacing = _triple(spacing, f"{what}: spacing", positive=True)
         self._origin = _triple(origin, f"{what}: origin", positive=False)
         self._direction = orientation.as_direction(direction, what)
+        self.opacity_unit = opacity_unit_value(opacity_unit, what)
         self.source = source
         self.name = name
         #: "CT", "MR", ... (from the file, or given); None: unknown
@@ -295,6 +299,17 @@ def aligned(array: np.ndarray, what: Any) -> np.ndarray:
     warnings.warn(f"{what}: the data are not aligned for {array.dtype} in memory (copies them to render)",
                   stacklevel=3)
     return np.array(array)
+def opacity_unit_value(unit: Any, what: str) -> float | None:
+    """A positive finite length, or None (opacity per ``min(spacing)``)."""
+    if unit is None:
+        return None
+    try:
+        u = float(unit)
+    except (TypeError, ValueError):
+        u = math.nan
+    if not (math.isfinite(u) and u > 0):
+        raise DataError(f"{what}: opacity_unit must be a positive length, got {unit!r}")
+    return u
 
 
 def ghost_layers(shading: bool) -> tuple[int, int]:
@@ -324,10 +339,11 @@ class Brick:
 
     def __init__(self, array: Any, stored, owned, dims: Sequence[int],
                  spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0),
-                 direction: Any = None) -> None:
+                 direction: Any = None, opacity_unit: float | None = None) -> None:
         arr = as_native_array(array, "brick")
         #: the whole volume's orientation; ``bounds`` stay in its index frame
         self.direction = orientation.as_direction(direction, "brick")
+        self.opacity_unit = opacity_unit_value(opacity_unit, "brick")
         #: a brick of a label volume: its colours; of several channels: a brick of each
         self.label_colors: list | None = None
         self.channels: list | None = None
@@ -352,7 +368,7 @@ class Brick:
         stored = grow_box(owned, volume.dims, shading)
         (x0, x1), (y0, y1), (z0, z1) = stored
         b = cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
-                volume.spacing, volume.origin, volume.direction)
+                volume.spacing, volume.origin, volume.direction, getattr(volume, "opacity_unit", None))
         b.label_colors = getattr(volume, "label_colors", None)
         members = getattr(volume, "channels", None)
         if members is not None:

@@ -104,7 +104,8 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
-                         direction=None if is_identity(target.direction) else target.direction)
+                         direction=None if is_identity(target.direction) else target.direction,
+                         opacity_unit=getattr(target, "opacity_unit", None))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -130,10 +131,17 @@ def finish(partial: Partial, tf: TransferFunction) -> Image:
 
 def render_scene(volume: Any, scene: Scene, **options: Any) -> Image:
     """Render a whole volume (or a mesh) with ``scene`` (its defaults filled in
-    from the data); ``options`` are the backend options of :func:`render_scene_partial`."""
+    from the data) at the scene's level of the volume's pyramid; ``options`` are
+    the backend options of :func:`render_scene_partial`."""
     from ..mesh import Mesh
     if not isinstance(volume, (Volume, Mesh)):
         raise SceneError(f"volume must be a diaphane.Volume or Mesh, got {type(volume).__name__}")
+    if scene.level:
+        if not isinstance(volume, Volume) or isinstance(volume, (MultiChannel, Labels)):
+            raise SceneError(f"level={scene.level}: pyramid levels are for scalar volumes, "
+                             f"not a {type(volume).__name__}")
+        from ..io.pyramid import level_volume
+        volume = level_volume(volume, scene.level, scene.time_step)
     if isinstance(volume, MultiChannel):
         tf = scene.transfer_function
         tf = ChannelTransfer.default_for(volume) if tf is None else \
@@ -210,7 +218,7 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
            gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None,
-           scene: Scene | None = None) -> Image:
+           scene: Scene | None = None, level: int = 0, memory_budget: int | None = None) -> Image:
     """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
@@ -261,6 +269,14 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
+    level : int
+        Level of the data's pyramid to sample (0: full resolution; an OME-Zarr
+        store's levels, or levels computed from an in-memory volume).
+    memory_budget : int, optional
+        Bytes of voxels to hold at once: render out of core, brick by brick from
+        the volume's chunked source (``volume`` may then be a source, e.g.
+        ``open_source("big.zarr")``); early termination is per brick, so with
+        it off the image is the in-core image.
 
     Returns
     -------
@@ -277,6 +293,15 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
-                          unit_distance=unit_distance)
+                          unit_distance=unit_distance, level=level)
+    elif level:
+        scene = scene.replace(level=level)
+    if memory_budget is not None:
+        from ..drivers.single import SingleDriver
+        from ..transport import SelfComm
+        data = volume.source if isinstance(volume, Volume) and volume.source is not None else volume
+        with SingleDriver(SelfComm(), data, memory_budget=int(memory_budget), threads=threads,
+                          renderer=None if renderer == "cpu" else renderer) as driver:
+            return driver.frame(scene)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
                         progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)

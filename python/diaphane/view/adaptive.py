@@ -15,7 +15,7 @@ side by side (the job renders frame k+1 while frame k travels):
   relative size per quality, so one JPEG frame teaches every quality).
 
 Among the candidates (resolution scale × codec/quality) whose predicted rate
-reaches the target, the one that keeps the most of the picture wins (its
+reaches the target with some headroom (:data:`HEADROOM`), the one that keeps the most of the picture wins (its
 score: the pixel fraction times a fidelity weight per codec and quality); when
 none does, the fastest.  Priors before the first frames are the measurements
 in shared/NOTES.md (JPEG ~1.6 ms and PNG ~28 ms per megapixel here).
@@ -35,6 +35,10 @@ JPEG_RELATIVE = {90: 1.45, 80: 1.0, 70: 0.82, 55: 0.66, 40: 0.55}
 PRIOR_BYTES_PER_PIXEL = {"png": 1.0, "jpeg": 0.25, "raw": 3.0}
 PRIOR_ENCODE_PER_PIXEL = {"png": 28e-9, "jpeg": 1.6e-9, "raw": 0.3e-9}
 PRIOR_RENDER_PER_PIXEL = 200e-9
+#: a choice must be predicted to beat the target by this factor: frame sizes vary from
+#: frame to frame (the view turns, the viewer's data level changes) and a choice right
+#: at the limit overshoots the link half of the time
+HEADROOM = 1.15
 
 
 def _relative(codec: str, quality: int) -> float:
@@ -109,7 +113,7 @@ class Adaptive:
                 fps = self.predict(size, codec, quality, scale, rate)
                 c = Choice(codec, quality or 85, scale, fps)
                 score = scale * scale * fidelity
-                if fps >= self.target and (best is None or score > best[0]):
+                if fps >= self.target * HEADROOM and (best is None or score > best[0]):
                     best = (score, c)
                 if fastest is None or fps > fastest.predicted_fps:
                     fastest = c
