@@ -1,171 +1,98 @@
 // diaphane's GPU ray caster: one invocation per pixel of the image rectangle,
 // one pass per brick; the per-pixel accumulator persists across passes, so the
 // bricks of a volume rendered in visibility order continue each ray exactly
-// where the previous brick left it.  Conventions as in docs/conventions.md:
-// the global lattice t_k = k * dt from the ray's start, voxel-space points
+// where the previous brick left it.  Conventions as in DESIGN §2: the global
+// lattice t_k = k * dt from the ray's start, voxel-space points
 // u = u0 + (k dt) du, ownership by position (half-open faces inside the domain),
-// hardware trilinear filtering through texel centres, the same 1024-entry table.
+// hardware trilinear filtering through texel centres, the same baked table.
+//
+// Why the pipeline constants: software devices (Mesa's lavapipe) and GPUs
+// alike run a group of invocations in lock step, and lavapipe turns every
+// branch into masked straight-line code, so a branch that no invocation takes
+// still costs its full price.  The method, shading, skipping and filtering of
+// a render are therefore constants of its pipeline: one pipeline per
+// combination, each holding only its own code.
+//
+// Empty-space skipping: every BATCH samples the ray looks up its macrocell;
+// composite jumps from the highest pyramid level whose cell is transparent
+// (the core's Classification::climb), projections from macrocells whose range
+// cannot change the ray.  A jump lands on the first lattice point at or (a hair)
+// before the cell's exit, and samples taken in a transparent cell add nothing,
+// so skipping never changes a pixel.
 
-struct Params {
-    eye: vec4<f32>,         // xyz; w = 1 for orthographic
-    forward: vec4<f32>,     // xyz; w = half width of the image plane
-    right: vec4<f32>,       // xyz; w = half height
-    up: vec4<f32>,          // xyz; w = dt (world units)
-    origin: vec4<f32>,      // xyz domain origin; w = early-termination threshold (> 1: off)
-    inv_spacing: vec4<f32>, // xyz; w = value scale (texel -> data units)
-    region_lo: vec4<f32>,   // xyz owned region (voxel coordinates); w = value offset
-    region_hi: vec4<f32>,   // xyz; w = closed-face bits (x | y << 1 | z << 2), as f32
-    stored_lo: vec4<f32>,   // xyz global voxel index of texel 0
-    tex_size: vec4<f32>,    // xyz texels; w = table entries - 1
-    dims: vec4<f32>,        // xyz domain dims; w = 1 for manual (unfiltered) sampling
-    shading: vec4<f32>,     // ambient, diffuse, specular, shininess
-    table: vec4<f32>,       // lo, scale, shading on (1/0), skipping on (1/0)
-    grad_scale: vec4<f32>,  // 0.5 / spacing, xyz
-    image: vec4<u32>,       // width, height, rect x0, rect y0
-    rect: vec4<u32>,        // rect width, rect height, method (0 composite 1 max 2 min 3 mean), 0
-    mcells: vec4<u32>,      // macrocells per axis xyz, shift
-};
+override METHOD: u32 = 0u;   // 0 composite, 1 maximum, 2 minimum, 3 average
+override SHADE: bool = false; // Blinn-Phong headlight (composite only)
+override SKIP: bool = true;   // empty-space skipping
+override BATCH: u32 = 4u;     // samples between two macrocell look-ups
+override WG_X: u32 = 8u;      // workgroup shape, chosen per view
+override WG_Y: u32 = 8u;
 
-@group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var vol: texture_3d<f32>;
-@group(0) @binding(2) var samp: sampler;
-@group(0) @binding(3) var<storage, read> tf: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read> clear_cells: array<u32>;
+@group(0) @binding(4) var<storage, read> climb: array<u32>;
 @group(0) @binding(5) var<storage, read> minmax: array<vec2<f32>>;
 @group(0) @binding(6) var<storage, read_write> acc: array<vec4<f32>>;
-@group(0) @binding(7) var<storage, read_write> taken: array<u32>;  // samples interpolated, per pixel
+// counters[0..4]: the bounding rectangle of the non-empty pixels (rectangle
+// coordinates) as max(!x0), max(!y0), max(x1), max(y1), all 0 when none;
+// counters[4 + r]: samples interpolated by row r of workgroups
+@group(0) @binding(7) var<storage, read_write> counters: array<atomic<u32>>;
 
-const BIG: f32 = 3.0e38;
+var<workgroup> wg_bounds: array<atomic<u32>, 4>;
+var<workgroup> wg_samples: atomic<u32>;
 
-fn inside_axis(a: u32, v: f32) -> bool {
-    let closed = (u32(P.region_hi.w) >> a) & 1u;
-    let lo = P.region_lo[a];
-    let hi = P.region_hi[a];
-    return v >= lo && (v < hi || (closed == 1u && v <= hi));
-}
-
-fn inside(u: vec3<f32>) -> bool {
-    return inside_axis(0u, u.x) && inside_axis(1u, u.y) && inside_axis(2u, u.z);
-}
-
-fn point(u0: vec3<f32>, du: vec3<f32>, k: u32) -> vec3<f32> {
-    let t = f32(k) * P.up.w;
-    return u0 + t * du;
-}
-
-fn texel(c: vec3<i32>) -> f32 {
-    return textureLoad(vol, c, 0).r * P.inv_spacing.w + P.region_lo.w;
-}
-
-// value at a local voxel coordinate (texel i at local coordinate i)
-fn value(local: vec3<f32>) -> f32 {
-    if (P.dims.w > 0.5) {
-        // manual trilinear (formats the adapter cannot filter)
-        let n = vec3<i32>(P.tex_size.xyz);
-        let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), n - vec3<i32>(2));
-        let f = clamp(local - vec3<f32>(c), vec3<f32>(0.0), vec3<f32>(1.0));
-        let x00 = mix(texel(c), texel(c + vec3<i32>(1, 0, 0)), f.x);
-        let x10 = mix(texel(c + vec3<i32>(0, 1, 0)), texel(c + vec3<i32>(1, 1, 0)), f.x);
-        let x01 = mix(texel(c + vec3<i32>(0, 0, 1)), texel(c + vec3<i32>(1, 0, 1)), f.x);
-        let x11 = mix(texel(c + vec3<i32>(0, 1, 1)), texel(c + vec3<i32>(1, 1, 1)), f.x);
-        return mix(mix(x00, x10, f.y), mix(x01, x11, f.y), f.z);
+// The pyramid level to jump from at local point `local` (0: take samples here),
+// given the ray's state `s`.
+fn skip_level(local: vec3<f32>, s: vec4<f32>) -> u32 {
+    let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), vec3<i32>(P.tex_size) - vec3<i32>(2));
+    let m = vec3<u32>(c) >> vec3<u32>(P.cell_shift);
+    let mi = m.x + P.cells.x * (m.y + P.cells.y * m.z);
+    if (METHOD == 0u) {
+        return climb[mi];
     }
-    let uvw = (local + vec3<f32>(0.5)) / P.tex_size.xyz;
-    return textureSampleLevel(vol, samp, uvw, 0.0).r * P.inv_spacing.w + P.region_lo.w;
+    let mm = minmax[mi];
+    var skip = mm.x > mm.y; // no finite voxel in the cell
+    if (METHOD == 1u) {
+        skip = skip || (mm.y <= s.x && s.y > 0.0);
+    } else if (METHOD == 2u) {
+        skip = skip || (mm.x >= s.x && s.y > 0.0);
+    }
+    return select(0u, 1u, skip);
 }
 
-// central differences at a stored voxel, one-sided only at the domain's faces
-fn voxel_gradient(c: vec3<i32>) -> vec3<f32> {
-    var g = vec3<f32>(0.0);
-    let gl = c + vec3<i32>(P.stored_lo.xyz);
-    let n = vec3<i32>(P.dims.xyz);
-    for (var a = 0; a < 3; a = a + 1) {
-        var e = vec3<i32>(0);
-        e[a] = 1;
-        var d: f32;
-        if (gl[a] == 0) {
-            d = (texel(c + e) - texel(c)) * 2.0;
-        } else if (gl[a] == n[a] - 1) {
-            d = (texel(c) - texel(c - e)) * 2.0;
-        } else {
-            d = texel(c + e) - texel(c - e);
-        }
-        g[a] = d * P.grad_scale[a];
-    }
-    return g;
+// ray parameter where the ray leaves the level-`l` pyramid cell holding `local`
+fn cell_exit(local: vec3<f32>, l: u32, u0: vec3<f32>, inv_du: vec3<f32>, du: vec3<f32>) -> f32 {
+    let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), vec3<i32>(P.tex_size) - vec3<i32>(2));
+    let sh = P.cell_shift + l;
+    let lo = vec3<f32>((vec3<u32>(c) >> vec3<u32>(sh)) << vec3<u32>(sh));
+    let hi = min(lo + vec3<f32>(f32(1u << sh)), P.tex_size - vec3<f32>(1.0));
+    let plane = select(lo, hi, du > vec3<f32>(0.0)) + P.stored_lo;
+    let t = select(vec3<f32>(BIG), (plane - u0) * inv_du, du != vec3<f32>(0.0));
+    return min(t.x, min(t.y, t.z));
 }
 
-fn gradient(local: vec3<f32>) -> vec3<f32> {
-    let n = vec3<i32>(P.tex_size.xyz);
-    let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), n - vec3<i32>(2));
-    let f = clamp(local - vec3<f32>(c), vec3<f32>(0.0), vec3<f32>(1.0));
-    let g000 = voxel_gradient(c);
-    let g100 = voxel_gradient(c + vec3<i32>(1, 0, 0));
-    let g010 = voxel_gradient(c + vec3<i32>(0, 1, 0));
-    let g110 = voxel_gradient(c + vec3<i32>(1, 1, 0));
-    let g001 = voxel_gradient(c + vec3<i32>(0, 0, 1));
-    let g101 = voxel_gradient(c + vec3<i32>(1, 0, 1));
-    let g011 = voxel_gradient(c + vec3<i32>(0, 1, 1));
-    let g111 = voxel_gradient(c + vec3<i32>(1, 1, 1));
-    return mix(mix(mix(g000, g100, f.x), mix(g010, g110, f.x), f.y),
-               mix(mix(g001, g101, f.x), mix(g011, g111, f.x), f.y), f.z);
-}
+// One ray: the accumulated state after this brick, and the samples it took.
+struct Ray {
+    s: vec4<f32>,
+    samples: u32,
+};
 
-fn lookup(v: f32) -> vec4<f32> {
-    let n1 = P.tex_size.w;
-    let x = clamp((v - P.table.x) * P.table.y, 0.0, n1);
-    let i = min(u32(x), u32(n1) - 1u);
-    let f = x - f32(i);
-    return mix(tf[i], tf[i + 1u], f);
-}
-
-fn shade(c: vec3<f32>, g: vec3<f32>, light: vec3<f32>) -> vec3<f32> {
-    let n2 = dot(g, g);
-    if (!(n2 > 0.0) || n2 > BIG) {
-        return c;
+fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
+    var s = s_in;
+    var out = Ray(s, 0u);
+    if (METHOD == 0u && s.w >= P.threshold) {
+        return out; // this ray terminated in an earlier brick
     }
-    let ndl = min(abs(dot(g, light)) / sqrt(n2), 1.0);
-    var spec = 0.0;
-    if (P.shading.z > 0.0) {
-        spec = P.shading.z * pow(ndl, P.shading.w);
-    }
-    return min(c * (P.shading.x + P.shading.y * ndl) + vec3<f32>(spec), vec3<f32>(1.0));
-}
-
-@compute @workgroup_size(8, 8, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= P.rect.x || gid.y >= P.rect.y) {
-        return;
-    }
-    let px = gid.x + P.image.z;
-    let py = gid.y + P.image.w;
-    let idx = gid.y * P.rect.x + gid.x;
-    var s = acc[idx];
-    let method = P.rect.z;
-    if (method == 0u && s.w >= P.origin.w) {
-        return; // this ray terminated in an earlier brick
-    }
-    // the ray of the pixel centre
-    let sx = ((f32(px) + 0.5) / f32(P.image.x)) * 2.0 - 1.0;
-    let sy = 1.0 - ((f32(py) + 0.5) / f32(P.image.y)) * 2.0;
-    let offset = P.right.xyz * (sx * P.forward.w) + P.up.xyz * (sy * P.right.w);
-    var start = P.eye.xyz;
-    var dir = P.forward.xyz;
-    if (P.eye.w > 0.5) {
-        start = P.eye.xyz + offset;
-    } else {
-        dir = normalize(P.forward.xyz + offset);
-    }
-    let u0 = (start - P.origin.xyz) * P.inv_spacing.xyz;
-    let du = dir * P.inv_spacing.xyz;
-    let dt = P.up.w;
+    let ray = pixel_ray(px, py);
+    let dir = ray.dir;
+    let u0 = (ray.start - P.origin) * P.inv_spacing;
+    let du = dir * P.inv_spacing;
+    let inv_du = vec3<f32>(1.0) / select(vec3<f32>(1.0), du, du != vec3<f32>(0.0));
+    let dt = P.dt;
     // lattice range through the owned region: slab test, widened, ends trimmed
     var t0 = 0.0;
     var t1 = BIG;
     for (var a = 0u; a < 3u; a = a + 1u) {
         if (du[a] == 0.0) {
             if (!inside_axis(a, u0[a])) {
-                return;
+                return out;
             }
         } else {
             let ta = (P.region_lo[a] - u0[a]) / du[a];
@@ -175,7 +102,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     if (!(t0 <= t1 + dt)) {
-        return;
+        return out;
     }
     var k0 = u32(max(floor(t0 / dt) - 1.0, 0.0));
     var k1 = u32(ceil(t1 / dt) + 1.0);
@@ -192,76 +119,97 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         guard = guard + 1u;
     }
     if (k0 > k1 || !inside(point(u0, du, k0)) || !inside(point(u0, du, k1))) {
-        return;
+        return out;
     }
     let light = -dir;
-    let threshold = P.origin.w;
-    let shift = P.mcells.w;
-    let cells = vec3<i32>(P.tex_size.xyz) - vec3<i32>(2);
     var k = k0;
     var n = 0u;
+    var done = false;
     loop {
-        if (k > k1) { break; }
-        let u = point(u0, du, k);
-        let local = u - P.stored_lo.xyz;
-        if (P.table.w > 0.5) {
-            let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), cells);
-            let m = vec3<u32>(c) >> vec3<u32>(shift);
-            let mi = m.x + P.mcells.x * (m.y + P.mcells.y * m.z);
-            var skip = false;
-            if (method == 0u) {
-                skip = clear_cells[mi] != 0u;
-            } else if (method == 1u) {
-                skip = minmax[mi].y <= s.x && s.y > 0.0;
-            } else if (method == 2u) {
-                skip = minmax[mi].x >= s.x && s.y > 0.0;
-            }
-            if (minmax[mi].x > minmax[mi].y) {
-                skip = true; // no finite voxel in the cell
-            }
-            if (skip) {
-                // jump to the first lattice point at or after the macrocell's exit
-                var t_exit = BIG;
-                for (var a = 0u; a < 3u; a = a + 1u) {
-                    if (du[a] != 0.0) {
-                        let lo = f32(m[a] << shift);
-                        var plane = lo;
-                        if (du[a] > 0.0) {
-                            plane = min(lo + f32(1u << shift), P.tex_size[a] - 1.0);
-                        }
-                        t_exit = min(t_exit, (plane + P.stored_lo[a] - u0[a]) / du[a]);
-                    }
-                }
-                let kn = u32(max(ceil(t_exit / dt - 1e-4), 0.0));
+        if (k > k1 || done) { break; }
+        if (SKIP) {
+            let local = point(u0, du, k) - P.stored_lo;
+            let level = skip_level(local, s);
+            if (level > 0u) {
+                let t_exit = cell_exit(local, level - 1u, u0, inv_du, du);
+                let kn = u32(clamp(ceil(t_exit / dt - 1e-3), 0.0, 4.0e9));
                 k = max(k + 1u, kn);
                 continue;
             }
         }
-        let v = value(local);
-        k = k + 1u;
-        if (v != v) {
-            continue; // NaN: transparent
-        }
-        n = n + 1u;
-        if (method == 0u) {
-            let e = lookup(v);
-            if (e.w > 0.0) {
-                var c = e.xyz;
-                if (P.table.z > 0.5) {
-                    c = shade(c, gradient(local), light);
-                }
-                let w = (1.0 - s.w) * e.w;
-                s = vec4<f32>(s.xyz + w * c, s.w + w);
-                if (s.w >= threshold) { break; }
+        for (var b = 0u; b < BATCH; b = b + 1u) {
+            if (k > k1) { break; }
+            let local = point(u0, du, k) - P.stored_lo;
+            let v = value(local);
+            k = k + 1u;
+            if (v != v) {
+                continue; // NaN: transparent
             }
-        } else if (method == 1u) {
-            s = vec4<f32>(max(s.x, v), s.y + 1.0, 0.0, 0.0);
-        } else if (method == 2u) {
-            s = vec4<f32>(min(s.x, v), s.y + 1.0, 0.0, 0.0);
-        } else {
-            s = vec4<f32>(s.x + v, s.y + 1.0, 0.0, 0.0);
+            n = n + 1u;
+            if (METHOD == 0u) {
+                let e = lookup(v);
+                if (e.w > 0.0) {
+                    var c = e.xyz;
+                    if (SHADE) {
+                        c = shade(c, gradient(local), light);
+                    }
+                    let w = (1.0 - s.w) * e.w;
+                    s = vec4<f32>(s.xyz + w * c, s.w + w);
+                    if (s.w >= P.threshold) {
+                        done = true;
+                        break;
+                    }
+                }
+            } else if (METHOD == 1u) {
+                s = vec4<f32>(select(v, max(s.x, v), s.y > 0.0), s.y + 1.0, 0.0, 0.0);
+            } else if (METHOD == 2u) {
+                s = vec4<f32>(select(v, min(s.x, v), s.y > 0.0), s.y + 1.0, 0.0, 0.0);
+            } else {
+                s = vec4<f32>(s.x + v, s.y + 1.0, 0.0, 0.0);
+            }
         }
     }
-    acc[idx] = s;
-    taken[idx] = taken[idx] + n;
+    out.s = s;
+    out.samples = n;
+    return out;
+}
+
+// The accumulator starts at zero for every method (count 0 marks a projection's
+// pixel that no sample reached yet), so a frame clears it with clear_buffer.
+@compute @workgroup_size(WG_X, WG_Y, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>,
+        @builtin(local_invocation_index) li: u32) {
+    let g = select(gid.xy, gid.yx, P.transpose != 0u);
+    if (g.x < P.rect_size.x && g.y < P.rect_size.y) {
+        let idx = g.y * P.rect_size.x + g.x;
+        let r = trace(g.x + P.rect_origin.x, g.y + P.rect_origin.y, acc[idx]);
+        acc[idx] = r.s;
+        var hit = r.s.y > 0.0;
+        if (METHOD == 0u) {
+            hit = r.s.w > 0.0;
+        }
+        if (hit) {
+            atomicMax(&wg_bounds[0], ~g.x);
+            atomicMax(&wg_bounds[1], ~g.y);
+            atomicMax(&wg_bounds[2], g.x + 1u);
+            atomicMax(&wg_bounds[3], g.y + 1u);
+        }
+        if (r.samples > 0u) {
+            atomicAdd(&wg_samples, r.samples);
+        }
+    }
+    workgroupBarrier();
+    if (li == 0u) {
+        let x1 = atomicLoad(&wg_bounds[2]);
+        if (x1 != 0u) {
+            atomicMax(&counters[0], atomicLoad(&wg_bounds[0]));
+            atomicMax(&counters[1], atomicLoad(&wg_bounds[1]));
+            atomicMax(&counters[2], x1);
+            atomicMax(&counters[3], atomicLoad(&wg_bounds[3]));
+        }
+        let n = atomicLoad(&wg_samples);
+        if (n > 0u) {
+            atomicAdd(&counters[4u + wid.y], n);
+        }
+    }
 }

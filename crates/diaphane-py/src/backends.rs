@@ -36,6 +36,7 @@ pub(crate) struct Request<'a, 'py> {
     pub progress: Option<&'a Bound<'py, PyAny>>,
     pub gpu_budget: Option<u64>,
     pub gpu_format: Option<&'a str>,
+    pub gpu_device: Option<usize>,
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -49,6 +50,7 @@ pub(crate) struct Backend {
 pub(crate) static BACKENDS: &[Backend] = &[
     Backend { name: "cpu", render: render_cpu },
     Backend { name: "gpu", render: gpu::render },
+    Backend { name: "gpu-slices", render: gpu::render_slices },
 ];
 
 /// The names of the backends, in table order.
@@ -65,7 +67,8 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
+    gpu_device=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -89,6 +92,7 @@ pub(crate) fn render<'py>(
     renderer: &str,
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
+    gpu_device: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -124,6 +128,7 @@ pub(crate) fn render<'py>(
         progress: progress.as_ref(),
         gpu_budget,
         gpu_format,
+        gpu_device,
     };
     (backend.render)(py, &request)
 }

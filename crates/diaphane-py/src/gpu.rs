@@ -1,5 +1,7 @@
-//! The GPU backend's row of the table: one device per process (opened on
-//! first use), its description for Python, and rendering a handle's brick.
+//! The GPU rows of the backend table (`gpu`: ray casting, `gpu-slices`:
+//! view-aligned slicing): one device per adapter index, opened on first use and
+//! kept for the process, its description for Python, and rendering a handle's
+//! brick.
 
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
@@ -18,10 +20,24 @@ use crate::images::partial_dict;
 use crate::run::run_interruptible;
 use crate::{DiaphaneError, GpuUnavailable, RenderCancelled, SceneError};
 
-static GPU: OnceLock<Mutex<std::result::Result<diaphane_gpu::Gpu, String>>> = OnceLock::new();
+type Device = Mutex<std::result::Result<diaphane_gpu::Gpu, String>>;
 
-pub(crate) fn gpu() -> &'static Mutex<std::result::Result<diaphane_gpu::Gpu, String>> {
-    GPU.get_or_init(|| Mutex::new(diaphane_gpu::Gpu::new().map_err(|e| e.to_string())))
+/// What a handle's GPU volume was planned for: budget, format, adapter index.
+pub(crate) type GpuKey = (Option<u64>, Option<diaphane_gpu::Format>, usize);
+
+static GPUS: OnceLock<Mutex<Vec<(usize, &'static Device)>>> = OnceLock::new();
+
+/// The device of adapter `index` (opened once per process; a failure is kept
+/// and reported again).
+pub(crate) fn gpu(index: Option<usize>) -> &'static Device {
+    let i = index.unwrap_or(0);
+    let mut all = GPUS.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, d)) = all.iter().find(|(k, _)| *k == i) {
+        return d;
+    }
+    let d: &'static Device = Box::leak(Box::new(Mutex::new(diaphane_gpu::Gpu::open(index).map_err(|e| e.to_string()))));
+    all.push((i, d));
+    d
 }
 
 pub(crate) fn gpu_err(e: diaphane_gpu::GpuError) -> PyErr {
@@ -32,13 +48,17 @@ pub(crate) fn gpu_err(e: diaphane_gpu::GpuError) -> PyErr {
     }
 }
 
-/// The GPU adapter (name, backend, device type, capabilities), or raise
-/// GpuUnavailable with the reason.
+/// The GPU adapter `device` (default: the first; name, backend, device type,
+/// capabilities), or raise GpuUnavailable with the reason.
 #[pyfunction]
-pub(crate) fn gpu_info<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-    let g = py.detach(|| gpu().lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|g| g.summary.clone()).map_err(|e| e.clone()));
+#[pyo3(signature = (device=None))]
+pub(crate) fn gpu_info<'py>(py: Python<'py>, device: Option<usize>) -> PyResult<Bound<'py, PyDict>> {
+    let g = py.detach(|| {
+        gpu(device).lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|g| g.summary.clone()).map_err(|e| e.clone())
+    });
     let s = g.map_err(GpuUnavailable::new_err)?;
     let d = PyDict::new(py);
+    d.set_item("index", s.index)?;
     d.set_item("name", s.name)?;
     d.set_item("backend", s.backend)?;
     d.set_item("device_type", s.device_type)?;
@@ -46,24 +66,31 @@ pub(crate) fn gpu_info<'py>(py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
     d.set_item("max_texture_3d", s.max_texture_3d)?;
     d.set_item("float32_filterable", s.float32_filterable)?;
     d.set_item("norm16_filterable", s.norm16_filterable)?;
+    d.set_item("float32_blendable", s.float32_blendable)?;
     d.set_item("timestamps", s.timestamps)?;
     Ok(d)
 }
 
+/// The GPU adapters there are, in `--gpu-device` order.
+#[pyfunction]
+pub(crate) fn gpu_adapters(py: Python<'_>) -> Vec<String> {
+    py.detach(diaphane_gpu::adapters)
+}
+
 pub(crate) fn format_of(name: Option<&str>) -> PyResult<Option<diaphane_gpu::Format>> {
-    use diaphane_gpu::Format::*;
-    Ok(match name {
-        None => None,
-        Some("r8unorm") => Some(R8Unorm),
-        Some("r16unorm") => Some(R16Unorm),
-        Some("r16snorm") => Some(R16Snorm),
-        Some("r32float") => Some(R32Float),
-        Some(other) => {
-            return Err(SceneError::new_err(format!(
-                "unknown GPU texture format {other:?} (r8unorm, r16unorm, r16snorm, r32float)"
-            )))
-        }
-    })
+    match name {
+        None => Ok(None),
+        Some(n) => diaphane_gpu::Format::from_name(n).map(Some).ok_or_else(|| {
+            SceneError::new_err(format!("unknown GPU texture format {n:?} (r8unorm, r16unorm, r16snorm, r32float)"))
+        }),
+    }
+}
+
+/// Which technique a GPU row renders with.
+#[derive(Clone, Copy)]
+enum Technique {
+    RayCast,
+    Slices,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -74,30 +101,34 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
     table: &Table,
     params: &RenderParams,
     opts: &diaphane_gpu::GpuOptions,
+    device: Option<usize>,
+    technique: Technique,
     control: &Control,
 ) -> std::result::Result<(dimage::PartialImage, diaphane_gpu::GpuStats), diaphane_gpu::GpuError> {
     let brick = Brick::new(view, volume.grid, volume.stored_lo, owned)
         .map_err(|e| diaphane_gpu::GpuError::Invalid(e.to_string()))?;
-    let guard = gpu().lock().unwrap_or_else(|p| p.into_inner());
+    let guard = gpu(device).lock().unwrap_or_else(|p| p.into_inner());
     let g = guard.as_ref().map_err(|e| diaphane_gpu::GpuError::NoAdapter(e.clone()))?;
-    let key = (opts.budget, opts.format);
+    let key: GpuKey = (opts.budget, opts.format, g.summary.index);
     let mut slot = volume.gpu.lock().unwrap_or_else(|p| p.into_inner());
     let fresh = !matches!(slot.as_ref(), Some((k, _)) if *k == key);
     if fresh {
+        *slot = None; // the old plan's device memory goes before the new one is made
         *slot = Some((key, diaphane_gpu::GpuVolume::new(g, &brick, opts)?));
     }
     let (_, gv) = slot.as_mut().expect("just set");
-    gv.render(g, &brick, table, params, control)
+    match technique {
+        Technique::RayCast => gv.render(g, &brick, table, params, control),
+        Technique::Slices => gv.render_slices(g, &brick, table, params, control),
+    }
 }
 
-/// The GPU row of the backend table: the handle's brick through wgpu, on a
-/// helper thread polled for Ctrl-C (the GPU checks the cancel flag between passes).
-pub(crate) fn render<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'py, PyDict>> {
+fn render_with<'py>(py: Python<'py>, req: &Request<'_, 'py>, technique: Technique) -> PyResult<Bound<'py, PyDict>> {
     let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)? };
     let control = Control::default();
     let start = Instant::now();
-    let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
-    let work = || with_view!(volume, v => gpu_render(volume, v, owned, table, params, &opts, &control));
+    let (volume, owned, table, params, device) = (req.volume, req.owned, req.table, req.params, req.gpu_device);
+    let work = || with_view!(volume, v => gpu_render(volume, v, owned, table, params, &opts, device, technique, &control));
     let (image, st) = run_interruptible(py, &control, None, None, work)?.map_err(gpu_err)?;
     let d = partial_dict(py, image)?;
     d.set_item("samples", st.samples)?;
@@ -113,6 +144,8 @@ pub(crate) fn render<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<B
     g.set_item("samples", st.samples)?;
     g.set_item("timed_with", st.timed_with)?;
     g.set_item("upload_seconds", st.upload_seconds)?;
+    g.set_item("dispatch_seconds", st.dispatch_seconds)?;
+    g.set_item("readback_seconds", st.readback_seconds)?;
     g.set_item("uploads", st.uploads)?;
     g.set_item("evictions", st.evictions)?;
     g.set_item("bricks", st.bricks)?;
@@ -121,6 +154,19 @@ pub(crate) fn render<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<B
     g.set_item("manual_filtering", st.manual_filtering)?;
     g.set_item("bytes_in_use", st.bytes_in_use)?;
     g.set_item("peak_bytes", st.peak_bytes)?;
+    g.set_item("frame_allocations", st.frame_allocations)?;
+    g.set_item("device", device.unwrap_or(0))?;
     d.set_item("gpu", g)?;
     Ok(d)
+}
+
+/// The `gpu` row: ray casting through wgpu, on a helper thread polled for
+/// Ctrl-C (the GPU checks the cancel flag between passes).
+pub(crate) fn render<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'py, PyDict>> {
+    render_with(py, req, Technique::RayCast)
+}
+
+/// The `gpu-slices` row: view-aligned texture slicing on the same bricks.
+pub(crate) fn render_slices<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'py, PyDict>> {
+    render_with(py, req, Technique::Slices)
 }

@@ -47,8 +47,8 @@ pub(crate) struct VolumeHandle {
     pub(crate) stored_lo: [usize; 3],
     pub(crate) cells: OnceLock<MacrocellGrid>,
     pub(crate) classes: Mutex<Option<(u64, Arc<Classification>)>>,
-    /// GPU bricks and residency, planned for one (budget, format) choice.
-    pub(crate) gpu: Mutex<Option<((Option<u64>, Option<diaphane_gpu::Format>), diaphane_gpu::GpuVolume)>>,
+    /// GPU bricks, residency and frame buffers, planned for one (budget, format, device) choice.
+    pub(crate) gpu: Mutex<Option<(crate::gpu::GpuKey, diaphane_gpu::GpuVolume)>>,
 }
 
 macro_rules! with_view {

@@ -54,5 +54,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(registry::isa, m)?)?;
     m.add_function(wrap_pyfunction!(hostcpu::cpu_features, m)?)?;
     m.add_function(wrap_pyfunction!(gpu::gpu_info, m)?)?;
+    m.add_function(wrap_pyfunction!(gpu::gpu_adapters, m)?)?;
     Ok(())
 }

@@ -46,7 +46,7 @@ def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
 
 def _say_renderer(name: str) -> None:
     from ..render import gpu_info
-    g = gpu_info() if name == "gpu" else None
+    g = gpu_info() if name.startswith("gpu") else None
     print(f"renderer: {'gpu: ' + g['name'] + ' (' + g['backend'] + ', ' + g['device_type'] + ')' if g else 'cpu'}")
 
 
@@ -63,7 +63,9 @@ def _summary(out: str, img, scene, driver, elapsed: float, args) -> str:
     rate = st["samples"] / st["seconds"] / 1e6 if st.get("seconds") else float("nan")
     gpu = ""
     if "gpu" in st:
-        gpu = (f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
-               f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}\n")
+        g = st["gpu"]
+        gpu = (f"GPU: upload {g['upload_seconds'] * 1e3:.1f} ms, dispatch {g['dispatch_seconds'] * 1e3:.1f} ms "
+               f"({g['timed_with']}), readback {g['readback_seconds'] * 1e3:.1f} ms; "
+               f"{g['bricks']} brick(s) as {g['format']} on device {g['device']}\n")
     return (f"{gpu}{what} in {elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, "
             f"{st['samples'] / 1e6:.1f} M samples, {rate:.0f} M samples/s)")

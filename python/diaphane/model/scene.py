@@ -29,7 +29,7 @@ from .transfer import TransferFunction
 FORMAT_VERSION = 1
 
 #: backends a scene may ask for (``auto``: a GPU adapter when one exists)
-RENDERERS = ("cpu", "gpu", "auto")
+RENDERERS = ("cpu", "gpu", "gpu-slices", "auto")
 
 #: largest image, in pixels
 MAX_PIXELS = 1 << 28

@@ -38,6 +38,8 @@ BACKENDS: dict[str, Backend] = {b.name: b for b in (
     Backend("cpu", "the Rust ray caster on every core (AVX2 / AVX-512 chosen at run time)", lambda: None, "cpu"),
     Backend("gpu", "wgpu compute shaders (Vulkan, Metal, DX12; Mesa's lavapipe without a GPU), bricked "
             "within a memory budget", _gpu_reason, "gpu"),
+    Backend("gpu-slices", "view-aligned texture slicing in a wgpu render pipeline, on the same bricks "
+            "(for comparison with GPU ray casting: docs/gpu.md)", _gpu_reason, "gpu-slices"),
 )}
 
 AUTO_ORDER = ("gpu", "cpu")
@@ -45,12 +47,12 @@ AUTO_ORDER = ("gpu", "cpu")
 RENDERERS = tuple(BACKENDS) + ("auto",)
 
 
-def gpu_info() -> dict | None:
-    """The GPU adapter's description, or None when there is none (the reason is in
-    :func:`gpu_unavailable_reason`)."""
+def gpu_info(device: int | None = None) -> dict | None:
+    """GPU adapter ``device``'s description (default: the first), or None when
+    there is none (the reason is in :func:`gpu_unavailable_reason`)."""
     from .. import _native
     try:
-        return _native.gpu_info()
+        return _native.gpu_info(device)
     except GpuUnavailable:
         return None
 
@@ -60,7 +62,7 @@ def gpu_unavailable_reason() -> str | None:
 
 
 def resolve_renderer(name: str) -> str:
-    """A backend name from ``cpu``, ``gpu`` or ``auto`` (the first available of
+    """A backend name from ``cpu``, ``gpu``, ``gpu-slices`` or ``auto`` (the first available of
     :data:`AUTO_ORDER`); a named backend that cannot run here is an error saying why."""
     key = str(name).strip().lower()
     if key == "auto":

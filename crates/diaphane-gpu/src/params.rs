@@ -1,0 +1,178 @@
+//! The ray caster's uniform block: one `#[repr(C)]` struct whose fields mirror
+//! `struct Params` in `common.wgsl` one for one (a `[f32; 3]` followed by a
+//! 4-byte scalar fills the 16 bytes of a WGSL `vec3` and its neighbour), and
+//! how it is filled for one pass (one brick) of a render.
+
+use diaphane_core::backend::RenderParams;
+use diaphane_core::grid::volume::{Grid, Region};
+use diaphane_core::scene::camera::RayFrame;
+use diaphane_core::scene::transfer::Table;
+
+use crate::device::Format;
+use crate::residency::GpuBrick;
+
+/// Uniform parameters of one ray-casting pass.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Params {
+    pub eye: [f32; 3],
+    pub half_w: f32,
+    pub forward: [f32; 3],
+    pub half_h: f32,
+    pub right: [f32; 3],
+    /// lattice step, world units
+    pub dt: f32,
+    pub up: [f32; 3],
+    /// early-termination opacity (above 1: off)
+    pub threshold: f32,
+    pub origin: [f32; 3],
+    /// data value = texel * value_scale + value_offset
+    pub value_scale: f32,
+    pub inv_spacing: [f32; 3],
+    pub value_offset: f32,
+    /// owned region, voxel coordinates
+    pub region_lo: [f32; 3],
+    pub table_lo: f32,
+    pub region_hi: [f32; 3],
+    /// table entries per data unit
+    pub table_scale: f32,
+    /// global voxel index of texel 0
+    pub stored_lo: [f32; 3],
+    /// table entries - 1
+    pub table_last: f32,
+    pub tex_size: [f32; 3],
+    /// closed high faces of the region: x | y << 1 | z << 2
+    pub closed: u32,
+    /// the domain's voxels per axis
+    pub dims: [f32; 3],
+    /// macrocell edge in voxel cells, as a shift
+    pub cell_shift: u32,
+    /// 0.5 / spacing (central differences)
+    pub grad_scale: [f32; 3],
+    pub orthographic: u32,
+    /// ambient, diffuse, specular, shininess
+    pub shading: [f32; 4],
+    /// macrocells per axis
+    pub cells: [u32; 3],
+    /// 1: invocation x runs along the image's y (the workgroup shape of the view)
+    pub transpose: u32,
+    pub image: [u32; 2],
+    pub rect_origin: [u32; 2],
+    pub rect_size: [u32; 2],
+    pub pad1: [u32; 2],
+}
+
+/// Bytes of [`Params`]: 16 rows of 16 bytes, checked at compile time against
+/// the struct (no padding can hide between 4-byte fields laid out in rows).
+pub const PARAMS_BYTES: usize = 16 * 16;
+const _: () = assert!(std::mem::size_of::<Params>() == PARAMS_BYTES);
+
+/// Slot stride of the per-pass uniform buffer (dynamic offsets must be
+/// multiples of the device's uniform offset alignment, at most 256).
+pub const SLOT_BYTES: u64 = 256;
+const _: () = assert!(PARAMS_BYTES as u64 <= SLOT_BYTES);
+
+impl Params {
+    /// The struct as the bytes the shader reads.
+    pub fn as_bytes(&self) -> &[u8] {
+        // SAFETY: Params is #[repr(C)], made only of 4-byte f32/u32 fields (and
+        // arrays of them), so it has no padding (size asserted above) and every
+        // byte is initialised; u8 has no alignment requirement.
+        unsafe { std::slice::from_raw_parts((self as *const Params).cast::<u8>(), PARAMS_BYTES) }
+    }
+
+    /// The parameters of the pass over brick `b` (owned region `region`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn for_pass(
+        params: &RenderParams,
+        frame: &RayFrame,
+        grid: &Grid,
+        region: &Region,
+        b: &GpuBrick,
+        format: Format,
+        table: &Table,
+    ) -> Params {
+        let v3 = |v: diaphane_core::geom::Vec3| [v.x as f32, v.y as f32, v.z as f32];
+        let f3 = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+        let u3 = |v: [usize; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+        let sh = params.shading.unwrap_or_default();
+        let r = params.rect;
+        let s = grid.spacing;
+        Params {
+            eye: v3(frame.eye),
+            half_w: frame.half_w as f32,
+            forward: v3(frame.forward),
+            half_h: frame.half_h as f32,
+            right: v3(frame.right),
+            dt: (params.step * grid.min_spacing()) as f32,
+            up: v3(frame.up),
+            threshold: params.early_termination.unwrap_or(2.0),
+            origin: f3(grid.origin),
+            value_scale: format.scale(),
+            inv_spacing: f3([1.0 / s[0], 1.0 / s[1], 1.0 / s[2]]),
+            value_offset: 0.0,
+            region_lo: f3(region.lo),
+            table_lo: table.lo as f32,
+            region_hi: f3(region.hi),
+            table_scale: ((table.len() - 1) as f64 / (table.hi - table.lo)) as f32,
+            stored_lo: u3(b.stored.lo),
+            table_last: (table.len() - 1) as f32,
+            tex_size: u3(b.stored.size()),
+            closed: (region.hi_closed[0] as u32) | ((region.hi_closed[1] as u32) << 1) | ((region.hi_closed[2] as u32) << 2),
+            dims: u3(grid.dims),
+            cell_shift: b.cells.shift,
+            grad_scale: f3([0.5 / s[0], 0.5 / s[1], 0.5 / s[2]]),
+            orthographic: frame.orthographic as u32,
+            shading: [sh.ambient, sh.diffuse, sh.specular, sh.shininess],
+            cells: [b.cells.dims[0] as u32, b.cells.dims[1] as u32, b.cells.dims[2] as u32],
+            transpose: 0,
+            image: [params.width, params.height],
+            rect_origin: [r.x0, r.y0],
+            rect_size: [r.width(), r.height()],
+            pad1: [0; 2],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Field offsets the WGSL struct has (WGSL uniform layout rules).
+    #[test]
+    fn offsets_match_the_wgsl_layout() {
+        let p = Params::default();
+        let base = &p as *const Params as usize;
+        let off = |f: *const u8| f as usize - base;
+        assert_eq!(off(&p.half_w as *const f32 as *const u8), 12);
+        assert_eq!(off(&p.threshold as *const f32 as *const u8), 3 * 16 + 12);
+        assert_eq!(off(&p.closed as *const u32 as *const u8), 9 * 16 + 12);
+        assert_eq!(off(p.shading.as_ptr() as *const u8), 12 * 16);
+        assert_eq!(off(p.cells.as_ptr() as *const u8), 13 * 16);
+        assert_eq!(off(p.image.as_ptr() as *const u8), 14 * 16);
+        assert_eq!(off(p.rect_origin.as_ptr() as *const u8), 14 * 16 + 8);
+        assert_eq!(off(p.rect_size.as_ptr() as *const u8), 15 * 16);
+    }
+
+    /// The WGSL source declares the same fields in the same order.
+    #[test]
+    fn wgsl_declares_the_same_fields() {
+        let src = include_str!("common.wgsl");
+        let start = src.find("struct Params {").expect("struct Params in common.wgsl");
+        let body = &src[start..start + src[start..].find("};").expect("end of struct")];
+        let names: Vec<&str> = body
+            .lines()
+            .skip(1)
+            .flat_map(|l| l.split("//").next().unwrap_or("").split(','))
+            .filter_map(|f| f.split(':').next().map(str::trim))
+            .filter(|n| !n.is_empty())
+            .collect();
+        let rust = [
+            "eye", "half_w", "forward", "half_h", "right", "dt", "up", "threshold", "origin", "value_scale",
+            "inv_spacing", "value_offset", "region_lo", "table_lo", "region_hi", "table_scale", "stored_lo",
+            "table_last", "tex_size", "closed", "dims", "cell_shift", "grad_scale", "orthographic", "shading",
+            "cells", "transpose", "image", "rect_origin", "rect_size", "pad1",
+        ];
+        assert_eq!(names, rust);
+    }
+}
