@@ -12,6 +12,7 @@ import os
 from typing import Any, Callable
 
 from ..errors import SceneError
+from ..model.scene import RENDERERS
 
 
 # -- argument parsing helpers --------------------------------------------------
@@ -143,8 +144,11 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tile", type=_size, default=None, metavar="WxH",
                    help="task shape in pixels (default: chosen per view, long thin tiles along the "
                         "screen direction nearest in memory)")
-    g.add_argument("--renderer", choices=("cpu", "gpu", "auto"), default="cpu",
-                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12) or auto (a GPU when there is one)")
+    g.add_argument("--renderer", choices=RENDERERS, default="cpu",
+                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12), gpu-slices (texture slicing, for "
+                        "comparison) or auto (a GPU when there is one)")
+    g.add_argument("--gpu-device", default=None, metavar="auto|N",
+                   help="GPU adapter: N, or auto (each rank by its local rank: one rank per GPU of a node)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
@@ -334,7 +338,8 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
     """The options of the mode's driver, from the command line."""
     from ..render import resolve_renderer
     budget = None if args.gpu_budget is None else int(args.gpu_budget * 2**20)
-    common = dict(threads=args.threads, telemetry=telemetry)
+    from ..render.gpu_device import resolve_gpu_device
+    common = dict(threads=args.threads, telemetry=telemetry, gpu_device=resolve_gpu_device(args.gpu_device, comm))
     backend = resolve_renderer(args.renderer) if args.renderer != "cpu" else None
     inner = args.parallel or "sort-last"
     kind = inner if mode == "groups" else mode

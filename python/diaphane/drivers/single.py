@@ -12,6 +12,7 @@ from typing import Any, Callable, Sequence
 
 from ..model.volume import Volume
 from ..render import render_scene, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from .base import STOP, Driver, Frame, Piece, Source, pull
 from .sortfirst import volume_domain
 from .steps import StepData
@@ -24,15 +25,15 @@ class SingleDriver(Driver):
     ----------
     comm : a one-rank communicator (other ranks of a run have nothing to do)
     source : a :class:`~diaphane.Volume`, a file source or a series
-    threads, tile, renderer, gpu_budget, progress : backend options of
-        :func:`diaphane.render`
+    threads, tile, renderer, gpu_budget, gpu_device, progress : backend options
+        of :func:`diaphane.render` (``gpu_device="auto"``: by local rank)
     budget, prefetch, read_delay : how a series' steps are read ahead
     """
 
     mode = "single"
 
     def __init__(self, comm, source: Any, *, threads: int | None = None, tile: Sequence[int] | None = None,
-                 renderer: str | None = None, gpu_budget: int | None = None,
+                 renderer: str | None = None, gpu_budget: int | None = None, gpu_device: Any = None,
                  progress: Callable[[int, int], Any] | None = None, budget: int = 1 << 30,
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, **_: Any) -> None:
@@ -42,6 +43,7 @@ class SingleDriver(Driver):
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
         self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.data = StepData(source, None, budget=budget, prefetch=prefetch, read_delay=read_delay)
         self._vol: tuple[int, Volume] | None = None
 
@@ -83,7 +85,7 @@ class SingleDriver(Driver):
                 self.data.plan([t for t in (source.ahead(k) for k in (1, 2, 3)) if t is not None])
             t1 = time.perf_counter()
             img = render_scene(vol, scene, threads=self.threads, tile=self.tile, renderer=self.renderer,
-                               gpu_budget=self.gpu_budget, progress=self.progress)
+                               gpu_budget=self.gpu_budget, gpu_device=self.gpu_device, progress=self.progress)
             t2 = time.perf_counter()
             pieces, enc = None, 0.0
             if encode is not None:

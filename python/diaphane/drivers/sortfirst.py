@@ -25,6 +25,7 @@ from ..model.image import Image
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
 from ..render import render_scene, render_scene_partial, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
@@ -57,10 +58,12 @@ class Worker:
 
     def __init__(self, comm, volume_at: Callable[[int], Any], plan: Callable[[list], None], *, slowdown: float = 1.0,
                  threads: int | None = None, tile: Sequence[int] | None = None, die_after: int | None = None,
-                 sleep_per_sample: float | None = None, renderer: str | None = None) -> None:
+                 sleep_per_sample: float | None = None, renderer: str | None = None,
+                 gpu_device: int | None = None) -> None:
         self.comm, self.volume_at, self.plan = comm, volume_at, plan
         self.slowdown, self.threads, self.tile = slowdown, threads, tile
         self.die_after, self.sleep_per_sample, self.renderer = die_after, sleep_per_sample, renderer
+        self.gpu_device = gpu_device
         self.scenes: dict[int, Scene] = {}
         self.buf = np.empty(CONTROL_BYTES, np.uint8)
         self.scratch = Scratch()
@@ -107,7 +110,8 @@ class Worker:
         scene = self.scenes[msg["frame"]]
         t1 = time.perf_counter()
         part = render_scene_partial(self.volume_at(scene.time_step), scene, rect=msg["rect"],
-                                    threads=self.threads, tile=self.tile, renderer=self.renderer)
+                                    threads=self.threads, tile=self.tile, renderer=self.renderer,
+                                    gpu_device=self.gpu_device)
         secs = time.perf_counter() - t1
         samples = int(part.stats["samples"])
         if self.sleep_per_sample:
@@ -145,7 +149,7 @@ class SortFirstDriver(Driver):
     mode = "sort-first"
 
     def __init__(self, comm, source: Any, *, threads: int | None = None, render_tile: Sequence[int] | None = None,
-                 renderer: str | dict | None = None, slow: dict[int, float] | None = None,
+                 renderer: str | dict | None = None, gpu_device: Any = None, slow: dict[int, float] | None = None,
                  die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, value_range=None, division: str = "strips", **console: Any) -> None:
@@ -157,6 +161,7 @@ class SortFirstDriver(Driver):
         if isinstance(renderer, dict):
             renderer = renderer.get(comm.rank, "cpu")
         self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.threads, self.render_tile = threads, render_tile
         self.source = source
         works = comm.size == 1 or comm.rank != 0
@@ -168,7 +173,8 @@ class SortFirstDriver(Driver):
         if comm.rank != 0:
             self.worker = Worker(comm, self._volume_at, self._plan, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads,
                                  tile=render_tile, die_after=(die_after or {}).get(comm.rank),
-                                 sleep_per_sample=sleep_per_sample, renderer=self.renderer)
+                                 sleep_per_sample=sleep_per_sample, renderer=self.renderer,
+                                 gpu_device=self.gpu_device)
 
     @staticmethod
     def _whole(source: Any) -> Any:
@@ -250,7 +256,7 @@ class SortFirstDriver(Driver):
             self._plan([scene.time_step] + ahead_of(source))
             t0 = time.perf_counter()
             img = render_scene(self._volume_at(scene.time_step), scene, threads=self.threads, tile=self.render_tile,
-                               renderer=self.renderer)
+                               renderer=self.renderer, gpu_device=self.gpu_device)
             rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
                    "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,
                    "samples": int(img.stats["samples"]), "bytes_sent": 0, "encode": 0.0}

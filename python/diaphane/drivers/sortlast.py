@@ -41,6 +41,7 @@ from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .steps import StepData
 
@@ -112,8 +113,8 @@ class SortLastDriver(Driver):
     mode = "sort-last"
 
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
-                 renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
-                 strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 renderer: str | dict | None = None, gpu_budget: int | None = None, gpu_device: Any = None,
+                 threads: int | None = None, strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
                  value_range: tuple[float, float] | None = None) -> None:
@@ -124,6 +125,7 @@ class SortLastDriver(Driver):
         #: this rank's backend (None: the scene's)
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.gpu_budget, self.threads = gpu_budget, threads
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.strategy, self.options = strategy, dict(options or {})
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
         self.weights = None if weights is None else list(weights)
@@ -304,7 +306,7 @@ class SortLastDriver(Driver):
             rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
             if rect[2] > rect[0] and rect[3] > rect[1]:
                 part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
-                                            gpu_budget=self.gpu_budget)
+                                            gpu_budget=self.gpu_budget, gpu_device=self.gpu_device)
             else:
                 info = scene.method_info
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), scene.size, None,
@@ -437,7 +439,7 @@ SortLastRenderer = SortLastDriver
 def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
                      height: int, **kwargs: Any) -> Image | None:
     """One sort-last frame (see :class:`SortLastDriver`); the image on the display rank."""
-    keys = ("split", "weights", "renderer", "gpu_budget")
+    keys = ("split", "weights", "renderer", "gpu_budget", "gpu_device")
     opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
     t = kwargs.pop("t", 0)
     with SortLastDriver(comm, source, t=t, **opts) as r:

@@ -20,6 +20,7 @@ from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
 from .backends import resolve_renderer
+from .gpu_device import resolve_gpu_device
 
 #: Task shapes of the renderer: "auto" (the default: long thin tiles along the
 #: screen direction that is nearest in memory), square tiles; scanlines and
@@ -58,7 +59,8 @@ def execution_profile(workers: Sequence[tuple], wall: float) -> dict:
 def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence[int] | None = None,
                          threads: int | None = None, tile: Sequence[int] | None = None, skipping: bool = True,
                          progress: Callable[[int, int], Any] | None = None, renderer: str | None = None,
-                         gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
+                         gpu_budget: int | None = None, gpu_format: str | None = None,
+                         gpu_device: int | None = None) -> Partial:
     """Render ``target`` (a whole volume or one brick) with ``scene`` into ``rect``.
 
     The scene's camera and transfer function must be set: for bricks the
@@ -83,7 +85,8 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          crop=crop_arg(target, scene.crop, scene.crop_space),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
-                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         gpu_device=resolve_gpu_device(gpu_device))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -170,7 +173,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None) -> Image:
+           gpu_budget: int | None = None, gpu_format: str | None = None, gpu_device: Any = None,
+           scene: Scene | None = None) -> Image:
     """Render a volume.
 
     Parameters
@@ -206,14 +210,18 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
-    renderer : ``"cpu"``, ``"gpu"`` or ``"auto"``
+    renderer : ``"cpu"``, ``"gpu"``, ``"gpu-slices"`` or ``"auto"``
         The backend (``auto``: a GPU adapter when one exists).  The GPU renders
-        the same image within the tolerance stated in ``docs/gpu.md``.
+        the same image within the tolerance stated in ``docs/gpu.md``;
+        ``gpu-slices`` is view-aligned texture slicing, for comparison.
     gpu_budget : int, optional
         Bytes of GPU memory the volume may use; a larger volume is rendered in
         bricks that are uploaded, rendered and evicted as needed.
     gpu_format : str, optional
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    gpu_device : int or ``"auto"``, optional
+        The GPU adapter (``auto``: by the process's local rank; see
+        :mod:`diaphane.render.gpu_device`).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
 
@@ -235,4 +243,4 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
-                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, gpu_device=gpu_device)
