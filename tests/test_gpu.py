@@ -28,6 +28,7 @@ import pytest
 import diaphane
 from diaphane.parallel.comm import run_threads
 from diaphane.parallel.sortlast import render_sort_last
+from diaphane.errors import GpuUnavailable
 from diaphane.render import gpu_info, gpu_unavailable_reason
 
 from conftest import smooth_field
@@ -201,3 +202,139 @@ def test_sort_last_weights_follow_the_measured_speed_of_each_rank():
     assert weights[slow] < weights[fast]
     assert out[slow][3] < out[fast][3], "the faster rank holds the larger brick"
     compare(img.rgba, ref.rgba, "r32float", "after rebalancing", bad_pixels=96 * 80 // 1000)
+
+
+# -- the frame loop: buffers kept, bounding rectangle read back, three timings -------------
+
+def test_frame_buffers_are_reused_and_only_the_bounding_rectangle_is_read():
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    far = diaphane.Camera.fit(vol, 30, 20).zoom(0.3)  # the volume covers a small part of the image
+    seen = []
+    for cam in (far, far.orbit(20, 5), far.orbit(40, 10)):
+        a = diaphane.render(vol, cam, tf, 96, 80, early_termination=None)
+        b = diaphane.render(vol, cam, tf, 96, 80, early_termination=None, renderer="gpu")
+        compare(a.rgba, b.rgba, "r32float", "zoomed out")
+        assert b.bbox == a.bbox and b.bbox[2] - b.bbox[0] < 96
+        g = b.stats["gpu"]
+        assert g["upload_seconds"] >= 0 and g["dispatch_seconds"] > 0 and g["readback_seconds"] > 0, g
+        seen.append(g["frame_allocations"])
+    # the first frame of a size allocates; frames of the same size after it do not
+    assert seen[1] == seen[0] and seen[2] == seen[0], seen
+    b = diaphane.render(vol, far, tf, 200, 160, early_termination=None, renderer="gpu")
+    assert b.stats["gpu"]["frame_allocations"] > seen[0]
+    assert b.stats["gpu"]["uploads"] == 0, "the volume stays on the device from frame to frame"
+
+
+def test_an_empty_view_and_a_view_along_the_memory_order():
+    """Nothing in view: nothing read back, an empty image.  A camera whose image
+    y runs along x in memory (the ray caster then lays its invocations along the
+    image's y): the same image as the CPU's."""
+    vol = volume(np.uint16)
+    tf = tf_for(vol)
+    c = np.array(vol.center)
+    away = diaphane.Camera(tuple(c + [0, 0, 80]), tuple(c + [0, 0, 200]), (0, 1, 0))
+    b = diaphane.render(vol, away, tf, 40, 30, renderer="gpu")
+    assert b.bbox is None and not b.rgba.any() and b.stats["samples"] == 0
+    along_x = diaphane.Camera(tuple(c + [0, -8, 70]), tuple(c), (1, 0, 0), fov=40)
+    for method in ("composite", "mip"):
+        a = diaphane.render(vol, along_x, tf, W, H, method=method, early_termination=None)
+        b = diaphane.render(vol, along_x, tf, W, H, method=method, early_termination=None, renderer="gpu")
+        compare(a.rgba, b.rgba, "r16unorm", f"view along x, {method}")
+
+
+def test_ctrl_c_stops_a_bricked_gpu_render_between_passes():
+    """Four bricks, one resident at a time (a budget of 12 MiB: the frame's
+    buffers and one brick), a render of several seconds: Ctrl-C ends it at the
+    next pass."""
+    code = ("import diaphane, time, sys\n"
+            "vol = diaphane.datasets.marschner_lobb(128)\n"
+            "budget = 12 << 20\n"
+            "diaphane.render(vol, width=16, height=16, renderer='gpu', gpu_budget=budget)\n"
+            "print('ready', flush=True)\n"
+            "t = time.time()\n"
+            "try:\n"
+            "    img = diaphane.render(vol, width=512, height=512, step=0.05, early_termination=None,\n"
+            "                          renderer='gpu', gpu_budget=budget)\n"
+            "    print('finished', time.time() - t, img.stats['gpu']['passes'])\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', time.time() - t)\n")
+    import signal
+    import time
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=120)
+    assert out.startswith("interrupted"), out
+
+
+# -- several GPUs per node ---------------------------------------------------------------
+
+def test_gpu_device_by_number_or_by_local_rank(tmp_path):
+    from diaphane.render.gpu_device import adapters, local_rank, resolve_gpu_device
+    n = len(adapters())
+    assert n >= 1 and resolve_gpu_device(None) is None and resolve_gpu_device("0") == 0
+    assert run_threads(3, local_rank) == [0, 1, 2], "ranks on one host count 0, 1, 2"
+    assert run_threads(3, lambda c: resolve_gpu_device("auto", c)) == [r % n for r in range(3)]
+    with pytest.raises(GpuUnavailable, match=f"--gpu-device {n}: there are {n}"):
+        resolve_gpu_device(n)
+    with pytest.raises(diaphane.SceneError, match="auto or an adapter number"):
+        resolve_gpu_device("first")
+    vol = volume(np.float32)
+    b = diaphane.render(vol, width=24, height=20, renderer="gpu", gpu_device="auto")
+    assert b.stats["gpu"]["device"] == 0
+    out = tmp_path / "x.png"
+    p = subprocess.run([sys.executable, "-m", "diaphane", "render", "--demo", "ml", "--demo-size", "16", "-o", str(out),
+                        "--renderer", "gpu", "--gpu-device", "auto", "--ranks", "2"], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0 and out.exists(), p.stderr
+    p = subprocess.run([sys.executable, "-m", "diaphane", "render", "--demo", "ml", "--demo-size", "16", "-o", str(out),
+                        "--renderer", "gpu", "--gpu-device", str(n)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and f"--gpu-device {n}" in p.stderr, p.stderr
+
+
+# -- gpu-slices: view-aligned texture slicing --------------------------------------------
+
+def test_slices_orthographic_sample_the_ray_casters_lattice():
+    """Orthographic planes at depths j·dt from the plane through the eye are the
+    ray lattice itself: slicing gives the ray caster's image (early termination
+    off), every method."""
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    cam = diaphane.Camera.fit(vol, 35, 25, projection="orthographic")
+    for method in diaphane.method_names():
+        for shading in ((False, True) if method == "composite" else (False,)):
+            a = diaphane.render(vol, cam, tf, W, H, method=method, shading=shading, early_termination=None)
+            b = diaphane.render(vol, cam, tf, W, H, method=method, shading=shading, renderer="gpu-slices")
+            assert b.stats["renderer"] == "gpu-slices"
+            compare(a.rgba, b.rgba, "r32float", f"slices {method} shading={shading}")
+
+
+def _psnr(a, b):
+    a8 = np.clip(np.rint(a[..., :3] * 255), 0, 255)
+    b8 = np.clip(np.rint(b[..., :3] * 255), 0, 255)
+    mse = np.mean((a8 - b8) ** 2)
+    return np.inf if mse == 0 else 10 * np.log10(255 ** 2 / mse)
+
+
+def test_slices_perspective_near_ray_casting_and_seam_free_in_bricks():
+    """Perspective planes are not the rays' lattice: slicing is judged against a
+    fine reference (step 0.05) next to ray casting at the same step, and must come
+    within 3 dB of it.  Bricks (a budget of half the volume) draw the
+    planes of one global set: the image is the unbricked one to float rounding
+    (texture coordinates are relative to each brick; measured 5e-7), no seam; a
+    sort-last run over two ranks composites to it likewise."""
+    vol = volume(np.float32, dims=(64, 60, 56))
+    tf = tf_for(vol)
+    cam = diaphane.Camera.fit(vol, 30, 20)
+    ref = diaphane.render(vol, cam, tf, 80, 64, step=0.05, early_termination=None)
+    ray = diaphane.render(vol, cam, tf, 80, 64, early_termination=None, renderer="gpu")
+    sl = diaphane.render(vol, cam, tf, 80, 64, renderer="gpu-slices")
+    assert _psnr(sl.rgba, ref.rgba) >= _psnr(ray.rgba, ref.rgba) - 3.0
+    budget = vol.array.nbytes // 2
+    bricked = diaphane.render(vol, cam, tf, 80, 64, renderer="gpu-slices", gpu_budget=budget)
+    assert bricked.stats["gpu"]["bricks"] > 4 and bricked.stats["gpu"]["peak_bytes"] <= budget
+    assert np.abs(bricked.rgba - sl.rgba).max() <= 1e-5
+    imgs = run_threads(2, lambda c: render_sort_last(c, vol, cam, tf, 80, 64, renderer="gpu-slices"))
+    assert np.abs(imgs[0].rgba - sl.rgba).max() <= 1e-5

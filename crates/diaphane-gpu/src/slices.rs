@@ -244,7 +244,7 @@ impl GpuVolume {
         let grid = cpu.grid;
         let leaves: Vec<_> = self.res.bricks.iter().map(|b| b.leaf.clone()).collect();
         let dt = params.step * grid.min_spacing();
-        // the polygons of every brick, front to back, in one vertex buffer
+        // the polygons of every brick, front to back
         self.slices.host_vertices.clear();
         let mut passes = Vec::new();
         let mut fragments = 0.0;
@@ -296,7 +296,8 @@ impl GpuVolume {
         self.frame.prepare_common(gpu, &mut self.res, passes.len(), table.len())?;
         self.frame.upload_table(gpu, table);
         let st = &mut self.slices;
-        let nv = st.host_vertices.len();
+        // one brick's planes at a time: the buffer holds the largest brick's
+        let nv = passes.iter().map(|(_, _, r)| (r.end - r.start) as usize).max().unwrap_or(0);
         if fit(gpu, &mut self.res, &mut st.vertices, "planes", nv, 16, 0, U::VERTEX | U::COPY_DST)? {
             st.allocations += 1;
         }
@@ -326,9 +327,6 @@ impl GpuVolume {
             st.target = Some((t, view, [rw, rh], target_format, bytes));
             st.allocations += 1;
         }
-        let vbuf = &st.vertices.as_ref().expect("fitted").buffer;
-        let verts: Vec<u8> = st.host_vertices.iter().flat_map(|v| v.iter().flat_map(|x| x.to_le_bytes())).collect();
-        gpu.queue.write_buffer(vbuf, 0, &verts);
         let method = method_id(params.method);
         let variant = Variant {
             method,
@@ -378,6 +376,10 @@ impl GpuVolume {
             let Some((_, bind)) = &self.res.get(*bi).slice_bind else { unreachable!("bind group set above") };
             let (_, view, _, _, _) = self.slices.target.as_ref().expect("made above");
             let vbuf = &self.slices.vertices.as_ref().expect("fitted").buffer;
+            // queue order: this write lands after the previous pass has drawn
+            let verts = &self.slices.host_vertices[range.start as usize..range.end as usize];
+            let bytes: Vec<u8> = verts.iter().flat_map(|v| v.iter().flat_map(|x| x.to_le_bytes())).collect();
+            gpu.queue.write_buffer(vbuf, 0, &bytes);
             let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("slices") });
             {
                 let tw = self.frame.query_set().map(|qs| wgpu::RenderPassTimestampWrites {
@@ -404,7 +406,7 @@ impl GpuVolume {
                 pass.set_pipeline(&pipeline);
                 pass.set_bind_group(0, bind, &[(n as u64 * SLOT_BYTES) as u32]);
                 pass.set_vertex_buffer(0, vbuf.slice(..));
-                pass.draw(range.clone(), 0..1);
+                pass.draw(0..range.end - range.start, 0..1);
             }
             let index = gpu.queue.submit([enc.finish()]);
             if let Some(prev) = in_flight.replace(index) {
