@@ -11,8 +11,10 @@ refuses to report when the adapter is a CPU device, generates Marschner–Lobb
 volumes slab by slab (never through a full-size float64 temporary), and
 measures frames per second at 1024² with early termination and empty-space
 skipping on, with the CPU benchmark's camera (target: 60 frames/s for 1024³ on
-one H100).  Frame time is the GPU time of the passes (timestamp queries) and the
-wall time including read-back.
+one H100).  It prints the three parts of a frame: upload (once per volume),
+dispatch (the GPU time of the passes, timestamp queries) and readback (the
+bounding rectangle of the non-empty pixels into host memory), and the wall
+time of the whole render call.
 """
 
 from __future__ import annotations
@@ -60,15 +62,18 @@ def main() -> int:
         gen = time.perf_counter() - t0
         w = h = args.image
         first = diaphane.render(vol, cam, tf, w, h, renderer="gpu")  # upload, pipeline compile
-        wall, gpu = [], []
+        wall, gpu, readback = [], [], []
         for _ in range(args.frames):
             t1 = time.perf_counter()
             img = diaphane.render(vol, cam, tf, w, h, renderer="gpu")
             wall.append(time.perf_counter() - t1)
-            gpu.append(img.stats["gpu"]["gpu_seconds"])
+            gpu.append(img.stats["gpu"]["dispatch_seconds"])
+            readback.append(img.stats["gpu"]["readback_seconds"])
         row = {"n": n, "image": w, "generate_s": gen, "upload_s": first.stats["gpu"]["upload_seconds"],
-               "gpu_ms_median": statistics.median(gpu) * 1e3, "wall_ms_median": statistics.median(wall) * 1e3,
-               "fps_gpu": 1 / statistics.median(gpu), "fps_wall": 1 / statistics.median(wall),
+               "dispatch_ms_median": statistics.median(gpu) * 1e3,
+               "readback_ms_median": statistics.median(readback) * 1e3,
+               "wall_ms_median": statistics.median(wall) * 1e3,
+               "fps_dispatch": 1 / statistics.median(gpu), "fps_wall": 1 / statistics.median(wall),
                "timed_with": img.stats["gpu"]["timed_with"], "format": img.stats["gpu"]["format"],
                "bricks": img.stats["gpu"]["bricks"], "samples": img.stats["samples"]}
         if not args.no_cpu:
@@ -83,6 +88,9 @@ def main() -> int:
             row["gpu_over_cpu_wall"] = row["wall_ms_median"] / row["cpu_ms_median"]
             row["max_abs_diff_vs_cpu"] = float(np.abs(ref.rgba - img.rgba).max())
         rows.append(row)
+        print(f"{n}^3 at {w}x{h}: upload {row['upload_s']:.2f} s (once), dispatch {row['dispatch_ms_median']:.1f} ms, "
+              f"readback {row['readback_ms_median']:.2f} ms, wall {row['wall_ms_median']:.1f} ms per frame "
+              f"({row['fps_wall']:.1f} fps; dispatch alone {row['fps_dispatch']:.1f} fps)")
         print(json.dumps(row))
         del vol, arr
     if args.json:

@@ -5,6 +5,9 @@
 // is this file followed by its own.
 
 override MANUAL: bool = false; // trilinear by hand (formats the adapter cannot filter)
+// gradients from filtered samples (formats the adapter filters to float
+// precision); else from texel loads (llvmpipe filters r8unorm to 8 bits)
+override FILTERED_GRADIENT: bool = true;
 
 // Mirrors params.rs `Params` field for field (vec3 + scalar fill 16 bytes).
 struct Params {
@@ -84,6 +87,20 @@ fn value(local: vec3<f32>) -> f32 {
     return textureSampleLevel(vol, samp, uvw, 0.0).r * P.value_scale + P.value_offset;
 }
 
+// The CPU's gradient (the trilinear interpolation of the voxels' central
+// differences, one-sided at the domain's faces) from filtered samples: moving a
+// trilinear sample one texel along an axis moves every corner of its cell, so
+// F(x + e) - F(x - e) interpolates the corners' central differences (texture
+// clamping included) with 2 samples instead of 16 loads.  Where a corner lies
+// on the domain's face the CPU's one-sided difference is twice the clamped one;
+// the missing half is the difference of two samples on the cell's planes,
+// weighted by that corner plane's weight (zero everywhere else).
+fn axis_gradient(local: vec3<f32>, e: vec3<f32>, c: f32, w: f32) -> f32 {
+    let on = local - e * dot(local, e);
+    let lo = on + e * c;
+    return value(local + e) - value(local - e) + w * (value(lo + e) - value(lo));
+}
+
 // central differences at a stored voxel, one-sided only at the domain's faces
 fn voxel_gradient(c: vec3<i32>) -> vec3<f32> {
     var g = vec3<f32>(0.0);
@@ -105,7 +122,8 @@ fn voxel_gradient(c: vec3<i32>) -> vec3<f32> {
     return g;
 }
 
-fn gradient(local: vec3<f32>) -> vec3<f32> {
+// the same gradient from the texels of the cell's corners and their neighbours
+fn gradient_from_texels(local: vec3<f32>) -> vec3<f32> {
     let n = vec3<i32>(P.tex_size);
     let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), n - vec3<i32>(2));
     let f = clamp(local - vec3<f32>(c), vec3<f32>(0.0), vec3<f32>(1.0));
@@ -119,6 +137,21 @@ fn gradient(local: vec3<f32>) -> vec3<f32> {
     let g111 = voxel_gradient(c + vec3<i32>(1, 1, 1));
     return mix(mix(mix(g000, g100, f.x), mix(g010, g110, f.x), f.y),
                mix(mix(g001, g101, f.x), mix(g011, g111, f.x), f.y), f.z);
+}
+
+fn gradient(local: vec3<f32>) -> vec3<f32> {
+    if (!FILTERED_GRADIENT) {
+        return gradient_from_texels(local);
+    }
+    let c = clamp(floor(local), vec3<f32>(0.0), P.tex_size - vec3<f32>(2.0));
+    let f = clamp(local - c, vec3<f32>(0.0), vec3<f32>(1.0));
+    let g = c + P.stored_lo; // global index of the cell's low corner
+    let w = select(vec3<f32>(0.0), vec3<f32>(1.0) - f, g == vec3<f32>(0.0))
+        + select(vec3<f32>(0.0), f, g + vec3<f32>(2.0) == P.dims);
+    return vec3<f32>(
+        axis_gradient(local, vec3<f32>(1.0, 0.0, 0.0), c.x, w.x),
+        axis_gradient(local, vec3<f32>(0.0, 1.0, 0.0), c.y, w.y),
+        axis_gradient(local, vec3<f32>(0.0, 0.0, 1.0), c.z, w.z)) * P.grad_scale;
 }
 
 fn lookup(v: f32) -> vec4<f32> {

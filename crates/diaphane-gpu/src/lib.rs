@@ -135,6 +135,14 @@ impl GpuVolume {
         Ok(())
     }
 
+    /// Whether gradients come from filtered samples: not where the shader
+    /// filters by hand (texel loads are cheaper then) nor for r8unorm, which
+    /// llvmpipe filters to 8 bits (the difference of two such samples loses
+    /// the gradient's direction).
+    fn filtered_gradient(&self) -> bool {
+        !self.manual && self.res.format != Format::R8Unorm
+    }
+
     fn begin_stats(&mut self) {
         self.res.traffic = Default::default();
         self.stats = GpuStats {

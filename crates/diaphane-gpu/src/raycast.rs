@@ -36,6 +36,8 @@ pub(crate) struct Variant {
     shade: bool,
     skip: bool,
     manual: bool,
+    /// gradients from filtered samples (see common.wgsl)
+    filtered_gradient: bool,
 }
 
 /// The ray caster's bind group layout and compiled pipelines.
@@ -105,6 +107,7 @@ impl Pipelines {
                     ("SHADE", flag(v.shade)),
                     ("SKIP", flag(v.skip)),
                     ("MANUAL", flag(v.manual)),
+                    ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
                     ("BATCH", BATCH as f64),
                     ("WG_X", WG as f64),
                     ("WG_Y", WG as f64),
@@ -217,6 +220,7 @@ impl GpuVolume {
             shade: params.shading.is_some() && params.method == Method::Composite,
             skip: params.skipping,
             manual: self.manual,
+            filtered_gradient: self.filtered_gradient(),
         };
         let pipeline = gpu.raycast.get(&gpu.device, variant);
         let t_start = Instant::now();

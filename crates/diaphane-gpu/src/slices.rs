@@ -32,6 +32,8 @@ struct Variant {
     method: u32,
     shade: bool,
     manual: bool,
+    /// gradients from filtered samples (see common.wgsl)
+    filtered_gradient: bool,
     target: wgpu::TextureFormat,
 }
 
@@ -106,8 +108,13 @@ impl Pipelines {
             .entry(v)
             .or_insert_with(|| {
                 let flag = |b: bool| if b { 1.0 } else { 0.0 };
-                let vs_constants = [("MANUAL", flag(v.manual))];
-                let fs_constants = [("METHOD", v.method as f64), ("SHADE", flag(v.shade)), ("MANUAL", flag(v.manual))];
+                let vs_constants = [("MANUAL", flag(v.manual)), ("FILTERED_GRADIENT", flag(v.filtered_gradient))];
+                let fs_constants = [
+                    ("METHOD", v.method as f64),
+                    ("SHADE", flag(v.shade)),
+                    ("MANUAL", flag(v.manual)),
+                    ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
+                ];
                 let attributes = [wgpu::VertexAttribute { format: wgpu::VertexFormat::Float32x4, offset: 0, shader_location: 0 }];
                 Arc::new(device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
                     label: Some("slices"),
@@ -332,6 +339,7 @@ impl GpuVolume {
             method,
             shade: params.shading.is_some() && params.method == Method::Composite,
             manual: self.manual,
+            filtered_gradient: self.filtered_gradient(),
             target: target_format,
         };
         let pipeline = gpu.slices.get(&gpu.device, variant);
