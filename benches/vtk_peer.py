@@ -173,14 +173,12 @@ class VtkScene:
         prop.IndependentComponentsOn()
         prop.SetScalarOpacityUnitDistance(self.unit)
 
-        mapper = vtkFixedPointVolumeRayCastMapper()
+        mapper = self.make_mapper()
         mapper.SetInputData(self._image_data)
         mapper.SetBlendModeToComposite()
         mapper.SetAutoAdjustSampleDistances(0)
         mapper.SetLockSampleDistanceToInputSpacing(0)
         mapper.SetImageSampleDistance(1.0)
-        mapper.IntermixIntersectingGeometryOff()
-        mapper.SetNumberOfThreads(self.threads)
         self.mapper = mapper
 
         vol = vtkVolume()
@@ -203,6 +201,13 @@ class VtkScene:
         mapper.AddObserver(vtkCommand.VolumeMapperRenderEndEvent, self._on_cast_end)
         self.sample_distance = None
         self.size = None
+
+    def make_mapper(self):
+        """The mapper (the GPU peer, vtk_gpu_peer.py, makes its own)."""
+        mapper = vtkFixedPointVolumeRayCastMapper()
+        mapper.IntermixIntersectingGeometryOff()
+        mapper.SetNumberOfThreads(self.threads)
+        return mapper
 
     def _on_cast_start(self, *_):
         self._cast_start = time.perf_counter()

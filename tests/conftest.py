@@ -58,3 +58,18 @@ def save_comparison(folder, name, actual_rgba, expected_rgba):
         with open(os.path.join(folder, f"{name}-{label}.png"), "wb") as fh:
             fh.write(png)
     return folder
+
+
+def interrupted_run(code: str, wait: float = 1.0, timeout: float = 120) -> str:
+    """Run ``code`` in a fresh interpreter; once it prints ``ready``, wait
+    ``wait`` seconds and send it SIGINT (Ctrl-C).  Returns what it printed next."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(wait)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=timeout)
+    return out

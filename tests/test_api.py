@@ -18,7 +18,7 @@ from diaphane import _native
 from diaphane.errors import DataError, SceneError
 from diaphane.model.transfer import DEFAULT_MAX_OPACITY
 
-from conftest import smooth_field
+from conftest import interrupted_run, smooth_field
 
 
 def small_volume(dtype=np.float32, dims=(13, 11, 9)):
@@ -300,13 +300,7 @@ def test_ctrl_c_stops_a_long_render(tmp_path):
             "    print('finished', time.time() - t)\n"
             "except KeyboardInterrupt:\n"
             "    print('interrupted', time.time() - t)\n")
-    import signal
-    import time
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().strip() == "ready"
-    time.sleep(1.0)
-    p.send_signal(signal.SIGINT)
-    out, _ = p.communicate(timeout=30)
+    out = interrupted_run(code, 1.0, timeout=30)
     assert out.startswith("interrupted"), out
     assert float(out.split()[1]) < 10
 

@@ -31,7 +31,7 @@ from diaphane.parallel.sortlast import render_sort_last
 from diaphane.errors import GpuUnavailable
 from diaphane.render import gpu_info, gpu_unavailable_reason
 
-from conftest import smooth_field
+from conftest import interrupted_run, smooth_field
 
 if gpu_info() is None:
     pytest.skip(f"no GPU adapter: {gpu_unavailable_reason()}", allow_module_level=True)
@@ -259,13 +259,7 @@ def test_ctrl_c_stops_a_bricked_gpu_render_between_passes():
             "    print('finished', time.time() - t, img.stats['gpu']['passes'])\n"
             "except KeyboardInterrupt:\n"
             "    print('interrupted', time.time() - t)\n")
-    import signal
-    import time
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().strip() == "ready"
-    time.sleep(1.0)
-    p.send_signal(signal.SIGINT)
-    out, _ = p.communicate(timeout=120)
+    out = interrupted_run(code, 1.0)
     assert out.startswith("interrupted"), out
 
 

@@ -160,8 +160,50 @@ pub fn adapters() -> Vec<String> {
         .collect()
 }
 
-/// The compiled pipelines of one kind, by the values of their constants.
-pub(crate) type PipelineCache<K, P> = Mutex<HashMap<K, Arc<P>>>;
+/// One shader's bind group layout and its compiled pipelines, by the values of
+/// their constants (built on first use).
+pub(crate) struct Pipelines<K, P> {
+    pub module: wgpu::ShaderModule,
+    pub layout: wgpu::BindGroupLayout,
+    pub pipeline_layout: wgpu::PipelineLayout,
+    cache: Mutex<HashMap<K, Arc<P>>>,
+}
+
+impl<K: std::hash::Hash + Eq, P> Pipelines<K, P> {
+    pub fn new(device: &wgpu::Device, label: &str, source: &str, entries: &[wgpu::BindGroupLayoutEntry]) -> Self {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(label), entries });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(label),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        Pipelines { module, layout, pipeline_layout, cache: Mutex::new(HashMap::new()) }
+    }
+
+    /// The pipeline for `key`, compiled by `build` the first time.
+    pub fn get(&self, key: K, build: impl FnOnce(&Self) -> P) -> Arc<P> {
+        let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(p) = cache.get(&key) {
+            return p.clone();
+        }
+        let p = Arc::new(build(self));
+        cache.insert(key, p.clone());
+        p
+    }
+}
+
+/// A boolean pipeline constant's value.
+pub(crate) fn flag(on: bool) -> f64 {
+    if on {
+        1.0
+    } else {
+        0.0
+    }
+}
 
 /// An open GPU device.
 pub struct Gpu {
@@ -170,8 +212,8 @@ pub struct Gpu {
     pub summary: AdapterSummary,
     pub(crate) timestamp_period: f32,
     pub(crate) sampler: wgpu::Sampler,
-    pub(crate) raycast: crate::raycast::Pipelines,
-    pub(crate) slices: crate::slices::Pipelines,
+    pub(crate) raycast: crate::raycast::RayPipelines,
+    pub(crate) slices: crate::slices::SlicePipelines,
 }
 
 impl Gpu {
@@ -256,8 +298,8 @@ impl Gpu {
             timestamps: ts,
         };
         let timestamp_period = queue.get_timestamp_period();
-        let raycast = crate::raycast::Pipelines::new(&device);
-        let slices = crate::slices::Pipelines::new(&device);
+        let raycast = crate::raycast::pipelines(&device);
+        let slices = crate::slices::pipelines(&device);
         Ok(Gpu { device, queue, summary, timestamp_period, sampler, raycast, slices })
     }
 

@@ -28,11 +28,15 @@
 mod device;
 mod frame;
 mod params;
+mod passes;
 mod raycast;
 mod residency;
 mod slices;
 
+use diaphane_core::backend::RenderParams;
 use diaphane_core::grid::volume::Brick;
+use diaphane_core::image::PartialImage;
+use diaphane_core::scene::camera::RayFrame;
 use thiserror::Error;
 
 pub use device::{adapters, AdapterSummary, Format, Gpu, GpuVoxel};
@@ -128,11 +132,15 @@ impl GpuVolume {
         self.res.bricks.len()
     }
 
-    fn check<T: GpuVoxel>(&self, cpu: &Brick<'_, T>) -> Result<()> {
+    /// The start of every render: the data is the planned one; the rays'
+    /// frame, the empty image of the rectangle, fresh stats.
+    fn start<T: GpuVoxel>(&mut self, cpu: &Brick<'_, T>, params: &RenderParams) -> Result<(RayFrame, PartialImage)> {
         if self.key != (cpu.data.shape(), cpu.data.strides()) {
             return Err(GpuError::Invalid("GPU volume planned for other data".into()));
         }
-        Ok(())
+        let frame = params.camera.frame(params.width, params.height).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        self.begin_stats();
+        Ok((frame, PartialImage::empty_for(params.width, params.height, params.rect, params.method)))
     }
 
     /// Whether gradients come from filtered samples: not where the shader

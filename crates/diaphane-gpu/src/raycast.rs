@@ -4,22 +4,20 @@
 //! checked between passes, then the read-back of the bounding rectangle of the
 //! non-empty pixels only.
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Instant;
 
 use diaphane_core::backend::{Control, RenderParams};
-use diaphane_core::grid::kdtree;
 use diaphane_core::grid::volume::{Brick, Grid, Region};
 use diaphane_core::image::{PartialData, PartialImage, Rect};
-use diaphane_core::scene::camera::RayFrame;
 use diaphane_core::scene::methods::Method;
 use diaphane_core::scene::transfer::Table;
 
-use crate::device::{map_read, Gpu, GpuVoxel, PipelineCache};
+use crate::device::{flag, map_read, Gpu, GpuVoxel, Pipelines};
 use crate::frame::{FrameSize, BOUNDS_WORDS};
-use crate::params::{Params, PARAMS_BYTES, SLOT_BYTES};
-use crate::{GpuError, GpuStats, GpuVolume, Result};
+use crate::params::SLOT_BYTES;
+use crate::passes::{common_layout, scoped, Job};
+use crate::{GpuStats, GpuVolume, Result};
 
 const SHADER: &str = concat!(include_str!("common.wgsl"), include_str!("raycast.wgsl"));
 
@@ -41,88 +39,45 @@ pub(crate) struct Variant {
 }
 
 /// The ray caster's bind group layout and compiled pipelines.
-pub(crate) struct Pipelines {
-    module: wgpu::ShaderModule,
-    pub layout: wgpu::BindGroupLayout,
-    pipeline_layout: wgpu::PipelineLayout,
-    cache: PipelineCache<Variant, wgpu::ComputePipeline>,
+pub(crate) type RayPipelines = Pipelines<Variant, wgpu::ComputePipeline>;
+
+pub(crate) fn pipelines(device: &wgpu::Device) -> RayPipelines {
+    let storage = |binding: u32, read_only: bool| wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    };
+    let [e0, e1, e2, e3] = common_layout(wgpu::ShaderStages::COMPUTE);
+    let entries = [e0, e1, e2, e3, storage(4, true), storage(5, true), storage(6, false), storage(7, false)];
+    Pipelines::new(device, "raycast", SHADER, &entries)
 }
 
-impl Pipelines {
-    pub fn new(device: &wgpu::Device) -> Pipelines {
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+fn pipeline(gpu: &Gpu, v: Variant) -> Arc<wgpu::ComputePipeline> {
+    gpu.raycast.get(v, |p| {
+        let constants = [
+            ("METHOD", v.method as f64),
+            ("SHADE", flag(v.shade)),
+            ("SKIP", flag(v.skip)),
+            ("MANUAL", flag(v.manual)),
+            ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
+            ("BATCH", BATCH as f64),
+            ("WG_X", WG as f64),
+            ("WG_Y", WG as f64),
+        ];
+        gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some("raycast"),
-            source: wgpu::ShaderSource::Wgsl(SHADER.into()),
-        });
-        let entry = |binding: u32, ty: wgpu::BindingType| wgpu::BindGroupLayoutEntry {
-            binding,
-            visibility: wgpu::ShaderStages::COMPUTE,
-            ty,
-            count: None,
-        };
-        let storage = |binding: u32, read_only: bool| {
-            entry(binding, wgpu::BindingType::Buffer {
-                ty: wgpu::BufferBindingType::Storage { read_only },
-                has_dynamic_offset: false,
-                min_binding_size: None,
-            })
-        };
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("raycast"),
-            entries: &[
-                entry(0, wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: true,
-                    min_binding_size: wgpu::BufferSize::new(PARAMS_BYTES as u64),
-                }),
-                entry(1, wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Float { filterable: true },
-                    view_dimension: wgpu::TextureViewDimension::D3,
-                    multisampled: false,
-                }),
-                entry(2, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
-                storage(3, true),
-                storage(4, true),
-                storage(5, true),
-                storage(6, false),
-                storage(7, false),
-            ],
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("raycast"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        Pipelines { module, layout, pipeline_layout, cache: Default::default() }
-    }
-
-    fn get(&self, device: &wgpu::Device, v: Variant) -> Arc<wgpu::ComputePipeline> {
-        let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        cache
-            .entry(v)
-            .or_insert_with(|| {
-                let flag = |b: bool| if b { 1.0 } else { 0.0 };
-                let constants = [
-                    ("METHOD", v.method as f64),
-                    ("SHADE", flag(v.shade)),
-                    ("SKIP", flag(v.skip)),
-                    ("MANUAL", flag(v.manual)),
-                    ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
-                    ("BATCH", BATCH as f64),
-                    ("WG_X", WG as f64),
-                    ("WG_Y", WG as f64),
-                ];
-                Arc::new(device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some("raycast"),
-                    layout: Some(&self.pipeline_layout),
-                    module: &self.module,
-                    entry_point: Some("main"),
-                    compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() },
-                    cache: None,
-                }))
-            })
-            .clone()
-    }
+            layout: Some(&p.pipeline_layout),
+            module: &p.module,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() },
+            cache: None,
+        })
+    })
 }
 
 pub(crate) fn method_id(m: Method) -> u32 {
@@ -145,18 +100,6 @@ fn memory_stride(v: diaphane_core::geom::Vec3, grid: &Grid) -> f64 {
     (v.x / s[0]).abs() + (v.y / s[1]).abs() * nx as f64 + (v.z / s[2]).abs() * (nx * ny) as f64
 }
 
-/// The owned region of brick `owned` as the render sees it (cropped).
-pub(crate) fn region_of(grid: &Grid, owned: &diaphane_core::grid::volume::IndexBox, params: &RenderParams) -> Region {
-    let region = Region::owned_voxels(grid, owned);
-    match params.crop {
-        Some((lo, hi)) => {
-            let to_voxel = |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - grid.origin[a]) / grid.spacing[a]);
-            region.crop(to_voxel(lo), to_voxel(hi))
-        }
-        None => region,
-    }
-}
-
 impl GpuVolume {
     /// Ray-cast `cpu` (the data this GpuVolume was planned for) into `params.rect`.
     pub fn render<T: GpuVoxel>(
@@ -167,44 +110,20 @@ impl GpuVolume {
         params: &RenderParams,
         control: &Control,
     ) -> Result<(PartialImage, GpuStats)> {
-        self.check(cpu)?;
-        let frame = params.camera.frame(params.width, params.height).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        let (frame, mut image) = self.start(cpu, params)?;
         let r = params.rect;
-        let mut image = PartialImage::empty_for(params.width, params.height, r, params.method);
-        self.begin_stats();
-        let grid = cpu.grid;
-        let leaves: Vec<_> = self.res.bricks.iter().map(|b| b.leaf.clone()).collect();
-        let passes: Vec<(usize, Region)> = kdtree::visibility_order(&leaves, &params.camera, &grid)
-            .into_iter()
-            .map(|bi| (bi, region_of(&grid, &self.res.bricks[bi].leaf.owned, params)))
-            .filter(|(_, region)| !region.is_empty())
-            .collect();
+        let passes = self.visible_bricks(&cpu.grid, params);
         if r.area() == 0 || passes.is_empty() {
             return Ok((image, self.end_stats(0)));
         }
-        let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let result = self.cast(gpu, cpu, table, params, &frame, &passes, &mut image, control);
-        let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
-        if let Some(e) = errors.into_iter().flatten().next() {
-            return Err(GpuError::Backend(e.to_string()));
-        }
-        result?;
+        let job = Job { gpu, cpu, table, params, frame, control };
+        scoped(gpu, || self.cast(&job, &passes, &mut image))?;
         Ok((image, self.end_stats(passes.len())))
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn cast<T: GpuVoxel>(
-        &mut self,
-        gpu: &Gpu,
-        cpu: &Brick<'_, T>,
-        table: &Table,
-        params: &RenderParams,
-        frame: &RayFrame,
-        passes: &[(usize, Region)],
-        image: &mut PartialImage,
-        control: &Control,
-    ) -> Result<()> {
+    fn cast<T: GpuVoxel>(&mut self, job: &Job<'_, '_, T>, passes: &[(usize, Region)], image: &mut PartialImage) -> Result<()> {
+        let Job { gpu, cpu, table, params, .. } = *job;
+        let frame = &job.frame;
         let r = params.rect;
         let (rw, rh) = (r.width(), r.height());
         let pixel = |v: diaphane_core::geom::Vec3, n: u32| v * (2.0 / n as f64);
@@ -222,47 +141,32 @@ impl GpuVolume {
             manual: self.manual,
             filtered_gradient: self.filtered_gradient(),
         };
-        let pipeline = gpu.raycast.get(&gpu.device, variant);
-        let t_start = Instant::now();
-        let upload_before = self.res.traffic.upload_seconds;
-        let mut in_flight: Option<wgpu::SubmissionIndex> = None;
+        let pipeline = pipeline(gpu, variant);
+        let mut lp = self.start_passes();
         for (n, (bi, region)) in passes.iter().enumerate() {
-            if control.cancel.load(Ordering::Relaxed) {
-                gpu.wait()?;
-                return Err(GpuError::Cancelled);
-            }
-            self.res.ensure(gpu, cpu, *bi, table)?;
-            let mut p = Params::for_pass(params, frame, &cpu.grid, region, &self.res.bricks[*bi], self.res.format, table);
-            p.transpose = transpose as u32;
-            gpu.queue.write_buffer(self.frame.uniform(), n as u64 * SLOT_BYTES, p.as_bytes());
+            let bi = *bi;
+            self.begin_pass(job, (n, bi, region), |p| p.transpose = transpose as u32)?;
             let generation = self.frame.generation;
-            let fresh = !matches!(&self.res.get(*bi).bind, Some((g, _)) if *g == generation);
-            if fresh {
-                let res = self.res.get(*bi);
+            if !matches!(&self.res.get(bi).bind, Some((g, _)) if *g == generation) {
+                let res = self.res.get(bi);
+                let [e0, e1, e2, e3] = self.common_entries(gpu, bi);
                 let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("raycast"),
                     layout: &gpu.raycast.layout,
                     entries: &[
-                        wgpu::BindGroupEntry {
-                            binding: 0,
-                            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                                buffer: self.frame.uniform(),
-                                offset: 0,
-                                size: wgpu::BufferSize::new(PARAMS_BYTES as u64),
-                            }),
-                        },
-                        wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&res.view) },
-                        wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::Sampler(&gpu.sampler) },
-                        wgpu::BindGroupEntry { binding: 3, resource: self.frame.table().as_entire_binding() },
+                        e0,
+                        e1,
+                        e2,
+                        e3,
                         wgpu::BindGroupEntry { binding: 4, resource: res.climb.as_entire_binding() },
                         wgpu::BindGroupEntry { binding: 5, resource: res.minmax.as_entire_binding() },
                         wgpu::BindGroupEntry { binding: 6, resource: self.frame.acc().as_entire_binding() },
                         wgpu::BindGroupEntry { binding: 7, resource: self.frame.counters().as_entire_binding() },
                     ],
                 });
-                self.res.get_mut(*bi).bind = Some((generation, bind));
+                self.res.get_mut(bi).bind = Some((generation, bind));
             }
-            let Some((_, bind)) = &self.res.get(*bi).bind else { unreachable!("bind group set above") };
+            let Some((_, bind)) = &self.res.get(bi).bind else { unreachable!("bind group set above") };
             let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("pass") });
             if n == 0 {
                 enc.clear_buffer(self.frame.acc(), 0, Some(npix as u64 * 16));
@@ -279,12 +183,7 @@ impl GpuVolume {
                 pass.set_bind_group(0, bind, &[(n as u64 * SLOT_BYTES) as u32]);
                 pass.dispatch_workgroups(dx, dy, 1);
             }
-            let index = gpu.queue.submit([enc.finish()]);
-            // one pass in flight while the next one is prepared; waiting here is
-            // what lets Ctrl-C stop a render between passes
-            if let Some(prev) = in_flight.replace(index) {
-                gpu.wait_for(prev)?;
-            }
+            lp.submit(gpu, enc)?;
         }
         let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("counters") });
         let counter_bytes = ((BOUNDS_WORDS + dy as usize) * 4) as u64;
@@ -293,14 +192,7 @@ impl GpuVolume {
         gpu.queue.submit([enc.finish()]);
         let mut counters = std::mem::take(&mut self.frame.host_counters);
         map_read(gpu, self.frame.counters_read(), counter_bytes, &mut counters)?;
-        let fence = t_start.elapsed().as_secs_f64() - (self.res.traffic.upload_seconds - upload_before);
-        let (secs, how) = match self.frame.pass_nanoseconds(gpu, passes.len())? {
-            Some(ns) if ns > 0.0 => (ns * 1e-9, "timestamp queries"),
-            _ => (fence.max(0.0), "completed fence"),
-        };
-        self.stats.gpu_seconds = secs;
-        self.stats.dispatch_seconds = secs;
-        self.stats.timed_with = how;
+        self.end_passes(gpu, lp, passes.len())?;
         let word = |i: usize| u32::from_le_bytes(counters[i * 4..i * 4 + 4].try_into().expect("4 bytes"));
         self.stats.samples = (0..dy as usize).map(|row| word(BOUNDS_WORDS + row) as u64).sum();
         let bounds = [!word(0), !word(1), word(2), word(3)];

@@ -6,29 +6,28 @@
 //! render pass per brick so that Ctrl-C stops between bricks and a brick may be
 //! evicted for the next.
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Instant;
 
 use diaphane_core::backend::{Control, RenderParams};
 use diaphane_core::geom::Vec3;
-use diaphane_core::grid::kdtree;
 use diaphane_core::grid::volume::{Brick, Grid, Region};
 use diaphane_core::image::{PartialData, PartialImage};
 use diaphane_core::scene::camera::RayFrame;
 use diaphane_core::scene::methods::Method;
 use diaphane_core::scene::transfer::Table;
 
-use crate::device::{map_read, Gpu, GpuVoxel, PipelineCache};
+use crate::device::{flag, map_read, Gpu, GpuVoxel, Pipelines};
 use crate::frame::{fit, Sized};
-use crate::params::{Params, PARAMS_BYTES, SLOT_BYTES};
-use crate::raycast::{method_id, region_of};
-use crate::{GpuError, GpuStats, GpuVolume, Result};
+use crate::params::SLOT_BYTES;
+use crate::passes::{common_layout, scoped, Job};
+use crate::raycast::method_id;
+use crate::{GpuStats, GpuVolume, Result};
 
 const SHADER: &str = concat!(include_str!("common.wgsl"), include_str!("slices.wgsl"));
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-struct Variant {
+pub(crate) struct Variant {
     method: u32,
     shade: bool,
     manual: bool,
@@ -38,11 +37,10 @@ struct Variant {
 }
 
 /// The slicer's bind group layout and compiled pipelines.
-pub(crate) struct Pipelines {
-    module: wgpu::ShaderModule,
-    pub layout: wgpu::BindGroupLayout,
-    pipeline_layout: wgpu::PipelineLayout,
-    cache: PipelineCache<Variant, wgpu::RenderPipeline>,
+pub(crate) type SlicePipelines = Pipelines<Variant, wgpu::RenderPipeline>;
+
+pub(crate) fn pipelines(device: &wgpu::Device) -> SlicePipelines {
+    Pipelines::new(device, "slices", SHADER, &common_layout(wgpu::ShaderStages::VERTEX_FRAGMENT))
 }
 
 fn blend(method: u32) -> wgpu::BlendState {
@@ -60,94 +58,46 @@ fn blend(method: u32) -> wgpu::BlendState {
     }
 }
 
-impl Pipelines {
-    pub fn new(device: &wgpu::Device) -> Pipelines {
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+fn pipeline(gpu: &Gpu, v: Variant) -> Arc<wgpu::RenderPipeline> {
+    gpu.slices.get(v, |p| {
+        let vs_constants = [("MANUAL", flag(v.manual)), ("FILTERED_GRADIENT", flag(v.filtered_gradient))];
+        let fs_constants = [
+            ("METHOD", v.method as f64),
+            ("SHADE", flag(v.shade)),
+            ("MANUAL", flag(v.manual)),
+            ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
+        ];
+        let attributes = [wgpu::VertexAttribute { format: wgpu::VertexFormat::Float32x4, offset: 0, shader_location: 0 }];
+        gpu.device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
             label: Some("slices"),
-            source: wgpu::ShaderSource::Wgsl(SHADER.into()),
-        });
-        let vis = wgpu::ShaderStages::VERTEX_FRAGMENT;
-        let entry = |binding: u32, ty: wgpu::BindingType| wgpu::BindGroupLayoutEntry { binding, visibility: vis, ty, count: None };
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("slices"),
-            entries: &[
-                entry(0, wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: true,
-                    min_binding_size: wgpu::BufferSize::new(PARAMS_BYTES as u64),
-                }),
-                entry(1, wgpu::BindingType::Texture {
-                    sample_type: wgpu::TextureSampleType::Float { filterable: true },
-                    view_dimension: wgpu::TextureViewDimension::D3,
-                    multisampled: false,
-                }),
-                entry(2, wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering)),
-                wgpu::BindGroupLayoutEntry {
-                    binding: 3,
-                    visibility: wgpu::ShaderStages::FRAGMENT,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { read_only: true },
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-            ],
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("slices"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        Pipelines { module, layout, pipeline_layout, cache: Default::default() }
-    }
-
-    fn get(&self, device: &wgpu::Device, v: Variant) -> Arc<wgpu::RenderPipeline> {
-        let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
-        cache
-            .entry(v)
-            .or_insert_with(|| {
-                let flag = |b: bool| if b { 1.0 } else { 0.0 };
-                let vs_constants = [("MANUAL", flag(v.manual)), ("FILTERED_GRADIENT", flag(v.filtered_gradient))];
-                let fs_constants = [
-                    ("METHOD", v.method as f64),
-                    ("SHADE", flag(v.shade)),
-                    ("MANUAL", flag(v.manual)),
-                    ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
-                ];
-                let attributes = [wgpu::VertexAttribute { format: wgpu::VertexFormat::Float32x4, offset: 0, shader_location: 0 }];
-                Arc::new(device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-                    label: Some("slices"),
-                    layout: Some(&self.pipeline_layout),
-                    vertex: wgpu::VertexState {
-                        module: &self.module,
-                        entry_point: Some("vs"),
-                        compilation_options: wgpu::PipelineCompilationOptions { constants: &vs_constants, ..Default::default() },
-                        buffers: &[Some(wgpu::VertexBufferLayout {
-                            array_stride: 16,
-                            step_mode: wgpu::VertexStepMode::Vertex,
-                            attributes: &attributes,
-                        })],
-                    },
-                    primitive: wgpu::PrimitiveState::default(),
-                    depth_stencil: None,
-                    multisample: wgpu::MultisampleState::default(),
-                    fragment: Some(wgpu::FragmentState {
-                        module: &self.module,
-                        entry_point: Some("fs"),
-                        compilation_options: wgpu::PipelineCompilationOptions { constants: &fs_constants, ..Default::default() },
-                        targets: &[Some(wgpu::ColorTargetState {
-                            format: v.target,
-                            blend: Some(blend(v.method)),
-                            write_mask: wgpu::ColorWrites::ALL,
-                        })],
-                    }),
-                    multiview_mask: None,
-                    cache: None,
-                }))
-            })
-            .clone()
-    }
+            layout: Some(&p.pipeline_layout),
+            vertex: wgpu::VertexState {
+                module: &p.module,
+                entry_point: Some("vs"),
+                compilation_options: wgpu::PipelineCompilationOptions { constants: &vs_constants, ..Default::default() },
+                buffers: &[Some(wgpu::VertexBufferLayout {
+                    array_stride: 16,
+                    step_mode: wgpu::VertexStepMode::Vertex,
+                    attributes: &attributes,
+                })],
+            },
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: None,
+            multisample: wgpu::MultisampleState::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &p.module,
+                entry_point: Some("fs"),
+                compilation_options: wgpu::PipelineCompilationOptions { constants: &fs_constants, ..Default::default() },
+                targets: &[Some(wgpu::ColorTargetState {
+                    format: v.target,
+                    blend: Some(blend(v.method)),
+                    write_mask: wgpu::ColorWrites::ALL,
+                })],
+            }),
+            multiview_mask: None,
+            cache: None,
+        })
+    })
 }
 
 /// The slicer's buffers, kept from frame to frame like the ray caster's.
@@ -243,23 +193,15 @@ impl GpuVolume {
         params: &RenderParams,
         control: &Control,
     ) -> Result<(PartialImage, GpuStats)> {
-        self.check(cpu)?;
-        let frame = params.camera.frame(params.width, params.height).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        let (frame, mut image) = self.start(cpu, params)?;
         let r = params.rect;
-        let mut image = PartialImage::empty_for(params.width, params.height, r, params.method);
-        self.begin_stats();
         let grid = cpu.grid;
-        let leaves: Vec<_> = self.res.bricks.iter().map(|b| b.leaf.clone()).collect();
         let dt = params.step * grid.min_spacing();
         // the polygons of every brick, front to back
         self.slices.host_vertices.clear();
         let mut passes = Vec::new();
         let mut fragments = 0.0;
-        for bi in kdtree::visibility_order(&leaves, &params.camera, &grid) {
-            let region = region_of(&grid, &self.res.bricks[bi].leaf.owned, params);
-            if region.is_empty() {
-                continue;
-            }
+        for (bi, region) in self.visible_bricks(&grid, params) {
             let start = self.slices.host_vertices.len();
             fragments += cut_planes(&frame, &corners(&grid, &region), dt, &mut self.slices.host_vertices);
             let end = self.slices.host_vertices.len();
@@ -270,30 +212,19 @@ impl GpuVolume {
         if r.area() == 0 || passes.is_empty() {
             return Ok((image, self.end_stats(0)));
         }
-        let oom = gpu.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let validation = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let result = self.slice(gpu, cpu, table, params, &frame, &passes, &mut image, control);
-        let errors = [pollster::block_on(validation.pop()), pollster::block_on(oom.pop())];
-        if let Some(e) = errors.into_iter().flatten().next() {
-            return Err(GpuError::Backend(e.to_string()));
-        }
-        result?;
+        let job = Job { gpu, cpu, table, params, frame, control };
+        scoped(gpu, || self.slice(&job, &passes, &mut image))?;
         self.stats.samples = fragments as u64;
         Ok((image, self.end_stats(passes.len())))
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn slice<T: GpuVoxel>(
         &mut self,
-        gpu: &Gpu,
-        cpu: &Brick<'_, T>,
-        table: &Table,
-        params: &RenderParams,
-        frame: &RayFrame,
+        job: &Job<'_, '_, T>,
         passes: &[(usize, Region, std::ops::Range<u32>)],
         image: &mut PartialImage,
-        control: &Control,
     ) -> Result<()> {
+        let Job { gpu, table, params, .. } = *job;
         use wgpu::BufferUsages as U;
         let r = params.rect;
         let (rw, rh) = (r.width(), r.height());
@@ -342,46 +273,26 @@ impl GpuVolume {
             filtered_gradient: self.filtered_gradient(),
             target: target_format,
         };
-        let pipeline = gpu.slices.get(&gpu.device, variant);
+        let pipeline = pipeline(gpu, variant);
         let clear = match params.method {
             Method::Maximum => wgpu::Color { r: -(f32::MAX as f64), g: 0.0, b: 0.0, a: 0.0 },
             Method::Minimum => wgpu::Color { r: f32::MAX as f64, g: 0.0, b: 0.0, a: 0.0 },
             _ => wgpu::Color::TRANSPARENT,
         };
-        let t_start = Instant::now();
-        let upload_before = self.res.traffic.upload_seconds;
-        let mut in_flight: Option<wgpu::SubmissionIndex> = None;
+        let mut lp = self.start_passes();
         for (n, (bi, region, range)) in passes.iter().enumerate() {
-            if control.cancel.load(Ordering::Relaxed) {
-                gpu.wait()?;
-                return Err(GpuError::Cancelled);
-            }
-            self.res.ensure(gpu, cpu, *bi, table)?;
-            let p = Params::for_pass(params, frame, &cpu.grid, region, &self.res.bricks[*bi], self.res.format, table);
-            gpu.queue.write_buffer(self.frame.uniform(), n as u64 * SLOT_BYTES, p.as_bytes());
+            let bi = *bi;
+            self.begin_pass(job, (n, bi, region), |_| ())?;
             let generation = self.frame.generation;
-            if !matches!(&self.res.get(*bi).slice_bind, Some((g, _)) if *g == generation) {
-                let res = self.res.get(*bi);
+            if !matches!(&self.res.get(bi).slice_bind, Some((g, _)) if *g == generation) {
                 let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: Some("slices"),
                     layout: &gpu.slices.layout,
-                    entries: &[
-                        wgpu::BindGroupEntry {
-                            binding: 0,
-                            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                                buffer: self.frame.uniform(),
-                                offset: 0,
-                                size: wgpu::BufferSize::new(PARAMS_BYTES as u64),
-                            }),
-                        },
-                        wgpu::BindGroupEntry { binding: 1, resource: wgpu::BindingResource::TextureView(&res.view) },
-                        wgpu::BindGroupEntry { binding: 2, resource: wgpu::BindingResource::Sampler(&gpu.sampler) },
-                        wgpu::BindGroupEntry { binding: 3, resource: self.frame.table().as_entire_binding() },
-                    ],
+                    entries: &self.common_entries(gpu, bi),
                 });
-                self.res.get_mut(*bi).slice_bind = Some((generation, bind));
+                self.res.get_mut(bi).slice_bind = Some((generation, bind));
             }
-            let Some((_, bind)) = &self.res.get(*bi).slice_bind else { unreachable!("bind group set above") };
+            let Some((_, bind)) = &self.res.get(bi).slice_bind else { unreachable!("bind group set above") };
             let (_, view, _, _, _) = self.slices.target.as_ref().expect("made above");
             let vbuf = &self.slices.vertices.as_ref().expect("fitted").buffer;
             // queue order: this write lands after the previous pass has drawn
@@ -416,10 +327,7 @@ impl GpuVolume {
                 pass.set_vertex_buffer(0, vbuf.slice(..));
                 pass.draw(0..range.end - range.start, 0..1);
             }
-            let index = gpu.queue.submit([enc.finish()]);
-            if let Some(prev) = in_flight.replace(index) {
-                gpu.wait_for(prev)?;
-            }
+            lp.submit(gpu, enc)?;
         }
         let st = &mut self.slices;
         let (target, _, _, _, _) = st.target.as_ref().expect("made above");
@@ -436,14 +344,7 @@ impl GpuVolume {
         );
         gpu.queue.submit([enc.finish()]);
         gpu.wait()?;
-        let fence = t_start.elapsed().as_secs_f64() - (self.res.traffic.upload_seconds - upload_before);
-        let (secs, how) = match self.frame.pass_nanoseconds(gpu, passes.len())? {
-            Some(ns) if ns > 0.0 => (ns * 1e-9, "timestamp queries"),
-            _ => (fence.max(0.0), "completed fence"),
-        };
-        self.stats.gpu_seconds = secs;
-        self.stats.dispatch_seconds = secs;
-        self.stats.timed_with = how;
+        self.end_passes(gpu, lp, passes.len())?;
         let t_read = Instant::now();
         let st = &mut self.slices;
         let readback = &st.readback.as_ref().expect("fitted").buffer;
