@@ -9,6 +9,7 @@ enumerates them in: discrete GPUs first).
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 from typing import Any
@@ -20,10 +21,16 @@ LOCAL_RANK_VARIABLES = ("MPI_LOCALRANKID", "OMPI_COMM_WORLD_LOCAL_RANK", "PMI_LO
                         "LOCAL_RANK")
 
 
-def adapters() -> list[str]:
-    """The GPU adapters here, in ``--gpu-device`` order (empty without a driver)."""
+@functools.lru_cache(maxsize=1)
+def _adapters() -> tuple[str, ...]:
     from .. import _native
-    return list(_native.gpu_adapters())
+    return tuple(_native.gpu_adapters())
+
+
+def adapters() -> list[str]:
+    """The GPU adapters here, in ``--gpu-device`` order (empty without a driver;
+    enumerated once per process: ~40 ms on lavapipe, too much for every frame)."""
+    return list(_adapters())
 
 
 def local_rank(comm: Any = None) -> int:
