@@ -258,8 +258,10 @@ def test_each_rank_compresses_its_own_piece(vol, mode, n, options):
         assert np.array_equal(assembled(fr), ref.to_uint8(sc.background))
         assert len(fr.pieces) >= n - 1
         enc = {r["rank"]: r.get("encode", 0.0) for r in fr.records}
-        if mode == "sort-first":  # the console only forwards: the workers encoded
-            assert enc[0] == 0.0 and all(enc[w] > 0 for w in range(1, n))
+        if mode == "sort-first":  # the console only forwards: the workers that rendered encoded
+            # (with tiles handed out by demand a worker slowed by the machine may get none)
+            busy = [r["rank"] for r in fr.records if r["rank"] and r.get("share", 0) > 0]
+            assert enc[0] == 0.0 and busy and all(enc[w] > 0 for w in busy)
         else:
             assert all(enc[r] > 0 for r in range(n))
 

@@ -39,6 +39,7 @@ pub(crate) struct Request<'a, 'py> {
     pub gpu_format: Option<&'a str>,
     /// Several channels or labels (the CPU only).
     pub channels: Option<&'a ChannelSpec>,
+    pub gpu_device: Option<usize>,
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -52,6 +53,7 @@ pub(crate) struct Backend {
 pub(crate) static BACKENDS: &[Backend] = &[
     Backend { name: "cpu", render: render_cpu },
     Backend { name: "gpu", render: gpu::render },
+    Backend { name: "gpu-slices", render: gpu::render_slices },
 ];
 
 /// The names of the backends, in table order.
@@ -68,8 +70,8 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None, direction=None, channels=None,
-    opacity_unit=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
+    direction=None, channels=None, opacity_unit=None, gpu_device=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -96,6 +98,7 @@ pub(crate) fn render<'py>(
     direction: Option<[[f64; 3]; 3]>,
     channels: Option<Vec<ChannelArg>>,
     opacity_unit: Option<f64>,
+    gpu_device: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -154,6 +157,7 @@ pub(crate) fn render<'py>(
         gpu_budget,
         gpu_format,
         channels: spec.as_ref(),
+        gpu_device,
     };
     (backend.render)(py, &request)
 }

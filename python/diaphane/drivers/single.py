@@ -15,6 +15,7 @@ import numpy as np
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
 from ..render import finish, render_scene, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from .base import STOP, Driver, Frame, Piece, Source, pull
 from .levels import LevelData
 from .sortfirst import volume_domain
@@ -28,8 +29,8 @@ class SingleDriver(Driver):
     ----------
     comm : a one-rank communicator (other ranks of a run have nothing to do)
     source : a :class:`~diaphane.Volume`, a file source or a series
-    threads, tile, renderer, gpu_budget, progress : backend options of
-        :func:`diaphane.render`
+    threads, tile, renderer, gpu_budget, gpu_device, progress : backend options
+        of :func:`diaphane.render` (``gpu_device="auto"``: by local rank)
     budget, prefetch, read_delay : how a series' steps are read ahead
     memory_budget : bytes of voxels to hold at once: the data is rendered out of
         core, brick by brick through a cache (:mod:`diaphane.render.bricked`),
@@ -40,7 +41,7 @@ class SingleDriver(Driver):
     mode = "single"
 
     def __init__(self, comm, source: Any, *, threads: int | None = None, tile: Sequence[int] | None = None,
-                 renderer: str | None = None, gpu_budget: int | None = None,
+                 renderer: str | None = None, gpu_budget: int | None = None, gpu_device: Any = None,
                  progress: Callable[[int, int], Any] | None = None, budget: int = 1 << 30,
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, memory_budget: int | None = None, brick: int | None = None,
@@ -54,6 +55,7 @@ class SingleDriver(Driver):
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
         self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.data = StepData(source, None, budget=budget, prefetch=prefetch, read_delay=read_delay)
 
     def volume_at(self, t: int) -> Volume:
@@ -91,7 +93,7 @@ class SingleDriver(Driver):
             scene, fid, tag = self.resolve(s), self.next_id(), source.tag(s)
             t0 = time.perf_counter()
             options = dict(threads=self.threads, tile=self.tile, renderer=self.renderer, gpu_budget=self.gpu_budget,
-                           progress=self.progress)
+                           gpu_device=self.gpu_device, progress=self.progress)
             if self.pyramid.ooc is not None or scene.level > 0:
                 read0, t1 = 0.0, t0
                 img = self._render_level(scene, options)

@@ -28,6 +28,7 @@ from ..model.image import Image
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull, whole_stats
 from .console import CONTROL_BYTES, MODES, NOT_ENCODED as _NOT_ENCODED, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT
@@ -67,10 +68,12 @@ class Worker:
 
     def __init__(self, comm, volume_at: Callable[[int], Any], plan: Callable[[list], None], *, slowdown: float = 1.0,
                  threads: int | None = None, tile: Sequence[int] | None = None, die_after: int | None = None,
-                 sleep_per_sample: float | None = None, renderer: str | None = None) -> None:
+                 sleep_per_sample: float | None = None, renderer: str | None = None,
+                 gpu_device: int | None = None) -> None:
         self.comm, self.volume_at, self.plan = comm, volume_at, plan
         self.slowdown, self.threads, self.tile = slowdown, threads, tile
         self.die_after, self.sleep_per_sample, self.renderer = die_after, sleep_per_sample, renderer
+        self.gpu_device = gpu_device
         self.scenes: dict[int, Scene] = {}
         self.tags: dict[int, Any] = {}
         self.encode = None
@@ -126,8 +129,8 @@ class Worker:
         scene = self.scenes[msg["frame"]]
         t1 = time.perf_counter()
         part = render_scene_partial(level_volume(self.volume_at(scene.time_step), scene.level, scene.time_step),
-                                    scene, rect=msg["rect"],
-                                    threads=self.threads, tile=self.tile, renderer=self.renderer)
+                                    scene, rect=msg["rect"], threads=self.threads, tile=self.tile,
+                                    renderer=self.renderer, gpu_device=self.gpu_device)
         secs = time.perf_counter() - t1
         samples = int(part.stats["samples"])
         if self.sleep_per_sample:
@@ -177,7 +180,7 @@ class SortFirstDriver(Driver):
     mode = "sort-first"
 
     def __init__(self, comm, source: Any, *, threads: int | None = None, render_tile: Sequence[int] | None = None,
-                 renderer: str | dict | None = None, slow: dict[int, float] | None = None,
+                 renderer: str | dict | None = None, gpu_device: Any = None, slow: dict[int, float] | None = None,
                  die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, value_range=None, histogram=None, division: str = "strips",
@@ -192,6 +195,7 @@ class SortFirstDriver(Driver):
         if isinstance(renderer, dict):
             renderer = renderer.get(comm.rank, "cpu")
         self.renderer = None if renderer is None else resolve_renderer(renderer)
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.threads, self.render_tile = threads, render_tile
         self.source = source
         works = comm.size > 1 and comm.rank != 0
@@ -202,13 +206,15 @@ class SortFirstDriver(Driver):
         if comm.size == 1:
             from .single import SingleDriver
             self._alone = SingleDriver(comm, self._whole(source), threads=threads, tile=render_tile,
-                                       renderer=renderer, budget=budget, prefetch=prefetch, read_delay=read_delay)
+                                       renderer=renderer, gpu_device=gpu_device, budget=budget, prefetch=prefetch,
+                                       read_delay=read_delay)
             self._alone.mode = self.mode
         self.worker = None
         if comm.rank != 0:
             self.worker = Worker(comm, self._volume_at, self._plan, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads,
                                  tile=render_tile, die_after=(die_after or {}).get(comm.rank),
-                                 sleep_per_sample=sleep_per_sample, renderer=self.renderer)
+                                 sleep_per_sample=sleep_per_sample, renderer=self.renderer,
+                                 gpu_device=self.gpu_device)
 
     @staticmethod
     def _whole(source: Any) -> Any:

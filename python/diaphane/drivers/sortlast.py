@@ -42,6 +42,7 @@ from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
 from ..transport.wire import wire_codec as wire_codec_of
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
 from .levels import LevelData
@@ -130,8 +131,9 @@ class SortLastDriver(Driver):
     mode = "sort-last"
 
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
-                 renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
-                 strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 renderer: str | dict | None = None, gpu_budget: int | None = None, gpu_device: Any = None,
+                 threads: int | None = None, strategy: str = "auto", options: dict | None = None,
+                 in_flight: int = 1, sync: bool = False,
                  balance: str = "dynamic", balance_cost: str = "time", balance_threshold: float = 0.10,
                  slow: dict[int, float] | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
@@ -150,6 +152,7 @@ class SortLastDriver(Driver):
         #: this rank's backend (None: the scene's)
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.gpu_budget, self.threads = gpu_budget, threads
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.strategy, self.options = strategy, dict(options or {})
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
         self.wire_codec = wire_codec_of(wire_codec).name
@@ -395,7 +398,8 @@ class SortLastDriver(Driver):
                                     None if is_identity(self.direction) else self.direction, origin)
             if rect[2] > rect[0] and rect[3] > rect[1]:
                 t0 = time.perf_counter()
-                options = dict(threads=self.threads, renderer=self.renderer, gpu_budget=self.gpu_budget)
+                options = dict(threads=self.threads, renderer=self.renderer, gpu_budget=self.gpu_budget,
+                               gpu_device=self.gpu_device)
                 part = self.pyramid.partial(scene, rect=rect, **options) if leveled else \
                     render_scene_partial(brick, scene, rect=rect, **options)
                 if self.slowdown > 1.0:
@@ -561,7 +565,7 @@ class SortLastRenderer(SortLastDriver):
 def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
                      height: int, **kwargs: Any) -> Image | None:
     """One sort-last frame (see :class:`SortLastDriver`); the image on the display rank."""
-    keys = ("split", "weights", "renderer", "gpu_budget")
+    keys = ("split", "weights", "renderer", "gpu_budget", "gpu_device")
     opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
     t = kwargs.pop("t", 0)
     with SortLastRenderer(comm, source, t=t, **opts) as r:

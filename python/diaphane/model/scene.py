@@ -33,8 +33,9 @@ from .transfer import TransferFunction
 FORMAT_VERSION = 1
 
 #: backends a scene may ask for (``auto``: a GPU adapter when one exists;
-#: ``projection``: cell projection, what meshes always use)
-RENDERERS = ("cpu", "gpu", "projection", "auto")
+#: ``gpu-slices``: view-aligned texture slicing; ``projection``: cell projection,
+#: what meshes always use)
+RENDERERS = ("cpu", "gpu", "gpu-slices", "projection", "auto")
 
 #: largest image, in pixels
 MAX_PIXELS = 1 << 28

@@ -22,6 +22,7 @@ from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
 from .backends import BACKENDS, resolve_renderer
+from .gpu_device import resolve_gpu_device
 
 #: Task shapes of the renderer: "auto" (the default: long thin tiles along the
 #: screen direction that is nearest in memory), square tiles; scanlines and
@@ -81,7 +82,8 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
 
 def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, threads: int | None = None,
              progress: Callable[[int, int], Any] | None = None, tile: Sequence[int] | None = None,
-             skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
+             skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None,
+             gpu_device: Any = None) -> Partial:
     """A ray-casting row of the backend table: the binding renders ``target``'s
     owned region with the ``backend`` it names."""
     if not isinstance(target, (Volume, Brick)):
@@ -105,7 +107,8 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
                          direction=None if is_identity(target.direction) else target.direction,
-                         opacity_unit=getattr(target, "opacity_unit", None))
+                         opacity_unit=getattr(target, "opacity_unit", None),
+                         gpu_device=resolve_gpu_device(gpu_device))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -217,8 +220,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None,
-           scene: Scene | None = None, level: int = 0, memory_budget: int | None = None) -> Image:
+           gpu_budget: int | None = None, gpu_format: str | None = None, gpu_device: Any = None,
+           unit_distance: Any = None, scene: Scene | None = None, level: int = 0,
+           memory_budget: int | None = None) -> Image:
     """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
@@ -254,9 +258,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
-    renderer : ``"cpu"``, ``"gpu"``, ``"projection"`` or ``"auto"``
+    renderer : ``"cpu"``, ``"gpu"``, ``"gpu-slices"``, ``"projection"`` or ``"auto"``
         The backend (``auto``: a GPU adapter when one exists).  The GPU renders
         the same image within the tolerance stated in ``docs/gpu.md``;
+        ``gpu-slices`` is view-aligned texture slicing, for comparison;
         ``projection`` renders the voxel cells by cell projection
         (``docs/meshes.md``); meshes always render by cell projection.
     unit_distance : float, optional
@@ -267,6 +272,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         bricks that are uploaded, rendered and evicted as needed.
     gpu_format : str, optional
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    gpu_device : int or ``"auto"``, optional
+        The GPU adapter (``auto``: by the process's local rank; see
+        :mod:`diaphane.render.gpu_device`).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
     level : int
@@ -304,4 +312,4 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
                           renderer=None if renderer == "cpu" else renderer) as driver:
             return driver.frame(scene)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
-                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, gpu_device=gpu_device)

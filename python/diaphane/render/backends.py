@@ -59,6 +59,8 @@ BACKENDS: dict[str, Backend] = {b.name: b for b in (
             _ray_cast("cpu"), "cpu"),
     Backend("gpu", "wgpu compute shaders (Vulkan, Metal, DX12; Mesa's lavapipe without a GPU), bricked "
             "within a memory budget", _gpu_reason, _ray_cast("gpu"), "gpu"),
+    Backend("gpu-slices", "view-aligned texture slicing in a wgpu render pipeline, on the same bricks "
+            "(for comparison with GPU ray casting: docs/gpu.md)", _gpu_reason, _ray_cast("gpu-slices"), "gpu-slices"),
     Backend("projection", "cell projection in visibility order (meshes; a volume's voxel cells as tetrahedra)",
             lambda: None, _projection, None, meshes=True),
 )}
@@ -68,12 +70,12 @@ AUTO_ORDER = ("gpu", "cpu")
 RENDERERS = tuple(BACKENDS) + ("auto",)
 
 
-def gpu_info() -> dict | None:
-    """The GPU adapter's description, or None when there is none (the reason is in
-    :func:`gpu_unavailable_reason`)."""
+def gpu_info(device: int | None = None) -> dict | None:
+    """GPU adapter ``device``'s description (default: the first), or None when
+    there is none (the reason is in :func:`gpu_unavailable_reason`)."""
     from .. import _native
     try:
-        return _native.gpu_info()
+        return _native.gpu_info(device)
     except GpuUnavailable:
         return None
 
@@ -83,10 +85,10 @@ def gpu_unavailable_reason() -> str | None:
 
 
 def resolve_renderer(name: str, target: Any = None) -> str:
-    """A backend name from ``cpu``, ``gpu``, ``projection`` or ``auto`` (the first
-    available of :data:`AUTO_ORDER`); a named backend that cannot run here is an
-    error saying why.  Meshes render by cell projection (``cpu`` and ``auto``
-    mean it for them)."""
+    """A backend name from ``cpu``, ``gpu``, ``gpu-slices``, ``projection`` or ``auto``
+    (the first available of :data:`AUTO_ORDER`); a named backend that cannot run
+    here is an error saying why.  Meshes render by cell projection (``cpu`` and
+    ``auto`` mean it for them)."""
     key = str(name).strip().lower()
     if key not in RENDERERS:
         raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {name!r}")

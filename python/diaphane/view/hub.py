@@ -59,7 +59,11 @@ class TokenBucket:
         if not rate > 0:
             raise SceneError(f"link rate must be positive, got {rate}")
         self.rate = float(rate)
-        self.burst = float(burst if burst is not None else max(16384.0, self.rate * 0.01))
+        # a small burst (about one packet): a frame larger than the burst takes its
+        # bytes / rate, so the link meter measures the rate on moving frames of a few
+        # kilobytes too (with a burst above their size it would see them pass unthrottled
+        # and adaptive quality would trust a link many times faster than it is)
+        self.burst = float(burst if burst is not None else max(1500.0, self.rate * 0.002))
         self.tokens = self.burst
         self.t = time.monotonic()
 
