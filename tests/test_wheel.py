@@ -181,7 +181,7 @@ def test_each_extra_installs_on_its_own(tmp_path, wheel, extra):
     venv = make_venv(tmp_path / "venv", wheel, extra)
     report = json.loads(sh([venv / "bin" / "diaphane", "doctor", "--json"], env=bare_env(venv), cwd=tmp_path))
     got = {c["name"].strip("[]"): c["ok"] for c in report["Extras"]}
-    want = {e: extra in (e, "all") for e in EXTRAS}
+    want = {e: extra in (e, "all") for e in EXTRAS} | {e: False for e in SOURCE_EXTRAS}  # [sim]: not in [all]
     assert got == want, report["Extras"]
     mpi = {c["name"]: c for c in report["MPI"]}
     if extra in ("mpi", "all"):
