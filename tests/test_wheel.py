@@ -21,7 +21,7 @@ import zipfile
 import pytest
 
 import diaphane
-from diaphane._optional import EXTRAS, INCLUDES, PACKAGES
+from diaphane._optional import EXTRAS, INCLUDES, PACKAGES, SOURCE_EXTRAS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CARGO = shutil.which("cargo") or shutil.which(os.path.expanduser("~/.cargo/bin/cargo"))
@@ -112,7 +112,7 @@ def test_wheel_metadata_extras_match_the_table(wheel):
     with zipfile.ZipFile(wheel) as z:
         meta = z.read(f"diaphane-{diaphane.__version__}.dist-info/METADATA").decode()
     provides = set(re.findall(r"^Provides-Extra: (\S+)$", meta, re.M))
-    assert set(EXTRAS) | {"all"} <= provides
+    assert set(EXTRAS) | set(SOURCE_EXTRAS) | {"all"} <= provides
     reqs = re.findall(r"^Requires-Dist: (.+)$", meta, re.M)
 
     def of(extra):
@@ -121,7 +121,7 @@ def test_wheel_metadata_extras_match_the_table(wheel):
         assert entry.package in of(entry.extra), entry
     assert "mpich" in of("mpi")
     assert of("all") == {"diaphane"}
-    # [all] is exactly the extras of the table: one that builds from source (a future [sim]) stays out
+    # [all] is exactly the extras of the table: one that builds from source ([sim]) stays out
     (self_ref,) = [r for r in reqs if "extra == 'all'" in r]
     assert set(re.search(r"\[(.*?)\]", self_ref).group(1).split(",")) == set(EXTRAS)
     for extra, inner in INCLUDES.items():  # an extra that brings another one names it
@@ -184,7 +184,7 @@ def test_each_extra_installs_on_its_own(tmp_path, wheel, extra):
     venv = make_venv(tmp_path / "venv", wheel, extra)
     report = json.loads(sh([venv / "bin" / "diaphane", "doctor", "--json"], env=bare_env(venv), cwd=tmp_path))
     got = {c["name"].strip("[]"): c["ok"] for c in report["Extras"]}
-    want = {e: extra in (e, "all") or e in INCLUDES.get(extra, ()) for e in EXTRAS}
+    want = {e: extra in (e, "all") or e in INCLUDES.get(extra, ()) for e in EXTRAS} | {e: False for e in SOURCE_EXTRAS}  # [sim]: not in [all]
     assert got == want, report["Extras"]
     mpi = {c["name"]: c for c in report["MPI"]}
     if extra in ("mpi", "all"):

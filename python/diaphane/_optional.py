@@ -48,6 +48,7 @@ class Optional:
 #: every optional import of the package, by import name
 PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("h5py", "h5py", "io", "reading HDF5 files"),
+    Optional("hdf5plugin", "hdf5plugin", "io", "reading zstd and blosc chunks of HDF5 files"),
     Optional("zarr", "zarr", "io", "reading Zarr stores"),
     Optional("nibabel", "nibabel", "io", "reading NIfTI files"),
     Optional("nrrd", "pynrrd", "io", "reading NRRD files"),
@@ -61,19 +62,29 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("mpi4py", "mpi4py", "mpi", "running under mpiexec"),
     Optional("aiohttp", "aiohttp", "serve", "serving the browser viewer"),
     Optional("simplejpeg", "simplejpeg", "serve", "sending JPEG frames to the viewer"),
+    Optional("lz4", "lz4", "serve", "lz4 compression of frames and compositing messages"),
+    Optional("zstandard", "zstandard", "serve", "zstd compression of frames and compositing messages"),
     Optional("imageio_ffmpeg", "imageio-ffmpeg", "video", "writing video files"),
     Optional("ipykernel", "ipykernel", "jupyter", "running diaphane.Viewer in a notebook kernel"),
+    Optional("simgrid", "simgrid", "sim", "simulating the drivers on a cluster (diaphane simulate)"),
 )}
 
 #: what each extra is for (README and ``diaphane doctor`` say the same); ``all`` is
-#: every extra here.  A future ``sim`` extra (simgrid, built from source) stays out of ``all``.
+#: every extra here.  The ``sim`` extra (simgrid, built from source for many minutes) is
+#: in :data:`SOURCE_EXTRAS` instead and stays out of ``all``.
 EXTRAS: dict[str, str] = {
     "io": "readers for HDF5, Zarr and OME-Zarr, NIfTI, NRRD, DICOM, TIFF, MRC and NetCDF",
     "itk": "the MetaImage (.mha, .mhd) reader, through SimpleITK",
     "mpi": "mpi4py and the MPICH wheel, which puts mpiexec next to the interpreter",
-    "serve": "the browser viewer's server (aiohttp) and its JPEG encoder (simplejpeg)",
+    "serve": "the browser viewer's server and relay (aiohttp), its JPEG encoder (simplejpeg) and the lz4 and "
+             "zstd compressors (lz4, zstandard)",
     "video": "animate to .mp4 and other video files (imageio-ffmpeg, which ships ffmpeg)",
     "jupyter": "diaphane.Viewer in a notebook cell: the serve extra and a notebook kernel (ipykernel)",
+}
+
+#: extras whose packages build from source (not in ``all``)
+SOURCE_EXTRAS: dict[str, str] = {
+    "sim": "the cluster simulator (diaphane simulate) through SimGrid, which builds from source",
 }
 
 

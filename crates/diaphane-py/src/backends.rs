@@ -39,6 +39,7 @@ pub(crate) struct Request<'a, 'py> {
     pub gpu_format: Option<&'a str>,
     /// Several channels or labels (the CPU only).
     pub channels: Option<&'a ChannelSpec>,
+    pub gpu_device: Option<usize>,
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -52,6 +53,7 @@ pub(crate) struct Backend {
 pub(crate) static BACKENDS: &[Backend] = &[
     Backend { name: "cpu", render: render_cpu },
     Backend { name: "gpu", render: gpu::render },
+    Backend { name: "gpu-slices", render: gpu::render_slices },
 ];
 
 /// The names of the backends, in table order.
@@ -68,7 +70,8 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, clip_planes=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None, direction=None, channels=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
+    direction=None, channels=None, opacity_unit=None, gpu_device=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -95,6 +98,8 @@ pub(crate) fn render<'py>(
     gpu_format: Option<&str>,
     direction: Option<[[f64; 3]; 3]>,
     channels: Option<Vec<ChannelArg>>,
+    opacity_unit: Option<f64>,
+    gpu_device: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -104,7 +109,14 @@ pub(crate) fn render<'py>(
     if !(step > 0.0 && step.is_finite()) {
         return Err(SceneError::new_err(format!("step must be a positive number of voxel spacings, got {step}")));
     }
-    let table = table_of(&tf, table_size, step)?;
+    // opacity is given per `opacity_unit` world units (a pyramid level keeps level 0's
+    // min(spacing), DESIGN §6); by default per min(spacing) of this grid, i.e. per `step`
+    let ratio = match opacity_unit {
+        None => step,
+        Some(u) if u > 0.0 && u.is_finite() => step * volume.grid.min_spacing() / u,
+        Some(u) => return Err(SceneError::new_err(format!("opacity_unit must be a positive length, got {u}"))),
+    };
+    let table = table_of(&tf, table_size, ratio)?;
     let mut params = RenderParams::new(cam, width, height);
     params.rect = rect.map(rect_of).unwrap_or(Rect::new(0, 0, width, height));
     params.step = step;
@@ -134,7 +146,7 @@ pub(crate) fn render<'py>(
                 list.len()
             )))
         }
-        Some(list) => Some(ChannelSpec::new(py, list, table_size, step, params.shading)?),
+        Some(list) => Some(ChannelSpec::new(py, list, table_size, ratio, params.shading)?),
         None => None,
     };
     let request = Request {
@@ -147,6 +159,7 @@ pub(crate) fn render<'py>(
         gpu_budget,
         gpu_format,
         channels: spec.as_ref(),
+        gpu_device,
     };
     (backend.render)(py, &request)
 }

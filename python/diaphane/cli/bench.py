@@ -95,6 +95,26 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_transport(args: argparse.Namespace) -> int:
+    from .. import bench_transport as bt
+    from ..transport import world
+    comm = world()
+    if comm.size > 1:  # under mpiexec: the compositing part, on these ranks
+        from .. import datasets
+        from ..io import open_volume
+        vol = open_volume(args.input) if args.input else datasets.demo("ct-phantom", 96 if args.quick else 160)
+        res = {"machine": bt.machine(), "quick": args.quick, "composite": bt.composite_rows(
+            vol, (256, 256) if args.quick else (512, 512), 4 if args.quick else 10), "codecs": []}
+        if comm.rank != 0:
+            return 0
+    else:
+        res = bt.run(args.input, quick=args.quick)
+    print(bt.markdown(res), end="")
+    if args.json:
+        write_json(args.json, dict(res, kind="transport"))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """Every bench writes the frames' telemetry when --telemetry is given (one
     writer, on the display rank of the run, shared by the in-process ranks)."""
@@ -111,6 +131,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.transport:
+        return _bench_transport(args)
+    if args.calibrate:
+        from ..simulate.calibrate import calibrate, describe
+        from ..simulate.model import save
+        costs, measured = calibrate(args.reps)
+        print(describe(costs, measured))
+        print(f"wrote {save(costs, args.json, measured)}")
+        return 0
     if args.mesh:
         from ..mesh import open_mesh
         from ..mesh.bench import print_mesh_bench, run_mesh_bench

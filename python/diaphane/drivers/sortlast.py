@@ -42,7 +42,10 @@ from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
+from ..render.gpu_device import resolve_gpu_device
+from ..transport.wire import wire_codec as wire_codec_of
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .levels import LevelData
 from .rebalance import Balancing, check_balance, move_brick
 from .steps import StepData
 
@@ -115,19 +118,29 @@ class SortLastDriver(Driver):
         rank's render take ``factor`` times as long (it sleeps the difference)
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
+    wire_codec : how partial images travel while compositing
+        (:data:`~diaphane.transport.wire.WIRE_CODECS`: none, lz4, zstd, f16, ...)
     t : the first time step (a one-step file is read when the driver opens)
+    memory_budget : bytes of voxels this rank holds at once: its brick is
+        rendered out of core, in smaller bricks through a cache
+        (:mod:`diaphane.render.bricked`), instead of being read whole (the kd
+        planes then stay where they are: dynamic balancing moves whole bricks)
+    brick_size : side of those bricks in voxels (default: from the chunks and the budget)
     """
 
     mode = "sort-last"
 
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
-                 renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
-                 strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 renderer: str | dict | None = None, gpu_budget: int | None = None, gpu_device: Any = None,
+                 threads: int | None = None, strategy: str = "auto", options: dict | None = None,
+                 in_flight: int = 1, sync: bool = False,
                  balance: str = "dynamic", balance_cost: str = "time", balance_threshold: float = 0.10,
                  slow: dict[int, float] | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  t: int = 0, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None) -> None:
+                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None,
+                 wire_codec: str | None = None, memory_budget: int | None = None,
+                 brick_size: int | None = None) -> None:
         if not isinstance(source, Volume) and not hasattr(source, "read_brick"):
             raise SceneError(f"sort-last splits a voxel grid into bricks; {type(source).__name__} data renders "
                              "in one process or sort-first")
@@ -139,15 +152,18 @@ class SortLastDriver(Driver):
         #: this rank's backend (None: the scene's)
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.gpu_budget, self.threads = gpu_budget, threads
+        self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.strategy, self.options = strategy, dict(options or {})
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
+        self.wire_codec = wire_codec_of(wire_codec).name
         self.weights = None if weights is None else list(weights)
         self.comm = comm
         self.tree = self._tree(self.weights)
         self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
+        self._memory_budget, self._brick_size = memory_budget, brick_size
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if self.pyramid.ooc is None and not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             self._brick_at(t)  # read it now, as a rank's run starts
         n_steps = 1 if isinstance(source, Volume) else int(getattr(source, "n_steps", 1))
         if value_range is None:
@@ -167,7 +183,7 @@ class SortLastDriver(Driver):
         if self.balance == "dynamic" and split != "kd":
             raise SceneError("dynamic balancing moves kd-tree planes: use split='kd' or balance='static'")
         self.balancing = Balancing(self, balance_cost, balance_threshold) \
-            if self.balance == "dynamic" and comm.size > 1 else None
+            if self.balance == "dynamic" and comm.size > 1 and self.pyramid.ooc is None else None
 
     # -- the decomposition and the data ------------------------------------------------
     def _tree(self, weights) -> KdTree:
@@ -183,7 +199,14 @@ class SortLastDriver(Driver):
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True)
         self._brick: Brick | None = None
-        self.data = None if isinstance(self.source, Volume) else StepData(
+        old = getattr(self, "pyramid", None)
+        if old is not None:
+            old.close()
+        #: every level of the data, split for the ranks (out of core with a memory budget)
+        self.pyramid = LevelData(self.source, n=self.comm.size, rank=self.comm.rank, split=self.split,
+                                 weights=self.weights, memory_budget=self._memory_budget, brick=self._brick_size,
+                                 trees={0: self.tree})
+        self.data = None if isinstance(self.source, Volume) or self.pyramid.ooc is not None else StepData(
             self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
 
     def _brick_at(self, t: int) -> Brick:
@@ -206,7 +229,10 @@ class SortLastDriver(Driver):
                 and hasattr(self.source, "value_range"):
             vr = self.source.value_range() if self.comm.rank == 0 else None
             return tuple(self.comm.bcast(vr, 0))
-        lo, hi, _ = self._brick_at(t).native().value_range()
+        if self.pyramid.ooc is not None:
+            lo, hi = self.pyramid.value_range(t)
+        else:
+            lo, hi, _ = self._brick_at(t).native().value_range()
         ranges = self.comm.allgather((lo, hi))
         los = [a for a, _ in ranges if math.isfinite(a)]
         his = [b for _, b in ranges if math.isfinite(b)]
@@ -221,7 +247,13 @@ class SortLastDriver(Driver):
                 and hasattr(self.source, "histogram"):
             h = self.source.histogram(HIST_BINS, value_range) if self.comm.rank == 0 else None
             return np.asarray(self.comm.bcast(h, 0))
-        return np.sum(self.comm.allgather(self._owned_histogram(HIST_BINS, value_range, self._brick_at(t))), axis=0)
+        if self.pyramid.ooc is not None:
+            lo, hi = value_range
+            own = self.pyramid.histogram(lo, hi if hi > lo else lo + 1.0, HIST_BINS, t) \
+                if math.isfinite(lo) and math.isfinite(hi) else np.zeros(HIST_BINS, np.int64)
+        else:
+            own = self._owned_histogram(HIST_BINS, value_range, self._brick_at(t))
+        return np.sum(self.comm.allgather(np.asarray(own, np.int64)), axis=0)
 
     def _owned_histogram(self, bins: int, value_range, brick: Brick) -> np.ndarray:
         """Counts of the finite voxels this rank owns (not its ghosts) over ``value_range``."""
@@ -249,7 +281,12 @@ class SortLastDriver(Driver):
 
     def histogram(self, bins: int):
         """The whole volume's histogram: every rank counts the voxels it owns."""
-        counts = self._owned_histogram(bins, self.domain.value_range, self.brick)
+        lo, hi = self.domain.value_range
+        if self.pyramid.ooc is not None:
+            counts = self.pyramid.histogram(lo, hi if hi > lo else lo + 1.0, bins) if math.isfinite(lo) \
+                else np.zeros(bins, np.int64)
+        else:
+            counts = self._owned_histogram(bins, self.domain.value_range, self.brick)
         total = np.sum(self.comm.allgather(counts), axis=0)
         return total if self.comm.rank == self.root else None
 
@@ -304,7 +341,8 @@ class SortLastDriver(Driver):
                     self.data.plan([s.time_step] + ahead)
                 s = self.resolve(s)
                 fid = self.next_id()
-                note = self.balancing.before(s, fid) if self.balancing is not None else {}
+                # the planes follow the cost of level 0; a coarser level keeps its own split
+                note = self.balancing.before(s, fid) if self.balancing is not None and not s.level else {}
                 nxt = self._submit(s, tag, fid, note)
             if pending is not None:
                 self._finish(pending, deliver, encode)
@@ -319,7 +357,8 @@ class SortLastDriver(Driver):
 
     def agree(self, scene: Scene | None, extra: dict | None = None) -> None:
         strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
-        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
+        super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options,
+                              "wire_codec": self.wire_codec})
 
     def _submit(self, scene: Scene, tag: Any, fid: int, note: dict) -> _Rendered:
         if self.in_flight > 1:
@@ -339,17 +378,30 @@ class SortLastDriver(Driver):
     def _render(self, scene: Scene) -> tuple[Partial, Timeline, float]:
         tl = Timeline()
         self.read_seconds = self.read_wait = 0.0
+        leveled = self.pyramid.ooc is not None or scene.level > 0
         with tl.stage("read"):
-            brick = self._brick_at(scene.time_step)
+            if leveled:
+                self.pyramid.levels.check(scene.level)
+                self.pyramid.drop(scene.time_step)
+                brick = self.pyramid.brick(scene.level, scene.time_step) if self.pyramid.ooc is None else None
+            else:
+                brick = self._brick_at(scene.time_step)
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):
-            lo, hi = brick.bounds
+            if brick is not None:
+                lo, hi = brick.bounds
+                origin = brick.origin
+            else:
+                lo, hi = self._level_bounds(scene.level)
+                origin = self.pyramid.origin(scene.level)
             rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi,
-                                    None if is_identity(brick.direction) else brick.direction, self.origin)
+                                    None if is_identity(self.direction) else self.direction, origin)
             if rect[2] > rect[0] and rect[3] > rect[1]:
                 t0 = time.perf_counter()
-                part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
-                                            gpu_budget=self.gpu_budget)
+                options = dict(threads=self.threads, renderer=self.renderer, gpu_budget=self.gpu_budget,
+                               gpu_device=self.gpu_device)
+                part = self.pyramid.partial(scene, rect=rect, **options) if leveled else \
+                    render_scene_partial(brick, scene, rect=rect, **options)
                 if self.slowdown > 1.0:
                     time.sleep((self.slowdown - 1.0) * (time.perf_counter() - t0))
             else:
@@ -370,7 +422,9 @@ class SortLastDriver(Driver):
         size = scene.size
         with tl.stage("composite"):
             rects = [g if g is not None else (0, 0, 0, 0) for g in comm.allgather(part.bbox)]
-            order = self.tree.visibility_order(scene.camera, self.origin, self.direction)
+            # level 0 is split by the driver's own tree (the one dynamic balancing moves)
+            tree = self.tree if not scene.level else self.pyramid.tree(scene.level)
+            order = tree.visibility_order(scene.camera, self.pyramid.origin(scene.level), self.direction)
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, root=self.root, **self.options)
@@ -379,12 +433,12 @@ class SortLastDriver(Driver):
                 # of the final image is a band it can compress alone (JPEG MCUs never straddle)
                 strat = resolve("direct-send", comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, align=16, full=True)
-            piece = execute(comm, plan, part, self.scratch)
+            piece = execute(comm, plan, part, self.scratch, self.wire_codec)
         cc = comm.counters.snapshot()
         image, pieces, enc_s = None, None, 0.0
         if encode is None:
             with tl.stage("gather"):
-                final = gather(comm, plan, piece, scene.method, self.root, self.scratch)
+                final = gather(comm, plan, piece, scene.method, self.root, self.scratch, self.wire_codec)
             if comm.rank == self.root:
                 with tl.stage("finish"):
                     image = finish(final, scene.transfer_function)
@@ -402,7 +456,7 @@ class SortLastDriver(Driver):
         c1 = comm.counters.snapshot()
         record = {
             "frame": r.id, "mode": self.mode, "rank": comm.rank, "ranks": comm.size, "time_step": scene.time_step,
-            "strategy": strat.name, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
+            "strategy": strat.name, "wire_codec": self.wire_codec, "read": r.read[0], "read_wait": r.read[1], "render": tl.seconds("render"),
             "composite": tl.seconds("composite"), "sync": tl.seconds("wait"), "gather": tl.seconds("gather"),
             "encode": enc_s, "wait": c1["wait_seconds"] - c0["wait_seconds"], "total": time.perf_counter() - tl.t0,
             "bytes_sent": c1["bytes_sent"] - c0["bytes_sent"], "bytes_recv": c1["bytes_recv"] - c0["bytes_recv"],
@@ -456,12 +510,25 @@ class SortLastDriver(Driver):
             out.append(Piece(tuple(pr), pdata, secs))
         return out
 
+    def _level_bounds(self, k: int):
+        """World box of this rank's owned region of level ``k``."""
+        d = self.pyramid.data(k)
+        owned = self.pyramid.owned(k)
+        lo = tuple(o + b[0] * s for o, b, s in zip(d.origin, owned, d.spacing))
+        hi = tuple(o + min(b[1], n - 1) * s for o, b, s, n in zip(d.origin, owned, d.spacing, d.dims))
+        return lo, hi
+
+    @property
+    def level_count(self) -> int:
+        return self.pyramid.count
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
         if self.data is not None:
             self.data.close()
+        self.pyramid.close()
         super().close()
 
     # -- the keyword form (one frame) ------------------------------------------------------
@@ -498,7 +565,7 @@ class SortLastRenderer(SortLastDriver):
 def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
                      height: int, **kwargs: Any) -> Image | None:
     """One sort-last frame (see :class:`SortLastDriver`); the image on the display rank."""
-    keys = ("split", "weights", "renderer", "gpu_budget")
+    keys = ("split", "weights", "renderer", "gpu_budget", "gpu_device")
     opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
     t = kwargs.pop("t", 0)
     with SortLastRenderer(comm, source, t=t, **opts) as r:

@@ -23,6 +23,7 @@ from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
 from .backends import BACKENDS, resolve_renderer
+from .gpu_device import resolve_gpu_device
 
 #: Task shapes of the renderer: "auto" (the default: long thin tiles along the
 #: screen direction that is nearest in memory), square tiles; scanlines and
@@ -82,7 +83,8 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
 
 def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, threads: int | None = None,
              progress: Callable[[int, int], Any] | None = None, tile: Sequence[int] | None = None,
-             skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
+             skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None,
+             gpu_device: Any = None) -> Partial:
     """A ray-casting row of the backend table: the binding renders ``target``'s
     owned region with the ``backend`` it names."""
     if not isinstance(target, (Volume, Brick)):
@@ -106,7 +108,9 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
-                         direction=None if is_identity(target.direction) else target.direction)
+                         direction=None if is_identity(target.direction) else target.direction,
+                         opacity_unit=getattr(target, "opacity_unit", None),
+                         gpu_device=resolve_gpu_device(gpu_device))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats["renderer"] = backend
     if "gpu" in out:
@@ -132,10 +136,17 @@ def finish(partial: Partial, tf: TransferFunction) -> Image:
 
 def render_scene(volume: Any, scene: Scene, **options: Any) -> Image:
     """Render a whole volume (or a mesh) with ``scene`` (its defaults filled in
-    from the data); ``options`` are the backend options of :func:`render_scene_partial`."""
+    from the data) at the scene's level of the volume's pyramid; ``options`` are
+    the backend options of :func:`render_scene_partial`."""
     from ..mesh import Mesh
     if not isinstance(volume, (Volume, Mesh)):
         raise SceneError(f"volume must be a diaphane.Volume or Mesh, got {type(volume).__name__}")
+    if scene.level:
+        if not isinstance(volume, Volume) or isinstance(volume, (MultiChannel, Labels)):
+            raise SceneError(f"level={scene.level}: pyramid levels are for scalar volumes, "
+                             f"not a {type(volume).__name__}")
+        from ..io.pyramid import level_volume
+        volume = level_volume(volume, scene.level, scene.time_step)
     if isinstance(volume, MultiChannel):
         tf = scene.transfer_function
         tf = ChannelTransfer.default_for(volume) if tf is None else \
@@ -212,8 +223,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", clip_planes: Any = None, rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None,
-           scene: Scene | None = None) -> Image:
+           gpu_budget: int | None = None, gpu_format: str | None = None, gpu_device: Any = None,
+           unit_distance: Any = None, scene: Scene | None = None, level: int = 0,
+           memory_budget: int | None = None) -> Image:
     """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
@@ -252,9 +264,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
-    renderer : ``"cpu"``, ``"gpu"``, ``"projection"`` or ``"auto"``
+    renderer : ``"cpu"``, ``"gpu"``, ``"gpu-slices"``, ``"projection"`` or ``"auto"``
         The backend (``auto``: a GPU adapter when one exists).  The GPU renders
         the same image within the tolerance stated in ``docs/gpu.md``;
+        ``gpu-slices`` is view-aligned texture slicing, for comparison;
         ``projection`` renders the voxel cells by cell projection
         (``docs/meshes.md``); meshes always render by cell projection.
     unit_distance : float, optional
@@ -265,8 +278,19 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         bricks that are uploaded, rendered and evicted as needed.
     gpu_format : str, optional
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    gpu_device : int or ``"auto"``, optional
+        The GPU adapter (``auto``: by the process's local rank; see
+        :mod:`diaphane.render.gpu_device`).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
+    level : int
+        Level of the data's pyramid to sample (0: full resolution; an OME-Zarr
+        store's levels, or levels computed from an in-memory volume).
+    memory_budget : int, optional
+        Bytes of voxels to hold at once: render out of core, brick by brick from
+        the volume's chunked source (``volume`` may then be a source, e.g.
+        ``open_source("big.zarr")``); early termination is per brick, so with
+        it off the image is the in-core image.
 
     Returns
     -------
@@ -283,6 +307,15 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space,
-                          clip_planes=clip_planes, renderer=renderer, unit_distance=unit_distance)
+                          clip_planes=clip_planes, renderer=renderer, unit_distance=unit_distance, level=level)
+    elif level:
+        scene = scene.replace(level=level)
+    if memory_budget is not None:
+        from ..drivers.single import SingleDriver
+        from ..transport import SelfComm
+        data = volume.source if isinstance(volume, Volume) and volume.source is not None else volume
+        with SingleDriver(SelfComm(), data, memory_budget=int(memory_budget), threads=threads,
+                          renderer=None if renderer == "cpu" else renderer) as driver:
+            return driver.frame(scene)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
-                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, gpu_device=gpu_device)

@@ -30,12 +30,13 @@ const app = {
 };
 const panel = new Panel(app);
 
+// The server (or a relay) may go away and come back: reconnect without a reload.
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
   ws.binaryType = "arraybuffer";
   ws.onopen = () => { $("connection").textContent = "connected"; };
-  ws.onclose = () => { $("connection").textContent = "disconnected — reload to reconnect"; };
+  ws.onclose = () => { $("connection").textContent = "disconnected — reconnecting…"; setTimeout(connect, 2000); };
   ws.onmessage = (ev) => (typeof ev.data === "string" ? onText(JSON.parse(ev.data)) : onFrame(ev.data));
 }
 
@@ -53,15 +54,23 @@ function showMessage(text, kind) {
   clearTimeout(showMessage.t); showMessage.t = setTimeout(() => { m.hidden = true; }, 4000);
 }
 
+// A relay sends "waiting" until a job attaches, "info" again when one (re)attaches,
+// and statuses with `job` when the job leaves or comes back.
 function onText(msg) {
   if (msg.type === "info") {
     app.info = msg; app.state = structuredClone(msg.state); app.home = structuredClone(msg.state.camera);
     panel.setup(); sentSize = null; sendSize(); decorate();
     $("stat-step-row").hidden = !(msg.n_steps > 1);
-  } else if (msg.type === "state") { app.state = { ...app.state, ...msg.state }; panel.apply(app.state); decorate(); }
+    $("connection").textContent = "connected";
+  } else if (msg.type === "waiting") $("connection").textContent = msg.message;
+  else if (msg.type === "state") { app.state = { ...app.state, ...msg.state }; panel.apply(app.state); decorate(); }
   else if (msg.type === "export") panel.exported(msg);
   else if (msg.type === "error") showMessage(msg.message);
-  else if (msg.type === "status") showMessage(msg.message, "info");
+  else if (msg.type === "status") {
+    showMessage(msg.message, "info");
+    if (msg.job === false) $("connection").textContent = msg.message;
+    else if (msg.job === true) $("connection").textContent = "connected";
+  }
 }
 
 // -- the view's size ----------------------------------------------------------------
@@ -107,7 +116,8 @@ async function onFrame(buffer) {
   $("stat-render").textContent = f.renderMs.toFixed(1);
   $("stat-encode").textContent = f.encodeMs.toFixed(1);
   $("stat-bytes").textContent = `${(buffer.byteLength / 1024).toFixed(1)} KiB`;
-  $("stat-res").textContent = `${f.fullW}×${f.fullH} ${f.level ? f.codec + " (still)" : f.codec + " (moving)"}`;
+  const lv = f.dataLevel ? `, level ${f.dataLevel}` : "";
+  $("stat-res").textContent = `${f.fullW}×${f.fullH} ${f.level ? f.codec + " (still)" : f.codec + " (moving" + lv + ")"}`;
   if (app.info && app.info.n_steps > 1) {
     $("stat-step").textContent = `${f.timeStep} / ${app.info.n_steps - 1}`;
     if (panel.playing) {
