@@ -108,3 +108,21 @@ def test_clip_planes_under_mpiexec_equal_one_process(tmp_path):
     for t in range(4):
         name = f"frame_{t:05d}.png"
         assert (tmp_path / "anim3" / name).read_bytes() == (tmp_path / "anim1" / name).read_bytes(), t
+
+
+def test_out_of_core_bricks_clip_as_in_core(tmp_path):
+    """Bricks read within a memory budget (render/bricked.py) trim by the same planes."""
+    pytest.importorskip("zarr", reason="pip install zarr for the out-of-core bricks")
+    from conftest import smooth_field
+    from test_outofcore import write_zarr
+    from diaphane.io import open_source
+    store = write_zarr(str(tmp_path / "f.zarr"), smooth_field((50, 44, 38), seed=2, dtype=np.uint16))
+    vol = open_source(store).volume(0)
+    tf = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.3)
+    scene = diaphane.Scene(diaphane.Camera.fit(vol, 40, 25), tf, 64, 56, early_termination=None,
+                           clip_planes=planes_for(vol))
+    ref = diaphane.render(vol, scene=scene)
+    assert np.abs(ref.rgba - diaphane.render(vol, scene=scene.replace(clip_planes=())).rgba).max() > 0.05
+    img = diaphane.render(open_source(store), scene=scene, memory_budget=200_000)
+    assert img.stats["brick_reads"] > 1
+    assert np.abs(img.rgba - ref.rgba).max() <= 2e-5
