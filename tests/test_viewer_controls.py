@@ -192,3 +192,16 @@ def test_serve_caps_frames_at_its_max_size_and_takes_clip_planes():
     bad = subprocess.run([sys.executable, "-m", "diaphane", "serve", "--demo", "marschner-lobb", "--max-size", "9"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--max-size must be in 16..8192" in bad.stderr
+
+
+def test_a_relay_refuses_what_it_cannot_route_back(running):
+    """Exports and snapshots answer the viewer that asked: through a relay (whose
+    job applies the viewers' messages) they are refused in one line, not lost."""
+    from diaphane.view.relay import Relay
+    relay = Relay("a secret")
+    for msg in ({"type": "export", "what": "scene"}, {"type": "snapshot", "width": 64, "height": 48}):
+        with pytest.raises(SceneError, match=f"{msg['type']}: saving files is not available through a relay"):
+            relay.control(protocol.parse(json.dumps(msg)))
+        with pytest.raises(SceneError, match="not available through a relay"):
+            running.server.apply(protocol.parse(json.dumps(msg)))   # what the job's link calls
+    assert not relay.controls.latest, "nothing to replay to a job"
