@@ -88,6 +88,14 @@ class Served:
         self.page.wait_for_timeout(settle)
         return f
 
+    def upload(self, button: str, path) -> dict:
+        """Pick ``path`` in the file chooser ``button`` opens; the still frame after it."""
+        n = self.count()
+        with self.page.expect_file_chooser() as fc:
+            self.page.click(button)
+        fc.value.set_files(str(path))
+        return self.wait_frame(lambda f: True, since=n)
+
     def stage(self) -> tuple[float, float]:
         b = self.page.locator("#stage").bounding_box()
         return b["width"], b["height"]
@@ -291,22 +299,14 @@ def test_scene_and_transfer_function_files_round_trip(phantom, tmp_path):
     # a scene the CLI would render, loaded in the page: the server shows it at the view's size
     other = scene.replace(camera=scene.camera.orbit(90, 0), method="mip", clip_planes=[((0, 0, 0), (0, 0, 1))])
     other.save(tmp_path / "other.json")
-    n = s.count()
-    with page.expect_file_chooser() as fc:
-        page.click("#scene-load")
-    fc.value.set_files(str(tmp_path / "other.json"))
-    s.wait_frame(lambda f: True, since=n)
+    s.upload("#scene-load", tmp_path / "other.json")
     assert s.server.state.scene == other.replace(width=scene.width, height=scene.height)
     assert page.evaluate("document.getElementById('method').value") == "mip"
     assert page.locator("#clip-list .plane").count() == 1
     # a transfer-function file
     tf = diaphane.TransferFunction([(-1000, 1, 0, 0), (1000, 0, 0, 1)], [(-1000, 0), (1000, 0.3)], name="red-blue")
     (tmp_path / "tf.json").write_text(json.dumps(tf.to_dict()))
-    n = s.count()
-    with page.expect_file_chooser() as fc:
-        page.click("#tf-load")
-    fc.value.set_files(str(tmp_path / "tf.json"))
-    s.wait_frame(lambda f: True, since=n)
+    s.upload("#tf-load", tmp_path / "tf.json")
     assert s.server.state.scene.transfer_function == tf
     with page.expect_download() as dl:
         page.click("#tf-save")
@@ -315,11 +315,7 @@ def test_scene_and_transfer_function_files_round_trip(phantom, tmp_path):
     from diaphane.model.presets import Preset
     preset = Preset("warm-mip", "", "percentile", [(0, 1, 0.5, 0), (100, 1, 1, 1)], [(0, 0), (100, 1)], method="mip")
     preset.save(tmp_path / "preset.json")
-    n = s.count()
-    with page.expect_file_chooser() as fc:
-        page.click("#tf-load")
-    fc.value.set_files(str(tmp_path / "preset.json"))
-    s.wait_frame(lambda f: True, since=n)
+    s.upload("#tf-load", tmp_path / "preset.json")
     assert s.server.state.scene.transfer_function == preset.build(s.server.driver.domain)
     assert s.server.state.scene.method == "mip"
     os.makedirs(ARTIFACTS, exist_ok=True)
