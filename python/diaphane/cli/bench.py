@@ -7,19 +7,25 @@ import argparse
 from .options import write_json, write_text
 
 
+def _report(args: argparse.Namespace, rows, kind: str, table, plot) -> int:
+    """Print a bench's table on the display rank (``rows`` is None on the others) and
+    write its --json rows and its --plot."""
+    if rows is None:
+        return 0
+    table(rows)
+    if args.json:
+        write_json(args.json, {"kind": kind, "rows": rows})
+    if args.plot:
+        write_text(args.plot, plot(rows))
+    return 0
+
+
 def _bench_balance(comm, args: argparse.Namespace) -> int:
     from ..bench import balance_plot, print_balance_table, run_balance_bench
     balances = (args.balance,) if args.balance else ("static", "dynamic")
     rows = run_balance_bench(comm, args.camera_path, balances, args.balance_cost, args.sizes[0], args.volume_size,
                              args.threads, args.telemetry_writer)
-    if rows is None:
-        return 0
-    print_balance_table(rows)
-    if args.json:
-        write_json(args.json, {"kind": "balance", "rows": rows})
-    if args.plot:
-        write_text(args.plot, balance_plot(rows))
-    return 0
+    return _report(args, rows, "balance", print_balance_table, balance_plot)
 
 
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
@@ -85,14 +91,7 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
     rows = run_series_bench(comm, args.frames, args.volume_size, args.sizes[0],
                             args.parallel if args.parallel else "sort-last", None, args.threads,
                             args.telemetry_writer)
-    if rows is None:
-        return 0
-    print_series_table(rows)
-    if args.json:
-        write_json(args.json, {"kind": "series", "rows": rows})
-    if args.plot:
-        write_text(args.plot, series_curves(rows))
-    return 0
+    return _report(args, rows, "series", print_series_table, series_curves)
 
 
 def _bench_transport(args: argparse.Namespace) -> int:

@@ -66,24 +66,21 @@ def _early_termination(text: str) -> float | None:
     return v
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+def _integer(minimum: int, what: str) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum``; ``what`` opens the error."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = minimum - 1
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{what}, got {text!r}")
+        return v
+    return parse
 
 
-def _level(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"level must be an integer >= 0, got {text!r}")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"level must be an integer >= 0 (0: full resolution), got {text!r}")
-    return v
+_positive_int = _integer(1, "expected a positive integer")
+_level = _integer(0, "level must be an integer >= 0 (0: full resolution)")
 
 
 def _positive_float(text: str) -> float:
