@@ -151,9 +151,12 @@ class VtkScene:
     colors : [(value, r, g, b), ...] in data units
     opacities : [(value, alpha), ...] in data units, alpha per min(spacing) of travel
     threads : ray-casting threads
+    shade : gradient shading with VTK's defaults (ambient 0.1, diffuse 0.7,
+        specular 0.2, power 10; the renderer's automatic headlight); the fixed-point
+        mapper then shades with its encoded normals, computed once per volume
     """
 
-    def __init__(self, volume, spacing, origin, colors, opacities, threads: int):
+    def __init__(self, volume, spacing, origin, colors, opacities, threads: int, shade: bool = False):
         self.threads = int(threads)
         vtkSMPTools.Initialize(self.threads)
         self._image_data, self._keep = _image_data(volume, spacing, origin)
@@ -169,7 +172,10 @@ class VtkScene:
         prop.SetColor(ctf)
         prop.SetScalarOpacity(otf)
         prop.SetInterpolationTypeToLinear()
-        prop.ShadeOff()
+        if shade:
+            prop.ShadeOn()
+        else:
+            prop.ShadeOff()
         prop.IndependentComponentsOn()
         prop.SetScalarOpacityUnitDistance(self.unit)
 
