@@ -32,10 +32,10 @@ pub(crate) trait Accumulate {
     fn opacity_table(&self) -> Option<&Table> {
         None
     }
-    /// Take a sample already classified against [`Self::opacity_table`]: its
-    /// table coordinate and (positive) step-corrected opacity `a`.  Only called
-    /// for methods that have a table.
-    fn blend(&mut self, _coord: (usize, f32), _a: f32, _gradient: impl FnOnce() -> [f32; 3]) -> bool {
+    /// Take a sample already classified against [`Self::opacity_table`] (its
+    /// step-corrected opacity there is positive) by its table coordinate.  Only
+    /// called for methods that have a table.
+    fn blend(&mut self, _coord: (usize, f32), _gradient: impl FnOnce() -> [f32; 3]) -> bool {
         unreachable!("blend is only called for methods with an opacity table")
     }
 }
@@ -64,17 +64,18 @@ impl Accumulate for Composite<'_> {
     #[inline(always)]
     fn sample(&mut self, v: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
         let x = self.table.coord(v);
-        let a = self.table.alpha_at(x);
-        if a <= 0.0 {
+        if self.table.alpha_at(x) <= 0.0 {
             // adds exactly zero: skipping it changes no bit
             return false;
         }
-        self.blend(x, a, gradient)
+        self.blend(x, gradient)
     }
 
     #[inline(always)]
-    fn blend(&mut self, x: (usize, f32), a: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
-        let mut c = self.table.rgb_at(x);
+    fn blend(&mut self, x: (usize, f32), gradient: impl FnOnce() -> [f32; 3]) -> bool {
+        // colour and opacity in one four-lane interpolation
+        let rgba = self.table.rgba_at(x);
+        let (mut c, a) = ([rgba[0], rgba[1], rgba[2]], rgba[3]);
         if let Some((sh, light)) = &self.shading {
             sh.apply(&mut c, gradient(), *light);
         }

@@ -83,45 +83,38 @@ impl<T: Voxel> Ctx<'_, T> {
                         simd::values8(b, data, r.u0, r.du, k)
                     }
                 };
-                // Two loops over the lanes, each kept tight: merged into one (a
-                // match per lane) the bench scene rendered ~3% slower.
-                if let Some(ranges) = acc.opacity_table().and_then(|t| t.opaque_ranges()) {
-                    // few opaque intervals: compare the values against them, and
-                    // let the method classify the few samples inside exactly
-                    // SAFETY: as above, AVX2 is present.
-                    let mut todo_mask = unsafe { simd::within8(ranges, &vals) };
+                let gradient = |i: usize| {
+                    let l = self.locate(self.point(r, k + i as u64));
+                    self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
+                };
+                let Some(table) = acc.opacity_table() else {
+                    let mut todo_mask = finite;
                     while todo_mask != 0 {
                         let i = todo_mask.trailing_zeros() as usize;
                         todo_mask &= todo_mask - 1;
-                        let gradient = || {
-                            let l = self.locate(self.point(r, k + i as u64));
-                            self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                        };
-                        if acc.sample(vals[i], gradient) {
+                        if acc.sample(vals[i], || [0.0; 3]) {
                             m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
                             return true;
                         }
                     }
                     m.samples += finite.count_ones() as u64;
                     return m.k > m.k1;
+                };
+                // few opaque intervals: a batch with no value inside them is
+                // transparent, found without a table lookup
+                // SAFETY (all simd calls): as above, AVX2 is present.
+                if let Some(ranges) = table.opaque_ranges() {
+                    if unsafe { simd::within8(ranges, &vals) } == 0 {
+                        m.samples += finite.count_ones() as u64;
+                        return m.k > m.k1;
+                    }
                 }
-                let classified = acc.opacity_table().map(|t| {
-                    // SAFETY: as above, AVX2 is present.
-                    unsafe { simd::opaque8(t, &vals) }
-                });
-                let mut todo_mask = classified.as_ref().map_or(finite, |c| c.0);
+                let (mut todo_mask, e, f, _) = unsafe { simd::opaque8(table, &vals) };
                 while todo_mask != 0 {
                     let i = todo_mask.trailing_zeros() as usize;
                     todo_mask &= todo_mask - 1;
-                    let gradient = || {
-                        let l = self.locate(self.point(r, k + i as u64));
-                        self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                    };
-                    let done = match &classified {
-                        Some((_, e, f, a)) if SHADE => acc.blend((e[i] as usize, f[i]), a[i], gradient),
-                        Some((_, e, f, a)) => acc.blend((e[i] as usize, f[i]), a[i], || [0.0; 3]),
-                        None => acc.sample(vals[i], || [0.0; 3]),
-                    };
+                    let x = (e[i] as usize, f[i]);
+                    let done = if SHADE { acc.blend(x, || gradient(i)) } else { acc.blend(x, || [0.0; 3]) };
                     if done {
                         m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
                         return true;

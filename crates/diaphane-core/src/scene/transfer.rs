@@ -236,6 +236,17 @@ impl Table {
         [a[0] * g + b[0] * f, a[1] * g + b[1] * f, a[2] * g + b[2] * f]
     }
 
+    /// Straight colour and step-corrected opacity at a table coordinate: the
+    /// values of [`Self::rgb_at`] and [`Self::alpha_at`] bit for bit, in one
+    /// four-lane interpolation.
+    #[inline(always)]
+    pub fn rgba_at(&self, (i, f): (usize, f32)) -> [f32; 4] {
+        // SAFETY: coord() returns i <= n - 2.
+        let (a, b) = unsafe { (self.rgba.get_unchecked(i), self.rgba.get_unchecked(i + 1)) };
+        let g = 1.0 - f;
+        [a[0] * g + b[0] * f, a[1] * g + b[1] * f, a[2] * g + b[2] * f, a[3] * g + b[3] * f]
+    }
+
     /// Colour and step-corrected opacity at `v`, linearly interpolated.
     #[inline(always)]
     pub fn lookup(&self, v: f32) -> [f32; 4] {
