@@ -32,6 +32,27 @@ impl Shading {
         Ok(())
     }
 
+    /// `x ** shininess` for `x` in [0, 1].  A whole exponent up to 256 (every
+    /// preset, VTK's default 10) is raised by repeated squaring: a few
+    /// multiplications instead of a `powf` call, which took a fifth of a shaded
+    /// frame; the result is within a few float32 roundings of `powf`'s.
+    #[inline(always)]
+    pub fn highlight(&self, x: f32) -> f32 {
+        let n = self.shininess as u32;
+        if n as f32 != self.shininess || n > 256 {
+            return x.powf(self.shininess);
+        }
+        let (mut r, mut b, mut e) = (1.0f32, x, n);
+        while e > 0 {
+            if e & 1 == 1 {
+                r *= b;
+            }
+            b *= b;
+            e >>= 1;
+        }
+        r
+    }
+
     /// Shade colour `c` in place; `light` is the unit vector towards the light.
     #[inline(always)]
     pub fn apply(&self, c: &mut [f32; 3], g: [f32; 3], light: [f32; 3]) {
@@ -42,9 +63,27 @@ impl Shading {
         let inv = 1.0 / n2.sqrt();
         let ndl = ((g[0] * light[0] + g[1] * light[1] + g[2] * light[2]) * inv).abs().min(1.0);
         let diffuse = self.ambient + self.diffuse * ndl;
-        let spec = if self.specular > 0.0 { self.specular * ndl.powf(self.shininess) } else { 0.0 };
+        let spec = if self.specular > 0.0 { self.specular * self.highlight(ndl) } else { 0.0 };
         for x in c.iter_mut() {
             *x = (*x * diffuse + spec).min(1.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn highlights_match_powf() {
+        for shininess in [1.0f32, 10.0, 20.0, 37.0, 7.5, 300.0] {
+            let s = Shading { shininess, ..Default::default() };
+            for i in 0..=1000 {
+                let x = i as f32 / 1000.0;
+                // a chain of up to 16 multiplications: a few float32 roundings
+                let (got, want) = (s.highlight(x) as f64, (x as f64).powf(shininess as f64));
+                assert!((got - want).abs() <= 4e-6 * want + 1e-36, "{x}^{shininess}: {got} vs {want}");
+            }
         }
     }
 }
