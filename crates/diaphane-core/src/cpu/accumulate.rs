@@ -38,6 +38,15 @@ pub(crate) trait Accumulate {
     fn blend(&mut self, _coord: (usize, f32), _gradient: impl FnOnce() -> [f32; 3]) -> bool {
         unreachable!("blend is only called for methods with an opacity table")
     }
+    /// [`Self::blend`] with the sample's shading already reduced to its
+    /// Blinn–Phong factors ([`Shading::factors`]; `None`: unshaded).
+    fn blend_lit(&mut self, _coord: (usize, f32), _factors: Option<[f32; 2]>) -> bool {
+        unreachable!("blend_lit is only called for methods with an opacity table")
+    }
+    /// The shading of a shaded render and the direction towards its light.
+    fn shading(&self) -> Option<&(Shading, [f32; 3])> {
+        None
+    }
 }
 
 pub(crate) struct Composite<'t> {
@@ -73,11 +82,22 @@ impl Accumulate for Composite<'_> {
 
     #[inline(always)]
     fn blend(&mut self, x: (usize, f32), gradient: impl FnOnce() -> [f32; 3]) -> bool {
+        let factors = self.shading.as_ref().and_then(|(sh, light)| sh.factors(gradient(), *light));
+        self.blend_lit(x, factors)
+    }
+
+    #[inline(always)]
+    fn shading(&self) -> Option<&(Shading, [f32; 3])> {
+        self.shading.as_ref()
+    }
+
+    #[inline(always)]
+    fn blend_lit(&mut self, x: (usize, f32), factors: Option<[f32; 2]>) -> bool {
         // colour and opacity in one four-lane interpolation
         let rgba = self.table.rgba_at(x);
         let (mut c, a) = ([rgba[0], rgba[1], rgba[2]], rgba[3]);
-        if let Some((sh, light)) = &self.shading {
-            sh.apply(&mut c, gradient(), *light);
+        if let Some(f) = factors {
+            Shading::light(&mut c, f);
         }
         let w = (1.0 - self.alpha) * a;
         self.rgb[0] += w * c[0];

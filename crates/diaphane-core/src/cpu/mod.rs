@@ -23,8 +23,12 @@
 //! stealing; each tile checks a cancel flag so a long render can be stopped.
 
 mod accumulate;
+#[cfg(target_arch = "x86_64")]
+mod batch8;
 mod lattice;
 mod sampling;
+#[cfg(target_arch = "x86_64")]
+mod shade8;
 #[cfg(target_arch = "x86_64")]
 mod simd;
 mod skipping;
@@ -229,7 +233,7 @@ pub fn render<T: Voxel>(
     };
     #[cfg(target_arch = "x86_64")]
     if T::IS_F32 {
-        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides);
+        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims);
     }
     let out = out_ptrs(&mut image);
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);

@@ -24,18 +24,42 @@ pub(super) struct Batch8 {
     pub cell_hi: [i32; 3],
     pub stored_lo: [i32; 3],
     pub strides: [i32; 3],
+    /// Last global cell index per axis whose corners' central differences are
+    /// all two-sided: `dims - 3` (the first is 1).
+    pub inner_hi: [i32; 3],
+}
+
+/// A batch's values and where its points fell.
+pub(super) struct Lanes {
+    /// The trilinear values of points `k .. k + 8`.
+    pub vals: [f32; 8],
+    /// Bit i: `vals[i]` is not NaN.
+    pub finite: u32,
+    /// Element offset of each point's cell in the brick.
+    pub off: [i32; 8],
+    /// Fractions of each point in its cell, per axis.
+    pub f: [[f32; 8]; 3],
+    /// Bit i: point i's cell is interior (see [`Batch8::inner_hi`]).
+    pub inner: u32,
 }
 
 impl Batch8 {
     /// `None` when some offset in a brick of `shape` with `strides` would not fit
     /// in an i32 lane (bricks of over 2^31 elements take the scalar path).
-    pub fn new(dt: f64, cell_hi: [i64; 3], stored_lo: [i64; 3], shape: [usize; 3], strides: [isize; 3]) -> Option<Self> {
+    pub fn new(
+        dt: f64,
+        cell_hi: [i64; 3],
+        stored_lo: [i64; 3],
+        shape: [usize; 3],
+        strides: [isize; 3],
+        dims: [i64; 3],
+    ) -> Option<Self> {
         let mut reach: i128 = 0;
         for a in 0..3 {
             reach += (strides[a].unsigned_abs() as i128) * (shape[a] as i128);
         }
         let fits = |v: i64| v >= i32::MIN as i64 && v <= i32::MAX as i64;
-        if reach >= i32::MAX as i128 || !(0..3).all(|a| fits(cell_hi[a]) && fits(stored_lo[a])) {
+        if reach >= i32::MAX as i128 || !(0..3).all(|a| fits(cell_hi[a]) && fits(stored_lo[a]) && fits(dims[a])) {
             return None;
         }
         Some(Batch8 {
@@ -43,20 +67,21 @@ impl Batch8 {
             cell_hi: cell_hi.map(|v| v as i32),
             stored_lo: stored_lo.map(|v| v as i32),
             strides: strides.map(|v| v as i32),
+            inner_hi: dims.map(|v| v as i32 - 3),
         })
     }
 }
 
 /// The values of lattice points `k .. k + 8` of the ray `u = u0 + (k dt) du`
-/// (every point already known to lie in the region), and which of them are not
-/// NaN (bit i for point k + i).
+/// (every point already known to lie in the region), which of them are not
+/// NaN, and where they fell.
 ///
 /// # Safety
 /// The CPU must have AVX2; `data` must be the brick's float32 voxels such that
 /// every stored cell's eight corners are readable at the offsets `Batch8` gives.
 #[target_feature(enable = "avx,avx2")]
 #[inline]
-pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> ([f32; 8], u32) {
+pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
     let dt = _mm256_set1_pd(b.dt);
     // (k + i) as f64 exactly, as the scalar path's i64 -> f64 conversion gives
     let kf = _mm256_set1_pd((k as i64) as f64);
@@ -64,6 +89,7 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
     let t_hi = _mm256_mul_pd(_mm256_add_pd(kf, _mm256_setr_pd(4.0, 5.0, 6.0, 7.0)), dt);
     let mut off = _mm256_setzero_si256();
     let mut f = [_mm256_setzero_ps(); 3];
+    let mut inner = _mm256_set1_epi32(-1);
     for a in 0..3 {
         let (o, d) = (_mm256_set1_pd(u0[a]), _mm256_set1_pd(du[a]));
         let u_lo = _mm256_add_pd(o, _mm256_mul_pd(t_lo, d));
@@ -75,10 +101,22 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
         let f_lo = _mm256_cvtpd_ps(_mm256_sub_pd(u_lo, _mm256_cvtepi32_pd(g_lo)));
         let f_hi = _mm256_cvtpd_ps(_mm256_sub_pd(u_hi, _mm256_cvtepi32_pd(g_hi)));
         f[a] = _mm256_set_m128(f_hi, f_lo);
-        let l = _mm256_sub_epi32(_mm256_set_m128i(g_hi, g_lo), _mm256_set1_epi32(b.stored_lo[a]));
+        let g = _mm256_set_m128i(g_hi, g_lo);
+        inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
+        let l = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
         off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
     }
-    corners8(b, data, off, f)
+    corners8(b, data, off, f, inner)
+}
+
+/// Lanes of `g` (global cell indices) in `1 ..= inner_hi`, as all-ones lanes.
+#[target_feature(enable = "avx,avx2")]
+#[inline]
+unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
+    _mm256_and_si256(
+        _mm256_cmpgt_epi32(g, _mm256_setzero_si256()),
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(inner_hi + 1), g),
+    )
 }
 
 /// [`values8`] with the points placed in 512-bit lanes (one register of eight
@@ -89,19 +127,21 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
 /// As [`values8`], and the CPU must have AVX-512 F, VL and DQ.
 #[target_feature(enable = "avx,avx2,avx512f,avx512vl,avx512dq")]
 #[inline]
-pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> ([f32; 8], u32) {
+pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
     let kf = _mm512_set1_pd((k as i64) as f64);
     let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
     let mut off = _mm256_setzero_si256();
     let mut f = [_mm256_setzero_ps(); 3];
+    let mut inner = _mm256_set1_epi32(-1);
     for a in 0..3 {
         let u = _mm512_add_pd(_mm512_set1_pd(u0[a]), _mm512_mul_pd(t, _mm512_set1_pd(du[a])));
         let g = _mm256_min_epi32(_mm512_cvttpd_epi32(u), _mm256_set1_epi32(b.cell_hi[a]));
         f[a] = _mm512_cvtpd_ps(_mm512_sub_pd(u, _mm512_cvtepi32_pd(g)));
+        inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
         let l = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
         off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
     }
-    corners8(b, data, off, f)
+    corners8(b, data, off, f, inner)
 }
 
 /// The trilinear values at cell offsets `off` (elements) with fractions `f`
@@ -111,13 +151,13 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
 /// As [`values8`].
 #[target_feature(enable = "avx,avx2")]
 #[inline]
-unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3]) -> ([f32; 8], u32) {
+unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3], inner: __m256i) -> Lanes {
     let [sx, sy, sz] = b.strides;
+    let mut o = [0i32; 8];
+    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
     let c = if sx == 1 {
         // x neighbours are adjacent: four 8-byte loads per lane beat eight
         // gathers (slow on some CPUs, microcoded on others)
-        let mut o = [0i32; 8];
-        _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
         let (c0, c1) = pairs8(data, &o, 0);
         let (c2, c3) = pairs8(data, &o, sy as isize);
         let (c4, c5) = pairs8(data, &o, sz as isize);
@@ -136,10 +176,18 @@ unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3]) -
     let x01 = lerp(c[4], c[5], f[0]);
     let x11 = lerp(c[6], c[7], f[0]);
     let v = lerp(lerp(x00, x10, f[1]), lerp(x01, x11, f[1]), f[2]);
-    let mut out = [0.0f32; 8];
-    _mm256_storeu_ps(out.as_mut_ptr(), v);
-    let finite = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_ORD_Q>(v, v)) as u32;
-    (out, finite)
+    let mut out = Lanes {
+        vals: [0.0; 8],
+        finite: _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_ORD_Q>(v, v)) as u32,
+        off: o,
+        f: [[0.0; 8]; 3],
+        inner: _mm256_movemask_ps(_mm256_castsi256_ps(inner)) as u32,
+    };
+    _mm256_storeu_ps(out.vals.as_mut_ptr(), v);
+    for a in 0..3 {
+        _mm256_storeu_ps(out.f[a].as_mut_ptr(), f[a]);
+    }
+    out
 }
 
 /// Eight values classified against `table` as [`Table::coord`] and

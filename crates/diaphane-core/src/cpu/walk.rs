@@ -1,12 +1,11 @@
 //! The walk of one ray: a step looks at the macrocell of the next lattice
 //! point, skips it when the method may, else takes one batch of samples
-//! (eight wide with AVX2 for float32 bricks).
+//! (eight wide with AVX2 for float32 bricks, see [`super::batch8`]).
 
 use crate::grid::volume::Voxel;
 
 use super::accumulate::{Accumulate, Cell};
-#[cfg(target_arch = "x86_64")]
-use super::simd;
+
 use super::{Ctx, Loc, March, BATCH};
 
 impl<T: Voxel> Ctx<'_, T> {
@@ -73,55 +72,8 @@ impl<T: Voxel> Ctx<'_, T> {
         if V >= 1 && T::IS_F32 && todo == BATCH {
             if let Some(b) = &self.batch8 {
                 // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
-                // AVX-512 one; T is f32; points k..k+8 lie in the region, so in
-                // stored cells.
-                let data = self.data.as_ptr() as *const f32;
-                let (vals, finite) = unsafe {
-                    if V == 2 {
-                        simd::values8_512(b, data, r.u0, r.du, k)
-                    } else {
-                        simd::values8(b, data, r.u0, r.du, k)
-                    }
-                };
-                let gradient = |i: usize| {
-                    let l = self.locate(self.point(r, k + i as u64));
-                    self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                };
-                let Some(table) = acc.opacity_table() else {
-                    let mut todo_mask = finite;
-                    while todo_mask != 0 {
-                        let i = todo_mask.trailing_zeros() as usize;
-                        todo_mask &= todo_mask - 1;
-                        if acc.sample(vals[i], || [0.0; 3]) {
-                            m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
-                            return true;
-                        }
-                    }
-                    m.samples += finite.count_ones() as u64;
-                    return m.k > m.k1;
-                };
-                // few opaque intervals: a batch with no value inside them is
-                // transparent, found without a table lookup
-                // SAFETY (all simd calls): as above, AVX2 is present.
-                if let Some(ranges) = table.opaque_ranges() {
-                    if unsafe { simd::within8(ranges, &vals) } == 0 {
-                        m.samples += finite.count_ones() as u64;
-                        return m.k > m.k1;
-                    }
-                }
-                let (mut todo_mask, e, f, _) = unsafe { simd::opaque8(table, &vals) };
-                while todo_mask != 0 {
-                    let i = todo_mask.trailing_zeros() as usize;
-                    todo_mask &= todo_mask - 1;
-                    let x = (e[i] as usize, f[i]);
-                    let done = if SHADE { acc.blend(x, || gradient(i)) } else { acc.blend(x, || [0.0; 3]) };
-                    if done {
-                        m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
-                        return true;
-                    }
-                }
-                m.samples += finite.count_ones() as u64;
-                return m.k > m.k1;
+                // AVX-512 one; T is f32; points k..k+8 lie in the region.
+                return unsafe { self.batch8::<A, SHADE, V>(b, m, k) };
             }
         }
         // values of a batch first (independent, branch-free work the CPU can

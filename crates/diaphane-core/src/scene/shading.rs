@@ -53,19 +53,35 @@ impl Shading {
         r
     }
 
-    /// Shade colour `c` in place; `light` is the unit vector towards the light.
+    /// The Blinn–Phong factors `[diffuse, specular]` of a sample with gradient
+    /// `g` (`light` the unit vector towards the light), or `None` when the
+    /// gradient is zero or not finite (the sample stays unshaded).
     #[inline(always)]
-    pub fn apply(&self, c: &mut [f32; 3], g: [f32; 3], light: [f32; 3]) {
+    pub fn factors(&self, g: [f32; 3], light: [f32; 3]) -> Option<[f32; 2]> {
         let n2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
         if n2 <= 0.0 || !n2.is_finite() {
-            return;
+            return None;
         }
         let inv = 1.0 / n2.sqrt();
         let ndl = ((g[0] * light[0] + g[1] * light[1] + g[2] * light[2]) * inv).abs().min(1.0);
         let diffuse = self.ambient + self.diffuse * ndl;
         let spec = if self.specular > 0.0 { self.specular * self.highlight(ndl) } else { 0.0 };
+        Some([diffuse, spec])
+    }
+
+    /// Light colour `c` in place with the factors of [`Self::factors`].
+    #[inline(always)]
+    pub fn light(c: &mut [f32; 3], [diffuse, spec]: [f32; 2]) {
         for x in c.iter_mut() {
             *x = (*x * diffuse + spec).min(1.0);
+        }
+    }
+
+    /// Shade colour `c` in place; `light` is the unit vector towards the light.
+    #[inline(always)]
+    pub fn apply(&self, c: &mut [f32; 3], g: [f32; 3], light: [f32; 3]) {
+        if let Some(f) = self.factors(g, light) {
+            Self::light(c, f);
         }
     }
 }

@@ -1,0 +1,104 @@
+//! A batch of eight samples of a float32 brick with AVX2 (AVX-512 for placing
+//! the points): their values, which of them have opacity, the shading of
+//! those, then the method's sequential pass over them.  Every step performs
+//! the scalar path's operations lane by lane, so the image is the same bit for
+//! bit whichever path renders it (the tests compare `DIAPHANE_ISA=baseline`).
+
+use std::arch::x86_64::_mm256_setzero_ps;
+
+use crate::grid::volume::Voxel;
+
+use super::accumulate::Accumulate;
+use super::{shade8, simd, Ctx, March};
+
+impl<T: Voxel> Ctx<'_, T> {
+    /// The batch of points `k .. k + 8` of `m` (its next points); true when the
+    /// ray is finished.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 (AVX-512 F, VL, DQ when `V` is 2); `T` is f32, `b` this
+    /// context's lane constants, and the eight points lie in the region.
+    #[inline(always)]
+    pub(super) unsafe fn batch8<A: Accumulate, const SHADE: bool, const V: u8>(
+        &self,
+        b: &simd::Batch8,
+        m: &mut March<A>,
+        k: u64,
+    ) -> bool {
+        let r = &m.r;
+        let acc = &mut m.acc;
+        let data = self.data.as_ptr() as *const f32;
+        let lanes = if V == 2 { simd::values8_512(b, data, r.u0, r.du, k) } else { simd::values8(b, data, r.u0, r.du, k) };
+        let (vals, finite) = (lanes.vals, lanes.finite);
+        // samples before lane i, and all of them
+        let upto = |i: usize| (finite & ((2u32 << i) - 1)).count_ones() as u64;
+        let Some(table) = acc.opacity_table() else {
+            let mut todo = finite;
+            while todo != 0 {
+                let i = todo.trailing_zeros() as usize;
+                todo &= todo - 1;
+                if acc.sample(vals[i], || [0.0; 3]) {
+                    m.samples += upto(i);
+                    return true;
+                }
+            }
+            m.samples += finite.count_ones() as u64;
+            return m.k > m.k1;
+        };
+        // few opaque intervals: a batch with no value inside them is
+        // transparent, found without a table lookup
+        if let Some(ranges) = table.opaque_ranges() {
+            if simd::within8(ranges, &vals) == 0 {
+                m.samples += finite.count_ones() as u64;
+                return m.k > m.k1;
+            }
+        }
+        let (keep, e, f, _) = simd::opaque8(table, &vals);
+        let mut lit = 0u32;
+        let (mut diffuse, mut spec) = ([0.0f32; 8], [0.0f32; 8]);
+        if SHADE && keep != 0 {
+            if let Some(&(sh, light)) = acc.shading() {
+                // the gradients of the samples with opacity, then their shading
+                // at once (a ray that ends inside the batch wastes a few lanes)
+                let mut g = [[0.0f32; 8]; 3];
+                let [sx, sy, sz] = self.strides;
+                let mut cell = (-1i32, [_mm256_setzero_ps(); 3]);
+                let mut todo = keep;
+                while todo != 0 {
+                    let i = todo.trailing_zeros() as usize;
+                    todo &= todo - 1;
+                    let gi = if sx == 1 && lanes.inner >> i & 1 != 0 {
+                        // an interior cell of the brick has its neighbour planes
+                        // stored (the ghost check); consecutive samples in one
+                        // cell share its corner gradients
+                        if lanes.off[i] != cell.0 {
+                            let p = data.offset(lanes.off[i] as isize);
+                            cell = (lanes.off[i], shade8::corners(p, sy, sz, self.grad_scale));
+                        }
+                        shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])
+                    } else {
+                        let l = self.locate(self.point(r, k + i as u64));
+                        self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
+                    };
+                    for c in 0..3 {
+                        g[c][i] = gi[c];
+                    }
+                }
+                (lit, diffuse, spec) = shade8::factors(&sh, light, &g);
+            }
+        }
+        let mut todo = keep;
+        while todo != 0 {
+            let i = todo.trailing_zeros() as usize;
+            todo &= todo - 1;
+            let x = (e[i] as usize, f[i]);
+            let factors = (SHADE && lit >> i & 1 != 0).then(|| [diffuse[i], spec[i]]);
+            if acc.blend_lit(x, factors) {
+                m.samples += upto(i);
+                return true;
+            }
+        }
+        m.samples += finite.count_ones() as u64;
+        m.k > m.k1
+    }
+}
