@@ -31,8 +31,7 @@ pub(super) type Corners = [__m256; 3];
 /// # Safety
 /// AVX2; the voxels one plane beyond the cell on every side (x from -1 to +2,
 /// likewise y and z) must be readable.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn corners(p: *const f32, sy: isize, sz: isize, scale: [f32; 3]) -> Corners {
     // rows along x through the four corners (dy, dz), from x = -1 to x = 2
     let row = |dy: isize, dz: isize| _mm_loadu_ps(p.offset(dy * sy + dz * sz - 1));
@@ -62,8 +61,7 @@ pub(super) unsafe fn corners(p: *const f32, sy: isize, sz: isize, scale: [f32; 3
 ///
 /// # Safety
 /// AVX2.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn blend(c: &Corners, f: [f32; 3]) -> [f32; 3] {
     let one = _mm256_set1_ps(1.0);
     let lerp8 = |a: __m256, b: __m256, f: f32| {
@@ -94,8 +92,7 @@ pub(super) unsafe fn blend(c: &Corners, f: [f32; 3]) -> [f32; 3] {
 ///
 /// # Safety
 /// AVX2.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn factors(sh: &Shading, light: [f32; 3], g: &[[f32; 8]; 3]) -> (u32, [f32; 8], [f32; 8]) {
     let [gx, gy, gz] = g.map(|c| _mm256_loadu_ps(c.as_ptr()));
     let n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(gx, gx), _mm256_mul_ps(gy, gy)), _mm256_mul_ps(gz, gz));

@@ -79,8 +79,7 @@ impl Batch8 {
 /// # Safety
 /// The CPU must have AVX2; `data` must be the brick's float32 voxels such that
 /// every stored cell's eight corners are readable at the offsets `Batch8` gives.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
     let dt = _mm256_set1_pd(b.dt);
     // (k + i) as f64 exactly, as the scalar path's i64 -> f64 conversion gives
@@ -110,8 +109,7 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
 }
 
 /// Lanes of `g` (global cell indices) in `1 ..= inner_hi`, as all-ones lanes.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
     _mm256_and_si256(
         _mm256_cmpgt_epi32(g, _mm256_setzero_si256()),
@@ -125,8 +123,7 @@ unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
 ///
 /// # Safety
 /// As [`values8`], and the CPU must have AVX-512 F, VL and DQ.
-#[target_feature(enable = "avx,avx2,avx512f,avx512vl,avx512dq")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
     let kf = _mm512_set1_pd((k as i64) as f64);
     let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
@@ -149,8 +146,7 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
 ///
 /// # Safety
 /// As [`values8`].
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3], inner: __m256i) -> Lanes {
     let [sx, sy, sz] = b.strides;
     let mut o = [0i32; 8];
@@ -197,8 +193,7 @@ unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3], i
 ///
 /// # Safety
 /// The CPU must have AVX2.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> (u32, [i32; 8], [f32; 8], [f32; 8]) {
     let (lo, scale, last, alpha) = table.simd_parts();
     let v = _mm256_loadu_ps(v.as_ptr());
@@ -225,8 +220,7 @@ pub(super) unsafe fn opaque8(table: &Table, v: &[f32; 8]) -> (u32, [i32; 8], [f3
 ///
 /// # Safety
 /// The CPU must have AVX2.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 pub(super) unsafe fn within8(ranges: &[[f32; 2]; 4], v: &[f32; 8]) -> u32 {
     let v = _mm256_loadu_ps(v.as_ptr());
     let mut m = _mm256_setzero_ps();
@@ -245,8 +239,7 @@ pub(super) unsafe fn within8(ranges: &[[f32; 2]; 4], v: &[f32; 8]) -> u32 {
 ///
 /// # Safety
 /// AVX2; both elements of every lane must be readable.
-#[target_feature(enable = "avx,avx2")]
-#[inline]
+#[inline(always)]
 unsafe fn pairs8(p: *const f32, o: &[i32; 8], d: isize) -> (__m256, __m256) {
     let pair = |i: usize| _mm_castsi128_ps(_mm_loadl_epi64(p.offset(o[i] as isize + d) as *const __m128i));
     let two = |i: usize, j: usize| _mm_movelh_ps(pair(i), pair(j));
