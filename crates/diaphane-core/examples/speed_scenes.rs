@@ -86,7 +86,11 @@ fn main() {
     let view = StridedView::from_slice(&data, [n, n, n]).unwrap();
     let brick = Brick::whole(view, [s; 3], [-1.0; 3]).unwrap();
     let step = 0.5;
-    let table = scene_tf(&scene).bake(1024, step).unwrap();
+    let mut tf = scene_tf(&scene);
+    if std::env::var("EMPTY").is_ok() {
+        tf.opacities = vec![(0.0, 0.0), (1.0, 0.0)];
+    }
+    let table = tf.bake(1024, step).unwrap();
     let cells = MacrocellGrid::build(&view);
     let classes = cells.classify(&table);
     let prep = Prepared { cells: &cells, table: &table, classes: &classes,  };
@@ -103,6 +107,7 @@ fn main() {
         };
         let mut params = RenderParams::new(cam, size, size);
         params.step = step;
+        params.skipping = std::env::var("NOSKIP").is_err();
         params.shading = std::env::var("SHADE")
             .is_ok()
             .then_some(Shading { ambient: 0.1, diffuse: 0.7, specular: 0.2, shininess: 10.0 });
