@@ -108,6 +108,9 @@ fn main() {
         let mut params = RenderParams::new(cam, size, size);
         params.step = step;
         params.skipping = std::env::var("NOSKIP").is_err();
+        if std::env::var("NOET").is_ok() {
+            params.early_termination = None;
+        }
         params.shading = std::env::var("SHADE")
             .is_ok()
             .then_some(Shading { ambient: 0.1, diffuse: 0.7, specular: 0.2, shininess: 10.0 });

@@ -47,14 +47,47 @@ pub(crate) trait Accumulate {
     fn shading(&self) -> Option<&(Shading, [f32; 3])> {
         None
     }
+    /// Take the eight samples of a batch at once, in order: lane i is sample
+    /// i's straight (shaded) colour and opacity, zero opacity where it has none
+    /// (such lanes change nothing).  Returns the lane that finished the ray,
+    /// if one did.  Only called for methods that have a table.
+    fn blend_batch(&mut self, _lanes: &[[f32; 4]; 8]) -> Option<usize> {
+        unreachable!("blend_batch is only called for methods with an opacity table")
+    }
 }
 
+/// Front-to-back compositing in transmittance form: per sample of opacity `a`
+/// and colour `c`, `w = T a`, `C += w c`, `T *= 1 - a`, and the opacity is
+/// `A = 1 - T`.  It is DESIGN §2's `C += (1 - A) a c; A += (1 - A) a` with
+/// `T = 1 - A`, to float32 rounding; the chain from one sample to the next is
+/// one multiplication instead of three operations.  A sample of zero opacity
+/// changes no bit of `C` or `T`, so skipping it changes nothing.
 pub(crate) struct Composite<'t> {
     pub table: &'t Table,
     pub shading: Option<(Shading, [f32; 3])>,
     pub threshold: f32,
     pub rgb: [f32; 3],
-    pub alpha: f32,
+    /// Transmittance `T = 1 - A`.
+    pub trans: f32,
+}
+
+impl Composite<'_> {
+    /// The accumulated opacity.
+    #[inline(always)]
+    pub fn alpha(&self) -> f32 {
+        1.0 - self.trans
+    }
+
+    /// Add one sample of straight colour `c[..3]` and opacity `c[3]` behind
+    /// what the ray holds.
+    #[inline(always)]
+    fn add(&mut self, c: [f32; 4]) {
+        let w = self.trans * c[3];
+        self.rgb[0] += w * c[0];
+        self.rgb[1] += w * c[1];
+        self.rgb[2] += w * c[2];
+        self.trans *= 1.0 - c[3];
+    }
 }
 
 impl Accumulate for Composite<'_> {
@@ -99,12 +132,29 @@ impl Accumulate for Composite<'_> {
         if let Some(f) = factors {
             Shading::light(&mut c, f);
         }
-        let w = (1.0 - self.alpha) * a;
-        self.rgb[0] += w * c[0];
-        self.rgb[1] += w * c[1];
-        self.rgb[2] += w * c[2];
-        self.alpha += w;
-        self.alpha >= self.threshold
+        self.add([c[0], c[1], c[2], a]);
+        self.alpha() >= self.threshold
+    }
+
+    #[inline(always)]
+    fn blend_batch(&mut self, lanes: &[[f32; 4]; 8]) -> Option<usize> {
+        // without a test per sample first (the opacity only grows, so the ray
+        // finished inside the batch only if it has finished after it)
+        let (rgb, trans) = (self.rgb, self.trans);
+        for c in lanes {
+            self.add(*c);
+        }
+        if self.alpha() < self.threshold {
+            return None;
+        }
+        (self.rgb, self.trans) = (rgb, trans);
+        for (i, c) in lanes.iter().enumerate() {
+            self.add(*c);
+            if self.alpha() >= self.threshold {
+                return Some(i);
+            }
+        }
+        unreachable!("the same additions reach the same opacity")
     }
 }
 

@@ -8,8 +8,15 @@ use std::arch::x86_64::_mm256_setzero_ps;
 
 use crate::grid::volume::Voxel;
 
+use crate::scene::shading::Shading;
+
 use super::accumulate::Accumulate;
 use super::{shade8, simd, Ctx, March};
+
+/// Batches with at least this many samples with opacity are composited all
+/// eight lanes in a row (lanes without opacity add exactly nothing), others
+/// sample by sample.
+const DENSE: u32 = 3;
 
 impl<T: Voxel> Ctx<'_, T> {
     /// The batch of points `k .. k + 8` of `m` (its next points); true when the
@@ -87,15 +94,32 @@ impl<T: Voxel> Ctx<'_, T> {
                 (lit, diffuse, spec) = shade8::factors(&sh, light, &g);
             }
         }
-        let mut todo = keep;
-        while todo != 0 {
-            let i = todo.trailing_zeros() as usize;
-            todo &= todo - 1;
-            let x = (e[i] as usize, f[i]);
-            let factors = (SHADE && lit >> i & 1 != 0).then(|| [diffuse[i], spec[i]]);
-            if acc.blend_lit(x, factors) {
+        if keep.count_ones() >= DENSE {
+            // every lane's colour, then the eight in a row: no branch per lane
+            let mut c = [[0.0f32; 4]; 8];
+            for i in 0..8 {
+                let rgba = table.rgba_at((e[i] as usize, f[i]));
+                let mut rgb = [rgba[0], rgba[1], rgba[2]];
+                if SHADE && lit >> i & 1 != 0 {
+                    Shading::light(&mut rgb, [diffuse[i], spec[i]]);
+                }
+                c[i] = [rgb[0], rgb[1], rgb[2], if keep >> i & 1 != 0 { rgba[3] } else { 0.0 }];
+            }
+            if let Some(i) = acc.blend_batch(&c) {
                 m.samples += upto(i);
                 return true;
+            }
+        } else {
+            let mut todo = keep;
+            while todo != 0 {
+                let i = todo.trailing_zeros() as usize;
+                todo &= todo - 1;
+                let x = (e[i] as usize, f[i]);
+                let factors = (SHADE && lit >> i & 1 != 0).then(|| [diffuse[i], spec[i]]);
+                if acc.blend_lit(x, factors) {
+                    m.samples += upto(i);
+                    return true;
+                }
             }
         }
         m.samples += finite.count_ones() as u64;

@@ -69,14 +69,14 @@ impl<T: Voxel> TileJob<'_, T> {
                     shading: shade.then(|| (shading, [-d.x as f32, -d.y as f32, -d.z as f32])),
                     threshold,
                     rgb: [0.0; 3],
-                    alpha: 0.0,
+                    trans: 1.0,
                 };
                 let store = |idx: usize, acc: &Composite| unsafe {
                     let c = out.color.add(idx * 4);
                     *c = acc.rgb[0];
                     *c.add(1) = acc.rgb[1];
                     *c.add(2) = acc.rgb[2];
-                    *c.add(3) = acc.alpha;
+                    *c.add(3) = acc.alpha();
                 };
                 if shade {
                     self.rays::<_, true, V>(tile, make, store)
