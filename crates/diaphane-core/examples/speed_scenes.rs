@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use diaphane_core::cpu::{render, Control, Prepared, RenderParams};
 use diaphane_core::geom::Vec3;
+use diaphane_core::grid::bricks::BrickedVolume;
 use diaphane_core::grid::macrocell::MacrocellGrid;
 use diaphane_core::grid::volume::{Brick, StridedView};
 use diaphane_core::scene::camera::{Camera, Projection};
@@ -93,7 +94,13 @@ fn main() {
     let table = tf.bake(1024, step).unwrap();
     let cells = MacrocellGrid::build(&view);
     let classes = cells.classify(&table);
-    let prep = Prepared { cells: &cells, table: &table, classes: &classes,  };
+    let bricked = std::env::var("BRICKS").is_ok().then(|| {
+        let t = Instant::now();
+        let b = BrickedVolume::build(&view);
+        eprintln!("bricked copy: {:.1} ms, {} MB", t.elapsed().as_secs_f64() * 1e3, BrickedVolume::bytes_for([n; 3]) >> 20);
+        b
+    });
+    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref() };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let el = 30f64.to_radians();
     let (mut total, mut total_cpu) = (0.0, 0.0);

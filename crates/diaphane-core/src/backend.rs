@@ -6,6 +6,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize};
 
+use crate::grid::bricks::BrickedVolume;
 use crate::grid::macrocell::{Classification, MacrocellGrid};
 use crate::image::Rect;
 use crate::scene::camera::Camera;
@@ -96,4 +97,7 @@ pub struct Prepared<'a> {
     pub table: &'a Table,
     /// `cells` classified against `table` (see [`MacrocellGrid::classify`]).
     pub classes: &'a Classification,
+    /// A bricked float32 copy of the brick's voxels, if it has one: values are
+    /// then sampled from it (the same values, fewer cache misses).
+    pub bricked: Option<&'a BrickedVolume>,
 }

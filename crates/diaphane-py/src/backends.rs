@@ -36,6 +36,18 @@ pub(crate) struct Request<'a, 'py> {
     pub progress: Option<&'a Bound<'py, PyAny>>,
     pub gpu_budget: Option<u64>,
     pub gpu_format: Option<&'a str>,
+    pub brick_budget: Option<u64>,
+}
+
+/// Bytes the CPU renderer's bricked copy of a volume (or brick) may take unless
+/// told otherwise (`brick_budget=`, or the environment variable
+/// `DIAPHANE_BRICK_BUDGET` in bytes): 2 GiB.
+const DEFAULT_BRICK_BUDGET: u64 = 2 << 30;
+
+fn brick_budget(asked: Option<u64>) -> u64 {
+    asked
+        .or_else(|| std::env::var("DIAPHANE_BRICK_BUDGET").ok().and_then(|v| v.trim().parse().ok()))
+        .unwrap_or(DEFAULT_BRICK_BUDGET)
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -65,7 +77,8 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyfunction]
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
-    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None))]
+    threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
+    brick_budget=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -89,6 +102,7 @@ pub(crate) fn render<'py>(
     renderer: &str,
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
+    brick_budget: Option<u64>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -124,6 +138,7 @@ pub(crate) fn render<'py>(
         progress: progress.as_ref(),
         gpu_budget,
         gpu_format,
+        brick_budget,
     };
     (backend.render)(py, &request)
 }
@@ -135,17 +150,19 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let start = Instant::now();
     let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
     let cells_ready = volume.cells.get().is_some();
+    let budget = brick_budget(req.brick_budget);
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
-        let prep = Prepared { cells: volume.cells(), table, classes: &classes };
+        let (bricked, built_bricks) = volume.bricked(budget);
+        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
-            cpu::render(&brick, &prep, params, &control).map(|r| (r, classified))
+            cpu::render(&brick, &prep, params, &control).map(|r| (r, (classified, bricked.is_some(), built_bricks)))
         })
     };
     let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;
     let seconds = start.elapsed().as_secs_f64();
-    let ((image, stats), classified) = result.map_err(to_py)?;
+    let ((image, stats), (classified, bricked, built_bricks)) = result.map_err(to_py)?;
     let d = partial_dict(py, image)?;
     d.set_item("samples", stats.samples)?;
     d.set_item("rays", stats.rays)?;
@@ -160,5 +177,7 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     d.set_item("seconds", seconds)?;
     d.set_item("built_macrocells", !cells_ready)?;
     d.set_item("classified", classified)?;
+    d.set_item("bricked", bricked)?;
+    d.set_item("built_bricks", built_bricks)?;
     Ok(d)
 }

@@ -2,12 +2,14 @@
 //! array (any strides, never copied), with the macrocell grid, the last
 //! classification and each backend's per-volume state cached on the handle.
 
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use numpy::{IntoPyArray, PyArray1, PyArrayDescrMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use diaphane_core::grid::bricks::BrickedVolume;
 use diaphane_core::grid::macrocell::{self, Classification, MacrocellGrid};
 use diaphane_core::grid::volume::{Grid, StridedView, Voxel};
 use diaphane_core::scene::transfer::Table;
@@ -47,6 +49,10 @@ pub(crate) struct VolumeHandle {
     pub(crate) stored_lo: [usize; 3],
     pub(crate) cells: OnceLock<MacrocellGrid>,
     pub(crate) classes: Mutex<Option<(u64, Arc<Classification>)>>,
+    /// The CPU renderer's bricked copy of the voxels (built at the second render).
+    pub(crate) bricked: OnceLock<BrickedVolume>,
+    /// CPU renders asked of this handle so far.
+    pub(crate) cpu_renders: AtomicU32,
     /// GPU bricks and residency, planned for one (budget, format) choice.
     pub(crate) gpu: Mutex<Option<((Option<u64>, Option<diaphane_gpu::Format>), diaphane_gpu::GpuVolume)>>,
 }
@@ -73,6 +79,27 @@ impl VolumeHandle {
 
     pub(crate) fn cells(&self) -> &MacrocellGrid {
         self.cells.get_or_init(|| with_view!(self, v => MacrocellGrid::build(&v)))
+    }
+
+    /// The bricked copy the CPU renderer samples, and whether it was built now.
+    /// A handle rendered once (a single image) never pays for it: it is built
+    /// at the second render, when its size is within `budget` bytes.
+    pub(crate) fn bricked(&self, budget: u64) -> (Option<&BrickedVolume>, bool) {
+        if BrickedVolume::bytes_for(self.shape) > budget {
+            return (None, false);
+        }
+        if let Some(b) = self.bricked.get() {
+            return (Some(b), false);
+        }
+        if self.cpu_renders.fetch_add(1, Ordering::Relaxed) == 0 {
+            return (None, false);
+        }
+        let mut built = false;
+        let b = self.bricked.get_or_init(|| {
+            built = true;
+            with_view!(self, v => BrickedVolume::build(&v))
+        });
+        (Some(b), built)
     }
 
     /// The classification for `table`, and whether it had to be computed.
@@ -165,6 +192,8 @@ impl VolumeHandle {
             stored_lo: lo,
             cells: OnceLock::new(),
             classes: Mutex::new(None),
+            bricked: OnceLock::new(),
+            cpu_renders: AtomicU32::new(0),
             gpu: Mutex::new(None),
         })
     }

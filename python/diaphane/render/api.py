@@ -58,7 +58,8 @@ def execution_profile(workers: Sequence[tuple], wall: float) -> dict:
 def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence[int] | None = None,
                          threads: int | None = None, tile: Sequence[int] | None = None, skipping: bool = True,
                          progress: Callable[[int, int], Any] | None = None, renderer: str | None = None,
-                         gpu_budget: int | None = None, gpu_format: str | None = None) -> Partial:
+                         gpu_budget: int | None = None, gpu_format: str | None = None,
+                         brick_budget: int | None = None) -> Partial:
     """Render ``target`` (a whole volume or one brick) with ``scene`` into ``rect``.
 
     The scene's camera and transfer function must be set: for bricks the
@@ -83,8 +84,10 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          crop=crop_arg(target, scene.crop, scene.crop_space),
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
-                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format)
+                         gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         brick_budget=None if brick_budget is None else int(brick_budget))
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
+    stats.update({k: out[k] for k in ("bricked", "built_bricks") if k in out})
     stats["renderer"] = backend
     if "gpu" in out:
         stats["gpu"] = out["gpu"]
@@ -153,7 +156,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
 
     No transfer function default here: for bricks it must come from the whole
     volume (DESIGN §2), so the caller passes it.  ``options``: ``threads``,
-    ``tile``, ``skipping``, ``progress``, ``gpu_budget``, ``gpu_format``.
+    ``tile``, ``skipping``, ``progress``, ``gpu_budget``, ``gpu_format``, ``brick_budget``.
     """
     if not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
@@ -170,7 +173,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None) -> Image:
+           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None,
+           brick_budget: int | None = None) -> Image:
     """Render a volume.
 
     Parameters
@@ -214,6 +218,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         bricks that are uploaded, rendered and evicted as needed.
     gpu_format : str, optional
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    brick_budget : int, optional
+        Bytes the CPU renderer's bricked copy of the volume may take (default
+        2 GiB, or ``DIAPHANE_BRICK_BUDGET``; 0: never).  The copy is built at a
+        volume's second render and changes no pixel, only speed.
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
 
@@ -235,4 +243,4 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
-                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format)
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, brick_budget=brick_budget)

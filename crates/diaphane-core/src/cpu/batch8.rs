@@ -23,8 +23,9 @@ impl<T: Voxel> Ctx<'_, T> {
     /// ray is finished.
     ///
     /// # Safety
-    /// The CPU has AVX2 (AVX-512 F, VL, DQ when `V` is 2); `T` is f32, `b` this
-    /// context's lane constants, and the eight points lie in the region.
+    /// The CPU has AVX2 (AVX-512 F, VL, DQ when `V` is 2); `b` is this
+    /// context's lane constants (made for float32 voxels or a bricked copy), and
+    /// the eight points lie in the region.
     #[inline(always)]
     pub(super) unsafe fn batch8<A: Accumulate, const SHADE: bool, const V: u8>(
         &self,
@@ -34,8 +35,12 @@ impl<T: Voxel> Ctx<'_, T> {
     ) -> bool {
         let r = &m.r;
         let acc = &mut m.acc;
-        let data = self.data.as_ptr() as *const f32;
-        let lanes = if V == 2 { simd::values8_512(b, data, r.u0, r.du, k) } else { simd::values8(b, data, r.u0, r.du, k) };
+        // the values from the bricked copy when there is one (b says so)
+        let src = match (b.bricks, self.bricked) {
+            (Some(_), Some(bv)) => bv.as_ptr(),
+            _ => self.data.as_ptr() as *const f32,
+        };
+        let lanes = if V == 2 { simd::values8_512(b, src, r.u0, r.du, k) } else { simd::values8(b, src, r.u0, r.du, k) };
         let (vals, finite) = (lanes.vals, lanes.finite);
         // samples before lane i, and all of them
         let upto = |i: usize| (finite & ((2u32 << i) - 1)).count_ones() as u64;
@@ -74,12 +79,12 @@ impl<T: Voxel> Ctx<'_, T> {
                 while todo != 0 {
                     let i = todo.trailing_zeros() as usize;
                     todo &= todo - 1;
-                    let gi = if sx == 1 && lanes.inner >> i & 1 != 0 {
+                    let gi = if T::IS_F32 && sx == 1 && lanes.inner >> i & 1 != 0 {
                         // an interior cell of the brick has its neighbour planes
                         // stored (the ghost check); consecutive samples in one
                         // cell share its corner gradients
                         if lanes.off[i] != cell.0 {
-                            let p = data.offset(lanes.off[i] as isize);
+                            let p = (self.data.as_ptr() as *const f32).offset(lanes.off[i] as isize);
                             cell = (lanes.off[i], shade8::corners(p, sy, sz, self.grad_scale));
                         }
                         shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])

@@ -41,6 +41,7 @@ use rayon::prelude::*;
 
 pub use crate::backend::{Control, Prepared, RenderParams, RenderStats, WorkerProfile};
 use crate::error::{invalid, Error, Result};
+use crate::grid::bricks::BrickedVolume;
 use crate::grid::macrocell::MacrocellGrid;
 use crate::grid::volume::{Brick, Region, StridedView, Voxel};
 use crate::image::{PartialImage, Rect};
@@ -74,6 +75,8 @@ pub(crate) struct Ctx<'a, T> {
     climb: &'a [u8],
     strides: [isize; 3],
     grad_scale: [f32; 3],
+    /// The bricked copy of the stored box the eight-lane batch samples, if any.
+    bricked: Option<&'a BrickedVolume>,
     /// Lane constants of the eight-wide AVX2 batch (float32 bricks whose
     /// offsets fit in i32).
     #[cfg(target_arch = "x86_64")]
@@ -163,6 +166,9 @@ pub fn render<T: Voxel>(
     {
         return Err(Error::Shape("macrocell grid does not belong to this brick".into()));
     }
+    if matches!(prepared.bricked, Some(bv) if bv.shape != brick.data.shape()) {
+        return Err(Error::Shape("bricked copy does not belong to this brick".into()));
+    }
 
     let g = &brick.grid;
     let mut region = Region::owned_voxels(g, &brick.owned);
@@ -228,12 +234,13 @@ pub fn render<T: Voxel>(
             (0.5 / g.spacing[1]) as f32,
             (0.5 / g.spacing[2]) as f32,
         ],
+        bricked: prepared.bricked,
         #[cfg(target_arch = "x86_64")]
         batch8: None,
     };
     #[cfg(target_arch = "x86_64")]
-    if T::IS_F32 {
-        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims);
+    if T::IS_F32 || ctx.bricked.is_some() {
+        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims, ctx.bricked);
     }
     let out = out_ptrs(&mut image);
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);

@@ -15,6 +15,7 @@
 
 use std::arch::x86_64::*;
 
+use crate::grid::bricks::{BrickedVolume, BRICK_CELLS, BRICK_SHIFT, BRICK_SIDE, BRICK_VOXELS};
 use crate::scene::transfer::Table;
 
 /// What the eight-lane batch needs from the render context, as lane constants.
@@ -27,6 +28,9 @@ pub(super) struct Batch8 {
     /// Last global cell index per axis whose corners' central differences are
     /// all two-sided: `dims - 3` (the first is 1).
     pub inner_hi: [i32; 3],
+    /// Bricks per axis when the values come from the brick's
+    /// [`BrickedVolume`] copy (its pointer is then the `data` of a batch).
+    pub bricks: Option<[i32; 3]>,
 }
 
 /// A batch's values and where its points fell.
@@ -35,7 +39,7 @@ pub(super) struct Lanes {
     pub vals: [f32; 8],
     /// Bit i: `vals[i]` is not NaN.
     pub finite: u32,
-    /// Element offset of each point's cell in the brick.
+    /// Element offset of each point's cell in the brick's own voxels.
     pub off: [i32; 8],
     /// Fractions of each point in its cell, per axis.
     pub f: [[f32; 8]; 3],
@@ -53,6 +57,7 @@ impl Batch8 {
         shape: [usize; 3],
         strides: [isize; 3],
         dims: [i64; 3],
+        bricked: Option<&BrickedVolume>,
     ) -> Option<Self> {
         let mut reach: i128 = 0;
         for a in 0..3 {
@@ -62,12 +67,15 @@ impl Batch8 {
         if reach >= i32::MAX as i128 || !(0..3).all(|a| fits(cell_hi[a]) && fits(stored_lo[a]) && fits(dims[a])) {
             return None;
         }
+        // a copy too large for i32 offsets is not used
+        let bricked = bricked.filter(|bv| BrickedVolume::bytes_for(bv.shape) / 4 < i32::MAX as u64);
         Some(Batch8 {
             dt,
             cell_hi: cell_hi.map(|v| v as i32),
             stored_lo: stored_lo.map(|v| v as i32),
             strides: strides.map(|v| v as i32),
             inner_hi: dims.map(|v| v as i32 - 3),
+            bricks: bricked.map(|bv| bv.bricks.map(|v| v as i32)),
         })
     }
 }
@@ -86,7 +94,7 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
     let kf = _mm256_set1_pd((k as i64) as f64);
     let t_lo = _mm256_mul_pd(_mm256_add_pd(kf, _mm256_setr_pd(0.0, 1.0, 2.0, 3.0)), dt);
     let t_hi = _mm256_mul_pd(_mm256_add_pd(kf, _mm256_setr_pd(4.0, 5.0, 6.0, 7.0)), dt);
-    let mut off = _mm256_setzero_si256();
+    let mut l = [_mm256_setzero_si256(); 3];
     let mut f = [_mm256_setzero_ps(); 3];
     let mut inner = _mm256_set1_epi32(-1);
     for a in 0..3 {
@@ -102,10 +110,9 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
         f[a] = _mm256_set_m128(f_hi, f_lo);
         let g = _mm256_set_m128i(g_hi, g_lo);
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
-        let l = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
-        off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
+        l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, off, f, inner)
+    corners8(b, data, l, f, inner)
 }
 
 /// Lanes of `g` (global cell indices) in `1 ..= inner_hi`, as all-ones lanes.
@@ -127,7 +134,7 @@ unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
 pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
     let kf = _mm512_set1_pd((k as i64) as f64);
     let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
-    let mut off = _mm256_setzero_si256();
+    let mut l = [_mm256_setzero_si256(); 3];
     let mut f = [_mm256_setzero_ps(); 3];
     let mut inner = _mm256_set1_epi32(-1);
     for a in 0..3 {
@@ -135,20 +142,42 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
         let g = _mm256_min_epi32(_mm512_cvttpd_epi32(u), _mm256_set1_epi32(b.cell_hi[a]));
         f[a] = _mm512_cvtpd_ps(_mm512_sub_pd(u, _mm512_cvtepi32_pd(g)));
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
-        let l = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
-        off = _mm256_add_epi32(off, _mm256_mullo_epi32(l, _mm256_set1_epi32(b.strides[a])));
+        l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, off, f, inner)
+    corners8(b, data, l, f, inner)
 }
 
-/// The trilinear values at cell offsets `off` (elements) with fractions `f`
-/// per axis, and which are not NaN.
+/// The trilinear values of the cells `l` (local indices per axis) at fractions
+/// `f`, which are not NaN, and where the points fell.  The corners come from
+/// `data` in the brick's layout, or in the bricked layout when `b.bricks` is set.
 ///
 /// # Safety
 /// As [`values8`].
 #[inline(always)]
-unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3], inner: __m256i) -> Lanes {
-    let [sx, sy, sz] = b.strides;
+unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Lanes {
+    let mul = |v: __m256i, s: i32| _mm256_mullo_epi32(v, _mm256_set1_epi32(s));
+    let own = _mm256_add_epi32(_mm256_add_epi32(mul(l[0], b.strides[0]), mul(l[1], b.strides[1])), mul(l[2], b.strides[2]));
+    let (off, [sx, sy, sz]) = match b.bricks {
+        None => (own, b.strides),
+        Some(nb) => {
+            // cell l = BRICK_CELLS b + c along an axis sits at b * (brick
+            // stride) + c * (stride in a brick) = l * (stride in a brick) +
+            // b * (brick stride - BRICK_CELLS * stride in a brick); the strides
+            // in a brick are 1, side and side² with side = 2^BRICK_SHIFT + 1
+            // (so a shift and an add each)
+            let side = BRICK_SIDE as i32;
+            let times_side = |v: __m256i| _mm256_add_epi32(_mm256_slli_epi32::<{ BRICK_SHIFT as i32 }>(v), v);
+            let cells = BRICK_CELLS as i32;
+            let brick_stride = [BRICK_VOXELS as i32, BRICK_VOXELS as i32 * nb[0], BRICK_VOXELS as i32 * nb[0] * nb[1]];
+            let mut off = _mm256_add_epi32(l[0], _mm256_add_epi32(times_side(l[1]), times_side(times_side(l[2]))));
+            for a in 0..3 {
+                let inner = [1, side, side * side][a];
+                let b = _mm256_srli_epi32::<{ BRICK_SHIFT as i32 }>(l[a]);
+                off = _mm256_add_epi32(off, mul(b, brick_stride[a] - cells * inner));
+            }
+            (off, [1, side, side * side])
+        }
+    };
     let mut o = [0i32; 8];
     _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
     let c = if sx == 1 {
@@ -175,11 +204,12 @@ unsafe fn corners8(b: &Batch8, data: *const f32, off: __m256i, f: [__m256; 3], i
     let mut out = Lanes {
         vals: [0.0; 8],
         finite: _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_ORD_Q>(v, v)) as u32,
-        off: o,
+        off: [0; 8],
         f: [[0.0; 8]; 3],
         inner: _mm256_movemask_ps(_mm256_castsi256_ps(inner)) as u32,
     };
     _mm256_storeu_ps(out.vals.as_mut_ptr(), v);
+    _mm256_storeu_si256(out.off.as_mut_ptr() as *mut __m256i, own);
     for a in 0..3 {
         _mm256_storeu_ps(out.f[a].as_mut_ptr(), f[a]);
     }

@@ -69,10 +69,11 @@ impl<T: Voxel> Ctx<'_, T> {
         let todo = (k_end - k + 1) as usize;
         m.k = k_end + 1;
         #[cfg(target_arch = "x86_64")]
-        if V >= 1 && T::IS_F32 && todo == BATCH {
+        if V >= 1 && todo == BATCH {
             if let Some(b) = &self.batch8 {
                 // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
-                // AVX-512 one; T is f32; points k..k+8 lie in the region.
+                // AVX-512 one; batch8 is set for float32 voxels or a bricked
+                // copy; points k..k+8 lie in the region.
                 return unsafe { self.batch8::<A, SHADE, V>(b, m, k) };
             }
         }

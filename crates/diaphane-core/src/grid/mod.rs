@@ -3,6 +3,7 @@
 //! the kd split of a box into bricks and their visibility order, and the
 //! macrocell min/max grid used for empty-space skipping.
 
+pub mod bricks;
 pub mod kdtree;
 pub mod macrocell;
 pub mod volume;
