@@ -37,6 +37,13 @@ pub struct RenderParams {
     /// Empty-space skipping through the macrocell grid (off only to measure it
     /// or to show that it changes nothing).
     pub skipping: bool,
+    /// Shift each ray's lattice by [`crate::scene::jitter::offset`] of its
+    /// pixel times the step (DESIGN §6).
+    pub jitter: bool,
+    /// Composite the segments between lattice samples through a pre-integrated
+    /// table instead of the samples' own colour and opacity (DESIGN §6;
+    /// composite only; the prepared state then carries the table).
+    pub preintegrated: bool,
 }
 
 impl RenderParams {
@@ -53,6 +60,8 @@ impl RenderParams {
             crop: None,
             tile: None,
             skipping: true,
+            jitter: false,
+            preintegrated: false,
         }
     }
 }

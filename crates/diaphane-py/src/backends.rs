@@ -78,7 +78,7 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
     threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
-    brick_budget=None))]
+    brick_budget=None, jitter=false, preintegrated=false))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -103,6 +103,8 @@ pub(crate) fn render<'py>(
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
     brick_budget: Option<u64>,
+    jitter: bool,
+    preintegrated: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -122,6 +124,8 @@ pub(crate) fn render<'py>(
     params.crop = crop.map(|(lo, hi)| ([lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]));
     params.tile = tile.map(|t| [t.0, t.1]);
     params.skipping = skipping;
+    params.jitter = jitter;
+    params.preintegrated = preintegrated;
     let owned = match owned {
         Some(((x0, x1), (y0, y1), (z0, z1))) => IndexBox::new([x0, y0, z0], [x1, y1, z1]),
         None => {

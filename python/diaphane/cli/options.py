@@ -134,6 +134,10 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--method", default=None, help="composite, mip, minip, average")
     g.add_argument("--step", type=_positive_float, default=None, help="sample step in voxels (default 0.5)")
     g.add_argument("--shading", action="store_true", default=None, help="gradient shading (Blinn-Phong headlight)")
+    g.add_argument("--jitter", action="store_true", default=None,
+                   help="jitter each ray's samples by a per-pixel fraction of a step (no wood-grain rings)")
+    g.add_argument("--preintegrated", action="store_true", default=None,
+                   help="pre-integrated transfer function: the segments between samples, not the samples")
     g.add_argument("--early-termination", type=_early_termination, default=argparse.SUPPRESS, metavar="off|THRESHOLD",
                    help="stop rays at this opacity (default 0.99); off renders exactly")
     g.add_argument("--crop", type=_floats(6, "crop"), metavar="X0,X1,Y0,Y1,Z0,Z1", help="axis-aligned crop box")
@@ -298,6 +302,9 @@ def build_scene(args: argparse.Namespace, domain):
         changes["step"] = args.step
     if args.shading:
         changes["shading"] = True
+    for flag in ("jitter", "preintegrated"):
+        if getattr(args, flag, None):
+            changes[flag] = True
     if hasattr(args, "early_termination"):
         changes["early_termination"] = args.early_termination
     if args.crop is not None:

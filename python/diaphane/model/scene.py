@@ -169,6 +169,10 @@ class Scene:
     background: Any = field(default=(0.0, 0.0, 0.0))
     time_step: int = 0
     renderer: str = "cpu"
+    #: shift each ray's lattice by a per-pixel fraction of a step (DESIGN §6): no wood-grain rings
+    jitter: bool = False
+    #: composite lattice segments through a pre-integrated table (DESIGN §6; composite only)
+    preintegrated: bool = False
 
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
@@ -193,6 +197,9 @@ class Scene:
             raise SceneError(f"time_step must be an integer >= 0, got {self.time_step!r}")
         if self.renderer not in RENDERERS:
             raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
+        for name in ("jitter", "preintegrated"):
+            if not isinstance(getattr(self, name), bool):
+                raise SceneError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
     # -- derived values ------------------------------------------------------------
     @property
@@ -238,7 +245,8 @@ class Scene:
                 "crop": [list(self.crop[0]), list(self.crop[1])] if self.crop is not None else None,
                 "crop_space": self.crop_space,
                 "background": self.background if isinstance(self.background, str) else list(self.background),
-                "time_step": self.time_step, "renderer": self.renderer}
+                "time_step": self.time_step, "renderer": self.renderer, "jitter": self.jitter,
+                "preintegrated": self.preintegrated}
 
     def to_dict(self) -> dict[str, Any]:
         """The scene file's object (camera and transfer function must be set)."""
@@ -329,5 +337,5 @@ class Scene:
 _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
     "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
-    "background": (list, str), "time_step": int, "renderer": str,
+    "background": (list, str), "time_step": int, "renderer": str, "jitter": bool, "preintegrated": bool,
 }

@@ -75,6 +75,9 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
     info = scene.method_info
     backend = resolve_renderer(renderer if renderer is not None else scene.renderer)
+    for option in ("jitter", "preintegrated"):
+        if backend == "gpu" and getattr(scene, option):
+            raise SceneError(f"{option}=True is not supported by the gpu renderer yet; use renderer='cpu'")
     from .. import _native
     out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
                          scene.transfer_function.native(), rect=rect,
@@ -85,7 +88,8 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
-                         brick_budget=None if brick_budget is None else int(brick_budget))
+                         brick_budget=None if brick_budget is None else int(brick_budget), jitter=scene.jitter,
+                         preintegrated=scene.preintegrated and info["uses_opacity"])
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats.update({k: out[k] for k in ("bricked", "built_bricks") if k in out})
     stats["renderer"] = backend
@@ -151,7 +155,8 @@ def _scene_of(camera, tf, width, height, **settings) -> Scene:
 def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction, width: int, height: int,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
-                   rect: Sequence[int] | None = None, renderer: str = "cpu", **options: Any) -> Partial:
+                   rect: Sequence[int] | None = None, renderer: str = "cpu", jitter: bool = False,
+                   preintegrated: bool = False, **options: Any) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
 
     No transfer function default here: for bricks it must come from the whole
@@ -163,7 +168,8 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     if not isinstance(tf, TransferFunction):
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
-                      early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+                      early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
+                      jitter=jitter, preintegrated=preintegrated)
     return render_scene_partial(volume, scene, rect=rect, **options)
 
 
@@ -174,7 +180,7 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
            gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None,
-           brick_budget: int | None = None) -> Image:
+           brick_budget: int | None = None, jitter: bool = False, preintegrated: bool = False) -> Image:
     """Render a volume.
 
     Parameters
@@ -218,6 +224,13 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         bricks that are uploaded, rendered and evicted as needed.
     gpu_format : str, optional
         Force the texture format (``r8unorm``, ``r16unorm``, ``r16snorm``, ``r32float``).
+    jitter : bool
+        Shift each ray's samples by a per-pixel fraction of a step (DESIGN §6):
+        the wood-grain rings of a fixed lattice become fine noise.
+    preintegrated : bool
+        Composite the segments between samples through a pre-integrated
+        transfer function (composite only): a step of one voxel then looks like
+        plain sampling at half a voxel.
     brick_budget : int, optional
         Bytes the CPU renderer's bricked copy of the volume may take (default
         2 GiB, or ``DIAPHANE_BRICK_BUDGET``; 0: never).  The copy is built at a
@@ -241,6 +254,7 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
-                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer)
+                          early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
+                          jitter=jitter, preintegrated=preintegrated)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
                         progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, brick_budget=brick_budget)

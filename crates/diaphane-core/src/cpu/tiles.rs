@@ -4,6 +4,7 @@
 use crate::geom::Vec3;
 use crate::grid::volume::Voxel;
 use crate::image::{PartialData, PartialImage, Rect};
+use crate::scene::jitter;
 use crate::scene::methods::Method;
 use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
@@ -140,6 +141,8 @@ impl<T: Voxel> TileJob<'_, T> {
                     continue;
                 }
                 let (st, d) = ctx.frame.ray(px, py);
+                // jitter: the lattice starts offset(px, py) steps along the ray
+                let st = if self.params.jitter { st + d * (jitter::offset(px, py) * ctx.dt) } else { st };
                 match ctx.start(st, d, make(d)) {
                     Ok(mut m) => {
                         while !ctx.step::<A, SHADE, SKIP, V>(&mut m) {}

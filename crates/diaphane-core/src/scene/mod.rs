@@ -3,6 +3,7 @@
 //! table, the shading coefficients, and the render-method registry.
 
 pub mod camera;
+pub mod jitter;
 pub mod methods;
 pub mod shading;
 pub mod transfer;
