@@ -100,7 +100,7 @@ fn main() {
         eprintln!("bricked copy: {:.1} ms, {} MB", t.elapsed().as_secs_f64() * 1e3, BrickedVolume::bytes_for([n; 3]) >> 20);
         b
     });
-    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref() };
+    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref(), preint: None };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let el = 30f64.to_radians();
     let (mut total, mut total_cpu) = (0.0, 0.0);

@@ -11,6 +11,7 @@ use crate::grid::macrocell::{Classification, MacrocellGrid};
 use crate::image::Rect;
 use crate::scene::camera::Camera;
 use crate::scene::methods::Method;
+use crate::scene::preint::PreTable;
 use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
@@ -109,4 +110,7 @@ pub struct Prepared<'a> {
     /// A bricked float32 copy of the brick's voxels, if it has one: values are
     /// then sampled from it (the same values, fewer cache misses).
     pub bricked: Option<&'a BrickedVolume>,
+    /// The pre-integrated table of `table`'s transfer function for this step
+    /// (needed when `RenderParams::preintegrated`).
+    pub preint: Option<&'a PreTable>,
 }

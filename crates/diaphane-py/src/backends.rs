@@ -6,6 +6,7 @@
 //! table names the same rows (`backends()` lists them, and a test checks the
 //! two agree).  A long render of any backend can be stopped with Ctrl-C.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use pyo3::prelude::*;
@@ -15,6 +16,7 @@ use diaphane_core::backend::{Control, Prepared, RenderParams};
 use diaphane_core::cpu;
 use diaphane_core::grid::volume::{Brick, IndexBox};
 use diaphane_core::image::Rect;
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::shading::Shading;
 use diaphane_core::scene::transfer::Table;
 use diaphane_core::Error;
@@ -37,6 +39,8 @@ pub(crate) struct Request<'a, 'py> {
     pub gpu_budget: Option<u64>,
     pub gpu_format: Option<&'a str>,
     pub brick_budget: Option<u64>,
+    /// The pre-integrated table when `params.preintegrated`.
+    pub preint: Option<Arc<PreTable>>,
 }
 
 /// Bytes the CPU renderer's bricked copy of a volume (or brick) may take unless
@@ -133,6 +137,7 @@ pub(crate) fn render<'py>(
             IndexBox::new(s, [s[0] + volume.shape[0], s[1] + volume.shape[1], s[2] + volume.shape[2]])
         }
     };
+    let preint = if preintegrated { Some(crate::preint::preint_table(py, &tf, step)?) } else { None };
     let request = Request {
         volume,
         owned,
@@ -143,6 +148,7 @@ pub(crate) fn render<'py>(
         gpu_budget,
         gpu_format,
         brick_budget,
+        preint,
     };
     (backend.render)(py, &request)
 }
@@ -155,10 +161,11 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
     let cells_ready = volume.cells.get().is_some();
     let budget = brick_budget(req.brick_budget);
+    let preint = req.preint.as_deref();
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
         let (bricked, built_bricks) = volume.bricked(budget);
-        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked };
+        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, preint };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
             cpu::render(&brick, &prep, params, &control).map(|r| (r, (classified, bricked.is_some(), built_bricks)))

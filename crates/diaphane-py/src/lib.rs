@@ -12,6 +12,7 @@ mod gpu;
 mod handle;
 mod hostcpu;
 mod images;
+mod preint;
 mod registry;
 mod run;
 

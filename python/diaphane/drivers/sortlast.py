@@ -130,6 +130,7 @@ class SortLastDriver(Driver):
         self.comm = comm
         self.tree = self._tree(self.weights)
         self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
+        self._preint_step: float | None = None  # the largest pre-integrated step the ghosts serve
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
         if brick is not None:
@@ -158,7 +159,7 @@ class SortLastDriver(Driver):
 
     def _open_data(self) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
-        self.stored = grow_box(self.owned, self.dims, shading=True)
+        self.stored = grow_box(self.owned, self.dims, shading=True, preintegrate_step=self._preint_step)
         self._bricks: dict[int, Brick] = {}
         self.data = None if isinstance(self.source, Volume) else StepData(
             self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
@@ -169,7 +170,7 @@ class SortLastDriver(Driver):
         if b is not None:
             return b
         if isinstance(self.source, Volume):
-            b = Brick.of(self.source, self.owned, shading=True)
+            b = Brick.of(self.source, self.owned, shading=True, preintegrate_step=self._preint_step)
         else:
             if not self.data.room_for(t):
                 self._drop_bricks()  # the budget holds one step: give the old one back first
@@ -179,6 +180,19 @@ class SortLastDriver(Driver):
             self._drop_bricks()  # a new step invalidates the old bricks
         self._bricks[t] = b
         return b
+
+    def _fit_ghosts(self, scene: Scene) -> None:
+        """Store more ghost planes when a pre-integrated frame needs them (⌈step⌉ + 1, DESIGN §6)."""
+        if not scene.preintegrated:
+            return
+        need = grow_box(self.owned, self.dims, shading=True, preintegrate_step=scene.step)
+        if all(s0 <= n0 and n1 <= s1 for (s0, s1), (n0, n1) in zip(self.stored, need)):
+            return
+        self._preint_step = max(scene.step, self._preint_step or 0.0)
+        if self.data is not None:
+            self._drop_bricks()
+            self.data.close()
+        self._open_data()
 
     def _drop_bricks(self) -> None:
         for old in list(self._bricks):
@@ -297,6 +311,7 @@ class SortLastDriver(Driver):
         tl = Timeline()
         self.read_seconds = self.read_wait = 0.0
         with tl.stage("read"):
+            self._fit_ghosts(scene)
             brick = self._brick_at(scene.time_step)
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):

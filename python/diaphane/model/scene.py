@@ -200,6 +200,9 @@ class Scene:
         for name in ("jitter", "preintegrated"):
             if not isinstance(getattr(self, name), bool):
                 raise SceneError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.preintegrated and self.method != "composite":
+            raise SceneError(f"preintegrated=True needs method='composite' (segments carry colour and opacity), "
+                             f"got method={self.method!r}")
 
     # -- derived values ------------------------------------------------------------
     @property

@@ -237,9 +237,17 @@ def ghost_layers(shading: bool) -> tuple[int, int]:
     return (1, 2) if shading else (0, 1)
 
 
-def grow_box(owned, dims, shading: bool = True):
-    """The stored box of ``owned``: grown by the ghost layers, clipped to ``dims``."""
+def grow_box(owned, dims, shading: bool = True, preintegrate_step: float | None = None):
+    """The stored box of ``owned``: grown by the ghost layers, clipped to ``dims``.
+
+    Pre-integrating at lattice step ``preintegrate_step`` reads each segment's
+    back sample up to a step beyond the owned box: ⌈step⌉ + 1 planes on both
+    sides then (DESIGN §6), or the shading ghosts where those are more.
+    """
     glo, ghi = ghost_layers(shading)
+    if preintegrate_step is not None:
+        g = math.ceil(preintegrate_step) + 1
+        glo, ghi = max(glo, g), max(ghi, g)
     return tuple((max(0, lo - glo), min(n, hi + ghi)) for (lo, hi), n in zip(owned, dims))
 
 
@@ -272,9 +280,9 @@ class Brick:
         self._native = None
 
     @classmethod
-    def of(cls, volume: "Volume", owned, shading: bool = True) -> "Brick":
+    def of(cls, volume: "Volume", owned, shading: bool = True, preintegrate_step: float | None = None) -> "Brick":
         """A brick of an in-memory volume: a view of its array, never a copy."""
-        stored = grow_box(owned, volume.dims, shading)
+        stored = grow_box(owned, volume.dims, shading, preintegrate_step)
         (x0, x1), (y0, y1), (z0, z1) = stored
         return cls(volume.array[z0:z1, y0:y1, x0:x1], stored, owned, volume.dims,
                    volume.spacing, volume.origin)

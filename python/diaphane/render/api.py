@@ -89,7 +89,7 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
                          brick_budget=None if brick_budget is None else int(brick_budget), jitter=scene.jitter,
-                         preintegrated=scene.preintegrated and info["uses_opacity"])
+                         preintegrated=scene.preintegrated)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
     stats.update({k: out[k] for k in ("bricked", "built_bricks") if k in out})
     stats["renderer"] = backend

@@ -26,6 +26,7 @@ mod accumulate;
 #[cfg(target_arch = "x86_64")]
 mod batch8;
 mod lattice;
+mod preint;
 mod sampling;
 #[cfg(target_arch = "x86_64")]
 mod shade8;
@@ -133,6 +134,7 @@ pub fn render<T: Voxel>(
 ) -> Result<(PartialImage, RenderStats)> {
     let shade = params.shading.is_some() && params.method.info().uses_opacity;
     brick.check_ghosts(shade)?;
+    let preint = preint::check(brick, prepared, params, shade)?;
     if let Some(s) = &params.shading {
         s.validate()?;
     }
@@ -247,7 +249,7 @@ pub fn render<T: Voxel>(
     let shading = params.shading.unwrap_or_default();
 
     let cull = ray_bounds(&ctx.frame, &region, g, r);
-    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading };
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, preint };
     let isa = isa();
     // Tiles are taken in scan order from one shared counter, so the tiles being
     // rendered at any moment are neighbours and share the voxels they touch in

@@ -10,7 +10,8 @@ use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
 use super::accumulate::{Accumulate, Average, Composite, Maximum, Minimum};
-use super::{Ctx, Isa, Out, RenderParams};
+use super::{Ctx, Isa, March, Out, RenderParams};
+use crate::scene::preint::PreTable;
 
 /// Everything a tile needs; `run` renders one tile and returns (samples, rays hit).
 pub(super) struct TileJob<'a, T> {
@@ -26,6 +27,8 @@ pub(super) struct TileJob<'a, T> {
     pub(super) shade: bool,
     pub(super) threshold: f32,
     pub(super) shading: Shading,
+    /// The pre-integrated table when compositing segments (composite only).
+    pub(super) preint: Option<&'a PreTable>,
 }
 
 // SAFETY: Out points into disjoint pixels per tile; the rest is shared read-only.
@@ -79,10 +82,14 @@ impl<T: Voxel> TileJob<'_, T> {
                     *c.add(2) = acc.rgb[2];
                     *c.add(3) = acc.alpha();
                 };
-                if shade {
-                    self.rays::<_, true, V>(tile, make, store)
-                } else {
-                    self.rays::<_, false, V>(tile, make, store)
+                match (self.preint, shade, self.params.skipping) {
+                    (None, true, _) => self.rays::<_, true, V>(tile, make, store),
+                    (None, false, _) => self.rays::<_, false, V>(tile, make, store),
+                    // pre-integrated segments (see super::preint)
+                    (Some(pt), true, true) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<true, true>(m, pt)),
+                    (Some(pt), true, false) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<true, false>(m, pt)),
+                    (Some(pt), false, true) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<false, true>(m, pt)),
+                    (Some(pt), false, false) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<false, false>(m, pt)),
                 }
             }
             Method::Maximum => self.rays::<_, false, V>(
@@ -112,19 +119,22 @@ impl<T: Voxel> TileJob<'_, T> {
         make: impl Fn(Vec3) -> A,
         store: impl Fn(usize, &A),
     ) -> (u64, u64) {
+        let ctx = self.ctx;
         if self.params.skipping {
-            self.rays_with::<A, SHADE, true, V>(tile, make, store)
+            self.rays_with(tile, make, store, |m| while !ctx.step::<A, SHADE, true, V>(m) {})
         } else {
-            self.rays_with::<A, SHADE, false, V>(tile, make, store)
+            self.rays_with(tile, make, store, |m| while !ctx.step::<A, SHADE, false, V>(m) {})
         }
     }
 
+    /// The pixel loop: `walk` marches a started ray to its end.
     #[inline(always)]
-    fn rays_with<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: u8>(
+    fn rays_with<A: Accumulate>(
         &self,
         tile: &Rect,
         make: impl Fn(Vec3) -> A,
         store: impl Fn(usize, &A),
+        walk: impl Fn(&mut March<A>),
     ) -> (u64, u64) {
         let (ctx, r, cull) = (self.ctx, self.rect, self.cull);
         let rw = r.width() as usize;
@@ -145,7 +155,7 @@ impl<T: Voxel> TileJob<'_, T> {
                 let st = if self.params.jitter { st + d * (jitter::offset(px, py) * ctx.dt) } else { st };
                 match ctx.start(st, d, make(d)) {
                     Ok(mut m) => {
-                        while !ctx.step::<A, SHADE, SKIP, V>(&mut m) {}
+                        walk(&mut m);
                         samples += m.samples;
                         rays += 1;
                         store(idx, &m.acc);

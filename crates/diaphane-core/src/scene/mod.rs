@@ -5,5 +5,6 @@
 pub mod camera;
 pub mod jitter;
 pub mod methods;
+pub mod preint;
 pub mod shading;
 pub mod transfer;

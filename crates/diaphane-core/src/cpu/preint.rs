@@ -1,0 +1,216 @@
+//! The pre-integrated walk of a ray (DESIGN §6): the lattice segment
+//! `[p_k, p_k+1]` belongs to the renderer that owns its front sample `p_k`, and
+//! its colour and opacity come from the pre-integrated table at (value at
+//! `p_k`, value at `p_k+1`).  The back sample may lie outside the owned region:
+//! it is read from the ghost layers (⌈step⌉ + 1 planes, checked), clamped only
+//! at the faces of the whole domain, so every brick reads the same value for
+//! it as the whole volume does and a split volume composites to the same image.
+//!
+//! Skipping: a segment whose two ends lie in a transparent macrocell is
+//! transparent (its values stay in the cell's range), so after a jump the walk
+//! resumes one lattice point *before* the landing point, and the segment that
+//! straddles from the transparent cell into the next is taken.  A segment is
+//! taken only when the 1D table is not transparent over its value range, so a
+//! skipped segment and a taken transparent one add exactly nothing alike.
+
+use crate::grid::volume::Voxel;
+use crate::scene::preint::PreTable;
+
+use super::accumulate::Composite;
+use super::{Ctx, Loc, March};
+
+impl<T: Voxel> Ctx<'_, T> {
+    /// Value and location of lattice point `k`, clamped into the stored box
+    /// (only a back sample beyond the domain's faces is ever moved by it).
+    #[inline(always)]
+    fn sample_clamped(&self, m: &March<Composite<'_>>, k: u64) -> (f32, Loc) {
+        let mut u = self.point(&m.r, k);
+        for (a, x) in u.iter_mut().enumerate() {
+            *x = x.max(self.stored_lo[a] as f64).min(self.plane_hi[a] as f64);
+        }
+        let l = self.locate(u);
+        (self.value_at(self.local_offset(l.l), l.f), l)
+    }
+
+    /// Value at ray parameter `t`, clamped into the stored box (for the
+    /// points where the ray crosses the domain's faces).
+    #[inline(always)]
+    fn sample_at_t(&self, m: &March<Composite<'_>>, t: f64) -> (f32, Loc) {
+        let r = &m.r;
+        let mut u = [r.u0[0] + t * r.du[0], r.u0[1] + t * r.du[1], r.u0[2] + t * r.du[2]];
+        for (a, x) in u.iter_mut().enumerate() {
+            *x = x.max(self.stored_lo[a] as f64).min(self.plane_hi[a] as f64);
+        }
+        let l = self.locate(u);
+        (self.value_at(self.local_offset(l.l), l.f), l)
+    }
+
+    /// Whether a point lies in the whole domain (closed box of voxel centres).
+    #[inline(always)]
+    fn in_domain(&self, u: [f64; 3]) -> bool {
+        (0..3).all(|a| u[a] >= 0.0 && u[a] <= (self.dims[a] - 1) as f64)
+    }
+
+    /// Ray parameters where the ray enters and leaves the whole domain (the
+    /// same arithmetic in every brick).
+    #[inline(always)]
+    fn domain_span(&self, m: &March<Composite<'_>>) -> (f64, f64) {
+        let (mut t0, mut t1) = (0.0f64, f64::INFINITY);
+        for a in 0..3 {
+            let (ua, da) = (m.r.u0[a], m.r.du[a]);
+            if da != 0.0 {
+                let ta = (0.0 - ua) / da;
+                let tb = ((self.dims[a] - 1) as f64 - ua) / da;
+                t0 = t0.max(ta.min(tb));
+                t1 = t1.min(ta.max(tb));
+            }
+        }
+        (t0, t1)
+    }
+
+    /// Add a segment of premultiplied `e` (shaded by the gradient at `lit`)
+    /// that covers `len` of a full step (1 for every segment but those cut by
+    /// the domain's faces); true when the ray is finished.
+    #[inline(always)]
+    fn add_segment<const SHADE: bool>(&self, m: &mut March<Composite<'_>>, mut e: [f32; 4], lit: Loc, len: f32) -> bool {
+        if len < 1.0 {
+            let a = 1.0 - (1.0 - e[3]).powf(len.max(0.0));
+            let scale = if e[3] > 0.0 { a / e[3] } else { 0.0 };
+            e = [e[0] * scale, e[1] * scale, e[2] * scale, a];
+        }
+        if !(e[3] > 0.0) {
+            return false;
+        }
+        if SHADE {
+            let (sh, light) = m.acc.shading.expect("shaded march has shading");
+            if let Some([d, s]) = sh.factors(self.gradient(self.global(lit.l), self.local_offset(lit.l), lit.f), light) {
+                // light the straight colour e / α: (e/α · d + s).min(1) · α
+                let a = e[3];
+                for x in e.iter_mut().take(3) {
+                    *x = (*x * d + s * a).min(a);
+                }
+            }
+        }
+        let acc = &mut m.acc;
+        for c in 0..3 {
+            acc.rgb[c] += acc.trans * e[c];
+        }
+        acc.trans *= 1.0 - e[3];
+        acc.alpha() >= acc.threshold
+    }
+
+    /// The segment from value `vf` to `vb`, or None where it adds nothing.
+    #[inline(always)]
+    fn segment(&self, m: &March<Composite<'_>>, pt: &PreTable, vf: f32, vb: f32) -> Option<[f32; 4]> {
+        (!(vf.is_nan() || vb.is_nan()) && !m.acc.table.transparent_over(vf.min(vb), vf.max(vb)))
+            .then(|| pt.lookup(vf, vb))
+    }
+
+    /// March a ray through pre-integrated segments; `m.k ..= m.k1` are the
+    /// lattice points in the region (the segments' front samples).  The
+    /// domain's faces cut the first and last segments of a ray: the piece
+    /// from where the ray enters the domain to its first lattice point is
+    /// taken by the renderer owning that point, and the last segment ends
+    /// where the ray leaves (their opacity corrected to their length).
+    #[inline(always)]
+    pub(super) fn march_preint<const SHADE: bool, const SKIP: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
+        let mut front: Option<(f32, Loc)> = None;
+        let mut k = m.k;
+        let (t_in, t_out) = self.domain_span(m);
+        if k > 0 && !self.in_domain(self.point(&m.r, k - 1)) {
+            let t_k = (k as i64) as f64 * self.dt;
+            let len = ((t_k - t_in) * self.inv_dt) as f32;
+            if len > 0.0 {
+                let (vb, lb) = self.sample_clamped(m, k);
+                let (ve, _) = self.sample_at_t(m, t_in);
+                if let Some(e) = self.segment(m, pt, ve, vb) {
+                    if self.add_segment::<SHADE>(m, e, lb, len.min(1.0)) {
+                        return;
+                    }
+                }
+                front = Some((vb, lb));
+            }
+        }
+        while k <= m.k1 {
+            if SKIP {
+                let l = self.cell_of(self.point(&m.r, k));
+                let c = [l[0] >> self.shift, l[1] >> self.shift, l[2] >> self.shift];
+                let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
+                // SAFETY: stored cells map to macrocells < dims, so mi is in range.
+                let lv = unsafe { *self.climb.get_unchecked(mi) };
+                if lv > 0 {
+                    let land = if lv == 1 { self.run_cells(&m.r, c, mi, k) } else { self.jump_from(&m.r, c, lv as u32 - 1, k) };
+                    // one point early: the segment into the next cell is kept
+                    let kn = land - 1;
+                    if kn > k {
+                        k = kn;
+                        front = None;
+                        continue;
+                    }
+                }
+            }
+            let (vf, lf) = match front.take() {
+                Some(s) => s,
+                None => self.sample_clamped(m, k),
+            };
+            m.samples += 1;
+            let next = self.point(&m.r, k + 1);
+            let (vb, lb) = self.sample_clamped(m, k + 1);
+            let (vb_cut, len) = if self.in_domain(next) {
+                (vb, 1.0)
+            } else {
+                // the ray leaves the domain inside this segment
+                let t_k = (k as i64) as f64 * self.dt;
+                (self.sample_at_t(m, t_out).0, (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
+            };
+            if let Some(e) = self.segment(m, pt, vf, vb_cut) {
+                if self.add_segment::<SHADE>(m, e, lf, len) {
+                    break;
+                }
+            }
+            front = Some((vb, lb));
+            k += 1;
+        }
+        m.k = k;
+    }
+}
+
+/// The pre-integrated table a render uses (None when not pre-integrating),
+/// after checking that the method composites, the table is there and the
+/// brick stores the ghost layers pre-integration needs.
+pub(super) fn check<'a, T: Voxel>(
+    brick: &crate::grid::volume::Brick<'_, T>,
+    prepared: &crate::backend::Prepared<'a>,
+    params: &crate::backend::RenderParams,
+    shade: bool,
+) -> crate::Result<Option<&'a PreTable>> {
+    use crate::error::{invalid, Error};
+    if !params.preintegrated {
+        return Ok(None);
+    }
+    if params.method != crate::scene::methods::Method::Composite {
+        return invalid(format!("preintegrated needs the composite method, got {}", params.method.info().name));
+    }
+    let Some(pt) = prepared.preint else {
+        return invalid("preintegrated render without a pre-integrated table");
+    };
+    let (glo, ghi) = crate::scene::preint::ghost_layers(params.step, shade);
+    for a in 0..3 {
+        let need_lo = brick.owned.lo[a].saturating_sub(glo);
+        let need_hi = (brick.owned.hi[a] + ghi).min(brick.grid.dims[a]);
+        if brick.stored.lo[a] > need_lo || brick.stored.hi[a] < need_hi {
+            return Err(Error::Shape(format!(
+                "brick along {} stores planes {}..{} but owning {}..{} pre-integrated at step {} needs {}..{}",
+                ["x", "y", "z"][a],
+                brick.stored.lo[a],
+                brick.stored.hi[a],
+                brick.owned.lo[a],
+                brick.owned.hi[a],
+                params.step,
+                need_lo,
+                need_hi
+            )));
+        }
+    }
+    Ok(Some(pt))
+}

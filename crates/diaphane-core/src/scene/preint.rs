@@ -1,0 +1,176 @@
+//! Pre-integrated transfer functions (DESIGN §6): a table indexed by the
+//! (front, back) values of a lattice segment `[p_k, p_k+1]` that gives the
+//! segment's premultiplied colour and opacity in the continuous model, with the
+//! value taken linear along the segment.
+//!
+//! Entry `(i, j)` integrates the segment from value `v_i` to `v_j` (entry `i`
+//! at `vmin + i (vmax - vmin) / (n - 1)`): with `L(v) = ln(1 - α(v))` and the
+//! segment `s = dt / u` reference lengths long, it is cut into sub-segments no
+//! longer in value than half a table entry, each of constant `L` and colour
+//! (their midpoint's), composited exactly: `a = 1 - exp(L s / M)`,
+//! `C += T a c`, `T *= 1 - a`.  A constant segment is one sub-segment, exact
+//! for any length.  Read with bilinear interpolation; values outside the domain
+//! clamp, as the 1D table does.
+
+use rayon::prelude::*;
+
+use super::transfer::TransferFunction;
+use crate::error::{invalid, Result};
+
+/// Entries per axis of the pre-integrated table (256² × 16 bytes = 1 MiB).
+pub const PREINT_SIZE: usize = 256;
+
+/// Sub-segments per table entry the value crosses.
+const SUB: usize = 2;
+
+/// Ghost planes a brick needs on each side (low, high) when pre-integrating
+/// with lattice step `step` (in reference lengths): the back sample of a
+/// segment owned by the brick lies up to `step` voxels outside it and is read
+/// from real voxels, so `⌈step⌉ + 1` planes on both sides (DESIGN §6), and at
+/// least the shading ghosts when shading.
+pub fn ghost_layers(step: f64, shading: bool) -> (usize, usize) {
+    let g = step.ceil().max(0.0) as usize + 1;
+    let (slo, shi) = crate::grid::volume::ghost_layers(shading);
+    (g.max(slo), g.max(shi))
+}
+
+/// A baked pre-integrated table: premultiplied `[r, g, b, α]` per (front, back).
+#[derive(Debug, Clone)]
+pub struct PreTable {
+    n: usize,
+    lo32: f32,
+    scale: f32,
+    last: f32,
+    /// Row-major: entry `(front i, back j)` at `i * n + j`.
+    rgba: Vec<[f32; 4]>,
+}
+
+impl PreTable {
+    /// Bake `tf` for segments of `step_ratio` reference lengths (`dt / u`).
+    pub fn build(tf: &TransferFunction, n: usize, step_ratio: f64) -> Result<PreTable> {
+        tf.validate()?;
+        if n < 2 {
+            return invalid(format!("pre-integrated table needs at least 2 entries, got {n}"));
+        }
+        if !(step_ratio > 0.0 && step_ratio.is_finite()) {
+            return invalid(format!("step must be positive, got {step_ratio}"));
+        }
+        let (lo, hi) = tf.domain;
+        // the transfer function on a fine grid: SUB points per table entry
+        let fine = (n - 1) * SUB + 1;
+        let samples: Vec<([f64; 3], f64)> = (0..fine)
+            .map(|q| {
+                let v = lo + (hi - lo) * (q as f64 / (fine - 1) as f64);
+                let (c, a) = tf.eval(v);
+                // ln(1 - α), finite for a fully opaque point (it then absorbs
+                // everything within a millionth of a reference length)
+                let l = (1.0 - a as f64).max(1e-300).ln().max(-700.0);
+                ([c[0] as f64, c[1] as f64, c[2] as f64], l)
+            })
+            .collect();
+        let at = |x: f64| {
+            // x in [0, fine - 1]: linear between fine points
+            let i = (x.floor() as usize).min(fine - 2);
+            let f = x - i as f64;
+            let (a, b) = (&samples[i], &samples[i + 1]);
+            let c = [0, 1, 2].map(|ch| a.0[ch] * (1.0 - f) + b.0[ch] * f);
+            (c, a.1 * (1.0 - f) + b.1 * f)
+        };
+        let mut rgba = vec![[0.0f32; 4]; n * n];
+        rgba.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
+            for (j, e) in row.iter_mut().enumerate() {
+                let (x0, x1) = ((i * SUB) as f64, (j * SUB) as f64);
+                let m = (i.abs_diff(j) * SUB).max(1);
+                let len = step_ratio / m as f64;
+                let (mut t, mut c) = (1.0f64, [0.0f64; 3]);
+                for s in 0..m {
+                    let x = x0 + (x1 - x0) * ((s as f64 + 0.5) / m as f64);
+                    let (col, l) = at(x);
+                    let a = -(l * len).exp_m1(); // 1 - exp(L len), accurate when small
+                    for ch in 0..3 {
+                        c[ch] += t * a * col[ch];
+                    }
+                    t *= 1.0 - a;
+                }
+                *e = [c[0] as f32, c[1] as f32, c[2] as f32, (1.0 - t) as f32];
+            }
+        });
+        Ok(PreTable { n, lo32: lo as f32, scale: ((n - 1) as f64 / (hi - lo)) as f32, last: (n - 1) as f32, rgba })
+    }
+
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    #[inline(always)]
+    fn coord(&self, v: f32) -> (usize, f32) {
+        let x = ((v - self.lo32) * self.scale).max(0.0).min(self.last);
+        let i = (x as usize).min(self.n - 2);
+        (i, x - i as f32)
+    }
+
+    /// Premultiplied colour and opacity of the segment from value `front` to
+    /// value `back` (neither NaN), bilinearly interpolated.
+    #[inline(always)]
+    pub fn lookup(&self, front: f32, back: f32) -> [f32; 4] {
+        let ((i, fi), (j, fj)) = (self.coord(front), self.coord(back));
+        let n = self.n;
+        let row = |r: usize| {
+            let (a, b) = (&self.rgba[r * n + j], &self.rgba[r * n + j + 1]);
+            [0, 1, 2, 3].map(|c| a[c] * (1.0 - fj) + b[c] * fj)
+        };
+        let (a, b) = (row(i), row(i + 1));
+        [0, 1, 2, 3].map(|c| a[c] * (1.0 - fi) + b[c] * fi)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tf(opacity: f32) -> TransferFunction {
+        TransferFunction {
+            colors: vec![(0.0, [1.0, 0.5, 0.0]), (1.0, [0.0, 0.5, 1.0])],
+            opacities: vec![(0.0, opacity), (1.0, opacity)],
+            domain: (0.0, 1.0),
+        }
+    }
+
+    #[test]
+    fn constant_segments_are_the_point_samples() {
+        // a constant value: the per-step correction 1 - (1 - a)^s exactly
+        let t = PreTable::build(&tf(0.3), 64, 0.5).unwrap();
+        let v = 20.0 / 63.0;
+        let e = t.lookup(v, v);
+        let a = 1.0 - 0.7f64.powf(0.5);
+        assert!((e[3] as f64 - a).abs() < 1e-6, "{e:?} {a}");
+        let (c, _) = tf(0.3).eval(v as f64);
+        assert!((e[0] - c[0] * e[3]).abs() < 1e-5 && (e[2] - c[2] * e[3]).abs() < 1e-5, "{e:?}");
+    }
+
+    #[test]
+    fn a_segment_is_the_continuous_model() {
+        // constant opacity, colour ramp: T(s) = (1 - a)^s, the colour integral in closed form
+        let (a, s) = (0.4f64, 1.5f64);
+        let t = PreTable::build(&tf(a as f32), 256, s).unwrap();
+        let e = t.lookup(0.0, 1.0);
+        assert!((e[3] as f64 - (1.0 - (1.0 - a).powf(s))).abs() < 1e-6);
+        // red runs 1 -> 0 along the segment: ∫0^s (1 - x/s) k e^(-kx) dx, k = -ln(1-a)
+        let k = -(1.0 - a).ln();
+        let red = (1.0 - (-k * s).exp()) - (1.0 - (1.0 + k * s) * (-k * s).exp()) / (k * s);
+        assert!((e[0] as f64 - red).abs() < 2e-3, "{} {red}", e[0]);
+        // front and back swapped: red now rises, so less of it survives the absorption in front
+        assert!(t.lookup(1.0, 0.0)[0] < e[0]);
+    }
+
+    #[test]
+    fn ghosts_cover_the_back_sample() {
+        assert_eq!(ghost_layers(0.5, false), (2, 2));
+        assert_eq!(ghost_layers(1.0, true), (2, 2));
+        assert_eq!(ghost_layers(2.5, true), (4, 4));
+    }
+}
