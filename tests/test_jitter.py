@@ -21,7 +21,8 @@ from diaphane.parallel.comm import run_threads
 from diaphane.parallel.sortlast import SortLastRenderer
 
 import test_sortfirst
-from test_mpi import MPIEXEC, _have_mpi, mpirun
+from conftest import mpi_missing
+from test_mpi import mpirun
 from test_sortlast import cameras, make_volume, tf_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -112,7 +113,7 @@ def test_sort_first_equals_serial_with_jitter(mode):
 
 
 @pytest.mark.mpi
-@pytest.mark.skipif(_have_mpi() is not None, reason=str(_have_mpi()))
+@pytest.mark.skipif(mpi_missing() is not None, reason=str(mpi_missing()))
 @pytest.mark.parametrize("mode", ["sort-last", "sort-first"])
 def test_parallel_equals_serial_with_jitter_under_mpiexec(mode):
     rc, out, err, _ = mpirun(3, os.path.join(HERE, "mpi", "quality_check.py"), mode, "--jitter")

@@ -45,6 +45,11 @@ pub struct RenderParams {
     /// table instead of the samples' own colour and opacity (DESIGN §6;
     /// composite only; the prepared state then carries the table).
     pub preintegrated: bool,
+    /// The volume's orientation: columns are the world directions of its x, y,
+    /// z index axes (orthonormal; `None` is the identity).  Rays are moved into
+    /// the index frame by [`RenderParams::ray_frame`]; `crop` is given in that
+    /// frame (origin + index × spacing).
+    pub direction: Option<[[f64; 3]; 3]>,
 }
 
 impl RenderParams {
@@ -63,6 +68,7 @@ impl RenderParams {
             skipping: true,
             jitter: false,
             preintegrated: false,
+            direction: None,
         }
     }
 }

@@ -12,7 +12,8 @@
 //! * [`backend`]: the renderer interface every backend implements;
 //! * [`cpu`]: the CPU ray caster (lattice walk, skipping, sampling, tiles, SIMD);
 //! * [`image`]: partial images, compositing operators, the projections' colour
-//!   map, background, 8-bit, PNG, and sparse run-length coding.
+//!   map, background, 8-bit, PNG, and sparse run-length coding;
+//! * [`mesh`]: cell projection of tetrahedral meshes in visibility order.
 
 pub mod backend;
 pub mod cpu;
@@ -20,6 +21,7 @@ pub mod error;
 pub mod geom;
 pub mod grid;
 pub mod image;
+pub mod mesh;
 pub mod scene;
 
 pub use error::{Error, Result};

@@ -22,6 +22,7 @@ use diaphane_core::scene::transfer::Table;
 use diaphane_core::Error;
 
 use crate::args::{camera_of, method_of, rect_of, table_of, CameraArg, TfArg};
+use crate::channels::{ChannelArg, ChannelSpec};
 use crate::gpu;
 use crate::handle::{with_view, VolumeHandle};
 use crate::images::partial_dict;
@@ -41,6 +42,8 @@ pub(crate) struct Request<'a, 'py> {
     pub brick_budget: Option<u64>,
     /// The pre-integrated table when `params.preintegrated`.
     pub preint: Option<Arc<PreTable>>,
+    /// Several channels or labels (the CPU only).
+    pub channels: Option<&'a ChannelSpec>,
 }
 
 /// Bytes the CPU renderer's bricked copy of a volume (or brick) may take unless
@@ -82,7 +85,7 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, tile=None,
     threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
-    brick_budget=None, jitter=false, preintegrated=false))]
+    direction=None, channels=None, brick_budget=None, jitter=false, preintegrated=false))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -106,6 +109,8 @@ pub(crate) fn render<'py>(
     renderer: &str,
     gpu_budget: Option<u64>,
     gpu_format: Option<&str>,
+    direction: Option<[[f64; 3]; 3]>,
+    channels: Option<Vec<ChannelArg>>,
     brick_budget: Option<u64>,
     jitter: bool,
     preintegrated: bool,
@@ -130,12 +135,27 @@ pub(crate) fn render<'py>(
     params.skipping = skipping;
     params.jitter = jitter;
     params.preintegrated = preintegrated;
+    if let Some(d) = &direction {
+        diaphane_core::scene::orientation::validate_direction(d).map_err(to_py)?;
+    }
+    params.direction = direction;
     let owned = match owned {
         Some(((x0, x1), (y0, y1), (z0, z1))) => IndexBox::new([x0, y0, z0], [x1, y1, z1]),
         None => {
             let s = volume.stored_lo;
             IndexBox::new(s, [s[0] + volume.shape[0], s[1] + volume.shape[1], s[2] + volume.shape[2]])
         }
+    };
+    let spec = match channels {
+        Some(list) if backend.name != "cpu" => {
+            return Err(SceneError::new_err(format!(
+                "renderer {}: several channels and labels render on the cpu only ({} channels given)",
+                backend.name,
+                list.len()
+            )))
+        }
+        Some(list) => Some(ChannelSpec::new(py, list, table_size, step, params.shading)?),
+        None => None,
     };
     let preint = if preintegrated { Some(crate::preint::preint_table(py, &tf, step)?) } else { None };
     let request = Request {
@@ -149,6 +169,7 @@ pub(crate) fn render<'py>(
         gpu_format,
         brick_budget,
         preint,
+        channels: spec.as_ref(),
     };
     (backend.render)(py, &request)
 }
@@ -158,7 +179,7 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let pool = pool(req.threads)?;
     let control = Control::default();
     let start = Instant::now();
-    let (volume, owned, table, params) = (req.volume, req.owned, req.table, req.params);
+    let (volume, owned, table, params, channels) = (req.volume, req.owned, req.table, req.params, req.channels);
     let cells_ready = volume.cells.get().is_some();
     let budget = brick_budget(req.brick_budget);
     let preint = req.preint.as_deref();
@@ -168,7 +189,11 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
         let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, preint };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
-            cpu::render(&brick, &prep, params, &control).map(|r| (r, (classified, bricked.is_some(), built_bricks)))
+            match channels {
+                None => cpu::render(&brick, &prep, params, &control),
+                Some(spec) => spec.render(&brick, &prep, params, &control),
+            }
+            .map(|r| (r, (classified, bricked.is_some(), built_bricks)))
         })
     };
     let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;

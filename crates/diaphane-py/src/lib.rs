@@ -8,10 +8,12 @@
 
 mod args;
 mod backends;
+mod channels;
 mod gpu;
 mod handle;
 mod hostcpu;
 mod images;
+mod mesh;
 mod preint;
 mod registry;
 mod run;
@@ -38,6 +40,8 @@ pub(crate) fn to_py(e: Error) -> PyErr {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<handle::VolumeHandle>()?;
+    m.add_class::<mesh::MeshHandle>()?;
+    m.add_function(wrap_pyfunction!(mesh::render_mesh, m)?)?;
     m.add_function(wrap_pyfunction!(backends::backends, m)?)?;
     m.add_function(wrap_pyfunction!(backends::render, m)?)?;
     m.add_function(wrap_pyfunction!(images::finish_projection, m)?)?;

@@ -32,7 +32,8 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from .options import _Parser, _positive_int, _size, add_input_options, add_render_options, add_series_options
+    from .options import (_Parser, _positive_int, _size, add_balance_options, add_input_options, add_render_options,
+                          add_series_options)
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--version", action="version", version=f"diaphane {__version__}")
@@ -74,7 +75,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
     b.add_argument("--reps", type=_positive_int, default=5, help="timed renders per scene")
-    b.add_argument("--threads", type=_positive_int, default=None)
+    b.add_argument("--threads", type=lambda t: [_positive_int(x) for x in t.split(",")], default=None,
+                   help="render threads (with --mesh: a list, e.g. 1,2,4, for the speedup)")
+    b.add_argument("--mesh", metavar="FILE", help="cell projection of this mesh against --threads")
+    b.add_argument("--field", metavar="NAME", help="--mesh: the field to render")
+    b.add_argument("--method", default="composite", help="--mesh: render method")
     b.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     b.add_argument("--volume-size", type=_positive_int, default=256, help="Marschner-Lobb size")
     b.add_argument("--json", metavar="FILE", help="write the records as JSON")
@@ -95,6 +100,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
     b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")
     b.add_argument("--telemetry", metavar="FILE.jsonl", help="one JSON line per frame and rank")
+    b.add_argument("--camera-path", default=None, metavar="PATH",
+                   help="sort-last balancing experiments: zoom-in, zoom-out or orbit (with --balance, or both)")
+    add_balance_options(b)
     return p
 
 

@@ -37,9 +37,10 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
     if not is_series(series):
         raise SceneError("animate needs a time series: a 4D file, several files, a glob pattern, or "
                          "--demo time-varying")
-    vr = comm.bcast(series.value_range() if comm.rank == 0 else None, 0)
-    from ..model.volume import Domain
-    domain = Domain(series.dims, series.spacing, series.origin, vr, getattr(series, "path", None), series.n_steps)
+    from ..drivers.base import whole_stats
+    from ..drivers.groups import series_domain
+    vr, hist = comm.bcast(whole_stats(series) if comm.rank == 0 else None, 0)
+    domain = series_domain(series, vr, hist)
     scene = build_scene(args, domain)
     steps = _steps(args, series.n_steps, scene.time_step)
     if args.camera_path:

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import time
 
-from .options import build_scene, check_output, load_input, open_for, run_ranks
+from ..model.channels import ChannelTransfer
+from .options import build_scene, channel_transfer, check_output, load_input, open_for, run_ranks
 from .progress import Progress
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     out = check_output(args.output, args)
+    args.balance_default = "static"  # one frame: nothing to learn from
     run_ranks(args, _render_rank, out)
     return 0
 
@@ -24,6 +26,10 @@ def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
         driver.progress = bar
     try:
         scene = build_scene(args, driver.domain)
+        if getattr(args, "channel_tf", None):
+            scene = scene.replace(transfer_function=channel_transfer(args, source))
+        elif getattr(args, "labels", None):  # the volume's transfer function, the labels' palette
+            scene = scene.replace(transfer_function=ChannelTransfer([scene.transfer_function, None]))
         if args.renderer == "auto" and not args.quiet and comm.rank == 0:
             _say_renderer(scene.renderer)
         try:
@@ -65,5 +71,7 @@ def _summary(out: str, img, scene, driver, elapsed: float, args) -> str:
     if "gpu" in st:
         gpu = (f"GPU: {st['gpu']['gpu_seconds'] * 1e3:.1f} ms ({st['gpu']['timed_with']}), "
                f"{st['gpu']['bricks']} brick(s) as {st['gpu']['format']}\n")
+    if st.get("cycles"):
+        gpu += f"visibility cycles: {st['cycles']} ({st['cycle_cells']} cells), drawn in per-pixel depth order\n"
     return (f"{gpu}{what} in {elapsed * 1e3:.0f} ms (render {st['seconds'] * 1e3:.0f} ms, "
             f"{st['samples'] / 1e6:.1f} M samples, {rate:.0f} M samples/s)")

@@ -10,6 +10,8 @@ from __future__ import annotations
 import time
 from typing import Any, Callable, Sequence
 
+import numpy as np
+
 from ..model.volume import Volume
 from ..render import render_scene, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, pull
@@ -36,36 +38,32 @@ class SingleDriver(Driver):
                  progress: Callable[[int, int], Any] | None = None, budget: int = 1 << 30,
                  prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
                  telemetry: Any = None, **_: Any) -> None:
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
-            source = source.volume(0)  # memory-mapped where the format allows
+        if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
+            source = source.volume(0)  # memory-mapped where the format allows (a mesh series: the mesh)
         super().__init__(comm, volume_domain(source), telemetry=telemetry)
         self.source = source
         self.threads, self.tile, self.gpu_budget, self.progress = threads, tile, gpu_budget, progress
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.data = StepData(source, None, budget=budget, prefetch=prefetch, read_delay=read_delay)
-        self._vol: tuple[int, Volume] | None = None
 
     def volume_at(self, t: int) -> Volume:
-        if self._vol is not None and self._vol[0] == t:
-            return self._vol[1]
-        if self._vol is not None and not self.data.room_for(t):
-            self.data.release(self._vol[0])  # the budget holds one step: give the old one back first
-            self._vol = None
-        arr, _, _ = self.data.get(t)
-        vol = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                         name=f"step {t}")
-        if self._vol is not None:
-            self.data.release(self._vol[0])
-        self._vol = (t, vol)
-        return vol
+        """The volume of step ``t`` (its macrocell grid kept while it is the current step)."""
+        return self.data.hold(t, self._wrap)
+
+    def _wrap(self, arr, t: int) -> Volume:
+        if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
+            return arr
+        return Volume(arr, self.domain.spacing, self.domain.origin, self.domain.direction, name=f"step {t}")
 
     def histogram(self, bins: int):
+        if not isinstance(self.source, Volume) and not hasattr(self.source, "read_brick"):
+            return None  # a mesh
         lo, hi = self.domain.value_range
         return self.volume_at(0).native().histogram(lo, hi if hi > lo else lo + 1.0, bins)
 
     def ready(self, t: int) -> bool:
         """Whether step ``t`` can render without waiting for its data."""
-        return self.data.in_memory or t in self.data.loaded or (self._vol is not None and self._vol[0] == t)
+        return self.data.in_memory or t in self.data.loaded
 
     def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
         while True:
@@ -76,9 +74,9 @@ class SingleDriver(Driver):
                 continue
             scene, fid, tag = self.resolve(s), self.next_id(), source.tag(s)
             t0 = time.perf_counter()
-            read0 = self.data.read_seconds.get(scene.time_step, 0.0) if self._vol is None or \
-                self._vol[0] != scene.time_step else 0.0
+            fresh = self.data.current is None or self.data.current[0] != scene.time_step
             vol = self.volume_at(scene.time_step)
+            read0 = self.data.last_read[0] if fresh else 0.0
             if self.n_steps > 1:
                 self.data.plan([t for t in (source.ahead(k) for k in (1, 2, 3)) if t is not None])
             t1 = time.perf_counter()

@@ -12,6 +12,8 @@ benchmark does.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pickle
 import time
 from collections import deque
@@ -24,24 +26,30 @@ from ..model.camera import Camera
 from ..model.image import Image
 from ..model.scene import Scene
 from ..model.volume import Domain, Volume
-from ..render import render_scene, render_scene_partial, resolve_renderer
+from ..render import render_scene_partial, resolve_renderer
 from ..transport.wire import Scratch, encode as encode_piece, encoded_size, max_message_bytes
-from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull, whole_stats
 from .console import CONTROL_BYTES, MODES, PREFIX, SCHEMES, TAG_CONTROL, TAG_RESULT, Console
 from .steps import StepData
 
 __all__ = ["Console", "MODES", "SCHEMES", "SortFirstDriver", "orbit", "render_sort_first"]
 
 
-def volume_domain(source: Any, value_range=None) -> Domain:
-    """The domain of a source every rank holds whole (its value range over all steps)."""
+def volume_domain(source: Any, value_range=None, histogram=None) -> Domain:
+    """The domain of a source every rank holds whole (its value range over all
+    steps, and the histogram of the data-aware default)."""
+    if not isinstance(source, Volume) and not hasattr(source, "dims"):  # a mesh, a mesh series
+        d = source.domain
+        return d if value_range is None else dataclasses.replace(d, value_range=tuple(value_range))
+    if value_range is None or histogram is None:
+        vr, hist = whole_stats(source, value_range)
+        value_range = vr if value_range is None else value_range
+        histogram = hist if histogram is None else histogram
     if isinstance(source, Volume):
-        return source.domain
-    n = int(getattr(source, "n_steps", 1))
-    if value_range is None:
-        value_range = source.value_range() if n > 1 else source.volume(0).value_range
+        return dataclasses.replace(source.domain, histogram=tuple(histogram))
     return Domain(source.dims, source.spacing, source.origin, value_range,
-                  getattr(source, "name", None) or getattr(source, "path", None), n)
+                  getattr(source, "name", None) or getattr(source, "path", None), int(getattr(source, "n_steps", 1)),
+                  getattr(source, "direction", None), histogram, getattr(source, "modality", None))
 
 
 class Worker:
@@ -148,22 +156,30 @@ class SortFirstDriver(Driver):
                  renderer: str | dict | None = None, slow: dict[int, float] | None = None,
                  die_after: dict[int, int] | None = None, sleep_per_sample: float | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
-                 telemetry: Any = None, value_range=None, division: str = "strips", **console: Any) -> None:
+                 telemetry: Any = None, value_range=None, histogram=None, division: str = "strips",
+                 **console: Any) -> None:
+        stats = (value_range, histogram)
         if comm.rank == 0 and comm.size > 1 and value_range is None and not isinstance(source, Volume):
-            value_range = volume_domain(source).value_range
+            d = volume_domain(source)
+            stats = (d.value_range, d.histogram)
         if comm.size > 1:
-            value_range = comm.bcast(value_range, 0)
-        super().__init__(comm, volume_domain(source, value_range), telemetry=telemetry)
+            stats = comm.bcast(stats, 0)
+        super().__init__(comm, volume_domain(source, *stats), telemetry=telemetry)
         if isinstance(renderer, dict):
             renderer = renderer.get(comm.rank, "cpu")
         self.renderer = None if renderer is None else resolve_renderer(renderer)
         self.threads, self.render_tile = threads, render_tile
         self.source = source
-        works = comm.size == 1 or comm.rank != 0
+        works = comm.size > 1 and comm.rank != 0
         self.data = StepData(self._whole(source), None, budget=budget, prefetch=prefetch,
                              read_delay=read_delay) if works else None
-        self._vols: dict[int, Volume] = {}
         self.console = Console(comm, mode=division, **console) if comm.rank == 0 and comm.size > 1 else None
+        self._alone = None
+        if comm.size == 1:
+            from .single import SingleDriver
+            self._alone = SingleDriver(comm, self._whole(source), threads=threads, tile=render_tile,
+                                       renderer=renderer, budget=budget, prefetch=prefetch, read_delay=read_delay)
+            self._alone.mode = self.mode
         self.worker = None
         if comm.rank != 0:
             self.worker = Worker(comm, self._volume_at, self._plan, slowdown=(slow or {}).get(comm.rank, 1.0), threads=threads,
@@ -173,34 +189,25 @@ class SortFirstDriver(Driver):
     @staticmethod
     def _whole(source: Any) -> Any:
         """Memory-map a one-step file instead of reading it into memory."""
-        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if hasattr(source, "read_brick") and getattr(source, "n_steps", 1) == 1:
             return source.volume(0)
         return source
 
     def _volume_at(self, t: int) -> Volume:
-        v = self._vols.get(t)
-        if v is None:
-            if not self.data.room_for(t):
-                self._drop_volumes()  # the budget holds one step: give the old one back first
-            arr, _, _ = self.data.get(t)
-            v = arr if isinstance(arr, Volume) else Volume(arr, self.domain.spacing, self.domain.origin,
-                                                           name=f"step {t}")
-            self._drop_volumes()  # a new step invalidates the old volume
-            self._vols[t] = v
-        return v
+        return self.data.hold(t, self._wrap)
 
-    def _drop_volumes(self) -> None:
-        for old in list(self._vols):
-            del self._vols[old]
-            self.data.release(old)
+    def _wrap(self, arr, t: int) -> Volume:
+        if not isinstance(arr, np.ndarray):  # the in-memory volume or mesh itself
+            return arr
+        return Volume(arr, self.domain.spacing, self.domain.origin, self.domain.direction, name=f"step {t}")
 
     def _plan(self, steps: list) -> None:
         if self.n_steps > 1:
             self.data.plan(steps)
 
     def run(self, source: Source | None, deliver, *, encode=None, follow: bool) -> None:
-        if self.comm.size == 1:
-            return self._run_alone(source, deliver, encode)
+        if self.comm.size == 1:  # one rank: the single-process driver renders every frame
+            return self._alone.run(source, lambda fr: self.emit(fr, deliver), encode=encode, follow=follow)
         if self.worker is not None:
             if not self.worker.dead:
                 self.worker.serve()
@@ -238,30 +245,6 @@ class SortFirstDriver(Driver):
         self.records.append(records[0])
         return Frame(fid, scene, image=img, pieces=pieces, records=records, tag=tag)
 
-    def _run_alone(self, source, deliver, encode) -> None:
-        """One rank: render every frame here (the same images, no console)."""
-        while True:
-            s = pull(source, 0.05)
-            if s is STOP:
-                return
-            if s is None:
-                continue
-            scene, fid = self.resolve(s), self.next_id()
-            self._plan([scene.time_step] + ahead_of(source))
-            t0 = time.perf_counter()
-            img = render_scene(self._volume_at(scene.time_step), scene, threads=self.threads, tile=self.render_tile,
-                               renderer=self.renderer)
-            rec = {"frame": fid, "mode": self.mode, "rank": 0, "ranks": 1, "time_step": scene.time_step,
-                   "shares": [1.0], "render": time.perf_counter() - t0, "composite": 0.0, "gather": 0.0,
-                   "samples": int(img.stats["samples"]), "bytes_sent": 0, "encode": 0.0}
-            pieces = None
-            if encode is not None:
-                t1 = time.perf_counter()
-                pieces = [Piece((0, 0, scene.width, scene.height), encode(img, scene, source.tag(s)), 0.0)]
-                rec["encode"] = pieces[0].encode_seconds = time.perf_counter() - t1
-            self.records.append(rec)
-            self.emit(Frame(fid, scene, image=img, pieces=pieces, records=[rec], tag=source.tag(s)), deliver)
-
     def histogram(self, bins: int):
         whole = self._whole(self.source)
         if self.comm.rank != 0 or not isinstance(whole, Volume):
@@ -282,6 +265,8 @@ class SortFirstDriver(Driver):
             self.worker.serve()
         if self.data is not None:
             self.data.close()
+        if self._alone is not None:
+            self._alone.close()
         super().close()
 
 

@@ -37,11 +37,13 @@ from ..decompose.kdtree import KdTree, grid_split
 from ..errors import SceneError
 from ..model.camera import Camera
 from ..model.image import Image, Partial
+from ..model.orientation import is_identity
 from ..model.scene import Scene
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Domain, Volume, grow_box
 from ..render import finish, render_scene_partial, resolve_renderer
 from .base import STOP, Driver, Frame, Piece, Source, ahead_of, pull
+from .rebalance import Balancing, check_balance, move_brick
 from .steps import StepData
 
 TAG_PIECE = 31
@@ -86,6 +88,7 @@ class _Rendered:
     part: Partial
     timeline: Timeline
     read: tuple[float, float]
+    balance: dict = field(default_factory=dict)
 
 
 class SortLastDriver(Driver):
@@ -102,11 +105,17 @@ class SortLastDriver(Driver):
         CPU/GPU cluster); a dict ``{rank: name}`` gives each rank its own
     strategy, options : the compositing strategy (``auto`` chooses per frame)
         and its options (e.g. ``{"k": 4}`` for radix-k)
+    balance : ``"dynamic"`` (the default) moves the kd planes toward equal cost per
+        rank before every frame (:mod:`.rebalance`); ``"static"`` keeps them
+    balance_cost : what is equalised: ``"time"`` (render seconds, the default) or
+        ``"samples"`` (deterministic); ``balance_threshold`` the imbalance a split
+        tolerates (0.1)
     in_flight : 2 renders frame k+1 while frame k is composited
+    slow : test hook standing in for an unequal machine: ``{rank: factor}`` makes a
+        rank's render take ``factor`` times as long (it sleeps the difference)
     sync : a barrier between rendering and compositing, so that the composite
         time measures compositing alone (for benchmarks; frames are faster without)
-    t, brick : the first time step, and this rank's stored voxels of it when
-        already read (the time-series prefetcher reads ahead)
+    t : the first time step (a one-step file is read when the driver opens)
     """
 
     mode = "sort-last"
@@ -114,11 +123,17 @@ class SortLastDriver(Driver):
     def __init__(self, comm, source: Any, *, split: str = "kd", weights: Sequence[float] | None = None,
                  renderer: str | dict | None = None, gpu_budget: int | None = None, threads: int | None = None,
                  strategy: str = "auto", options: dict | None = None, in_flight: int = 1, sync: bool = False,
+                 balance: str = "dynamic", balance_cost: str = "time", balance_threshold: float = 0.10,
+                 slow: dict[int, float] | None = None,
                  budget: int = 1 << 30, prefetch: bool = True, read_delay: Callable[[int], float] | None = None,
-                 t: int = 0, brick: np.ndarray | None = None, telemetry: Any = None, root: int = 0,
-                 value_range: tuple[float, float] | None = None) -> None:
+                 t: int = 0, telemetry: Any = None, root: int = 0,
+                 value_range: tuple[float, float] | None = None, histogram: Sequence[int] | None = None) -> None:
+        if not isinstance(source, Volume) and not hasattr(source, "read_brick"):
+            raise SceneError(f"sort-last splits a voxel grid into bricks; {type(source).__name__} data renders "
+                             "in one process or sort-first")
         self.source, self.split = source, split
         self.dims, self.dtype, self.spacing, self.origin = source_domain(source)
+        self.direction = getattr(source, "direction", None)
         if isinstance(renderer, dict):  # per rank, e.g. {0: "gpu"}: a mixed cluster
             renderer = renderer.get(comm.rank, "cpu")
         #: this rank's backend (None: the scene's)
@@ -133,19 +148,27 @@ class SortLastDriver(Driver):
         self._preint_step: float | None = None  # the largest pre-integrated step the ghosts serve
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
-        if brick is not None:
-            self._bricks[t] = Brick(brick, self.stored, self.owned, self.dims, self.spacing, self.origin)
-        elif not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
+        if not isinstance(source, Volume) and getattr(source, "n_steps", 1) == 1:
             self._brick_at(t)  # read it now, as a rank's run starts
         n_steps = 1 if isinstance(source, Volume) else int(getattr(source, "n_steps", 1))
         if value_range is None:
             value_range = self._global_range(t)
+        if histogram is None:
+            histogram = self._global_histogram(t, value_range)
         super().__init__(comm, Domain(self.dims, self.spacing, self.origin, value_range,
-                                      getattr(source, "name", None) or getattr(source, "path", None), n_steps),
+                                      getattr(source, "name", None) or getattr(source, "path", None), n_steps,
+                                      self.direction, histogram, getattr(source, "modality", None)),
                          telemetry=telemetry, root=root)
         self.scratch = Scratch()
         self.frame_count = 0
         self._pool: ThreadPoolExecutor | None = None
+        self.balance = check_balance(balance)
+        self.balance_cost = balance_cost
+        self.slowdown = float((slow or {}).get(comm.rank, 1.0))
+        if self.balance == "dynamic" and split != "kd":
+            raise SceneError("dynamic balancing moves kd-tree planes: use split='kd' or balance='static'")
+        self.balancing = Balancing(self, balance_cost, balance_threshold) \
+            if self.balance == "dynamic" and comm.size > 1 else None
 
     # -- the decomposition and the data ------------------------------------------------
     def _tree(self, weights) -> KdTree:
@@ -160,25 +183,19 @@ class SortLastDriver(Driver):
     def _open_data(self) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
         self.stored = grow_box(self.owned, self.dims, shading=True, preintegrate_step=self._preint_step)
-        self._bricks: dict[int, Brick] = {}
+        self._brick: Brick | None = None
         self.data = None if isinstance(self.source, Volume) else StepData(
             self.source, self.stored, budget=self._budget, prefetch=self._prefetch, read_delay=self._read_delay)
 
     def _brick_at(self, t: int) -> Brick:
         """This rank's brick of time step ``t`` (its macrocells kept while it is in use)."""
-        b = self._bricks.get(t)
-        if b is not None:
-            return b
-        if isinstance(self.source, Volume):
-            b = Brick.of(self.source, self.owned, shading=True, preintegrate_step=self._preint_step)
-        else:
-            if not self.data.room_for(t):
-                self._drop_bricks()  # the budget holds one step: give the old one back first
-            arr, secs, waited = self.data.get(t)
-            self.read_seconds, self.read_wait = secs, waited
-            b = Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin)
-            self._drop_bricks()  # a new step invalidates the old bricks
-        self._bricks[t] = b
+        if self.data is None:  # a view of an in-memory volume
+            if self._brick is None:
+                self._brick = Brick.of(self.source, self.owned, shading=True, preintegrate_step=self._preint_step)
+            return self._brick
+        fresh = self.data.current is None or self.data.current[0] != t
+        b = self.data.hold(t, self._wrap)
+        self.read_seconds, self.read_wait = self.data.last_read if fresh else (0.0, 0.0)
         return b
 
     def _fit_ghosts(self, scene: Scene) -> None:
@@ -190,14 +207,11 @@ class SortLastDriver(Driver):
             return
         self._preint_step = max(scene.step, self._preint_step or 0.0)
         if self.data is not None:
-            self._drop_bricks()
             self.data.close()
         self._open_data()
 
-    def _drop_bricks(self) -> None:
-        for old in list(self._bricks):
-            del self._bricks[old]
-            self.data.release(old)
+    def _wrap(self, arr, t: int) -> Brick:
+        return Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin, self.direction)
 
     def _global_range(self, t: int) -> tuple[float, float]:
         """Finite min/max over the whole volume (all steps of a series), the same on every rank."""
@@ -211,29 +225,49 @@ class SortLastDriver(Driver):
         his = [b for _, b in ranges if math.isfinite(b)]
         return (min(los), max(his)) if los else (math.nan, math.nan)
 
+    def _global_histogram(self, t: int, value_range) -> np.ndarray:
+        """The whole volume's histogram over ``value_range`` for the data-aware default,
+        the same on every rank: each rank counts the voxels it owns and the counts are
+        summed (a series: rank 0 samples it, like its value range)."""
+        from ..model.defaults import HIST_BINS
+        if not isinstance(self.source, Volume) and getattr(self.source, "n_steps", 1) > 1 \
+                and hasattr(self.source, "histogram"):
+            h = self.source.histogram(HIST_BINS, value_range) if self.comm.rank == 0 else None
+            return np.asarray(self.comm.bcast(h, 0))
+        return np.sum(self.comm.allgather(self._owned_histogram(HIST_BINS, value_range, self._brick_at(t))), axis=0)
+
+    def _owned_histogram(self, bins: int, value_range, brick: Brick) -> np.ndarray:
+        """Counts of the finite voxels this rank owns (not its ghosts) over ``value_range``."""
+        lo, hi = value_range
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            return np.zeros(bins, np.int64)
+        hi = hi if hi > lo else lo + 1.0
+        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
+        own = brick.array[z0:z1, y0:y1, x0:x1]
+        if min(own.shape) >= 2:  # the parallel counter needs a cell on every axis
+            handle = _native.VolumeHandle(own, self.spacing, self.origin)
+            return np.asarray(handle.histogram(lo, hi, bins), np.int64)
+        own = np.asarray(own)
+        return np.histogram(own[np.isfinite(own)] if own.dtype.kind == "f" else own, bins, (lo, hi))[0]
+
     @property
     def brick(self) -> Brick:
         """This rank's brick of the most recent time step."""
-        return next(reversed(self._bricks.values())) if self._bricks else self._brick_at(0)
+        if self.data is not None and self.data.current is not None:
+            return self.data.current[1]
+        return self._brick_at(0)
 
     def value_range(self) -> tuple[float, float]:
         return self.domain.value_range
 
     def histogram(self, bins: int):
         """The whole volume's histogram: every rank counts the voxels it owns."""
-        lo, hi = self.domain.value_range
-        b = self.brick
-        (x0, x1), (y0, y1), (z0, z1) = ((o0 - s0, o1 - s0) for (o0, o1), (s0, _) in zip(self.owned, self.stored))
-        own = np.asarray(b.array[z0:z1, y0:y1, x0:x1])
-        if own.dtype.kind == "f":
-            own = own[np.isfinite(own)]
-        counts = np.histogram(own, bins, (lo, hi if hi > lo else lo + 1.0))[0] if math.isfinite(lo) else \
-            np.zeros(bins, np.int64)
+        counts = self._owned_histogram(bins, self.domain.value_range, self.brick)
         total = np.sum(self.comm.allgather(counts), axis=0)
         return total if self.comm.rank == self.root else None
 
     def default_tf(self) -> TransferFunction:
-        return TransferFunction.default_for_range(self.domain.value_range)
+        return TransferFunction.default_for(self.domain)
 
     def rebalance(self, frames: int = 3) -> list[float]:
         """Give faster ranks larger bricks: weights in proportion to each rank's
@@ -281,7 +315,10 @@ class SortLastDriver(Driver):
             if isinstance(s, Scene):
                 if self.data is not None and self.n_steps > 1:
                     self.data.plan([s.time_step] + ahead)
-                nxt = self._submit(self.resolve(s), tag)
+                s = self.resolve(s)
+                fid = self.next_id()
+                note = self.balancing.before(s, fid) if self.balancing is not None else {}
+                nxt = self._submit(s, tag, fid, note)
             if pending is not None:
                 self._finish(pending, deliver, encode)
                 pending = None
@@ -297,15 +334,20 @@ class SortLastDriver(Driver):
         strat = "stop" if scene is None else resolve(self.strategy, self.comm.size, scene.width * scene.height).name
         super().agree(scene, {"strategy": strat, "root": self.root, "options": self.options})
 
-    def _submit(self, scene: Scene, tag: Any) -> _Rendered:
-        fid = self.next_id()
+    def _submit(self, scene: Scene, tag: Any, fid: int, note: dict) -> _Rendered:
         if self.in_flight > 1:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(1, thread_name_prefix="brick-render")
             fut = self._pool.submit(self._render, scene)
-            return _Rendered(fid, scene, tag, fut, None, (0.0, 0.0))  # type: ignore[arg-type]
+            return _Rendered(fid, scene, tag, fut, None, (0.0, 0.0), note)  # type: ignore[arg-type]
         part, tl, read = self._render(scene)
-        return _Rendered(fid, scene, tag, part, tl, read)
+        return _Rendered(fid, scene, tag, part, tl, read, note)
+
+    def _move_to(self, tree: KdTree, t: int) -> int:
+        """Take this rank's brick of ``tree`` (dynamic balancing); the bytes read."""
+        if self._pool is not None:  # a frame still rendering on the thread holds the old brick
+            self._pool.submit(lambda: None).result()
+        return move_brick(self, tree, t)
 
     def _render(self, scene: Scene) -> tuple[Partial, Timeline, float]:
         tl = Timeline()
@@ -316,10 +358,14 @@ class SortLastDriver(Driver):
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):
             lo, hi = brick.bounds
-            rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi)
+            rect = _native.box_rect(scene.camera.native(), scene.width, scene.height, lo, hi,
+                                    None if is_identity(brick.direction) else brick.direction, self.origin)
             if rect[2] > rect[0] and rect[3] > rect[1]:
+                t0 = time.perf_counter()
                 part = render_scene_partial(brick, scene, rect=rect, threads=self.threads, renderer=self.renderer,
                                             gpu_budget=self.gpu_budget)
+                if self.slowdown > 1.0:
+                    time.sleep((self.slowdown - 1.0) * (time.perf_counter() - t0))
             else:
                 info = scene.method_info
                 part = Partial(info["name"], info["partial"], (0, 0, 0, 0), scene.size, None,
@@ -338,7 +384,7 @@ class SortLastDriver(Driver):
         size = scene.size
         with tl.stage("composite"):
             rects = [g if g is not None else (0, 0, 0, 0) for g in comm.allgather(part.bbox)]
-            order = self.tree.visibility_order(scene.camera, self.origin)
+            order = self.tree.visibility_order(scene.camera, self.origin, self.direction)
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
                 plan = strat.plan(rects, order, size, root=self.root, **self.options)
@@ -382,11 +428,21 @@ class SortLastDriver(Driver):
             "rounds": len(plan.rounds), "timeline": list(tl.events), "width": scene.width, "height": scene.height,
             "renderer": (part.stats or {}).get("renderer", self.renderer or scene.renderer),
             "brick": [list(b) for b in self.owned],
+            "balance": self.balance, **r.balance,
+            "built_macrocells": bool((part.stats or {}).get("built_macrocells", False)),
+            "classified": bool((part.stats or {}).get("classified", False)),
             "brick_voxels": int(np.prod([hi - lo for lo, hi in self.owned])),
         }
         self.records.append(record)
         self.frame_count += 1
+        if self.balancing is not None:
+            self.balancing.after(record)
         everyone = comm.allgather(record)
+        by = {"time": [rec["render"] for rec in everyone], "samples": [float(rec["samples"]) for rec in everyone]}
+        imb = {k: (max(v) / (sum(v) / len(v)) if sum(v) > 0 else 1.0) for k, v in by.items()}
+        cost = self.balance_cost
+        for rec in [record] + everyone:  # under MPI the gathered ones are copies
+            rec.update(imbalance=imb[cost], imbalance_time=imb["time"], imbalance_samples=imb["samples"])
         if comm.rank == self.root:
             if image is not None:
                 image.stats.update({"sort_last": record, "strategy": strat.name, "ranks": comm.size})
@@ -445,8 +501,12 @@ class SortLastDriver(Driver):
         return self.frame(scene)
 
 
-#: the name this class had before the drivers (public)
-SortLastRenderer = SortLastDriver
+class SortLastRenderer(SortLastDriver):
+    """The name the sort-last driver had before there were drivers (public); its
+    planes stay where they are unless ``balance="dynamic"`` is asked for."""
+
+    def __init__(self, comm, source: Any, *, balance: str = "static", **options: Any) -> None:
+        super().__init__(comm, source, balance=balance, **options)
 
 
 def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunction | None, width: int,
@@ -455,6 +515,6 @@ def render_sort_last(comm, source: Any, camera: Camera | None, tf: TransferFunct
     keys = ("split", "weights", "renderer", "gpu_budget")
     opts = {k: kwargs.pop(k) for k in keys if k in kwargs}
     t = kwargs.pop("t", 0)
-    with SortLastDriver(comm, source, t=t, **opts) as r:
+    with SortLastRenderer(comm, source, t=t, **opts) as r:
         return r.render(camera, tf, width, height, t=t, **kwargs)
 

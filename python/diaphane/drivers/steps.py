@@ -20,7 +20,6 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import ParallelError, SceneError
-from ..model.volume import Volume
 
 
 class Budget:
@@ -73,20 +72,26 @@ class StepData:
                  read_delay: Callable[[int], float] | None = None) -> None:
         self.source = source
         self.box = None if box is None else tuple((int(a), int(b)) for a, b in box)
-        self.in_memory = isinstance(source, Volume)
+        # a Volume (or a mesh) is the data itself; sources read it
+        self.in_memory = not hasattr(source, "read_brick")
         self.n_steps = 1 if self.in_memory else int(source.n_steps)
         self.budget = Budget(budget)
         self.read_delay = read_delay
         if self.in_memory:
             self.nbytes = 0
+        elif hasattr(source, "step_nbytes"):  # steps that are objects (meshes), read whole
+            self.nbytes = int(source.step_nbytes)
         else:
             dims = tuple(source.dims) if self.box is None else tuple(b - a for a, b in self.box)
             self.nbytes = int(np.prod(dims)) * np.dtype(source.dtype).itemsize
         self.loaded: dict[int, np.ndarray] = {}
         self.pinned: dict[int, int] = {}
         self.read_seconds: dict[int, float] = {}
+        #: (seconds the last held step's read took, seconds waited for it)
+        self.last_read = (0.0, 0.0)
         self.planned: list[int] = []
         self.cond = threading.Condition()
+        self.current: tuple[int, Any] | None = None
         self.stopping = False
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
@@ -135,6 +140,40 @@ class StepData:
             if t in self.planned:
                 self.planned.remove(t)
             return self.loaded[t], self.read_seconds.get(t, 0.0), time.perf_counter() - t0
+
+    def hold(self, t: int, wrap: Callable[[Any, int], Any]) -> Any:
+        """Step ``t`` as ``wrap(array, t)`` makes it (a Volume, a Brick: what keeps its
+        macrocell grid), kept as the current step until another is asked for; the
+        previous current step goes back to the budget (first, when the budget
+        holds only one step)."""
+        if self.current is not None and self.current[0] == t:
+            if self.current[1] is None:  # adopted: wrap it now
+                self.current = (t, wrap(self.loaded[t], t))
+            return self.current[1]
+        if self.current is not None and not self.room_for(t):
+            self.release(self.current[0])
+            self.current = None
+        arr, secs, waited = self.get(t)
+        self.last_read = (secs, waited)
+        obj = wrap(arr, t)
+        if self.current is not None:
+            self.release(self.current[0])
+        self.current = (t, obj)
+        return obj
+
+    def adopt(self, t: int, arr: np.ndarray) -> None:
+        """Take ``arr`` as step ``t``'s data (already assembled: a moved brick) and
+        make it the current step."""
+        if self.in_memory:
+            return
+        if arr.nbytes != self.nbytes:
+            raise ParallelError(f"step {t}: {arr.nbytes} bytes adopted for a box of {self.nbytes}")
+        self.budget.acquire(self.nbytes, lambda: self.stopping)
+        with self.cond:
+            self.loaded[t] = arr
+            self.read_seconds[t] = 0.0
+        self.get(t)
+        self.current = (t, None)
 
     def room_for(self, t: int) -> bool:
         """Whether step ``t`` can be had without giving back a step in use."""
@@ -189,7 +228,7 @@ class StepData:
             if self.read_delay is not None:
                 time.sleep(self.read_delay(t))
             arr = self.source.read_brick(self.box, t)
-            if arr.nbytes != self.nbytes:
+            if isinstance(arr, np.ndarray) and arr.nbytes != self.nbytes:
                 raise ParallelError(f"step {t} read {arr.nbytes} bytes, expected {self.nbytes}")
         except BaseException:
             self.budget.release(self.nbytes)

@@ -15,11 +15,13 @@ import numpy as np
 
 from ..errors import DataWarning, SceneError
 from ..model.camera import Camera
+from ..model.channels import ChannelTransfer, Labels, MultiChannel, channel_args
 from ..model.image import Image, Partial
+from ..model.orientation import is_identity
 from ..model.scene import Scene, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
-from .backends import resolve_renderer
+from .backends import BACKENDS, resolve_renderer
 
 #: Task shapes of the renderer: "auto" (the default: long thin tiles along the
 #: screen direction that is nearest in memory), square tiles; scanlines and
@@ -55,16 +57,16 @@ def execution_profile(workers: Sequence[tuple], wall: float) -> dict:
     return {"wall": wall, "workers": rows, "imbalance": imbalance}
 
 
-def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence[int] | None = None,
-                         threads: int | None = None, tile: Sequence[int] | None = None, skipping: bool = True,
-                         progress: Callable[[int, int], Any] | None = None, renderer: str | None = None,
-                         gpu_budget: int | None = None, gpu_format: str | None = None,
-                         brick_budget: int | None = None) -> Partial:
-    """Render ``target`` (a whole volume or one brick) with ``scene`` into ``rect``.
+def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = None,
+                         threads: int | None = None, progress: Callable[[int, int], Any] | None = None,
+                         renderer: str | None = None, **options: Any) -> Partial:
+    """Render ``target`` (a whole volume, one brick, or a mesh) with ``scene`` into ``rect``.
 
     The scene's camera and transfer function must be set: for bricks the
     defaults come from the whole volume (DESIGN §2), so the caller resolves them.
-    ``renderer`` overrides the scene's backend (a rank of a mixed cluster).
+    ``renderer`` overrides the scene's backend (a rank of a mixed cluster);
+    ``options`` are the backend's own (``tile``, ``skipping``, ``gpu_budget``,
+    ``gpu_format``).
     """
     if scene.camera is None or scene.transfer_function is None:
         raise SceneError("render_partial needs a camera and a transfer function (the defaults come from the "
@@ -73,14 +75,32 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
         rect = tuple(int(v) for v in rect)
         if len(rect) != 4:
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
-    info = scene.method_info
-    backend = resolve_renderer(renderer if renderer is not None else scene.renderer)
+    backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
     for option in ("jitter", "preintegrated"):
-        if backend == "gpu" and getattr(scene, option):
-            raise SceneError(f"{option}=True is not supported by the gpu renderer yet; use renderer='cpu'")
+        if getattr(scene, option) and backend.name != "cpu":
+            raise SceneError(f"{option}=True is not supported by the {backend.name} renderer yet; use renderer='cpu'")
+    return backend.render(target, scene, rect=rect, threads=threads, progress=progress, **options)
+
+
+def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, threads: int | None = None,
+             progress: Callable[[int, int], Any] | None = None, tile: Sequence[int] | None = None,
+             skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None,
+             brick_budget: int | None = None) -> Partial:
+    """A ray-casting row of the backend table: the binding renders ``target``'s
+    owned region with the ``backend`` it names."""
+    if not isinstance(target, (Volume, Brick)):
+        raise SceneError(f"the ray casters render a diaphane.Volume or Brick, got {type(target).__name__}")
+    info = scene.method_info
     from .. import _native
+    chans = channel_args(target, scene.transfer_function)
+    tf = scene.transfer_function
+    if chans is not None:  # the primary's table is not sampled: any one does
+        tf = next((t for t in getattr(tf, "tfs", []) if t is not None), None) or TransferFunction.default((0, 1))
+    elif isinstance(tf, ChannelTransfer):
+        raise SceneError(f"one transfer function per channel ({len(tf.tfs)} given) needs a diaphane.MultiChannel, "
+                         f"got {target!r}")
     out = _native.render(target.native(), scene.camera.native(), scene.width, scene.height,
-                         scene.transfer_function.native(), rect=rect,
+                         tf.native(), rect=rect, channels=chans,
                          owned=target.owned if isinstance(target, Brick) else None, step=scene.step,
                          method=info["name"], shading=shading_arg(scene.shading) if info["uses_opacity"] else None,
                          early_termination=scene.early_termination,
@@ -88,6 +108,7 @@ def render_scene_partial(target: Volume | Brick, scene: Scene, *, rect: Sequence
                          tile=None if tile is None else tuple(int(t) for t in tile), threads=threads,
                          skipping=bool(skipping), progress=progress, renderer=backend,
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
+                         direction=None if is_identity(target.direction) else target.direction,
                          brick_budget=None if brick_budget is None else int(brick_budget), jitter=scene.jitter,
                          preintegrated=scene.preintegrated)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
@@ -114,13 +135,22 @@ def finish(partial: Partial, tf: TransferFunction) -> Image:
                  method=partial.method, stats=partial.stats)
 
 
-def render_scene(volume: Volume, scene: Scene, **options: Any) -> Image:
-    """Render a whole volume with ``scene`` (its defaults filled in from the
-    volume); ``options`` are the backend options of :func:`render_scene_partial`."""
-    if not isinstance(volume, Volume):
-        raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
+def render_scene(volume: Any, scene: Scene, **options: Any) -> Image:
+    """Render a whole volume (or a mesh) with ``scene`` (its defaults filled in
+    from the data); ``options`` are the backend options of :func:`render_scene_partial`."""
+    from ..mesh import Mesh
+    if not isinstance(volume, (Volume, Mesh)):
+        raise SceneError(f"volume must be a diaphane.Volume or Mesh, got {type(volume).__name__}")
+    if isinstance(volume, MultiChannel):
+        tf = scene.transfer_function
+        tf = ChannelTransfer.default_for(volume) if tf is None else \
+            tf.filled(volume) if isinstance(tf, ChannelTransfer) else tf
+        scene = scene.replace(transfer_function=tf)
+    elif isinstance(volume, Labels) and scene.transfer_function is None:  # labels take their colours
+        scene = scene.replace(transfer_function=TransferFunction.default((0, 1)))
     scene = scene.resolved(_DefaultsOf(volume))
-    if volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) and volume.nan_count:
+    if isinstance(volume, Volume) and volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) \
+            and volume.nan_count:
         volume._nan_warned = True
         warnings.warn(f"{volume!r} has {volume.nan_count} NaN voxels; samples touching them are "
                       "transparent", DataWarning, stacklevel=3)
@@ -131,7 +161,7 @@ class _DefaultsOf:
     """What :meth:`Scene.resolved` needs of a volume, computing the value range
     only when the transfer function is left to the default."""
 
-    def __init__(self, volume: Volume) -> None:
+    def __init__(self, volume: Any) -> None:
         self.volume = volume
         self.bounds = volume.bounds
         self.name = repr(volume)
@@ -140,13 +170,22 @@ class _DefaultsOf:
     def value_range(self):
         return self.volume.value_range
 
+    @property
+    def modality(self):
+        return self.volume.modality
+
+    def histogram(self, bins: int):
+        return self.volume.histogram(bins)
+
 
 def default_transfer_function(volume: Volume) -> TransferFunction:
-    """The default: grayscale semi-transparent ramp over the volume's finite range."""
-    return TransferFunction.default_for_range(volume.value_range, repr(volume))
+    """The default: the data-aware one of :meth:`TransferFunction.default_for`."""
+    return TransferFunction.default_for(volume)
 
 
 def _scene_of(camera, tf, width, height, **settings) -> Scene:
+    if isinstance(tf, (list, tuple)):  # one transfer function per channel
+        tf = ChannelTransfer(tf)
     if camera is not None and not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
     return Scene(camera, tf, width, height, **settings)
@@ -165,7 +204,7 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
     """
     if not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
-    if not isinstance(tf, TransferFunction):
+    if not isinstance(tf, (TransferFunction, ChannelTransfer, list, tuple)):
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                       early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
@@ -179,9 +218,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            crop_space: str = "world", rect: Sequence[int] | None = None, threads: int | None = None,
            tile: Sequence[int] | None = None, skipping: bool = True,
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
-           gpu_budget: int | None = None, gpu_format: str | None = None, scene: Scene | None = None,
-           brick_budget: int | None = None, jitter: bool = False, preintegrated: bool = False) -> Image:
-    """Render a volume.
+           gpu_budget: int | None = None, gpu_format: str | None = None, unit_distance: Any = None,
+           scene: Scene | None = None, brick_budget: int | None = None, jitter: bool = False,
+           preintegrated: bool = False) -> Image:
+    """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
     ----------
@@ -216,9 +256,14 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         turning it off exists to measure its gain).
     progress : callable(done, total), optional
         Called now and then with the number of tiles done.
-    renderer : ``"cpu"``, ``"gpu"`` or ``"auto"``
+    renderer : ``"cpu"``, ``"gpu"``, ``"projection"`` or ``"auto"``
         The backend (``auto``: a GPU adapter when one exists).  The GPU renders
-        the same image within the tolerance stated in ``docs/gpu.md``.
+        the same image within the tolerance stated in ``docs/gpu.md``;
+        ``projection`` renders the voxel cells by cell projection
+        (``docs/meshes.md``); meshes always render by cell projection.
+    unit_distance : float, optional
+        Meshes: the world length the opacity is given for (default: the
+        median edge length).
     gpu_budget : int, optional
         Bytes of GPU memory the volume may use; a larger volume is rendered in
         bricks that are uploaded, rendered and evicted as needed.
@@ -250,11 +295,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     >>> img.rgba.shape
     (48, 64, 4)
     """
-    if not isinstance(volume, Volume):
-        raise SceneError(f"volume must be a diaphane.Volume, got {type(volume).__name__}")
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space, renderer=renderer,
-                          jitter=jitter, preintegrated=preintegrated)
+                          unit_distance=unit_distance, jitter=jitter, preintegrated=preintegrated)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
                         progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, brick_budget=brick_budget)

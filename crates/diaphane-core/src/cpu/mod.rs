@@ -25,6 +25,8 @@
 mod accumulate;
 #[cfg(target_arch = "x86_64")]
 mod batch8;
+pub mod channels;
+pub mod labels;
 mod lattice;
 mod preint;
 mod sampling;
@@ -132,8 +134,37 @@ pub fn render<T: Voxel>(
     params: &RenderParams,
     control: &Control,
 ) -> Result<(PartialImage, RenderStats)> {
+    render_with(brick, prepared, params, control, None)
+}
+
+/// Render the channels of one brick (`channels.rs`); `brick` gives the lattice
+/// and ownership and every channel is a brick of its stored box.
+pub fn render_channels<T: Voxel>(
+    brick: &Brick<'_, T>,
+    prepared: &Prepared<'_>,
+    params: &RenderParams,
+    control: &Control,
+    channels: &channels::Channels<'_>,
+) -> Result<(PartialImage, RenderStats)> {
+    channels.check(brick.data.shape())?;
+    if !matches!(params.method, crate::scene::methods::Method::Composite) {
+        return invalid(format!("several channels and labels render with composite, not {:?}", params.method));
+    }
+    render_with(brick, prepared, params, control, Some(channels))
+}
+
+fn render_with<T: Voxel>(
+    brick: &Brick<'_, T>,
+    prepared: &Prepared<'_>,
+    params: &RenderParams,
+    control: &Control,
+    channels: Option<&channels::Channels<'_>>,
+) -> Result<(PartialImage, RenderStats)> {
     let shade = params.shading.is_some() && params.method.info().uses_opacity;
     brick.check_ghosts(shade)?;
+    if channels.is_some() && params.preintegrated {
+        return invalid("preintegrated applies to one scalar volume, not to several channels or labels");
+    }
     let preint = preint::check(brick, prepared, params, shade)?;
     if let Some(s) = &params.shading {
         s.validate()?;
@@ -141,7 +172,7 @@ pub fn render<T: Voxel>(
     if !(params.step > 0.0 && params.step.is_finite()) {
         return invalid(format!("step must be positive, got {}", params.step));
     }
-    let frame = params.camera.frame(params.width, params.height)?;
+    let frame = params.ray_frame(brick.grid.origin)?;
     let r = params.rect;
     if r.x1 > params.width || r.y1 > params.height || r.x0 > r.x1 || r.y0 > r.y1 {
         return invalid(format!(
@@ -249,7 +280,7 @@ pub fn render<T: Voxel>(
     let shading = params.shading.unwrap_or_default();
 
     let cull = ray_bounds(&ctx.frame, &region, g, r);
-    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, preint };
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, preint, channels };
     let isa = isa();
     // Tiles are taken in scan order from one shared counter, so the tiles being
     // rendered at any moment are neighbours and share the voxels they touch in

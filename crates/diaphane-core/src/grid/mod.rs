@@ -4,6 +4,7 @@
 //! macrocell min/max grid used for empty-space skipping.
 
 pub mod bricks;
+pub mod cost;
 pub mod kdtree;
 pub mod macrocell;
 pub mod volume;

@@ -5,6 +5,7 @@
 pub mod camera;
 pub mod jitter;
 pub mod methods;
+pub mod orientation;
 pub mod preint;
 pub mod shading;
 pub mod transfer;
