@@ -91,10 +91,10 @@ impl<T: Voxel> TileJob<'_, T> {
                     (None, true, _) => self.rays::<_, true, V>(tile, make, store),
                     (None, false, _) => self.rays::<_, false, V>(tile, make, store),
                     // pre-integrated segments (see super::preint)
-                    (Some(pt), true, true) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<true, true>(m, pt)),
-                    (Some(pt), true, false) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<true, false>(m, pt)),
-                    (Some(pt), false, true) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<false, true>(m, pt)),
-                    (Some(pt), false, false) => self.rays_with(tile, make, store, |m| self.ctx.march_preint::<false, false>(m, pt)),
+                    (Some(pt), true, true) => self.rays_with(tile, make, store, Segments::<_, true, true> { ctx: self.ctx, pt }),
+                    (Some(pt), true, false) => self.rays_with(tile, make, store, Segments::<_, true, false> { ctx: self.ctx, pt }),
+                    (Some(pt), false, true) => self.rays_with(tile, make, store, Segments::<_, false, true> { ctx: self.ctx, pt }),
+                    (Some(pt), false, false) => self.rays_with(tile, make, store, Segments::<_, false, false> { ctx: self.ctx, pt }),
                 }
             }
             Method::Maximum => self.rays::<_, false, V>(
@@ -126,20 +126,22 @@ impl<T: Voxel> TileJob<'_, T> {
     ) -> (u64, u64) {
         let ctx = self.ctx;
         if self.params.skipping {
-            self.rays_with(tile, make, store, |m| while !ctx.step::<A, SHADE, true, V>(m) {})
+            self.rays_with(tile, make, store, Steps::<_, SHADE, true, V> { ctx })
         } else {
-            self.rays_with(tile, make, store, |m| while !ctx.step::<A, SHADE, false, V>(m) {})
+            self.rays_with(tile, make, store, Steps::<_, SHADE, false, V> { ctx })
         }
     }
 
-    /// The pixel loop: `walk` marches a started ray to its end.
+    /// The pixel loop: `walk` marches a started ray to its end.  (A walk is a
+    /// type with an always-inlined method, not a closure: a closure's body is
+    /// compiled without the tile loop's target features.)
     #[inline(always)]
     fn rays_with<A: Accumulate>(
         &self,
         tile: &Rect,
         make: impl Fn(Vec3) -> A,
         store: impl Fn(usize, &A),
-        walk: impl Fn(&mut March<A>),
+        walk: impl Walk<A>,
     ) -> (u64, u64) {
         let (ctx, r, cull) = (self.ctx, self.rect, self.cull);
         let rw = r.width() as usize;
@@ -160,7 +162,7 @@ impl<T: Voxel> TileJob<'_, T> {
                 let st = if self.params.jitter { st + d * (jitter::offset(px, py) * ctx.dt) } else { st };
                 match ctx.start(st, d, make(d)) {
                     Ok(mut m) => {
-                        walk(&mut m);
+                        walk.walk(&mut m);
                         samples += m.samples;
                         rays += 1;
                         store(idx, &m.acc);
@@ -170,6 +172,36 @@ impl<T: Voxel> TileJob<'_, T> {
             }
         }
         (samples, rays)
+    }
+}
+
+/// How a started ray is marched to its end.
+pub(super) trait Walk<A> {
+    fn walk(&self, m: &mut March<A>);
+}
+
+/// The lattice walk of [`Ctx::step`] (batches, skipping).
+struct Steps<'c, T, const SHADE: bool, const SKIP: bool, const V: u8> {
+    ctx: &'c Ctx<'c, T>,
+}
+
+impl<A: Accumulate, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> Walk<A> for Steps<'_, T, SHADE, SKIP, V> {
+    #[inline(always)]
+    fn walk(&self, m: &mut March<A>) {
+        while !self.ctx.step::<A, SHADE, SKIP, V>(m) {}
+    }
+}
+
+/// Pre-integrated segments ([`Ctx::march_preint`]).
+struct Segments<'c, T, const SHADE: bool, const SKIP: bool> {
+    ctx: &'c Ctx<'c, T>,
+    pt: &'c PreTable,
+}
+
+impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool> Walk<Composite<'t>> for Segments<'_, T, SHADE, SKIP> {
+    #[inline(always)]
+    fn walk(&self, m: &mut March<Composite<'t>>) {
+        self.ctx.march_preint::<SHADE, SKIP>(m, self.pt)
     }
 }
 
