@@ -1,5 +1,6 @@
 //! The pre-integrated table of a render, built once per (transfer function,
-//! step) and kept for the next frames (an orbit rebuilds nothing).
+//! step) and kept for the next frames (an orbit rebuilds nothing; the last
+//! few tables are kept, so alternating two steps rebuilds nothing either).
 
 use std::collections::hash_map::DefaultHasher;
 use std::hash::{Hash, Hasher};
@@ -13,7 +14,10 @@ use diaphane_core::scene::transfer::TransferFunction;
 use crate::args::TfArg;
 use crate::to_py;
 
-static LAST: Mutex<Option<(u64, Arc<PreTable>)>> = Mutex::new(None);
+/// Tables kept (1 MiB each), most recently used last.
+const KEEP: usize = 4;
+
+static LAST: Mutex<Vec<(u64, Arc<PreTable>)>> = Mutex::new(Vec::new());
 
 /// The table for `tf` at lattice step `step` (reference lengths), from the cache when it matches.
 pub(crate) fn preint_table(py: Python<'_>, tf: &TfArg, step: f64) -> PyResult<Arc<PreTable>> {
@@ -26,9 +30,13 @@ pub(crate) fn preint_table(py: Python<'_>, tf: &TfArg, step: f64) -> PyResult<Ar
     }
     (tf.2 .0.to_bits(), tf.2 .1.to_bits(), step.to_bits()).hash(&mut h);
     let key = h.finish();
-    if let Some((k, t)) = LAST.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
-        if *k == key {
-            return Ok(t.clone());
+    {
+        let mut kept = LAST.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(i) = kept.iter().position(|(k, _)| *k == key) {
+            let hit = kept.remove(i);
+            let t = hit.1.clone();
+            kept.push(hit);
+            return Ok(t);
         }
     }
     let t = TransferFunction {
@@ -37,6 +45,10 @@ pub(crate) fn preint_table(py: Python<'_>, tf: &TfArg, step: f64) -> PyResult<Ar
         domain: tf.2,
     };
     let table = Arc::new(py.detach(|| PreTable::build(&t, PREINT_SIZE, step)).map_err(to_py)?);
-    *LAST.lock().unwrap_or_else(|p| p.into_inner()) = Some((key, table.clone()));
+    let mut kept = LAST.lock().unwrap_or_else(|p| p.into_inner());
+    if kept.len() >= KEEP {
+        kept.remove(0);
+    }
+    kept.push((key, table.clone()));
     Ok(table)
 }
