@@ -78,7 +78,7 @@ impl<T: Voxel> Ctx<'_, T> {
             let scale = if e[3] > 0.0 { a / e[3] } else { 0.0 };
             e = [e[0] * scale, e[1] * scale, e[2] * scale, a];
         }
-        if !(e[3] > 0.0) {
+        if e[3] <= 0.0 || e[3].is_nan() {
             return false;
         }
         if SHADE {
@@ -92,8 +92,8 @@ impl<T: Voxel> Ctx<'_, T> {
             }
         }
         let acc = &mut m.acc;
-        for c in 0..3 {
-            acc.rgb[c] += acc.trans * e[c];
+        for (c, x) in acc.rgb.iter_mut().zip(e) {
+            *c += acc.trans * x;
         }
         acc.trans *= 1.0 - e[3];
         acc.alpha() >= acc.threshold
@@ -102,7 +102,7 @@ impl<T: Voxel> Ctx<'_, T> {
     /// The segment from value `vf` to `vb`, or None where it adds nothing.
     #[inline(always)]
     fn segment(&self, m: &March<Composite<'_>>, pt: &PreTable, vf: f32, vb: f32) -> Option<[f32; 4]> {
-        (!(vf.is_nan() || vb.is_nan()) && !m.acc.table.transparent_over(vf.min(vb), vf.max(vb)))
+        (!(vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb))))
             .then(|| pt.lookup(vf, vb))
     }
 
@@ -184,7 +184,7 @@ pub(super) fn check<'a, T: Voxel>(
     params: &crate::backend::RenderParams,
     shade: bool,
 ) -> crate::Result<Option<&'a PreTable>> {
-    use crate::error::{invalid, Error};
+    use crate::error::invalid;
     if !params.preintegrated {
         return Ok(None);
     }
@@ -194,23 +194,7 @@ pub(super) fn check<'a, T: Voxel>(
     let Some(pt) = prepared.preint else {
         return invalid("preintegrated render without a pre-integrated table");
     };
-    let (glo, ghi) = crate::scene::preint::ghost_layers(params.step, shade);
-    for a in 0..3 {
-        let need_lo = brick.owned.lo[a].saturating_sub(glo);
-        let need_hi = (brick.owned.hi[a] + ghi).min(brick.grid.dims[a]);
-        if brick.stored.lo[a] > need_lo || brick.stored.hi[a] < need_hi {
-            return Err(Error::Shape(format!(
-                "brick along {} stores planes {}..{} but owning {}..{} pre-integrated at step {} needs {}..{}",
-                ["x", "y", "z"][a],
-                brick.stored.lo[a],
-                brick.stored.hi[a],
-                brick.owned.lo[a],
-                brick.owned.hi[a],
-                params.step,
-                need_lo,
-                need_hi
-            )));
-        }
-    }
+    let layers = crate::scene::preint::ghost_layers(params.step, shade);
+    brick.check_layers(layers, &format!("pre-integrated at step {}", params.step))?;
     Ok(Some(pt))
 }

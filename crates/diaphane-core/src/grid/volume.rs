@@ -298,19 +298,24 @@ impl<'a, T: Voxel> Brick<'a, T> {
 
     /// Check that the stored box carries the ghost planes sampling needs.
     pub fn check_ghosts(&self, shading: bool) -> Result<()> {
-        let (glo, ghi) = ghost_layers(shading);
+        self.check_layers(ghost_layers(shading), &format!("with shading={shading}"))
+    }
+
+    /// Check that the stored box carries `(low, high)` ghost planes beyond the
+    /// owned box (clipped to the domain); `why` ends the error's sentence.
+    pub fn check_layers(&self, (glo, ghi): (usize, usize), why: &str) -> Result<()> {
         for a in 0..3 {
             let need_lo = self.owned.lo[a].saturating_sub(glo);
             let need_hi = (self.owned.hi[a] + ghi).min(self.grid.dims[a]);
             if self.stored.lo[a] > need_lo || self.stored.hi[a] < need_hi {
                 return Err(Error::Shape(format!(
-                    "brick along {} stores planes {}..{} but owning {}..{} with shading={} needs {}..{}",
+                    "brick along {} stores planes {}..{} but owning {}..{} {} needs {}..{}",
                     ["x", "y", "z"][a],
                     self.stored.lo[a],
                     self.stored.hi[a],
                     self.owned.lo[a],
                     self.owned.hi[a],
-                    shading,
+                    why,
                     need_lo,
                     need_hi
                 )));
