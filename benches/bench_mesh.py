@@ -254,7 +254,7 @@ def main() -> int:
     base = rows[0]["frame_s"]
     print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads, diaphane early termination "
           f"{args.early_termination}; agreement at {c}x{c} with the numpy reference (RGB 0..1)")
-    print(f"| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
+    print("| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['renderer']} | {r['frame_s'] * 1e3:.0f} | {r['frame_s'] / base:.2f} | {r['mean_abs']:.4f} | "
               f"{r['p99_abs']:.4f} | {r['max_abs']:.3f} |")

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from diaphane._optional import EXTRAS, PACKAGES, require
+from diaphane._optional import EXTRAS, PACKAGES, SOURCE_EXTRAS, require
 from diaphane.errors import DiaphaneError, MissingDependency
 
 PACKAGE_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "python", "diaphane")
@@ -34,7 +34,7 @@ def test_require_names_the_extra_and_the_package(monkeypatch, module):
     msg = str(info.value)
     assert f"pip install 'diaphane[{entry.extra}]'" in msg and entry.package in msg and entry.purpose in msg
     assert isinstance(info.value, ImportError) and isinstance(info.value, DiaphaneError)
-    assert entry.extra in EXTRAS
+    assert entry.extra in EXTRAS or entry.extra in SOURCE_EXTRAS
 
 
 def test_require_of_a_submodule_names_the_root_package(monkeypatch):

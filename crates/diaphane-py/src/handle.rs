@@ -55,8 +55,8 @@ pub(crate) struct VolumeHandle {
     pub(crate) bricked: OnceLock<BrickedVolume>,
     /// CPU renders asked of this handle so far.
     pub(crate) cpu_renders: AtomicU32,
-    /// GPU bricks and residency, planned for one (budget, format) choice.
-    pub(crate) gpu: Mutex<Option<((Option<u64>, Option<diaphane_gpu::Format>), diaphane_gpu::GpuVolume)>>,
+    /// GPU bricks, residency and frame buffers, planned for one (budget, format, device) choice.
+    pub(crate) gpu: Mutex<Option<(crate::gpu::GpuKey, diaphane_gpu::GpuVolume)>>,
 }
 
 macro_rules! with_view {

@@ -1,5 +1,5 @@
-"""The ``diaphane`` command line: ``render``, ``info``, ``bench``, ``animate`` and
-``serve``, one module per command; every command that renders goes through
+"""The ``diaphane`` command line: ``render``, ``info``, ``bench``, ``animate``,
+``serve`` and ``relay``, one module per command; every command that renders goes through
 a driver (:mod:`diaphane.drivers`).
 
 Errors a user can cause end the command with one line on stderr naming the
@@ -18,8 +18,11 @@ from ..errors import DiaphaneError
 from .animate import cmd_animate
 from .bench import cmd_bench
 from .info import cmd_info
+from .relay import cmd_relay
+from .pyramid import cmd_pyramid
 from .render import cmd_render
 from .serve import cmd_serve
+from .simulate import cmd_simulate
 
 COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "render": (cmd_render, "render a volume to a PNG image"),
@@ -27,13 +30,17 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
     "bench": (cmd_bench, "time standard scenes (frame time, samples per second)"),
     "animate": (cmd_animate, "render every time step of a series to a PNG sequence or a video"),
     "serve": (cmd_serve, "serve a volume to the browser viewer (prints the URL to open)"),
+    "relay": (cmd_relay, "a display daemon: viewers attach to it, a rendering job connects out to it"),
     "doctor": (doctor.cmd_doctor, "report what this installation can do and how to install what is missing"),
+    "simulate": (cmd_simulate, "simulate frames of every strategy on a cluster to thousands of ranks (SimGrid)"),
+    "pyramid": (cmd_pyramid, "write a multiscale pyramid (OME-Zarr) of a volume, for --level and the viewer"),
 }
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from .options import (_Parser, _positive_int, _size, add_balance_options, add_input_options, add_render_options,
-                          add_series_options)
+    from .options import (_Parser, _positive_float, _positive_int, _size, add_balance_options, add_input_options,
+                          add_render_options, add_series_options)
+    from .relay import add_relay_parser
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--version", action="version", version=f"diaphane {__version__}")
@@ -68,9 +75,24 @@ def make_parser() -> argparse.ArgumentParser:
     v.add_argument("--series", action="store_true",
                    help="accepted for older scripts: several files, a glob pattern or a 4D file are a series anyway")
     v.add_argument("-q", "--quiet", action="store_true")
+    v.add_argument("--relay", metavar="HOST:PORT", help="serve no page here: connect out to a relay "
+                   "(diaphane relay) that the viewers attach to")
+    v.add_argument("--secret-file", metavar="FILE", help="the relay's job secret (the file diaphane relay "
+                   "created); or set DIAPHANE_RELAY_SECRET")
+    v.add_argument("--target-fps", type=_positive_float, default=None, metavar="F",
+                   help="adaptive quality: choose codec, JPEG quality and moving resolution from the measured "
+                        "link and encode times to hold F frames/s while moving (lossless when still)")
     add_render_options(v)
     add_series_options(v)
+    add_relay_parser(sub)
     doctor.add_options(sub.add_parser("doctor", help=COMMANDS["doctor"][1], description=COMMANDS["doctor"][1]))
+    from .pyramid import add_arguments as pyramid_arguments
+    y = sub.add_parser("pyramid", help=COMMANDS["pyramid"][1], description=COMMANDS["pyramid"][1])
+    add_input_options(y)
+    pyramid_arguments(y)
+    from .simulate import add_arguments as simulate_arguments
+    m = sub.add_parser("simulate", help=COMMANDS["simulate"][1], description=COMMANDS["simulate"][1])
+    simulate_arguments(m)
     b = sub.add_parser("bench", help=COMMANDS["bench"][1], description=COMMANDS["bench"][1])
     b.add_argument("--sizes", type=lambda s: [_size(x) for x in s.split(",")], default=[(512, 512)],
                    help="image sizes, e.g. 512x512,1024x1024")
@@ -88,6 +110,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--series", action="store_true",
                    help="time series: overall time, start-up latency and inter-frame delay against the groups L "
                         "(--frames steps; with --parallel the strategy inside a group)")
+    b.add_argument("--transport", action="store_true",
+                   help="codecs on a turning view and a time series, frame rate and latency through a throttled "
+                        "relay, compositing with compressed wire pixels (docs/transport.md)")
+    b.add_argument("--quick", action="store_true", help="--transport: fewer frames, one size, short drags")
+    b.add_argument("--input", metavar="FILE", help="--transport: the volume to turn (default: a built-in CT phantom)")
     b.add_argument("--profile", action="store_true",
                    help="execution profile of the render workers for each task shape (tile, scanline, pixel)")
     b.add_argument("--frames", type=_positive_int, default=24, help="sort-first: frames of the orbit")
@@ -103,6 +130,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--camera-path", default=None, metavar="PATH",
                    help="sort-last balancing experiments: zoom-in, zoom-out or orbit (with --balance, or both)")
     add_balance_options(b)
+    b.add_argument("--calibrate", action="store_true",
+                   help="measure the simulator's compute costs and MPI latency/bandwidth here and write them "
+                        "(--json FILE, default the calibration `diaphane simulate` reads)")
     return p
 
 

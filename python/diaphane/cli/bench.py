@@ -7,19 +7,25 @@ import argparse
 from .options import write_json, write_text
 
 
+def _report(args: argparse.Namespace, rows, kind: str, table, plot) -> int:
+    """Print a bench's table on the display rank (``rows`` is None on the others) and
+    write its --json rows and its --plot."""
+    if rows is None:
+        return 0
+    table(rows)
+    if args.json:
+        write_json(args.json, {"kind": kind, "rows": rows})
+    if args.plot:
+        write_text(args.plot, plot(rows))
+    return 0
+
+
 def _bench_balance(comm, args: argparse.Namespace) -> int:
     from ..bench import balance_plot, print_balance_table, run_balance_bench
     balances = (args.balance,) if args.balance else ("static", "dynamic")
     rows = run_balance_bench(comm, args.camera_path, balances, args.balance_cost, args.sizes[0], args.volume_size,
                              args.threads, args.telemetry_writer)
-    if rows is None:
-        return 0
-    print_balance_table(rows)
-    if args.json:
-        write_json(args.json, {"kind": "balance", "rows": rows})
-    if args.plot:
-        write_text(args.plot, balance_plot(rows))
-    return 0
+    return _report(args, rows, "balance", print_balance_table, balance_plot)
 
 
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
@@ -85,13 +91,26 @@ def _bench_series(comm, args: argparse.Namespace) -> int:
     rows = run_series_bench(comm, args.frames, args.volume_size, args.sizes[0],
                             args.parallel if args.parallel else "sort-last", None, args.threads,
                             args.telemetry_writer)
-    if rows is None:
-        return 0
-    print_series_table(rows)
+    return _report(args, rows, "series", print_series_table, series_curves)
+
+
+def _bench_transport(args: argparse.Namespace) -> int:
+    from .. import bench_transport as bt
+    from ..transport import world
+    comm = world()
+    if comm.size > 1:  # under mpiexec: the compositing part, on these ranks
+        from .. import datasets
+        from ..io import open_volume
+        vol = open_volume(args.input) if args.input else datasets.demo("ct-phantom", 96 if args.quick else 160)
+        res = {"machine": bt.machine(), "quick": args.quick, "composite": bt.composite_rows(
+            vol, (256, 256) if args.quick else (512, 512), 4 if args.quick else 10), "codecs": []}
+        if comm.rank != 0:
+            return 0
+    else:
+        res = bt.run(args.input, quick=args.quick)
+    print(bt.markdown(res), end="")
     if args.json:
-        write_json(args.json, {"kind": "series", "rows": rows})
-    if args.plot:
-        write_text(args.plot, series_curves(rows))
+        write_json(args.json, dict(res, kind="transport"))
     return 0
 
 
@@ -111,6 +130,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.transport:
+        return _bench_transport(args)
+    if args.calibrate:
+        from ..simulate.calibrate import calibrate, describe
+        from ..simulate.model import save
+        costs, measured = calibrate(args.reps)
+        print(describe(costs, measured))
+        print(f"wrote {save(costs, args.json, measured)}")
+        return 0
     if args.mesh:
         from ..mesh import open_mesh
         from ..mesh.bench import print_mesh_bench, run_mesh_bench

@@ -13,6 +13,7 @@ import os
 from typing import Any, Callable
 
 from ..errors import SceneError
+from ..model.scene import RENDERERS
 
 
 # -- argument parsing helpers --------------------------------------------------
@@ -65,14 +66,21 @@ def _early_termination(text: str) -> float | None:
     return v
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+def _integer(minimum: int, what: str) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum``; ``what`` opens the error."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = minimum - 1
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{what}, got {text!r}")
+        return v
+    return parse
+
+
+_positive_int = _integer(1, "expected a positive integer")
+_level = _integer(0, "level must be an integer >= 0 (0: full resolution)")
 
 
 def _positive_float(text: str) -> float:
@@ -112,8 +120,9 @@ def add_input_options(p: argparse.ArgumentParser, series: bool = False) -> None:
     p.add_argument("--demo-size", type=_positive_int, metavar="N", help="size of the demo volume")
     p.add_argument("--format", help="input format when the extension does not tell")
     p.add_argument("--dataset", help="dataset / array path inside an HDF5 file or Zarr group")
-    p.add_argument("--level", type=int, default=None, metavar="K",
-                   help="OME-Zarr: resolution level (default: the finest that fits the memory budget)")
+    p.add_argument("--level", type=_level, default=None, metavar="K",
+                   help="level of a multiscale pyramid, 0 the full resolution (OME-Zarr, e.g. written by "
+                        "`diaphane pyramid`: default the finest that fits the memory budget; a demo volume: 0)")
     p.add_argument("--channel", type=int, default=None, metavar="C", help="OME-Zarr, TIFF: the channel to read")
     p.add_argument("--dims", type=_ints(3, "dims"), metavar="X,Y,Z", help="raw: voxels per axis")
     p.add_argument("--dtype", help="raw: voxel type (uint8, uint16, int16, float32, ...)")
@@ -174,12 +183,18 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--tile", type=_size, default=None, metavar="WxH",
                    help="task shape in pixels (default: chosen per view, long thin tiles along the "
                         "screen direction nearest in memory)")
-    g.add_argument("--renderer", choices=("cpu", "gpu", "auto", "projection"), default="cpu",
-                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12), auto (a GPU when there is one) or "
-                        "projection (cell projection of the voxel cells; meshes always use it)")
+    g.add_argument("--renderer", choices=RENDERERS, default="cpu",
+                   help="backend: cpu, gpu (wgpu: Vulkan, Metal, DX12), gpu-slices (texture slicing, for "
+                        "comparison), projection (cell projection of the voxel cells; meshes always use it) or "
+                        "auto (a GPU when there is one)")
     g.add_argument("--unit-distance", type=_positive_float, default=None, metavar="U",
                    help="meshes: world length the opacity is given for (default: the median edge length)")
+    g.add_argument("--gpu-device", default=None, metavar="auto|N",
+                   help="GPU adapter: N, or auto (each rank by its local rank: one rank per GPU of a node)")
     g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
+    g.add_argument("--memory-budget", type=_positive_float, default=None, metavar="MiB",
+                   help="render out of core: hold at most this much of the volume (per rank) in memory, reading "
+                        "it brick by brick from chunked storage (Zarr, HDF5)")
     g = p.add_argument_group("parallel rendering (under mpiexec, or --ranks N in-process ranks)")
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="sort-last: every rank renders its brick, partial images are composited; "
@@ -189,6 +204,10 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
     g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
     add_balance_options(g)
+    g.add_argument("--wire-codec", default="none", metavar="CODEC",
+                   help="sort-last: how partial images travel while compositing: none (float32), lz4 or zstd "
+                        "(byte-shuffled float32, bit-exact), f16, f16+lz4, f16+zstd (float16 colour: lossy, "
+                        "bounded; docs/transport.md)")
     g.add_argument("--ranks", type=_positive_int, default=1,
                    help="without mpiexec: run this many ranks as threads of one process")
     g.add_argument("--scheme", choices=("simple", "preassign", "pipelined"), default="pipelined",
@@ -265,7 +284,11 @@ def load_input(args: argparse.Namespace) -> Any:
             arr = datasets.time_varying_array(n, steps)
             s = 2.0 / (n - 1)
             return ArraySeries(arr, (s, s, s), (-1.0, -1.0, -1.0), name=f"time-varying-{n}x{steps}")
-        return datasets.demo(args.demo, args.demo_size)
+        vol = datasets.demo(args.demo, args.demo_size)
+        if getattr(args, "level", None):
+            from ..io.pyramid import level_volume
+            vol = level_volume(vol, args.level)
+        return vol
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
     from ..mesh import is_mesh_path, open_mesh
@@ -456,7 +479,8 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
     """The options of the mode's driver, from the command line."""
     from ..render import resolve_renderer
     budget = None if args.gpu_budget is None else int(args.gpu_budget * 2**20)
-    common = dict(threads=args.threads, telemetry=telemetry)
+    from ..render.gpu_device import resolve_gpu_device
+    common = dict(threads=args.threads, telemetry=telemetry, gpu_device=resolve_gpu_device(args.gpu_device, comm))
     backend = resolve_renderer(args.renderer) if args.renderer != "cpu" else None
     inner = args.parallel or "sort-last"
     kind = inner if mode == "groups" else mode
@@ -469,13 +493,17 @@ def driver_options(args: argparse.Namespace, comm, mode: str, telemetry: Any = N
                     in_flight=args.frames_in_flight or 1,
                     balance=args.balance or ("static" if args.split != "kd" else getattr(args, "balance_default",
                                                                                         "dynamic")),
-                    balance_cost=args.balance_cost)
+                    balance_cost=args.balance_cost, wire_codec=getattr(args, "wire_codec", None))
     elif kind == "sort-first":
         opts = dict(render_tile=args.tile, renderer=backend if comm.rank else None,
                     scheme=args.scheme, frames_in_flight=args.frames_in_flight or 2, division=args.mode,
                     tile=args.subtask, alpha=args.alpha, slow=getattr(args, "slow", None))
     if hasattr(args, "budget"):
         opts["budget"] = int(args.budget * 2**20)
+    if getattr(args, "memory_budget", None) is not None:
+        if kind not in ("single", "sort-last"):
+            raise SceneError(f"--memory-budget renders single-process or sort-last, not {kind}")
+        opts["memory_budget"] = int(args.memory_budget * 2**20)
     if mode == "groups":
         return dict(common, groups=int(args.groups), inner=inner, **opts)
     return dict(common, **opts)

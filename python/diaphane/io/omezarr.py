@@ -154,10 +154,21 @@ class OmeZarrSource(ReaderSource):
                                "axes": "".join(axes), "channels": n_channels,
                                "ngff": "0.5" if "ome" in group.attrs else str(m.get("version", "0.4"))})
         self.level, self.channel, self.n_channels = k, channel, n_channels
+        #: the image's level paths, finest first (what :class:`~diaphane.io.pyramid.Levels` walks)
+        self.pyramid = tuple(str(d["path"]) for d in datasets)
+        if k > 0 and spacing is None:  # a coarse level is as opaque as level 0 (DESIGN §6)
+            s0, _ = _transform(path, datasets[0].get("coordinateTransformations"), len(axes),
+                               f"level 0 ({datasets[0]['path']})")
+            self.opacity_unit = float(min((s0 * s2)[idx]))
+        self._options = {"channel": channel}
         self._cache["array"] = arr
         self._level_path = datasets[k]["path"]
         #: voxels fetched from the store by reads (for tests: a box reads only its chunks)
         self.fetched = 0
+
+    def at_level(self, k: int) -> "OmeZarrSource":
+        """Level ``k`` of the same image (the same channel), as a source of its own."""
+        return OmeZarrSource(self.path, level=k, **self._options)
 
     @staticmethod
     def _array(group, name: str, path: str, ndim: int):

@@ -33,8 +33,9 @@ from .transfer import TransferFunction
 FORMAT_VERSION = 1
 
 #: backends a scene may ask for (``auto``: a GPU adapter when one exists;
-#: ``projection``: cell projection, what meshes always use)
-RENDERERS = ("cpu", "gpu", "projection", "auto")
+#: ``gpu-slices``: view-aligned texture slicing; ``projection``: cell projection,
+#: what meshes always use)
+RENDERERS = ("cpu", "gpu", "gpu-slices", "projection", "auto")
 
 #: largest image, in pixels
 MAX_PIXELS = 1 << 28
@@ -195,6 +196,8 @@ class Scene:
     preintegrated: bool = False
     #: meshes: the world length opacity is given per (None: the mesh's median edge length)
     unit_distance: float | None = None
+    #: level of the data's pyramid to sample (0: full resolution; DESIGN §6)
+    level: int = 0
 
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
@@ -234,6 +237,8 @@ class Scene:
             if not (math.isfinite(u) and u > 0):
                 raise SceneError(f"unit_distance must be a positive length, got {self.unit_distance!r}")
             set_(self, "unit_distance", u)
+        if isinstance(self.level, bool) or not isinstance(self.level, int) or self.level < 0:
+            raise SceneError(f"level must be an integer >= 0 (0: full resolution), got {self.level!r}")
 
     # -- derived values ------------------------------------------------------------
     @property
@@ -281,8 +286,8 @@ class Scene:
                 "crop_space": self.crop_space,
                 "background": self.background if isinstance(self.background, str) else list(self.background),
                 "time_step": self.time_step, "renderer": self.renderer, "jitter": self.jitter,
-                "preintegrated": self.preintegrated,
-                "unit_distance": self.unit_distance}
+                "preintegrated": self.preintegrated, "unit_distance": self.unit_distance,
+                **({"level": self.level} if self.level else {})}
 
     def to_dict(self) -> dict[str, Any]:
         """The scene file's object (camera and transfer function must be set)."""
@@ -368,5 +373,5 @@ _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
     "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
     "background": (list, str), "time_step": int, "renderer": str, "jitter": bool, "preintegrated": bool,
-    "unit_distance": (float, int, type(None)),
+    "unit_distance": (float, int, type(None)), "level": int,
 }

@@ -1,4 +1,6 @@
-// The viewer side of diaphane/server/protocol.py: frame headers and control messages.
+// The viewer side of diaphane/view/protocol.py: frame headers and control messages.
+// A browser is sent only these codecs (ids 0..2); the others of the table are
+// turned into one of them before they reach it.
 export const HEADER_BYTES = 64;
 const CODECS = ["jpeg", "png", "raw"];
 
@@ -13,9 +15,9 @@ export function parseFrame(buffer) {
   const version = u16(), codec = CODECS[u16()], frame = u32(), seq = u32();
   const fullW = u16(), fullH = u16(), x = u16(), y = u16(), w = u16(), h = u16();
   const pieces = u16(), piece = u16();
-  const level = v.getUint8(o); o += 2;
+  const level = v.getUint8(o), dataLevel = v.getUint8(o + 1); o += 2;
   const renderMs = f32(), compositeMs = f32(), encodeMs = f32(), timeStep = u32(), nbytes = u32();
-  return { version, codec, frame, seq, fullW, fullH, x, y, w, h, pieces, piece, level, renderMs, compositeMs,
+  return { version, codec, frame, seq, fullW, fullH, x, y, w, h, pieces, piece, level, dataLevel, renderMs, compositeMs,
            encodeMs, timeStep, nbytes, payload: new Uint8Array(buffer, HEADER_BYTES, nbytes) };
 }
 
