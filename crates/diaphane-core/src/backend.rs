@@ -6,10 +6,12 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize};
 
+use crate::grid::bricks::BrickedVolume;
 use crate::grid::macrocell::{Classification, MacrocellGrid};
 use crate::image::Rect;
 use crate::scene::camera::Camera;
 use crate::scene::methods::Method;
+use crate::scene::preint::PreTable;
 use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
@@ -36,6 +38,13 @@ pub struct RenderParams {
     /// Empty-space skipping through the macrocell grid (off only to measure it
     /// or to show that it changes nothing).
     pub skipping: bool,
+    /// Shift each ray's lattice by [`crate::scene::jitter::offset`] of its
+    /// pixel times the step (DESIGN §6).
+    pub jitter: bool,
+    /// Composite the segments between lattice samples through a pre-integrated
+    /// table instead of the samples' own colour and opacity (DESIGN §6;
+    /// composite only; the prepared state then carries the table).
+    pub preintegrated: bool,
     /// The volume's orientation: columns are the world directions of its x, y,
     /// z index axes (orthonormal; `None` is the identity).  Rays are moved into
     /// the index frame by [`RenderParams::ray_frame`]; `crop` is given in that
@@ -57,6 +66,8 @@ impl RenderParams {
             crop: None,
             tile: None,
             skipping: true,
+            jitter: false,
+            preintegrated: false,
             direction: None,
         }
     }
@@ -102,4 +113,10 @@ pub struct Prepared<'a> {
     pub table: &'a Table,
     /// `cells` classified against `table` (see [`MacrocellGrid::classify`]).
     pub classes: &'a Classification,
+    /// A bricked float32 copy of the brick's voxels, if it has one: values are
+    /// then sampled from it (the same values, fewer cache misses).
+    pub bricked: Option<&'a BrickedVolume>,
+    /// The pre-integrated table of `table`'s transfer function for this step
+    /// (needed when `RenderParams::preintegrated`).
+    pub preint: Option<&'a PreTable>,
 }

@@ -160,6 +160,7 @@ class SortLastDriver(Driver):
         self.comm = comm
         self.tree = self._tree(self.weights)
         self._budget, self._prefetch, self._read_delay = budget, prefetch, read_delay
+        self._preint_step: float | None = None  # the largest pre-integrated step the ghosts serve
         self._memory_budget, self._brick_size = memory_budget, brick_size
         self._open_data()
         self.read_seconds = self.read_wait = 0.0
@@ -197,7 +198,7 @@ class SortLastDriver(Driver):
 
     def _open_data(self) -> None:
         self.owned = self.tree.leaves[self.comm.rank]
-        self.stored = grow_box(self.owned, self.dims, shading=True)
+        self.stored = grow_box(self.owned, self.dims, shading=True, preintegrate_step=self._preint_step)
         self._brick: Brick | None = None
         old = getattr(self, "pyramid", None)
         if old is not None:
@@ -213,12 +214,24 @@ class SortLastDriver(Driver):
         """This rank's brick of time step ``t`` (its macrocells kept while it is in use)."""
         if self.data is None:  # a view of an in-memory volume
             if self._brick is None:
-                self._brick = Brick.of(self.source, self.owned, shading=True)
+                self._brick = Brick.of(self.source, self.owned, shading=True, preintegrate_step=self._preint_step)
             return self._brick
         fresh = self.data.current is None or self.data.current[0] != t
         b = self.data.hold(t, self._wrap)
         self.read_seconds, self.read_wait = self.data.last_read if fresh else (0.0, 0.0)
         return b
+
+    def _fit_ghosts(self, scene: Scene) -> None:
+        """Store more ghost planes when a pre-integrated frame needs them (⌈step⌉ + 1, DESIGN §6)."""
+        if not scene.preintegrated:
+            return
+        need = grow_box(self.owned, self.dims, shading=True, preintegrate_step=scene.step)
+        if all(s0 <= n0 and n1 <= s1 for (s0, s1), (n0, n1) in zip(self.stored, need)):
+            return
+        self._preint_step = max(scene.step, self._preint_step or 0.0)
+        if self.data is not None:
+            self.data.close()
+        self._open_data()
 
     def _wrap(self, arr, t: int) -> Brick:
         return Brick(arr, self.stored, self.owned, self.dims, self.spacing, self.origin, self.direction)
@@ -385,6 +398,7 @@ class SortLastDriver(Driver):
                 self.pyramid.drop(scene.time_step)
                 brick = self.pyramid.brick(scene.level, scene.time_step) if self.pyramid.ooc is None else None
             else:
+                self._fit_ghosts(scene)
                 brick = self._brick_at(scene.time_step)
         read = (self.read_seconds, self.read_wait)
         with tl.stage("render"):

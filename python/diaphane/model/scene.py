@@ -190,6 +190,10 @@ class Scene:
     background: Any = field(default=(0.0, 0.0, 0.0))
     time_step: int = 0
     renderer: str = "cpu"
+    #: shift each ray's lattice by a per-pixel fraction of a step (DESIGN §6): no wood-grain rings
+    jitter: bool = False
+    #: composite lattice segments through a pre-integrated table (DESIGN §6; composite only)
+    preintegrated: bool = False
     #: meshes: the world length opacity is given per (None: the mesh's median edge length)
     unit_distance: float | None = None
     #: level of the data's pyramid to sample (0: full resolution; DESIGN §6)
@@ -219,6 +223,12 @@ class Scene:
             raise SceneError(f"time_step must be an integer >= 0, got {self.time_step!r}")
         if self.renderer not in RENDERERS:
             raise SceneError(f"renderer must be one of {', '.join(RENDERERS)}, got {self.renderer!r}")
+        for name in ("jitter", "preintegrated"):
+            if not isinstance(getattr(self, name), bool):
+                raise SceneError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.preintegrated and self.method != "composite":
+            raise SceneError(f"preintegrated=True needs method='composite' (segments carry colour and opacity), "
+                             f"got method={self.method!r}")
         if self.unit_distance is not None:
             try:
                 u = float(self.unit_distance)
@@ -275,7 +285,8 @@ class Scene:
                 "crop": [list(self.crop[0]), list(self.crop[1])] if self.crop is not None else None,
                 "crop_space": self.crop_space,
                 "background": self.background if isinstance(self.background, str) else list(self.background),
-                "time_step": self.time_step, "renderer": self.renderer, "unit_distance": self.unit_distance,
+                "time_step": self.time_step, "renderer": self.renderer, "jitter": self.jitter,
+                "preintegrated": self.preintegrated, "unit_distance": self.unit_distance,
                 **({"level": self.level} if self.level else {})}
 
     def to_dict(self) -> dict[str, Any]:
@@ -361,6 +372,6 @@ class Scene:
 _SETTINGS = {
     "width": int, "height": int, "step": float, "method": str, "shading": (bool, dict),
     "early_termination": (float, int, type(None)), "crop": (list, type(None)), "crop_space": str,
-    "background": (list, str), "time_step": int, "renderer": str, "unit_distance": (float, int, type(None)),
-    "level": int,
+    "background": (list, str), "time_step": int, "renderer": str, "jitter": bool, "preintegrated": bool,
+    "unit_distance": (float, int, type(None)), "level": int,
 }

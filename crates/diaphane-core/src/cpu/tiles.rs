@@ -4,12 +4,14 @@
 use crate::geom::Vec3;
 use crate::grid::volume::Voxel;
 use crate::image::{PartialData, PartialImage, Rect};
+use crate::scene::jitter;
 use crate::scene::methods::Method;
 use crate::scene::shading::Shading;
 use crate::scene::transfer::Table;
 
 use super::accumulate::{Accumulate, Average, Composite, Maximum, Minimum};
-use super::{Ctx, Isa, Out, RenderParams};
+use super::{Ctx, Isa, March, Out, RenderParams};
+use crate::scene::preint::PreTable;
 
 /// Everything a tile needs; `run` renders one tile and returns (samples, rays hit).
 pub(super) struct TileJob<'a, T> {
@@ -25,6 +27,8 @@ pub(super) struct TileJob<'a, T> {
     pub(super) shade: bool,
     pub(super) threshold: f32,
     pub(super) shading: Shading,
+    /// The pre-integrated table when compositing segments (composite only).
+    pub(super) preint: Option<&'a PreTable>,
     /// Several channels (`channels.rs`) instead of the brick's own values.
     pub(super) channels: Option<&'a super::channels::Channels<'a>>,
 }
@@ -74,19 +78,23 @@ impl<T: Voxel> TileJob<'_, T> {
                     shading: shade.then(|| (shading, [-d.x as f32, -d.y as f32, -d.z as f32])),
                     threshold,
                     rgb: [0.0; 3],
-                    alpha: 0.0,
+                    trans: 1.0,
                 };
                 let store = |idx: usize, acc: &Composite| unsafe {
                     let c = out.color.add(idx * 4);
                     *c = acc.rgb[0];
                     *c.add(1) = acc.rgb[1];
                     *c.add(2) = acc.rgb[2];
-                    *c.add(3) = acc.alpha;
+                    *c.add(3) = acc.alpha();
                 };
-                if shade {
-                    self.rays::<_, true, V>(tile, make, store)
-                } else {
-                    self.rays::<_, false, V>(tile, make, store)
+                match (self.preint, shade, self.params.skipping) {
+                    (None, true, _) => self.rays::<_, true, V>(tile, make, store),
+                    (None, false, _) => self.rays::<_, false, V>(tile, make, store),
+                    // pre-integrated segments (see super::preint)
+                    (Some(pt), true, true) => self.rays_with(tile, make, store, Segments::<_, true, true> { ctx: self.ctx, pt }),
+                    (Some(pt), true, false) => self.rays_with(tile, make, store, Segments::<_, true, false> { ctx: self.ctx, pt }),
+                    (Some(pt), false, true) => self.rays_with(tile, make, store, Segments::<_, false, true> { ctx: self.ctx, pt }),
+                    (Some(pt), false, false) => self.rays_with(tile, make, store, Segments::<_, false, false> { ctx: self.ctx, pt }),
                 }
             }
             Method::Maximum => self.rays::<_, false, V>(
@@ -116,19 +124,24 @@ impl<T: Voxel> TileJob<'_, T> {
         make: impl Fn(Vec3) -> A,
         store: impl Fn(usize, &A),
     ) -> (u64, u64) {
+        let ctx = self.ctx;
         if self.params.skipping {
-            self.rays_with::<A, SHADE, true, V>(tile, make, store)
+            self.rays_with(tile, make, store, Steps::<_, SHADE, true, V> { ctx })
         } else {
-            self.rays_with::<A, SHADE, false, V>(tile, make, store)
+            self.rays_with(tile, make, store, Steps::<_, SHADE, false, V> { ctx })
         }
     }
 
+    /// The pixel loop: `walk` marches a started ray to its end.  (A walk is a
+    /// type with an always-inlined method, not a closure: a closure's body is
+    /// compiled without the tile loop's target features.)
     #[inline(always)]
-    fn rays_with<A: Accumulate, const SHADE: bool, const SKIP: bool, const V: u8>(
+    fn rays_with<A: Accumulate>(
         &self,
         tile: &Rect,
         make: impl Fn(Vec3) -> A,
         store: impl Fn(usize, &A),
+        walk: impl Walk<A>,
     ) -> (u64, u64) {
         let (ctx, r, cull) = (self.ctx, self.rect, self.cull);
         let rw = r.width() as usize;
@@ -145,9 +158,11 @@ impl<T: Voxel> TileJob<'_, T> {
                     continue;
                 }
                 let (st, d) = ctx.frame.ray(px, py);
+                // jitter: the lattice starts offset(px, py) steps along the ray
+                let st = if self.params.jitter { st + d * (jitter::offset(px, py) * ctx.dt) } else { st };
                 match ctx.start(st, d, make(d)) {
                     Ok(mut m) => {
-                        while !ctx.step::<A, SHADE, SKIP, V>(&mut m) {}
+                        walk.walk(&mut m);
                         samples += m.samples;
                         rays += 1;
                         store(idx, &m.acc);
@@ -157,6 +172,36 @@ impl<T: Voxel> TileJob<'_, T> {
             }
         }
         (samples, rays)
+    }
+}
+
+/// How a started ray is marched to its end.
+pub(super) trait Walk<A> {
+    fn walk(&self, m: &mut March<A>);
+}
+
+/// The lattice walk of [`Ctx::step`] (batches, skipping).
+struct Steps<'c, T, const SHADE: bool, const SKIP: bool, const V: u8> {
+    ctx: &'c Ctx<'c, T>,
+}
+
+impl<A: Accumulate, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> Walk<A> for Steps<'_, T, SHADE, SKIP, V> {
+    #[inline(always)]
+    fn walk(&self, m: &mut March<A>) {
+        while !self.ctx.step::<A, SHADE, SKIP, V>(m) {}
+    }
+}
+
+/// Pre-integrated segments ([`Ctx::march_preint`]).
+struct Segments<'c, T, const SHADE: bool, const SKIP: bool> {
+    ctx: &'c Ctx<'c, T>,
+    pt: &'c PreTable,
+}
+
+impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool> Walk<Composite<'t>> for Segments<'_, T, SHADE, SKIP> {
+    #[inline(always)]
+    fn walk(&self, m: &mut March<Composite<'t>>) {
+        self.ctx.march_preint::<SHADE, SKIP>(m, self.pt)
     }
 }
 

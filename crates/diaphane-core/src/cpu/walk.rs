@@ -1,12 +1,11 @@
 //! The walk of one ray: a step looks at the macrocell of the next lattice
 //! point, skips it when the method may, else takes one batch of samples
-//! (eight wide with AVX2 for float32 bricks).
+//! (eight wide with AVX2 for float32 bricks, see [`super::batch8`]).
 
 use crate::grid::volume::Voxel;
 
 use super::accumulate::{Accumulate, Cell};
-#[cfg(target_arch = "x86_64")]
-use super::simd;
+
 use super::{Ctx, Loc, March, BATCH};
 
 impl<T: Voxel> Ctx<'_, T> {
@@ -70,65 +69,12 @@ impl<T: Voxel> Ctx<'_, T> {
         let todo = (k_end - k + 1) as usize;
         m.k = k_end + 1;
         #[cfg(target_arch = "x86_64")]
-        if V >= 1 && T::IS_F32 && todo == BATCH {
+        if V >= 1 && todo == BATCH {
             if let Some(b) = &self.batch8 {
                 // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
-                // AVX-512 one; T is f32; points k..k+8 lie in the region, so in
-                // stored cells.
-                let data = self.data.as_ptr() as *const f32;
-                let (vals, finite) = unsafe {
-                    if V == 2 {
-                        simd::values8_512(b, data, r.u0, r.du, k)
-                    } else {
-                        simd::values8(b, data, r.u0, r.du, k)
-                    }
-                };
-                // Two loops over the lanes, each kept tight: merged into one (a
-                // match per lane) the bench scene rendered ~3% slower.
-                if let Some(ranges) = acc.opacity_table().and_then(|t| t.opaque_ranges()) {
-                    // few opaque intervals: compare the values against them, and
-                    // let the method classify the few samples inside exactly
-                    // SAFETY: as above, AVX2 is present.
-                    let mut todo_mask = unsafe { simd::within8(ranges, &vals) };
-                    while todo_mask != 0 {
-                        let i = todo_mask.trailing_zeros() as usize;
-                        todo_mask &= todo_mask - 1;
-                        let gradient = || {
-                            let l = self.locate(self.point(r, k + i as u64));
-                            self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                        };
-                        if acc.sample(vals[i], gradient) {
-                            m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
-                            return true;
-                        }
-                    }
-                    m.samples += finite.count_ones() as u64;
-                    return m.k > m.k1;
-                }
-                let classified = acc.opacity_table().map(|t| {
-                    // SAFETY: as above, AVX2 is present.
-                    unsafe { simd::opaque8(t, &vals) }
-                });
-                let mut todo_mask = classified.as_ref().map_or(finite, |c| c.0);
-                while todo_mask != 0 {
-                    let i = todo_mask.trailing_zeros() as usize;
-                    todo_mask &= todo_mask - 1;
-                    let gradient = || {
-                        let l = self.locate(self.point(r, k + i as u64));
-                        self.gradient(self.global(l.l), self.local_offset(l.l), l.f)
-                    };
-                    let done = match &classified {
-                        Some((_, e, f, a)) if SHADE => acc.blend((e[i] as usize, f[i]), a[i], gradient),
-                        Some((_, e, f, a)) => acc.blend((e[i] as usize, f[i]), a[i], || [0.0; 3]),
-                        None => acc.sample(vals[i], || [0.0; 3]),
-                    };
-                    if done {
-                        m.samples += (finite & ((2u32 << i) - 1)).count_ones() as u64;
-                        return true;
-                    }
-                }
-                m.samples += finite.count_ones() as u64;
-                return m.k > m.k1;
+                // AVX-512 one; batch8 is set for float32 voxels or a bricked
+                // copy; points k..k+8 lie in the region.
+                return unsafe { self.batch8::<A, SHADE, V>(b, m, k) };
             }
         }
         // values of a batch first (independent, branch-free work the CPU can
