@@ -121,7 +121,7 @@ def test_a_small_simulation_follows_the_platform(tmp_path):
     what the closed form says; the renders share the host's two cores."""
     from diaphane.simulate.platforms import local
     from diaphane.simulate.run import in_process, sort_last_phase
-    times = []
+    times, planned = [], []
     for bw in (1e9, 1e10):
         c = model.Costs(net_bandwidth=bw, net_latency=1e-5)
         plat = local(c, 2, str(tmp_path))
@@ -129,12 +129,14 @@ def test_a_small_simulation_follows_the_platform(tmp_path):
         phase = sort_last_phase(geom, "serial", c, "serial")
         res = in_process(_run_one, plat.path, list(plat.hosts), c, phase)
         times.append(res)
+        planned.append(phase.schedule.plan_seconds)  # measured here: it varies with the machine's load
     slow, fast = times
     msg = sum(m.nbytes for st in phase.schedule.steps[1] for m in st.sends)
     assert msg > 0
     assert slow["composite"] >= msg / 1e9
     assert fast["composite"] < slow["composite"]
-    assert slow["composite"] - fast["composite"] == pytest.approx(msg / 1e9 - msg / 1e10, rel=0.2)
+    saved = (slow["composite"] - planned[0]) - (fast["composite"] - planned[1])
+    assert saved == pytest.approx(msg / 1e9 - msg / 1e10, rel=0.2)
     # both ranks render on the host's 2 cores at once: their work shares them
     assert max(phase.render) / 2 <= slow["render"] <= sum(phase.render) / 2 * 1.01
 
