@@ -6,6 +6,7 @@
 //! table names the same rows (`backends()` lists them, and a test checks the
 //! two agree).  A long render of any backend can be stopped with Ctrl-C.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use pyo3::prelude::*;
@@ -15,6 +16,7 @@ use diaphane_core::backend::{Control, Prepared, RenderParams};
 use diaphane_core::cpu;
 use diaphane_core::grid::volume::{Brick, IndexBox};
 use diaphane_core::image::Rect;
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::shading::Shading;
 use diaphane_core::scene::transfer::Table;
 use diaphane_core::Error;
@@ -37,9 +39,23 @@ pub(crate) struct Request<'a, 'py> {
     pub progress: Option<&'a Bound<'py, PyAny>>,
     pub gpu_budget: Option<u64>,
     pub gpu_format: Option<&'a str>,
+    pub brick_budget: Option<u64>,
+    /// The pre-integrated table when `params.preintegrated`.
+    pub preint: Option<Arc<PreTable>>,
     /// Several channels or labels (the CPU only).
     pub channels: Option<&'a ChannelSpec>,
     pub gpu_device: Option<usize>,
+}
+
+/// Bytes the CPU renderer's bricked copy of a volume (or brick) may take unless
+/// told otherwise (`brick_budget=`, or the environment variable
+/// `DIAPHANE_BRICK_BUDGET` in bytes): 2 GiB.
+const DEFAULT_BRICK_BUDGET: u64 = 2 << 30;
+
+fn brick_budget(asked: Option<u64>) -> u64 {
+    asked
+        .or_else(|| std::env::var("DIAPHANE_BRICK_BUDGET").ok().and_then(|v| v.trim().parse().ok()))
+        .unwrap_or(DEFAULT_BRICK_BUDGET)
 }
 
 type RenderFn = for<'a, 'py> fn(Python<'py>, &Request<'a, 'py>) -> PyResult<Bound<'py, PyDict>>;
@@ -71,7 +87,8 @@ pub(crate) fn backends() -> Vec<&'static str> {
 #[pyo3(signature = (volume, camera, width, height, tf, *, rect=None, owned=None, step=0.5,
     method="composite", shading=None, early_termination=Some(0.99), crop=None, clip_planes=None, tile=None,
     threads=None, table_size=1024, skipping=true, progress=None, renderer="cpu", gpu_budget=None, gpu_format=None,
-    direction=None, channels=None, opacity_unit=None, gpu_device=None))]
+    direction=None, channels=None, opacity_unit=None, gpu_device=None, brick_budget=None, jitter=false,
+    preintegrated=false))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render<'py>(
     py: Python<'py>,
@@ -100,6 +117,9 @@ pub(crate) fn render<'py>(
     channels: Option<Vec<ChannelArg>>,
     opacity_unit: Option<f64>,
     gpu_device: Option<usize>,
+    brick_budget: Option<u64>,
+    jitter: bool,
+    preintegrated: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let backend = BACKENDS.iter().find(|b| b.name == renderer).ok_or_else(|| {
         SceneError::new_err(format!("renderer must be one of {}, got {renderer:?}", backends().join(", ")))
@@ -127,6 +147,8 @@ pub(crate) fn render<'py>(
     params.clip_planes = clip_planes.unwrap_or_default();
     params.tile = tile.map(|t| [t.0, t.1]);
     params.skipping = skipping;
+    params.jitter = jitter;
+    params.preintegrated = preintegrated;
     if let Some(d) = &direction {
         diaphane_core::scene::orientation::validate_direction(d).map_err(to_py)?;
     }
@@ -149,6 +171,7 @@ pub(crate) fn render<'py>(
         Some(list) => Some(ChannelSpec::new(py, list, table_size, ratio, params.shading)?),
         None => None,
     };
+    let preint = if preintegrated { Some(crate::preint::preint_table(py, &tf, ratio)?) } else { None };
     let request = Request {
         volume,
         owned,
@@ -158,6 +181,8 @@ pub(crate) fn render<'py>(
         progress: progress.as_ref(),
         gpu_budget,
         gpu_format,
+        brick_budget,
+        preint,
         channels: spec.as_ref(),
         gpu_device,
     };
@@ -171,21 +196,24 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let start = Instant::now();
     let (volume, owned, table, params, channels) = (req.volume, req.owned, req.table, req.params, req.channels);
     let cells_ready = volume.cells.get().is_some();
+    let budget = brick_budget(req.brick_budget);
+    let preint = req.preint.as_deref();
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
-        let prep = Prepared { cells: volume.cells(), table, classes: &classes };
+        let (bricked, built_bricks) = volume.bricked(budget);
+        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, preint };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
             match channels {
                 None => cpu::render(&brick, &prep, params, &control),
                 Some(spec) => spec.render(&brick, &prep, params, &control),
             }
-            .map(|r| (r, classified))
+            .map(|r| (r, (classified, bricked.is_some(), built_bricks)))
         })
     };
     let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;
     let seconds = start.elapsed().as_secs_f64();
-    let ((image, stats), classified) = result.map_err(to_py)?;
+    let ((image, stats), (classified, bricked, built_bricks)) = result.map_err(to_py)?;
     let d = partial_dict(py, image)?;
     d.set_item("samples", stats.samples)?;
     d.set_item("rays", stats.rays)?;
@@ -200,5 +228,7 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     d.set_item("seconds", seconds)?;
     d.set_item("built_macrocells", !cells_ready)?;
     d.set_item("classified", classified)?;
+    d.set_item("bricked", bricked)?;
+    d.set_item("built_bricks", built_bricks)?;
     Ok(d)
 }

@@ -14,6 +14,7 @@ mod handle;
 mod hostcpu;
 mod images;
 mod mesh;
+mod preint;
 mod registry;
 mod run;
 

@@ -78,13 +78,16 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
         if len(rect) != 4:
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
     backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
+    for option in ("jitter", "preintegrated"):
+        if getattr(scene, option) and backend.name != "cpu":
+            raise SceneError(f"{option}=True is not supported by the {backend.name} renderer yet; use renderer='cpu'")
     return backend.render(target, scene, rect=rect, threads=threads, progress=progress, **options)
 
 
 def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, threads: int | None = None,
              progress: Callable[[int, int], Any] | None = None, tile: Sequence[int] | None = None,
              skipping: bool = True, gpu_budget: int | None = None, gpu_format: str | None = None,
-             gpu_device: Any = None) -> Partial:
+             gpu_device: Any = None, brick_budget: int | None = None) -> Partial:
     """A ray-casting row of the backend table: the binding renders ``target``'s
     owned region with the ``backend`` it names."""
     if not isinstance(target, (Volume, Brick)):
@@ -110,8 +113,11 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          gpu_budget=None if gpu_budget is None else int(gpu_budget), gpu_format=gpu_format,
                          direction=None if is_identity(target.direction) else target.direction,
                          opacity_unit=getattr(target, "opacity_unit", None),
-                         gpu_device=resolve_gpu_device(gpu_device))
+                         gpu_device=resolve_gpu_device(gpu_device),
+                         brick_budget=None if brick_budget is None else int(brick_budget), jitter=scene.jitter,
+                         preintegrated=scene.preintegrated)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
+    stats.update({k: out[k] for k in ("bricked", "built_bricks") if k in out})
     stats["renderer"] = backend
     if "gpu" in out:
         stats["gpu"] = out["gpu"]
@@ -200,12 +206,13 @@ def _scene_of(camera, tf, width, height, **settings) -> Scene:
 def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction, width: int, height: int,
                    *, step: float = 0.5, method: str = "composite", shading: Any = False,
                    early_termination: Any = 0.99, crop: Any = None, crop_space: str = "world",
-                   clip_planes: Any = None, rect: Sequence[int] | None = None, renderer: str = "cpu", **options: Any) -> Partial:
+                   clip_planes: Any = None, rect: Sequence[int] | None = None, renderer: str = "cpu",
+                   jitter: bool = False, preintegrated: bool = False, **options: Any) -> Partial:
     """Render ``volume`` (a whole :class:`Volume` or one :class:`Brick`) into ``rect``.
 
     No transfer function default here: for bricks it must come from the whole
     volume (DESIGN §2), so the caller passes it.  ``options``: ``threads``,
-    ``tile``, ``skipping``, ``progress``, ``gpu_budget``, ``gpu_format``.
+    ``tile``, ``skipping``, ``progress``, ``gpu_budget``, ``gpu_format``, ``brick_budget``.
     """
     if not isinstance(camera, Camera):
         raise SceneError(f"camera must be a diaphane.Camera, got {type(camera).__name__}")
@@ -213,7 +220,8 @@ def render_partial(volume: Volume | Brick, camera: Camera, tf: TransferFunction,
         raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(tf).__name__}")
     scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                       early_termination=early_termination, crop=crop, crop_space=crop_space,
-                      clip_planes=clip_planes, renderer=renderer)
+                      clip_planes=clip_planes, renderer=renderer,
+                      jitter=jitter, preintegrated=preintegrated)
     return render_scene_partial(volume, scene, rect=rect, **options)
 
 
@@ -225,7 +233,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
            progress: Callable[[int, int], Any] | None = None, renderer: str = "cpu",
            gpu_budget: int | None = None, gpu_format: str | None = None, gpu_device: Any = None,
            unit_distance: Any = None, scene: Scene | None = None, level: int = 0,
-           memory_budget: int | None = None) -> Image:
+           memory_budget: int | None = None, brick_budget: int | None = None, jitter: bool = False,
+           preintegrated: bool = False) -> Image:
     """Render a volume (or a :class:`~diaphane.Mesh`, by cell projection).
 
     Parameters
@@ -281,6 +290,18 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     gpu_device : int or ``"auto"``, optional
         The GPU adapter (``auto``: by the process's local rank; see
         :mod:`diaphane.render.gpu_device`).
+    jitter : bool
+        Shift each ray's samples by a per-pixel fraction of a step (DESIGN §6):
+        the wood-grain rings of a fixed lattice become fine noise.
+    preintegrated : bool
+        Composite the segments between samples through a pre-integrated
+        transfer function (composite, CPU only), the value taken linear between
+        samples: on smooth data a step of one voxel then beats plain sampling at
+        half a voxel; across sharp edges it does not (benches/README.md).
+    brick_budget : int, optional
+        Bytes the CPU renderer's bricked copy of the volume may take (default
+        2 GiB, or ``DIAPHANE_BRICK_BUDGET``; 0: never).  The copy is built at a
+        volume's second render and changes no pixel, only speed.
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
     level : int
@@ -307,7 +328,9 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     if scene is None:
         scene = _scene_of(camera, tf, width, height, step=step, method=method, shading=shading,
                           early_termination=early_termination, crop=crop, crop_space=crop_space,
-                          clip_planes=clip_planes, renderer=renderer, unit_distance=unit_distance, level=level)
+                          clip_planes=clip_planes, renderer=renderer,
+                          unit_distance=unit_distance, level=level, jitter=jitter,
+                          preintegrated=preintegrated)
     elif level:
         scene = scene.replace(level=level)
     if memory_budget is not None:
@@ -318,4 +341,5 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
                           renderer=None if renderer == "cpu" else renderer) as driver:
             return driver.frame(scene)
     return render_scene(volume, scene, rect=rect, threads=threads, tile=tile, skipping=skipping,
-                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, gpu_device=gpu_device)
+                        progress=progress, gpu_budget=gpu_budget, gpu_format=gpu_format, gpu_device=gpu_device,
+                        brick_budget=brick_budget)

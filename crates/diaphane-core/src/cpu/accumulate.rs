@@ -32,20 +32,62 @@ pub(crate) trait Accumulate {
     fn opacity_table(&self) -> Option<&Table> {
         None
     }
-    /// Take a sample already classified against [`Self::opacity_table`]: its
-    /// table coordinate and (positive) step-corrected opacity `a`.  Only called
-    /// for methods that have a table.
-    fn blend(&mut self, _coord: (usize, f32), _a: f32, _gradient: impl FnOnce() -> [f32; 3]) -> bool {
+    /// Take a sample already classified against [`Self::opacity_table`] (its
+    /// step-corrected opacity there is positive) by its table coordinate.  Only
+    /// called for methods that have a table.
+    fn blend(&mut self, _coord: (usize, f32), _gradient: impl FnOnce() -> [f32; 3]) -> bool {
         unreachable!("blend is only called for methods with an opacity table")
+    }
+    /// [`Self::blend`] with the sample's shading already reduced to its
+    /// Blinn–Phong factors ([`Shading::factors`]; `None`: unshaded).
+    fn blend_lit(&mut self, _coord: (usize, f32), _factors: Option<[f32; 2]>) -> bool {
+        unreachable!("blend_lit is only called for methods with an opacity table")
+    }
+    /// The shading of a shaded render and the direction towards its light.
+    fn shading(&self) -> Option<&(Shading, [f32; 3])> {
+        None
+    }
+    /// Take the eight samples of a batch at once, in order: lane i is sample
+    /// i's straight (shaded) colour and opacity, zero opacity where it has none
+    /// (such lanes change nothing).  Returns the lane that finished the ray,
+    /// if one did.  Only called for methods that have a table.
+    fn blend_batch(&mut self, _lanes: &[[f32; 4]; 8]) -> Option<usize> {
+        unreachable!("blend_batch is only called for methods with an opacity table")
     }
 }
 
+/// Front-to-back compositing in transmittance form: per sample of opacity `a`
+/// and colour `c`, `w = T a`, `C += w c`, `T *= 1 - a`, and the opacity is
+/// `A = 1 - T`.  It is DESIGN §2's `C += (1 - A) a c; A += (1 - A) a` with
+/// `T = 1 - A`, to float32 rounding; the chain from one sample to the next is
+/// one multiplication instead of three operations.  A sample of zero opacity
+/// changes no bit of `C` or `T`, so skipping it changes nothing.
 pub(crate) struct Composite<'t> {
     pub table: &'t Table,
     pub shading: Option<(Shading, [f32; 3])>,
     pub threshold: f32,
     pub rgb: [f32; 3],
-    pub alpha: f32,
+    /// Transmittance `T = 1 - A`.
+    pub trans: f32,
+}
+
+impl Composite<'_> {
+    /// The accumulated opacity.
+    #[inline(always)]
+    pub fn alpha(&self) -> f32 {
+        1.0 - self.trans
+    }
+
+    /// Add one sample of straight colour `c[..3]` and opacity `c[3]` behind
+    /// what the ray holds.
+    #[inline(always)]
+    fn add(&mut self, c: [f32; 4]) {
+        let w = self.trans * c[3];
+        self.rgb[0] += w * c[0];
+        self.rgb[1] += w * c[1];
+        self.rgb[2] += w * c[2];
+        self.trans *= 1.0 - c[3];
+    }
 }
 
 impl Accumulate for Composite<'_> {
@@ -64,26 +106,55 @@ impl Accumulate for Composite<'_> {
     #[inline(always)]
     fn sample(&mut self, v: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
         let x = self.table.coord(v);
-        let a = self.table.alpha_at(x);
-        if a <= 0.0 {
+        if self.table.alpha_at(x) <= 0.0 {
             // adds exactly zero: skipping it changes no bit
             return false;
         }
-        self.blend(x, a, gradient)
+        self.blend(x, gradient)
     }
 
     #[inline(always)]
-    fn blend(&mut self, x: (usize, f32), a: f32, gradient: impl FnOnce() -> [f32; 3]) -> bool {
-        let mut c = self.table.rgb_at(x);
-        if let Some((sh, light)) = &self.shading {
-            sh.apply(&mut c, gradient(), *light);
+    fn blend(&mut self, x: (usize, f32), gradient: impl FnOnce() -> [f32; 3]) -> bool {
+        let factors = self.shading.as_ref().and_then(|(sh, light)| sh.factors(gradient(), *light));
+        self.blend_lit(x, factors)
+    }
+
+    #[inline(always)]
+    fn shading(&self) -> Option<&(Shading, [f32; 3])> {
+        self.shading.as_ref()
+    }
+
+    #[inline(always)]
+    fn blend_lit(&mut self, x: (usize, f32), factors: Option<[f32; 2]>) -> bool {
+        // colour and opacity in one four-lane interpolation
+        let rgba = self.table.rgba_at(x);
+        let (mut c, a) = ([rgba[0], rgba[1], rgba[2]], rgba[3]);
+        if let Some(f) = factors {
+            Shading::light(&mut c, f);
         }
-        let w = (1.0 - self.alpha) * a;
-        self.rgb[0] += w * c[0];
-        self.rgb[1] += w * c[1];
-        self.rgb[2] += w * c[2];
-        self.alpha += w;
-        self.alpha >= self.threshold
+        self.add([c[0], c[1], c[2], a]);
+        self.alpha() >= self.threshold
+    }
+
+    #[inline(always)]
+    fn blend_batch(&mut self, lanes: &[[f32; 4]; 8]) -> Option<usize> {
+        // without a test per sample first (the opacity only grows, so the ray
+        // finished inside the batch only if it has finished after it)
+        let (rgb, trans) = (self.rgb, self.trans);
+        for c in lanes {
+            self.add(*c);
+        }
+        if self.alpha() < self.threshold {
+            return None;
+        }
+        (self.rgb, self.trans) = (rgb, trans);
+        for (i, c) in lanes.iter().enumerate() {
+            self.add(*c);
+            if self.alpha() >= self.threshold {
+                return Some(i);
+            }
+        }
+        unreachable!("the same additions reach the same opacity")
     }
 }
 

@@ -149,6 +149,8 @@ impl<T: Voxel> TileJob<'_, T> {
                 let (mut rgb, mut alpha) = ([0.0f32; 3], 0.0f32);
                 if px >= cull.x0 && px < cull.x1 && py >= cull.y0 && py < cull.y1 {
                     let (st, d) = ctx.frame.ray(px, py);
+                    // jitter: as in tiles.rs, the same offset per pixel
+                    let st = if self.params.jitter { st + d * (crate::scene::jitter::offset(px, py) * ctx.dt) } else { st };
                     if let Some(n) = march(ctx, set, st, d, self.threshold, &mut rgb, &mut alpha) {
                         samples += n;
                         rays += 1;

@@ -23,11 +23,16 @@
 //! stealing; each tile checks a cancel flag so a long render can be stopped.
 
 mod accumulate;
+#[cfg(target_arch = "x86_64")]
+mod batch8;
 pub mod channels;
 pub mod clip;
 pub mod labels;
 mod lattice;
+mod preint;
 mod sampling;
+#[cfg(target_arch = "x86_64")]
+mod shade8;
 #[cfg(target_arch = "x86_64")]
 mod simd;
 mod skipping;
@@ -40,6 +45,7 @@ use rayon::prelude::*;
 
 pub use crate::backend::{Control, Prepared, RenderParams, RenderStats, WorkerProfile};
 use crate::error::{invalid, Error, Result};
+use crate::grid::bricks::BrickedVolume;
 use crate::grid::macrocell::MacrocellGrid;
 use crate::grid::volume::{Brick, Region, StridedView, Voxel};
 use crate::image::{PartialImage, Rect};
@@ -75,6 +81,8 @@ pub(crate) struct Ctx<'a, T> {
     climb: &'a [u8],
     strides: [isize; 3],
     grad_scale: [f32; 3],
+    /// The bricked copy of the stored box the eight-lane batch samples, if any.
+    bricked: Option<&'a BrickedVolume>,
     /// Lane constants of the eight-wide AVX2 batch (float32 bricks whose
     /// offsets fit in i32).
     #[cfg(target_arch = "x86_64")]
@@ -157,6 +165,10 @@ fn render_with<T: Voxel>(
 ) -> Result<(PartialImage, RenderStats)> {
     let shade = params.shading.is_some() && params.method.info().uses_opacity;
     brick.check_ghosts(shade)?;
+    if channels.is_some() && params.preintegrated {
+        return invalid("preintegrated applies to one scalar volume, not to several channels or labels");
+    }
+    let preint = preint::check(brick, prepared, params, shade)?;
     if let Some(s) = &params.shading {
         s.validate()?;
     }
@@ -189,6 +201,9 @@ fn render_with<T: Voxel>(
         || cl.upper.len() != prepared.cells.upper.len()
     {
         return Err(Error::Shape("macrocell grid does not belong to this brick".into()));
+    }
+    if matches!(prepared.bricked, Some(bv) if bv.shape != brick.data.shape()) {
+        return Err(Error::Shape("bricked copy does not belong to this brick".into()));
     }
 
     let g = &brick.grid;
@@ -257,19 +272,20 @@ fn render_with<T: Voxel>(
             (0.5 / g.spacing[1]) as f32,
             (0.5 / g.spacing[2]) as f32,
         ],
+        bricked: prepared.bricked,
         #[cfg(target_arch = "x86_64")]
         batch8: None,
     };
     #[cfg(target_arch = "x86_64")]
-    if T::IS_F32 {
-        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides);
+    if T::IS_F32 || ctx.bricked.is_some() {
+        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims, ctx.bricked);
     }
     let out = out_ptrs(&mut image);
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);
     let shading = params.shading.unwrap_or_default();
 
     let cull = ray_bounds(&ctx.frame, &region, g, r);
-    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, channels };
+    let job = TileJob { ctx: &ctx, params, table: prepared.table, out, rect: r, cull, col_major, shade, threshold, shading, preint, channels };
     let isa = isa();
     // Tiles are taken in scan order from one shared counter, so the tiles being
     // rendered at any moment are neighbours and share the voxels they touch in

@@ -3,7 +3,9 @@
 //! table, the shading coefficients, and the render-method registry.
 
 pub mod camera;
+pub mod jitter;
 pub mod methods;
 pub mod orientation;
+pub mod preint;
 pub mod shading;
 pub mod transfer;
