@@ -217,3 +217,19 @@ def test_a_rotated_volume_is_cut_by_world_planes():
     expected = (r < R) & (x >= 0)
     assert np.count_nonzero(expected & certain) > 200
     assert np.array_equal((img.rgba[..., 3] > 0.5)[certain], expected[certain])
+
+
+def test_channels_are_clipped_like_one_volume():
+    """A MultiChannel walks its own march (cpu/channels.rs): the planes trim it too.
+    With one channel transparent, the pair renders as the other channel alone."""
+    a = sphere_array()
+    va, vb = diaphane.Volume(a, SPACING, ORIGIN), diaphane.Volume(-a, SPACING, ORIGIN)
+    zero = diaphane.TransferFunction([(-8.0, 1, 1, 1), (8.0, 1, 1, 1)], [(-8.0, 0.0), (8.0, 0.0)], (-8.0, 8.0))
+    cam = diaphane.Camera.fit(va, 30, 20)
+    planes = [((0.5, 0.0, 0.0), (1.0, 0.2, 0.0))]
+    both = diaphane.render(diaphane.MultiChannel([va, vb]), cam, [opaque_inside(), zero], 40, 32,
+                           early_termination=None, clip_planes=planes)
+    alone = diaphane.render(va, cam, opaque_inside(), 40, 32, early_termination=None, clip_planes=planes)
+    unclipped = diaphane.render(va, cam, opaque_inside(), 40, 32, early_termination=None)
+    assert np.abs(alone.rgba - unclipped.rgba).max() > 0.5
+    assert np.abs(both.rgba - alone.rgba).max() <= 1e-6

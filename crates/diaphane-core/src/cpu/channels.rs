@@ -182,7 +182,7 @@ fn march<T: Voxel>(
     alpha: &mut f32,
 ) -> Option<u64> {
     let r = ctx.voxel_ray(st, d);
-    let (k0, k1) = ctx.k_range(&r)?;
+    let (k0, k1) = ctx.kept_range(&r)?;
     let light = [-d.x as f32, -d.y as f32, -d.z as f32];
     let mut n = 0u64;
     for k in k0..=k1 {

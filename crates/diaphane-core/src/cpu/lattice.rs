@@ -51,18 +51,23 @@ impl<T: Voxel> Ctx<'_, T> {
         (k0 <= k1 && inside(k0)).then_some((k0, k1))
     }
 
+    /// The lattice range of `r` in the region, trimmed by the clip planes
+    /// (every walk starts from here: the scalar and the channels' march).
+    #[inline(always)]
+    pub(super) fn kept_range(&self, r: &VoxelRay) -> Option<(u64, u64)> {
+        let range = self.k_range(r);
+        if self.planes.is_empty() {
+            return range;
+        }
+        range.and_then(|ks| clip_range(&self.planes, r, self.dt, ks, |k| self.point(r, k)))
+    }
+
     /// Start marching a ray: its lattice range in the region, or the
     /// accumulator back untouched when no lattice point lies in it.
     #[inline(always)]
     pub(super) fn start<A>(&self, s: Vec3, d: Vec3, acc: A) -> std::result::Result<March<A>, A> {
         let r = self.voxel_ray(s, d);
-        let range = self.k_range(&r);
-        let range = if self.planes.is_empty() {
-            range
-        } else {
-            range.and_then(|ks| clip_range(&self.planes, &r, self.dt, ks, |k| self.point(&r, k)))
-        };
-        match range {
+        match self.kept_range(&r) {
             Some((k0, k1)) => Ok(March { r, k: k0, k1, samples: 0, acc }),
             None => Err(acc),
         }
