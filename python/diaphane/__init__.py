@@ -17,12 +17,13 @@ from .mesh import Mesh, open_mesh
 from .model import (Brick, Camera, ChannelTransfer, Domain, Image, Labels, MultiChannel, Scene, Shading,
                     TransferFunction, Volume, method_names)
 from .render import render, render_partial
+from .view.jupyter import Viewer
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Brick", "Camera", "ChannelTransfer", "DataError", "DiaphaneError", "Domain", "Image", "Labels", "Mesh",
     "MultiChannel", "Scene", "SceneError", "Shading",
-    "TransferFunction", "Volume", "datasets", "method_names", "open_mesh", "open_volume", "render",
+    "TransferFunction", "Viewer", "Volume", "datasets", "method_names", "open_mesh", "open_volume", "render",
     "render_partial",
 ]

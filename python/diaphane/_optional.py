@@ -65,6 +65,7 @@ PACKAGES: dict[str, Optional] = {p.module: p for p in (
     Optional("lz4", "lz4", "serve", "lz4 compression of frames and compositing messages"),
     Optional("zstandard", "zstandard", "serve", "zstd compression of frames and compositing messages"),
     Optional("imageio_ffmpeg", "imageio-ffmpeg", "video", "writing video files"),
+    Optional("ipykernel", "ipykernel", "jupyter", "running diaphane.Viewer in a notebook kernel"),
     Optional("simgrid", "simgrid", "sim", "simulating the drivers on a cluster (diaphane simulate)"),
 )}
 
@@ -78,12 +79,17 @@ EXTRAS: dict[str, str] = {
     "serve": "the browser viewer's server and relay (aiohttp), its JPEG encoder (simplejpeg) and the lz4 and "
              "zstd compressors (lz4, zstandard)",
     "video": "animate to .mp4 and other video files (imageio-ffmpeg, which ships ffmpeg)",
+    "jupyter": "diaphane.Viewer in a notebook cell: the serve extra and a notebook kernel (ipykernel)",
 }
 
 #: extras whose packages build from source (not in ``all``)
 SOURCE_EXTRAS: dict[str, str] = {
     "sim": "the cluster simulator (diaphane simulate) through SimGrid, which builds from source",
 }
+
+
+#: extras that bring another extra's packages too (``jupyter``: the viewer's server)
+INCLUDES: dict[str, tuple[str, ...]] = {"jupyter": ("serve",)}
 
 
 def installed(module: str) -> bool:

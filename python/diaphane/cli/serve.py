@@ -8,12 +8,24 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from dataclasses import replace
 
 from ..errors import DiaphaneError, SceneError
 from .options import build_scene, load_input, open_for, run_ranks
 
 #: options that say the user chose the transfer function (else the viewer's default)
 _TF_OPTIONS = ("scene", "preset", "domain", "max_opacity")
+
+
+def max_size(text: str) -> int:
+    """``--max-size``: the longest side of a frame, 16..8192 pixels."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--max-size must be a number of pixels, got {text!r}") from None
+    if not 16 <= v <= 8192:
+        raise argparse.ArgumentTypeError(f"--max-size must be in 16..8192 pixels, got {text!r}")
+    return v
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -41,7 +53,7 @@ def _serve_rank(comm, args: argparse.Namespace) -> int:
                     return 0
                 except DiaphaneError:
                     continue  # rank 0 reports it to the viewer; the next change renders again
-        return _serve(comm, args, driver, histogram, link)
+        return _serve(comm, args, driver, histogram, link, source)
     finally:
         if link is not None:
             link.close()
@@ -64,7 +76,7 @@ def _connect(args: argparse.Namespace):
     return link, None
 
 
-def _serve(comm, args: argparse.Namespace, driver, histogram, link=None) -> int:
+def _serve(comm, args: argparse.Namespace, driver, histogram, link=None, source=None) -> int:
     from ..view.server import Server, make_token
     from ..view.state import default_view, domain_info, initial_state
     domain = driver.domain
@@ -73,13 +85,13 @@ def _serve(comm, args: argparse.Namespace, driver, histogram, link=None) -> int:
         base = default_view(domain, args.size)
         scene = scene.replace(transfer_function=base.transfer_function,
                               background=base.background if args.background is None else scene.background)
-    state = initial_state(domain, args.size, scene)
+    state = replace(initial_state(domain, args.size, scene), max_size=args.max_size)
     token = None if args.no_token else make_token()
     adaptive = None
     if args.target_fps:
         from ..view.adaptive import Adaptive
         adaptive = Adaptive(args.target_fps)
-    server = Server(driver, state, domain_info(domain, histogram), host=args.host, port=args.port,
+    server = Server(driver, state, domain_info(domain, histogram, source), host=args.host, port=args.port,
                     token=token, adaptive=adaptive)
     where = f"  ({comm.size} ranks, {driver.mode})" if comm.size > 1 else ""
     if link is not None:

@@ -29,9 +29,10 @@ class FrameTag:
     """What a frame carries besides its scene."""
 
     seq: int
-    level: int          # 0: coarse (moving), 1: full resolution
+    level: int          # 0: coarse (moving), 1: full resolution, 2: a snapshot at a chosen size
     codec: str
     quality: int
+    to: Any = None      # a snapshot's recipient (see Server.request_snapshot)
 
 
 def encode_rgb(rgb: np.ndarray, codec: str, quality: int) -> bytes:
@@ -103,6 +104,10 @@ class ViewerSource(Source):
         if self._handed is not None:  # the driver finished the last moving frame: time it
             self.levels.observe(self._handed[1], time.monotonic() - self._handed[0])
             self._handed = None
+        snap = srv.next_snapshot()
+        if snap is not None:
+            scene, self.last_tag = snap
+            return scene
         n_steps = srv.n_steps
         with srv.lock:
             st, version = srv.state, srv.version

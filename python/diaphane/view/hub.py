@@ -41,7 +41,9 @@ class Backend(Protocol):
 
     def hello(self) -> dict: ...                       # the first message a viewer gets
 
-    def control(self, msg: dict) -> None: ...          # a validated control message (raises on a bad value)
+    # a validated control message (raises on a bad value), from ``viewer`` (replies that
+    # are for it alone, a snapshot or an exported file, go to it)
+    def control(self, msg: dict, viewer: "Viewer") -> None: ...
 
     def viewer_joined(self, viewer: "Viewer") -> None: ...
 
@@ -241,7 +243,7 @@ class Hub:
             self.backend.viewer_joined(viewer)
             async for m in ws:
                 if m.type == web.WSMsgType.TEXT:
-                    await self._on_text(ws, m.data)
+                    await self._on_text(viewer, m.data)
                 elif m.type == web.WSMsgType.BINARY:
                     await ws.send_str(json.dumps({"type": "error", "message": "binary messages are not accepted"}))
                 elif m.type == web.WSMsgType.ERROR:
@@ -251,14 +253,15 @@ class Hub:
             sender.cancel()
         return ws
 
-    async def _on_text(self, ws, data: str) -> None:
+    async def _on_text(self, viewer: Viewer, data: str) -> None:
+        ws = viewer.ws
         try:
             msg = protocol.parse(data)
             if msg["type"] == "ping":
                 await ws.send_str(json.dumps({"type": "pong", "seq": msg.get("seq"), "t": msg.get("t"),
                                               "server_time": time.time(), "stats": self.backend.stats}))
                 return
-            self.backend.control(msg)
+            self.backend.control(msg, viewer)
         except (protocol.ProtocolError, SceneError, DiaphaneError) as exc:
             await ws.send_str(json.dumps({"type": "error", "message": str(exc)}))
 

@@ -158,7 +158,9 @@ class Relay:
             info["state"] = self.job_state
         return info
 
-    def control(self, msg: dict) -> None:
+    def control(self, msg: dict, viewer=None) -> None:
+        if msg["type"] in ("export", "snapshot"):  # replies for one viewer: not routed back through a relay yet
+            raise SceneError(f"{msg['type']}: saving files is not available through a relay yet")
         self.controls.record(msg)
         if self.job is not None:
             asyncio.ensure_future(_send(self.job, json.dumps(msg)))

@@ -20,6 +20,8 @@ endpoint (unless disabled); only the packaged static files are served, by name.
 from __future__ import annotations
 
 import asyncio
+import collections
+import concurrent.futures
 import json
 import threading
 import time
@@ -27,11 +29,12 @@ from dataclasses import replace
 
 from .._optional import require
 from ..drivers.base import Frame
-from ..errors import DiaphaneError
+from ..errors import DiaphaneError, SceneError
 from ..model.methods import method_names
 from . import protocol
-from .frames import ViewerSource, encode_piece
-from .hub import Hub, browser_frame, make_token, start_site, viewer_url
+from .controls import ECHOED, exported
+from .frames import FrameTag, ViewerSource, encode_piece
+from .hub import Hub, Viewer, _send_text, browser_frame, make_token, start_site, viewer_url
 from .state import ViewState, domain_info, initial_state
 
 FRAMES_PER_CLIENT = 2
@@ -63,18 +66,54 @@ class Server:
         self.adaptive = adaptive
         #: where frames and messages go: this process's hub, or a relay link
         self.out = Hub(self, token=token, depth=FRAMES_PER_CLIENT)
+        #: frames asked for at a chosen size, each with whom it goes to (a viewer, or a future)
+        self.snapshots: collections.deque = collections.deque()
 
     # -- control -------------------------------------------------------------------
     def apply(self, msg: dict) -> None:
         """Apply one validated control message to the state (raises on a bad value)."""
+        if msg["type"] in ("export", "snapshot"):  # what a viewer asks for itself (see control)
+            raise SceneError(f"{msg['type']}: saving files is not available through a relay yet")
         with self.lock:
-            new, interacting = self.state.apply(msg, self.n_steps)
+            new, interacting = self.state.apply(msg, self.n_steps, self.driver.domain)
             if new is self.state:
                 return
             self.state = new
             self.version += 1
             if interacting:
                 self.last_change = time.monotonic()
+        if msg["type"] in ECHOED:
+            self.announce_state()
+
+    def set_scene(self, **changes) -> None:
+        """Change fields of the scene from the program's side (a notebook), and
+        tell every viewer."""
+        with self.lock:
+            self.state = replace(self.state, scene=self.state.scene.replace(**changes))
+            self.version += 1
+        self.announce_state()
+
+    def announce_state(self) -> None:
+        with self.lock:
+            text = json.dumps({"type": "state", "state": self.state.to_dict()})
+        self.out.text_threadsafe(text)
+
+    def request_snapshot(self, width: int, height: int, to) -> None:
+        """Render the current scene once at ``width`` x ``height``, at full
+        quality, for ``to``: a viewer (it gets the PNG pieces) or a
+        :class:`concurrent.futures.Future` (it gets the :class:`Image`)."""
+        self.snapshots.append((int(width), int(height), to))
+
+    def next_snapshot(self):
+        """The scene and tag of the next snapshot asked for, or None."""
+        try:
+            w, h, to = self.snapshots.popleft()
+        except IndexError:
+            return None
+        with self.lock:
+            st = self.state
+        codec = "raw" if isinstance(to, concurrent.futures.Future) else "png"
+        return st.scene.replace(width=w, height=h), FrameTag(st.seq, 2, codec, st.jpeg_quality, to=to)
 
     def advance(self, t: int) -> None:
         """Playback moves to time step ``t``."""
@@ -104,6 +143,12 @@ class Server:
                 return
             except DiaphaneError as exc:
                 self.status(f"render failed: {exc}", error=True)
+                to = getattr(source.last_tag, "to", None)
+                if isinstance(to, concurrent.futures.Future):
+                    try:
+                        to.set_exception(exc)
+                    except concurrent.futures.InvalidStateError:
+                        pass
 
     def pack(self, fr: Frame) -> list[bytes]:
         """A finished frame as the protocol's pieces (each with the frame's header)."""
@@ -118,7 +163,18 @@ class Server:
                 for i, p in enumerate(pieces)]
 
     def _publish(self, fr: Frame) -> None:
+        to = fr.tag.to
+        if isinstance(to, concurrent.futures.Future):
+            try:
+                to.set_result(fr.image)
+            except concurrent.futures.InvalidStateError:
+                pass  # the caller stopped waiting
+            return
         frame = self.pack(fr)
+        if isinstance(to, Viewer):  # a snapshot: only for the viewer that asked
+            if self.out.loop is not None:
+                self.out.loop.call_soon_threadsafe(to.offer, browser_frame(frame))
+            return
         if self.adaptive is not None:
             self.adaptive.observe(fr, sum(len(p) for p in frame))
         self.stats["frames"] += 1
@@ -137,7 +193,16 @@ class Server:
             st = self.state.to_dict()
         return dict(self.info, type="info", state=st, methods=method_names(), n_steps=self.n_steps)
 
-    def control(self, msg: dict) -> None:
+    def control(self, msg: dict, viewer: Viewer | None = None) -> None:
+        if viewer is not None and msg["type"] == "export":
+            with self.lock:
+                scene = self.state.scene
+            text = json.dumps({"type": "export", "what": msg["what"], "data": exported(scene, msg["what"])})
+            asyncio.ensure_future(_send_text(viewer.ws, text))
+            return
+        if viewer is not None and msg["type"] == "snapshot":
+            self.request_snapshot(msg["width"], msg["height"], viewer)
+            return
         self.apply(msg)
 
     def viewer_joined(self, viewer) -> None:

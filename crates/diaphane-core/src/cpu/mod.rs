@@ -26,6 +26,7 @@ mod accumulate;
 #[cfg(target_arch = "x86_64")]
 mod batch8;
 pub mod channels;
+pub mod clip;
 pub mod labels;
 mod lattice;
 mod preint;
@@ -59,6 +60,8 @@ pub(crate) struct Ctx<'a, T> {
     data: StridedView<'a, T>,
     /// The owned region (∩ crop) in continuous voxel coordinates of the domain.
     region: Region,
+    /// The clip planes in the same coordinates.
+    planes: Vec<clip::VoxelPlane>,
     frame: RayFrame,
     dt: f64,
     inv_dt: f64,
@@ -209,6 +212,7 @@ fn render_with<T: Voxel>(
         let to_voxel = |p: [f64; 3]| [0, 1, 2].map(|a| (p[a] - g.origin[a]) / g.spacing[a]);
         region = region.crop(to_voxel(lo), to_voxel(hi));
     }
+    let planes = clip::voxel_planes(params, g)?;
     let dt = params.step * g.min_spacing();
     let kind = params.method.info().partial;
     let mut image = PartialImage::new(params.width, params.height, r, kind);
@@ -238,6 +242,7 @@ fn render_with<T: Voxel>(
     let mut ctx = Ctx {
         data: brick.data,
         region,
+        planes,
         frame,
         dt,
         inv_dt: 1.0 / dt,
