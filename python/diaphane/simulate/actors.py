@@ -247,7 +247,7 @@ class _Rank:
         ph.sync.wait()
         t2 = self.clock()
         self.allgather(f"{tag}/rects", ranks, RECT_BYTES)
-        self.compute(sch.plan_seconds)
+        self.compute(sch.plan_seconds + self.c.frame)
         for ri, st in enumerate(sch.steps[me]):
             rtag = f"{tag}/r{ri}"
             gets = [self.box(rtag, self.me).get_async() for _ in st.recvs]

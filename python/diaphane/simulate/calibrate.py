@@ -5,8 +5,13 @@ one thread), and MPI's latency and bandwidth between two ranks here when
 
 The kernels are timed in CPU seconds of this process by default (``clock="cpu"``):
 what the work costs a core, whatever else the machine runs, which is what a
-simulated cluster node gets.  ``clock="wall"`` times them as the real runs
-beside them are timed, for comparing with those runs on a shared machine.
+simulated cluster node gets (medians of repeated runs).  ``clock="wall"`` times
+them as the real runs beside them are timed, for comparing with those runs on a
+shared machine: means of back-to-back runs, so that the share of the cores the
+machine's other work leaves them counts (a median of runs of a few
+milliseconds is the unloaded time, which the real frames do not see).  The
+fixed costs per frame, round and message (:mod:`.fixed`) are wall-clock
+timings of the real code under ``mpiexec``: medians, or means with ``wall``.
 """
 
 from __future__ import annotations
@@ -29,8 +34,17 @@ from .model import Costs
 CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
 
 
-def _median(fn: Callable[[], object], reps: int, clock: Callable[[], float] = time.process_time) -> float:
+def _median(fn: Callable[[], object], reps: int, clock: Callable[[], float] = time.process_time,
+            mean: bool = False) -> float:
+    """The median time of ``fn`` over ``reps`` runs after a warm-up; with ``mean``,
+    the mean of back-to-back runs (on a shared machine: with the preemptions its
+    load causes, which a median of short runs leaves out)."""
     fn()
+    if mean:
+        t0 = clock()
+        for _ in range(reps):
+            fn()
+        return (clock() - t0) / reps
     times = []
     for _ in range(reps):
         t0 = clock()
@@ -54,8 +68,8 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
         raise SceneError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
     tick = CLOCKS[clock]
 
-    def _median_of(fn, n):
-        return _median(fn, n, tick)
+    def _median_of(fn, n):  # wall clock: the mean, so that the load's preemptions count
+        return _median(fn, n, tick, mean=clock == "wall")
 
     from .. import datasets
     from ..composite.blend import blend_into, empty_partial
@@ -76,7 +90,10 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
     dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
     dst = empty_partial("composite", (w, h))
     out["blend_pixel"] = _median_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
-    out["clear_pixel"] = _median_of(lambda: empty_partial("composite", (w, h)), reps) / npix
+    # a new region is only paid for when the blend that fills it first touches its pages
+    fresh = _median_of(lambda: blend_into(empty_partial("composite", (w, h)), dense, src_in_front=False), reps)
+    out["clear_pixel"] = max(fresh / npix - out["blend_pixel"],
+                             _median_of(lambda: empty_partial("composite", (w, h)), reps) / npix)
     scratch = Scratch()
     buf = np.empty(max_message_bytes((0, 0, w, h), "color"), np.uint8)
     rect = (0, 0, w, h)
@@ -86,7 +103,10 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
     out["encode_sparse_pixel"] = _median_of(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
     smsg = encode(sparse, rect, (0, 1), buf).copy()
     out["decode_sparse_pixel"] = _median_of(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
-    out["bbox_pixel"] = _median_of(lambda: _bbox(dense), reps) / npix
+    # an empty image costs the scan; a dense one adds the indices of every pixel found
+    blank = empty_partial("composite", (w, h))
+    out["bbox_pixel"] = _median_of(lambda: _bbox(blank), reps) / npix
+    out["bbox_covered_pixel"] = max(_median_of(lambda: _bbox(dense), reps) / npix - out["bbox_pixel"], 1e-12)
     one = _partial(1, 1, 1.0, 3)
     small = np.empty(max_message_bytes((0, 0, 1, 1), "color"), np.uint8)
     tiny = empty_partial("composite", (1, 1))
@@ -120,12 +140,16 @@ if r == 0:
 """
 
 
+def _mpiexec() -> str:
+    """The ``mpiexec`` beside this Python, else on the path ("" for none)."""
+    mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
+    return mpiexec if os.path.exists(mpiexec) else shutil.which("mpiexec") or ""
+
+
 def measure_network(timeout: float = 120.0) -> tuple[float, float] | None:
     """(latency seconds, bandwidth bytes/s) between two MPI ranks here, or None
     when there is no ``mpiexec`` beside this Python (or mpi4py)."""
-    mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
-    if not os.path.exists(mpiexec):
-        mpiexec = shutil.which("mpiexec") or ""
+    mpiexec = _mpiexec()
     if not mpiexec:
         return None
     try:
@@ -140,17 +164,41 @@ def measure_network(timeout: float = 120.0) -> tuple[float, float] | None:
     return lat, bw
 
 
+def measure_fixed(timeout: float = 300.0, reps: int = 200, stat: str = "median") -> dict | None:
+    """:mod:`.fixed`'s timings (``stat``: median or mean) of the real
+    ``execute``/``gather`` on tiny images under ``mpiexec -n 2``, or None when
+    there is no ``mpiexec`` here."""
+    mpiexec = _mpiexec()
+    if not mpiexec:
+        return None
+    try:
+        res = subprocess.run([mpiexec, "-n", "2", sys.executable, "-m", "diaphane.simulate.fixed", str(reps), stat],
+                             capture_output=True, text=True, timeout=timeout, env=dict(os.environ, RAYON_NUM_THREADS="1"))
+        got = json.loads(res.stdout.strip().splitlines()[-1])
+    except (OSError, subprocess.TimeoutExpired, ValueError, IndexError):
+        return None
+    return got if isinstance(got, dict) else None
+
+
 def calibrate(reps: int = 7, clock: str = "cpu") -> tuple[Costs, dict]:
     """The constants measured here, and what was measured."""
+    from .fixed import constants, effective_bandwidth
     k = measure_kernels(reps, clock=clock)
     net = measure_network()
     measured = dict(k)
     fields = {name: k[name] for name in ("render_sample", "blend_pixel", "clear_pixel", "encode_pixel",
                                          "decode_pixel", "encode_sparse_pixel", "decode_sparse_pixel", "message",
-                                         "bbox_pixel")}
+                                         "bbox_pixel", "bbox_covered_pixel")}
     if net is not None:
         fields["net_latency"], fields["net_bandwidth"] = net
         measured["mpi_latency"], measured["mpi_bandwidth"] = net
+        tiny = measure_fixed(stat="mean" if clock == "wall" else "median")
+        if tiny is not None:  # the real code's fixed costs under MPI replace the in-process message cost
+            measured.update({f"tiny_{key}": v for key, v in tiny.items()})
+            fields.update(constants(tiny, net[0], fields["message"]))
+            bw = effective_bandwidth(tiny, Costs(**fields), os.cpu_count() or 1)
+            if bw is not None:  # the rate the real code's exchanges get, not the ping-pong's
+                fields["net_bandwidth"] = measured["exchange_bandwidth"] = bw
     when = time.strftime("%Y-%m-%d")
     src = (f"measured on {_platform.node()} ({os.cpu_count()} cores, {_platform.processor() or _platform.machine()}), "
            f"{clock} clock, {when}")

@@ -10,13 +10,21 @@ node is assumed to have cores as fast as this machine's (say otherwise with
 * ``render_sample``: ray casting, per interpolated and composited sample;
 * ``blend_pixel``: ``over`` of one premultiplied RGBA pixel into another
   (the Rust blend kernel);
-* ``clear_pixel``: a pixel of a new region of identities (transparent);
+* ``clear_pixel``: a pixel of a new region of identities (transparent),
+  including the first touch of its fresh memory by the blend that fills it;
 * ``encode_pixel`` / ``decode_pixel``: the wire format's dense copy, per pixel;
 * ``encode_sparse_pixel`` / ``decode_sparse_pixel``: the run-length path, per
   pixel of the rectangle scanned;
 * ``message``: the fixed software cost of one message on each side (Python,
   the wire header, the transport's request), measured with one-pixel pieces;
-* ``bbox_pixel``: finding the bounding box of the final image, per pixel;
+* ``bbox_pixel`` / ``bbox_covered_pixel``: finding the bounding box of the
+  final image, per pixel scanned and per non-empty pixel found (the index
+  arrays of ``nonzero``: a dense image costs more than twice an empty one);
+* ``frame``: the fixed software cost of one frame's compositing on each rank
+  beyond the model's messages (the rectangles' allgather in Python, the set-up
+  of ``execute`` and ``gather``), timed on tiny images under ``mpiexec``;
+* ``round``: the fixed software cost of one compositing round on each rank
+  (its requests, the ordered merge, the checks), timed likewise;
 * ``net_latency`` / ``net_bandwidth``: a message between two ranks of this
   machine (MPI ping-pong), used by the platform of this machine.
 """
@@ -45,7 +53,10 @@ class Costs:
     encode_sparse_pixel: float = 1.59e-8
     decode_sparse_pixel: float = 1.34e-8
     message: float = 5.8e-6
+    frame: float = 1.0e-4
+    round: float = 1.0e-5
     bbox_pixel: float = 6.8e-9
+    bbox_covered_pixel: float = 5.0e-9
     net_latency: float = 7.0e-6
     net_bandwidth: float = 2.06e9
     #: where the numbers come from (a machine, a date), for the reports

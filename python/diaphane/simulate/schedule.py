@@ -109,6 +109,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
             first.before = costs.clear_pixel * area(cur) + costs.blend_pixel * area(intersect(cur, plan.rects[me]))
         for ri, rnd in enumerate(plan.rounds):
             st = first if ri == 0 else Step()
+            st.prepare += costs.round  # the round's own requests, merge and checks
             for t in rnd.sends(me):
                 st.sends.append(_message(coverage, t.src, t.dst, t.rect, t.span))
             keep = rnd.keep.get(me, EMPTY)
@@ -134,7 +135,8 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
         if r == root or is_empty(rect):
             continue
         gather.append(_message(coverage, r, root, rect, (0, n)))
-    root_cost = (costs.clear_pixel + costs.bbox_pixel) * w * h
+    covered, _ = coverage.covered((0, n), (0, 0, w, h))
+    root_cost = (costs.clear_pixel + costs.bbox_pixel) * w * h + costs.bbox_covered_pixel * covered
     mine = plan.pieces.get(root, EMPTY)
     if not is_empty(mine):
         root_cost += costs.blend_pixel * area(mine)
