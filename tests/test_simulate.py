@@ -182,5 +182,6 @@ def test_calibration_files(tmp_path):
 def test_calibrate_measures_positive_costs(tmp_path):
     from diaphane.simulate.calibrate import measure_kernels
     k = measure_kernels(reps=1, size=128, volume_size=32)
-    assert all(v > 0 for v in k.values()) and set(k) >= {"render_sample", "blend_pixel", "encode_pixel"}
+    assert all(v > 0 for v in k.values())
+    assert set(k) >= {"render_sample", "blend_pixel", "encode_pixel", "bbox_pixel", "bbox_covered_pixel"}
     assert os.path.basename(model.default_path()) == "calibration.json"

@@ -108,3 +108,35 @@ def test_effective_bandwidth_reproduces_the_real_exchange():
     t = {"exchange": 1e-4, "exchange_big": 1e-4 + free + 2 * paid}
     assert effective_bandwidth(t, c, 2) == pytest.approx(1e9, rel=1e-3)
     assert effective_bandwidth({"exchange": 1e-4, "exchange_big": 1e-4 + free / 2}, c, 2) is None
+
+
+def test_wall_clock_calibration_keeps_the_preemptions():
+    """A median of short runs leaves out the rare long one (a preemption on a
+    loaded machine); the mean of back-to-back runs, used with the wall clock,
+    keeps it."""
+    from diaphane.simulate.calibrate import _median
+    now = [0.0]
+    durations = iter([1.0] + [1.0, 1.0, 1.0, 13.0] * 2)  # warm-up, then 8 runs
+
+    def fn():
+        now[0] += next(durations)
+
+    assert _median(fn, 8, lambda: now[0]) == 1.0
+    now[0], durations = 0.0, iter([1.0] + [1.0, 1.0, 1.0, 13.0] * 2)
+    assert _median(fn, 8, lambda: now[0], mean=True) == pytest.approx(4.0)
+
+
+def test_blend_cost_per_pixel_follows_the_image_size():
+    c = model.Costs(blend_pixel=2e-9, blend_large_pixel=6e-9)
+    lo, hi = model.BLEND_SIZES
+    assert c.blend(1000) == pytest.approx(1000 * 2e-9)
+    assert c.blend(lo) == pytest.approx(lo * 2e-9)
+    assert c.blend((lo + hi) / 2) == pytest.approx((lo + hi) / 2 * 4e-9)
+    assert c.blend(4 * hi) == pytest.approx(4 * hi * 6e-9)
+    assert c.blend(0) == 0.0
+    # the schedule prices the display rank's full-frame blend at the large rate
+    rects, order = traffic_frame(2, (1024, 1024))
+    plan, _ = plan_for("serial", rects, order, (1024, 1024))
+    a = build(plan, Opaque(), model.Costs(blend_pixel=2e-9, blend_large_pixel=2e-9)).gather_root_cost
+    b = build(plan, Opaque(), c).gather_root_cost
+    assert b - a == pytest.approx(1024 * 1024 * 4e-9)

@@ -298,7 +298,7 @@ class _Rank:
         if self.me == 0:
             puts = [self.put(f"{tag}/task", w + 1, w, TASK_BYTES) for w in range(len(ph.strips))]
             gets = self.sg.ActivitySet([self.box(f"{tag}/result", 0).get_async() for _ in ph.strips])
-            self.compute(self.c.blend_pixel * ph.size[0] * ph.size[1])
+            self.compute(self.c.blend(ph.size[0] * ph.size[1]))
             while not gets.empty():
                 m = gets.wait_any().get_payload()
                 self.got(m.nbytes)

@@ -89,10 +89,13 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
     npix = w * h
     dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
     dst = empty_partial("composite", (w, h))
-    out["blend_pixel"] = _median_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
+    out["blend_large_pixel"] = _median_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
+    near = _partial(512, 512, 1.0, 4)  # the kernel streams memory: a smaller image blends faster per pixel
+    into = empty_partial("composite", (512, 512))
+    out["blend_pixel"] = _median_of(lambda: blend_into(into, near, src_in_front=False), reps) / (512 * 512)
     # a new region is only paid for when the blend that fills it first touches its pages
     fresh = _median_of(lambda: blend_into(empty_partial("composite", (w, h)), dense, src_in_front=False), reps)
-    out["clear_pixel"] = max(fresh / npix - out["blend_pixel"],
+    out["clear_pixel"] = max(fresh / npix - out["blend_large_pixel"],
                              _median_of(lambda: empty_partial("composite", (w, h)), reps) / npix)
     scratch = Scratch()
     buf = np.empty(max_message_bytes((0, 0, w, h), "color"), np.uint8)
@@ -173,7 +176,8 @@ def measure_fixed(timeout: float = 300.0, reps: int = 200, stat: str = "median")
         return None
     try:
         res = subprocess.run([mpiexec, "-n", "2", sys.executable, "-m", "diaphane.simulate.fixed", str(reps), stat],
-                             capture_output=True, text=True, timeout=timeout, env=dict(os.environ, RAYON_NUM_THREADS="1"))
+                             capture_output=True, text=True, timeout=timeout,
+                             env=dict(os.environ, RAYON_NUM_THREADS="1"))
         got = json.loads(res.stdout.strip().splitlines()[-1])
     except (OSError, subprocess.TimeoutExpired, ValueError, IndexError):
         return None
@@ -186,9 +190,7 @@ def calibrate(reps: int = 7, clock: str = "cpu") -> tuple[Costs, dict]:
     k = measure_kernels(reps, clock=clock)
     net = measure_network()
     measured = dict(k)
-    fields = {name: k[name] for name in ("render_sample", "blend_pixel", "clear_pixel", "encode_pixel",
-                                         "decode_pixel", "encode_sparse_pixel", "decode_sparse_pixel", "message",
-                                         "bbox_pixel", "bbox_covered_pixel")}
+    fields = dict(k)  # every kernel constant of the model
     if net is not None:
         fields["net_latency"], fields["net_bandwidth"] = net
         measured["mpi_latency"], measured["mpi_bandwidth"] = net

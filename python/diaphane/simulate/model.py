@@ -8,8 +8,11 @@ node is assumed to have cores as fast as this machine's (say otherwise with
 ``core_speed``).  What each constant stands for:
 
 * ``render_sample``: ray casting, per interpolated and composited sample;
-* ``blend_pixel``: ``over`` of one premultiplied RGBA pixel into another
-  (the Rust blend kernel);
+* ``blend_pixel`` / ``blend_large_pixel``: ``over`` of one premultiplied RGBA
+  pixel into another (the Rust blend kernel), timed on 512² and on 1024²
+  images: the kernel streams memory, and twice as fast while the images stay
+  near the caches (:meth:`Costs.blend` goes from one to the other between the
+  two sizes);
 * ``clear_pixel``: a pixel of a new region of identities (transparent),
   including the first touch of its fresh memory by the blend that fills it;
 * ``encode_pixel`` / ``decode_pixel``: the wire format's dense copy, per pixel;
@@ -42,21 +45,25 @@ CORE_FLOPS = 1e9
 
 CALIBRATION_ENV = "DIAPHANE_CALIBRATION"
 
+#: the pixels of the two images the blend is timed on
+BLEND_SIZES = (512 * 512, 1024 * 1024)
+
 
 @dataclass(frozen=True)
 class Costs:
     render_sample: float = 1.53e-8
     blend_pixel: float = 3.1e-9
+    blend_large_pixel: float = 3.1e-9
     clear_pixel: float = 6.2e-10
     encode_pixel: float = 1.9e-9
     decode_pixel: float = 4.4e-12
     encode_sparse_pixel: float = 1.59e-8
     decode_sparse_pixel: float = 1.34e-8
     message: float = 5.8e-6
-    frame: float = 1.0e-4
-    round: float = 1.0e-5
-    bbox_pixel: float = 6.8e-9
-    bbox_covered_pixel: float = 5.0e-9
+    frame: float = 1.7e-5
+    round: float = 2.5e-6
+    bbox_pixel: float = 2.6e-9
+    bbox_covered_pixel: float = 4.2e-9
     net_latency: float = 7.0e-6
     net_bandwidth: float = 2.06e9
     #: where the numbers come from (a machine, a date), for the reports
@@ -81,6 +88,13 @@ class Costs:
         if unknown:
             raise SceneError(f"{where}: unknown calibration field(s) {', '.join(unknown)}")
         return cls(**{k: (v if k == "source" else float(v)) for k, v in d.items() if k in known})
+
+    def blend(self, npix: float) -> float:
+        """Seconds to blend ``npix`` pixels: ``blend_pixel`` each up to 512²
+        pixels, ``blend_large_pixel`` from 1024², linear in between."""
+        lo, hi = BLEND_SIZES
+        f = min(1.0, max(0.0, (npix - lo) / (hi - lo)))
+        return npix * (self.blend_pixel + f * (self.blend_large_pixel - self.blend_pixel))
 
     def flops(self, seconds: float) -> float:
         """Flops of a simulated core for ``seconds`` of this machine."""

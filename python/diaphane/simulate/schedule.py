@@ -90,7 +90,7 @@ def send_cost(m: Message, c: Costs) -> float:
 
 
 def recv_cost(m: Message, c: Costs) -> float:
-    return c.message + m.npix * ((c.decode_sparse_pixel if m.sparse else c.decode_pixel) + c.blend_pixel)
+    return c.message + m.npix * (c.decode_sparse_pixel if m.sparse else c.decode_pixel) + c.blend(m.npix)
 
 
 def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: float = 0.0) -> Schedule:
@@ -106,7 +106,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
         first = Step()
         if cur is not None:
             # a region of identities, then the rank's own partial blended into it
-            first.before = costs.clear_pixel * area(cur) + costs.blend_pixel * area(intersect(cur, plan.rects[me]))
+            first.before = costs.clear_pixel * area(cur) + costs.blend(area(intersect(cur, plan.rects[me])))
         for ri, rnd in enumerate(plan.rounds):
             st = first if ri == 0 else Step()
             st.prepare += costs.round  # the round's own requests, merge and checks
@@ -119,7 +119,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
                 new = cur
             else:
                 new = keep
-                st.prepare += costs.clear_pixel * area(keep) + costs.blend_pixel * (area(intersect(cur, keep)) if cur else 0)
+                st.prepare += costs.clear_pixel * area(keep) + (costs.blend(area(intersect(cur, keep))) if cur else 0)
             for t in rnd.receives(me):
                 st.recvs.append(_message(coverage, t.src, t.dst, t.rect, t.span))
             transfers += len(st.sends)
@@ -129,7 +129,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
             steps[me].append(first)
         piece = plan.pieces.get(me, EMPTY)
         if cur is not None and not is_empty(piece) and tuple(cur) != tuple(piece):
-            final[me] = (costs.clear_pixel + costs.blend_pixel) * area(piece)
+            final[me] = costs.clear_pixel * area(piece) + costs.blend(area(piece))
     gather = []
     for r, rect in sorted(plan.pieces.items()):
         if r == root or is_empty(rect):
@@ -139,7 +139,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
     root_cost = (costs.clear_pixel + costs.bbox_pixel) * w * h + costs.bbox_covered_pixel * covered
     mine = plan.pieces.get(root, EMPTY)
     if not is_empty(mine):
-        root_cost += costs.blend_pixel * area(mine)
+        root_cost += costs.blend(area(mine))
     return Schedule(plan.strategy, n, (w, h), root, steps, gather, root_cost, final, plan_seconds, transfers)
 
 
