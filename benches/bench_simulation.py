@@ -6,10 +6,12 @@
 
 ``compare``: measure the cost constants (``diaphane bench --calibrate``: the
 kernels, here in wall-clock seconds so that they see the load the real runs
-beside them see, and MPI's latency and bandwidth between two ranks), run
+beside them see, MPI's latency and bandwidth between two ranks, and the fixed
+costs per frame, round and message of the real code on tiny images), run
 ``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and simulate
 the same frames (the ranks' real rectangles, covered pixels and samples) on
-this machine's platform.  Calibration and real runs alternate ``--rounds``
+this machine's platform with the mean of the calibrations just before and
+just after the real runs.  Calibration and real runs alternate ``--rounds``
 times; the table gives the median over rounds of the real composite time and
 of the simulated one.
 
@@ -33,20 +35,28 @@ sys.path.insert(0, os.path.join(ROOT, "python"))
 def compare(args) -> int:
     from diaphane.simulate import compare as cmp
     from diaphane.simulate.calibrate import calibrate
-    from diaphane.simulate.model import save
+    from dataclasses import fields
+    from diaphane.simulate.model import Costs, save
     ns = [int(n) for n in args.ranks.split(",")]
     sizes = [(int(s), int(s)) for s in args.sizes.split(",")]
     names = args.strategies.split(",")
-    rounds = []
+    rounds, loads = [], []
     for k in range(args.rounds):
-        # the kernels timed in wall seconds, beside the real runs: under the same load
-        costs, measured = calibrate(args.reps, clock="wall")
-        save(costs, os.path.join(args.out, f"calibration-{k}.json"), measured)
+        # the kernels and the fixed costs timed in wall seconds just before and just after
+        # the real runs (the mean of both): under the load the real runs see
+        load0 = os.getloadavg()[0]
+        before, m0 = calibrate(args.reps, clock="wall")
         real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
+        after, m1 = calibrate(args.reps, clock="wall")
+        costs = Costs(**{f.name: (getattr(before, f.name) + getattr(after, f.name)) / 2
+                         for f in fields(Costs) if f.name != "source"}, source=before.source)
+        save(costs, os.path.join(args.out, f"calibration-{k}.json"), {"before": m0, "after": m1})
         sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
         rows = cmp.join(real, sim)
         rounds.append(rows)
-        print(f"round {k}:\n{cmp.markdown(rows)}\n", flush=True)
+        loads.append((load0, os.getloadavg()[0]))
+        print(f"round {k} (load average {load0:.1f} before, {loads[-1][1]:.1f} after):\n{cmp.markdown(rows)}\n",
+              flush=True)
     merged = []
     for i, r in enumerate(rounds[0]):
         real_s = statistics.median(rr[i]["real_s"] for rr in rounds)
@@ -55,8 +65,14 @@ def compare(args) -> int:
     text = cmp.markdown(merged)
     worst = max(abs(r["ratio"] - 1) for r in merged)
     print(f"median over {args.rounds} rounds:\n{text}\nlargest deviation {worst * 100:.0f} %")
+    for w in sorted({r["width"] for r in merged}):
+        at = [r["ratio"] for r in merged if r["width"] == w]
+        print(f"{w}²: {sum(abs(x - 1) <= 0.25 for x in at)} of {len(at)} within 25 %, "
+              f"median ratio {statistics.median(at):.2f}")
+    print(f"all: {sum(abs(r['ratio'] - 1) <= 0.25 for r in merged)} of {len(merged)} within 25 %, "
+          f"median ratio {statistics.median(r['ratio'] for r in merged):.2f}; load averages {loads}")
     with open(os.path.join(args.out, "compare.json"), "w") as fh:
-        json.dump({"rounds": rounds, "median": merged}, fh, indent=2)
+        json.dump({"rounds": rounds, "median": merged, "load_average": loads}, fh, indent=2)
     with open(os.path.join(args.out, "compare.md"), "w") as fh:
         fh.write(text + "\n")
     return 0
