@@ -140,3 +140,33 @@ def test_blend_cost_per_pixel_follows_the_image_size():
     a = build(plan, Opaque(), model.Costs(blend_pixel=2e-9, blend_large_pixel=2e-9)).gather_root_cost
     b = build(plan, Opaque(), c).gather_root_cost
     assert b - a == pytest.approx(1024 * 1024 * 4e-9)
+
+
+def test_oversubscribed_wait_from_the_tiny_exchanges():
+    from diaphane.simulate.fixed import oversubscribed_wait
+    assert oversubscribed_wait({"exchange": 1e-4}, {"exchange": 1e-4 + 6e-3}) == pytest.approx(1e-3)
+    assert oversubscribed_wait({"exchange": 1e-4}, {"exchange": 5e-5}) == FLOOR
+
+
+@needs_simgrid
+def test_oversubscribed_wait_only_where_ranks_outnumber_cores(tmp_path):
+    """Serial compositing: the display rank receives N − 1 messages; with more
+    ranks than the host's cores each costs ``oversubscribed_wait`` more."""
+    from diaphane.simulate.platforms import local
+    from diaphane.simulate.run import in_process, sort_last_phase
+    got = {}
+    for n in (2, 4):
+        for wait in (1e-9, 1e-3):
+            c = model.Costs(oversubscribed_wait=wait, net_latency=1e-5)
+            plat = local(c, 2, str(tmp_path))
+            geom = FrameGeometry((64, 64, 64), n, (128, 128))
+            phase = sort_last_phase(geom, "serial", c, "serial")
+            phase.schedule.plan_seconds = 0.0
+            got[n, wait] = in_process(_polled, plat.path, list(plat.hosts), c, phase)
+    assert got[2, 1e-3] == pytest.approx(got[2, 1e-9], abs=1e-6)  # 2 ranks, 2 cores: no wait
+    assert got[4, 1e-3] - got[4, 1e-9] == pytest.approx(3e-3, rel=0.05)  # 3 messages to the display rank
+
+
+def _polled(path, hosts, costs, phase):
+    from diaphane.simulate.actors import Simulation
+    return Simulation(path, hosts, costs, 2, polling=True).run([phase])[0].stages["composite"]

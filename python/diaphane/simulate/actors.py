@@ -184,6 +184,13 @@ class _Rank:
         spin.cancel()
         return done
 
+    def descheduled(self, ranks: int) -> None:
+        """Where more polling ranks than cores share the host, a message's
+        receiver waits for the operating system to give it a core back (time
+        slices, not the simulator's fluid sharing): ``oversubscribed_wait``."""
+        if self.sim.polling and ranks > self.sim.cores:
+            self.sg.this_actor.sleep_for(self.c.oversubscribed_wait)
+
     def wait_all(self, acts) -> None:
         while not acts.empty():
             self.wait_any(acts)
@@ -262,6 +269,7 @@ class _Rank:
                 done = self.wait_any(pending)
                 m: Message = done.get_payload()
                 self.got(m.nbytes)
+                self.descheduled(sch.n)
                 self.compute(recv_cost(m, self.c))
             self.wait_all(self.sg.ActivitySet(puts))
         self.compute(sch.final_cost[me])
@@ -274,6 +282,7 @@ class _Rank:
             while not gets.empty():
                 m = self.wait_any(gets).get_payload()
                 self.got(m.nbytes)
+                self.descheduled(sch.n)
                 self.compute(recv_cost(m, self.c))
         else:
             mine = next((m for m in sch.gather if m.src == me), None)

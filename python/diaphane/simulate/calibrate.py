@@ -167,16 +167,16 @@ def measure_network(timeout: float = 120.0) -> tuple[float, float] | None:
     return lat, bw
 
 
-def measure_fixed(timeout: float = 300.0, reps: int = 200, stat: str = "median") -> dict | None:
+def measure_fixed(timeout: float = 300.0, reps: int = 200, stat: str = "median", ranks: int = 2) -> dict | None:
     """:mod:`.fixed`'s timings (``stat``: median or mean) of the real
-    ``execute``/``gather`` on tiny images under ``mpiexec -n 2``, or None when
-    there is no ``mpiexec`` here."""
+    ``execute``/``gather`` on tiny images under ``mpiexec -n ranks``, or None
+    when there is no ``mpiexec`` here."""
     mpiexec = _mpiexec()
     if not mpiexec:
         return None
     try:
-        res = subprocess.run([mpiexec, "-n", "2", sys.executable, "-m", "diaphane.simulate.fixed", str(reps), stat],
-                             capture_output=True, text=True, timeout=timeout,
+        cmd = [mpiexec, "-n", str(ranks), sys.executable, "-m", "diaphane.simulate.fixed", str(reps), stat]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                              env=dict(os.environ, RAYON_NUM_THREADS="1"))
         got = json.loads(res.stdout.strip().splitlines()[-1])
     except (OSError, subprocess.TimeoutExpired, ValueError, IndexError):
@@ -186,7 +186,7 @@ def measure_fixed(timeout: float = 300.0, reps: int = 200, stat: str = "median")
 
 def calibrate(reps: int = 7, clock: str = "cpu") -> tuple[Costs, dict]:
     """The constants measured here, and what was measured."""
-    from .fixed import constants, effective_bandwidth
+    from .fixed import constants, effective_bandwidth, oversubscribed_wait
     k = measure_kernels(reps, clock=clock)
     net = measure_network()
     measured = dict(k)
@@ -198,6 +198,10 @@ def calibrate(reps: int = 7, clock: str = "cpu") -> tuple[Costs, dict]:
         if tiny is not None:  # the real code's fixed costs under MPI replace the in-process message cost
             measured.update({f"tiny_{key}": v for key, v in tiny.items()})
             fields.update(constants(tiny, net[0], fields["message"]))
+            four = measure_fixed(stat="mean" if clock == "wall" else "median", ranks=4)
+            if four is not None and (os.cpu_count() or 1) < 4:  # 4 ranks share fewer cores
+                measured.update({f"tiny4_{key}": v for key, v in four.items()})
+                fields["oversubscribed_wait"] = oversubscribed_wait(tiny, four)
             bw = effective_bandwidth(tiny, Costs(**fields), os.cpu_count() or 1)
             if bw is not None:  # the rate the real code's exchanges get, not the ping-pong's
                 fields["net_bandwidth"] = measured["exchange_bandwidth"] = bw

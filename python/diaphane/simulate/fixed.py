@@ -101,6 +101,14 @@ def constants(timings: dict, latency: float, message_model: float) -> dict:
     return {"frame": frame, "round": rnd, "message": msg}
 
 
+def oversubscribed_wait(two: dict, four: dict) -> float:
+    """Seconds per message received where 4 ranks share fewer cores: the tiny
+    exchange at 4 ranks beyond 2 (where each rank has a core), over the 6
+    messages the display rank receives at 4 (3 in the exchange, 3 in the
+    gather)."""
+    return max(FLOOR, (four["exchange"] - two["exchange"]) / 6)
+
+
 def effective_bandwidth(timings: dict, costs, cores: int) -> float | None:
     """The loopback bandwidth at which this machine's simulated platform gives
     the real code's extra time for the dense 256² exchange (``exchange_big``

@@ -28,6 +28,11 @@ node is assumed to have cores as fast as this machine's (say otherwise with
   of ``execute`` and ``gather``), timed on tiny images under ``mpiexec``;
 * ``round``: the fixed software cost of one compositing round on each rank
   (its requests, the ordered merge, the checks), timed likewise;
+* ``oversubscribed_wait``: what a received message costs its receiver beyond
+  that where more polling ranks than cores share a host (this machine's
+  platform at N > 2): the operating system hands the cores round in time
+  slices; timed as the tiny exchange at 4 ranks beyond 2, per message received
+  on the display rank's path;
 * ``net_latency`` / ``net_bandwidth``: a message between two ranks of this
   machine (MPI ping-pong), used by the platform of this machine.
 """
@@ -62,6 +67,7 @@ class Costs:
     message: float = 5.8e-6
     frame: float = 1.7e-5
     round: float = 2.5e-6
+    oversubscribed_wait: float = 1.6e-3
     bbox_pixel: float = 2.6e-9
     bbox_covered_pixel: float = 4.2e-9
     net_latency: float = 7.0e-6
