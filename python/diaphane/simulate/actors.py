@@ -184,6 +184,13 @@ class _Rank:
         spin.cancel()
         return done
 
+    def descheduled(self, ranks: int) -> None:
+        """Where more polling ranks than cores share the host, a message's
+        receiver waits for the operating system to give it a core back (time
+        slices, not the simulator's fluid sharing): ``oversubscribed_wait``."""
+        if self.sim.polling and ranks > self.sim.cores:
+            self.sg.this_actor.sleep_for(self.c.oversubscribed_wait)
+
     def wait_all(self, acts) -> None:
         while not acts.empty():
             self.wait_any(acts)
@@ -247,7 +254,7 @@ class _Rank:
         ph.sync.wait()
         t2 = self.clock()
         self.allgather(f"{tag}/rects", ranks, RECT_BYTES)
-        self.compute(sch.plan_seconds)
+        self.compute(sch.plan_seconds + self.c.frame)
         for ri, st in enumerate(sch.steps[me]):
             rtag = f"{tag}/r{ri}"
             gets = [self.box(rtag, self.me).get_async() for _ in st.recvs]
@@ -262,6 +269,7 @@ class _Rank:
                 done = self.wait_any(pending)
                 m: Message = done.get_payload()
                 self.got(m.nbytes)
+                self.descheduled(sch.n)
                 self.compute(recv_cost(m, self.c))
             self.wait_all(self.sg.ActivitySet(puts))
         self.compute(sch.final_cost[me])
@@ -274,6 +282,7 @@ class _Rank:
             while not gets.empty():
                 m = self.wait_any(gets).get_payload()
                 self.got(m.nbytes)
+                self.descheduled(sch.n)
                 self.compute(recv_cost(m, self.c))
         else:
             mine = next((m for m in sch.gather if m.src == me), None)
@@ -298,7 +307,7 @@ class _Rank:
         if self.me == 0:
             puts = [self.put(f"{tag}/task", w + 1, w, TASK_BYTES) for w in range(len(ph.strips))]
             gets = self.sg.ActivitySet([self.box(f"{tag}/result", 0).get_async() for _ in ph.strips])
-            self.compute(self.c.blend_pixel * ph.size[0] * ph.size[1])
+            self.compute(self.c.blend(ph.size[0] * ph.size[1]))
             while not gets.empty():
                 m = gets.wait_any().get_payload()
                 self.got(m.nbytes)
