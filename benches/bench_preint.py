@@ -15,7 +15,6 @@ median; PSNR is over the 8-bit RGB image on black.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
