@@ -80,6 +80,25 @@ def _transform(path: str, transforms: Any, n: int, where: str) -> tuple[np.ndarr
     return scale, shift
 
 
+def placement(path: str, m: Any) -> list[tuple[str, tuple, tuple]]:
+    """``(level path, spacing, origin)`` in x, y, z of every dataset of one
+    multiscale ``m``: the level's transformations composed with the multiscale's."""
+    axes = [a.get("name") if isinstance(a, dict) else a for a in m.get("axes") or ["z", "y", "x"]]
+    datasets = m.get("datasets")
+    if not isinstance(datasets, list) or not all(isinstance(d, dict) and "path" in d for d in datasets):
+        raise DataError(f"{path}: multiscales 'datasets' must list the levels with their 'path'")
+    if not {"z", "y", "x"} <= set(axes):
+        raise DataError(f"{path}: wrong number of dims: a volume needs the axes z, y and x, got {axes}")
+    idx = [axes.index(a) for a in "xyz"]
+    s2, t2 = _transform(path, m.get("coordinateTransformations"), len(axes), "the multiscale")
+    out = []
+    for k, d in enumerate(datasets):
+        scale, shift = _transform(path, d.get("coordinateTransformations"), len(axes), f"level {k} ({d['path']})")
+        scale, shift = scale * s2, shift * s2 + t2
+        out.append((str(d["path"]), tuple(float(v) for v in scale[idx]), tuple(float(v) for v in shift[idx])))
+    return out
+
+
 class OmeZarrSource(ReaderSource):
     """One resolution level of an OME-Zarr image.
 
@@ -143,12 +162,9 @@ class OmeZarrSource(ReaderSource):
                 raise DataError(f"{path}: channel must be an integer, got {channel!r}") from None
             if "c" not in axes or not 0 <= channel < n_channels:
                 raise DataError(f"{path}: no channel {channel}: the image has {n_channels} channel(s)")
-        scale, shift = _transform(path, datasets[k].get("coordinateTransformations"), len(axes),
-                                  f"level {k} ({datasets[k]['path']})")
-        s2, t2 = _transform(path, m.get("coordinateTransformations"), len(axes), "the multiscale")
-        scale, shift = scale * s2, shift * s2 + t2
-        idx = [axes.index(a) for a in "xyz"]
-        super().__init__(path, dims, arr.dtype, scale[idx], shift[idx], n_steps, spacing_override=spacing,
+        placed = placement(path, m)
+        _, level_spacing, level_origin = placed[k]
+        super().__init__(path, dims, arr.dtype, level_spacing, level_origin, n_steps, spacing_override=spacing,
                          origin_override=origin,
                          info={"level": k, "levels": self.levels, "level_path": datasets[k]["path"],
                                "axes": "".join(axes), "channels": n_channels,
@@ -157,9 +173,7 @@ class OmeZarrSource(ReaderSource):
         #: the image's level paths, finest first (what :class:`~diaphane.io.pyramid.Levels` walks)
         self.pyramid = tuple(str(d["path"]) for d in datasets)
         if k > 0 and spacing is None:  # a coarse level is as opaque as level 0 (DESIGN §6)
-            s0, _ = _transform(path, datasets[0].get("coordinateTransformations"), len(axes),
-                               f"level 0 ({datasets[0]['path']})")
-            self.opacity_unit = float(min((s0 * s2)[idx]))
+            self.opacity_unit = float(min(placed[0][1]))
         self._options = {"channel": channel}
         self._cache["array"] = arr
         self._level_path = datasets[k]["path"]

@@ -127,29 +127,13 @@ class LevelInfo:
 
 def multiscales(path: str, attrs: Any) -> list[LevelInfo] | None:
     """The levels of an NGFF multiscale image (0.4: ``multiscales`` in the
-    attributes; 0.5: under ``ome``), finest first; None when there is none."""
-    meta = attrs.get("multiscales") if hasattr(attrs, "get") else None
-    if meta is None and hasattr(attrs, "get") and isinstance(attrs.get("ome"), dict):
-        meta = attrs["ome"].get("multiscales")
-    if meta is None:
+    attributes; 0.5: under ``ome``), finest first; None when there is none.
+    The metadata is read as :mod:`.omezarr` reads it (one parser of NGFF)."""
+    from .omezarr import multiscales_of, placement
+    ms = multiscales_of(dict(attrs))
+    if ms is None:
         return None
-    try:
-        ms = meta[0]
-        axes = [a["name"] if isinstance(a, dict) else str(a) for a in ms.get("axes", ["z", "y", "x"])]
-        where = [axes.index(n) for n in ("x", "y", "z")]
-        out = []
-        for ds in ms["datasets"]:
-            scale = [1.0] * len(axes)
-            shift = [0.0] * len(axes)
-            for tr in ds.get("coordinateTransformations", []):
-                if tr["type"] == "scale":
-                    scale = [float(v) for v in tr["scale"]]
-                elif tr["type"] == "translation":
-                    shift = [float(v) for v in tr["translation"]]
-            out.append(LevelInfo(str(ds["path"]), tuple(scale[i] for i in where),  # type: ignore[arg-type]
-                                 tuple(shift[i] for i in where)))  # type: ignore[arg-type]
-    except (KeyError, IndexError, TypeError, ValueError) as exc:
-        raise DataError(f"{path}: malformed multiscales metadata ({type(exc).__name__}: {exc})") from None
+    out = [LevelInfo(*placed) for placed in placement(path, ms[0])]
     if not out:
         raise DataError(f"{path}: multiscales metadata lists no datasets")
     return out
