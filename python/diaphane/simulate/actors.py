@@ -301,6 +301,23 @@ class _Rank:
         rec["rank"] = me
         rec["gather_recv_bytes"] = self.counts["bytes_recv"] - comp["bytes_recv"] if me == sch.root else 0
         res.counts.append(rec)
+        self.frame_end(f"{tag}/end", ranks)
+
+    def frame_end(self, tag: str, ranks: list[int]) -> None:
+        """Polling: a rank done with its part of the frame waits for the others
+        on a busy core, as the real ranks do in the collective that ends each
+        frame (the benchmark's records, the next frame's allgather), so the
+        ranks still compositing share the cores with it.  Tiny messages to and
+        from the first rank, not counted as traffic."""
+        if not self.sim.polling or len(ranks) < 2:
+            return
+        head = ranks[0]
+        if self.me == head:
+            self.wait_all(self.sg.ActivitySet([self.box(tag, head).get_async() for _ in ranks[1:]]))
+            self.wait_all(self.sg.ActivitySet([self.box(f"{tag}/go", r).put_async(0, 1) for r in ranks[1:]]))
+        else:
+            self.wait(self.box(tag, head).put_async(0, 1))
+            self.wait(self.box(f"{tag}/go", self.me).get_async())
 
     def sort_first(self, tag: str, ph: SortFirstPhase, res: Result) -> None:
         t0 = self.clock()

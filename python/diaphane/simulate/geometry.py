@@ -200,20 +200,28 @@ class FrameGeometry:
 
     def covered(self, span: tuple[int, int], rect: Rect) -> tuple[int, int]:
         """(non-empty pixels, runs) of the composite of ``span`` inside ``rect``:
-        the span's covered fraction of its content rectangle, spread evenly."""
+        the span's covered fraction of its content rectangle, spread evenly
+        over the part of ``rect`` that the content rectangle overlaps.
+
+        One rank's fraction is its covered pixels over its rectangle; several
+        ranks' is the smaller of the projected hull of their boxes and the sum
+        of their covered pixels (the hull counts the pixels a transfer
+        function leaves empty; the sum counts twice where footprints overlap),
+        over the hull's bounding rectangle."""
         npix = max(0, rect[2] - rect[0]) * max(0, rect[3] - rect[1])
         if npix == 0:
             return 0, 0
         if span[1] - span[0] == 1:
-            r = self.rects[self.order[span[0]]]
-            area = max(1, (r[2] - r[0]) * (r[3] - r[1]))
-            frac = min(1.0, self.active[self.order[span[0]]] / area)
+            c = self.rects[self.order[span[0]]]
+            area = float(self.active[self.order[span[0]]])
         else:
-            _, area, c = self._poly(span)
-            frac = min(1.0, area / max(1.0, (c[2] - c[0]) * (c[3] - c[1])))
-        nfull = int(round(frac * npix))
-        rows = rect[3] - rect[1]
-        return nfull, min(npix, 2 * rows + 1) if nfull < npix else 1
+            _, hull, c = self._poly(span)
+            area = min(hull, float(sum(self.active[self.order[p]] for p in range(span[0], span[1]))))
+        frac = min(1.0, area / max(1, (c[2] - c[0]) * (c[3] - c[1])))
+        ix = max(0, min(rect[2], c[2]) - max(rect[0], c[0]))
+        iy = max(0, min(rect[3], c[3]) - max(rect[1], c[1]))
+        nfull = int(round(frac * ix * iy))
+        return nfull, min(npix, 2 * (rect[3] - rect[1]) + 1) if nfull < npix else 1
 
 
 class Opaque:
