@@ -99,6 +99,26 @@ def test_geometry_counts_samples_and_pixels():
 
 
 @needs_simgrid
+def test_covered_pixels_of_a_composite_stay_inside_its_content():
+    # a transfer function that leaves most of each brick empty: the measured
+    # covered pixels, not the boxes' silhouette, bound the composite's
+    g = FrameGeometry((64, 64, 64), 2, (256, 256))
+    active = [0.3 * (r[2] - r[0]) * (r[3] - r[1]) for r in g.rects]
+    g.measured(g.rects, active, g.samples)
+    whole = (0, 0, 256, 256)
+    n_all, _ = g.covered((0, 2), whole)
+    _, hull, content = g._poly((0, 2))
+    assert n_all <= min(hull, sum(active)) + 1
+    assert n_all >= 0.9 * min(hull, sum(active))
+    # one rank: its own covered pixels, whatever rectangle it is asked about
+    r = g.rects[g.order[0]]
+    assert abs(g.covered((0, 1), whole)[0] - g.active[g.order[0]]) <= 1
+    assert abs(g.covered((0, 1), r)[0] - g.active[g.order[0]]) <= 1
+    # a rectangle beside the content holds none of it
+    beside = (content[2], 0, 256, 256) if content[2] < 256 else (0, content[3], 256, 256)
+    assert g.covered((0, 2), beside)[0] == 0
+
+
 def test_simgrid_actors_send_the_counted_messages():
     from diaphane.simulate.run import traffic
     names = list(STRATEGIES)
