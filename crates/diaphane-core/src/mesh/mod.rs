@@ -135,6 +135,16 @@ impl Accum {
         })
     }
 
+    /// Whether pixel `i` still takes segments (composite: its opacity is
+    /// below the early-termination threshold, the test [`Self::apply`] makes).
+    #[inline(always)]
+    fn live(&self, i: usize) -> bool {
+        match self {
+            Accum::Color { px, threshold, .. } => ld(&px[4 * i + 3]) < *threshold,
+            _ => true,
+        }
+    }
+
     /// Add segment `s` behind what pixel `i` holds.
     #[inline(always)]
     fn apply(&self, i: usize, s: &Segment) {
@@ -249,7 +259,7 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
         }
         let cell = CellRaster::new(&view, mesh, t as usize);
         let mut n = 0u64;
-        cell.raster(&view, |i, s| {
+        cell.raster_live(&view, |i| accum.live(i), |i, s| {
             accum.apply(i, &s);
             n += 1;
         });
@@ -325,7 +335,8 @@ fn draw_cycles(
                 continue;
             }
             let cell = CellRaster::new(view, mesh, t as usize);
-            cell.raster(view, |i, s| frags.push((i as u32, t, s)));
+            // a pixel opaque before the component stays so: its fragments add nothing
+            cell.raster_live(view, |i| accum.live(i), |i, s| frags.push((i as u32, t, s)));
         }
         // per pixel in depth order: exactly the order along the ray
         frags.sort_unstable_by(|a, b| {

@@ -317,16 +317,29 @@ impl CellRaster {
 
     /// Call `emit(index in rect, segment)` for every pixel of `view.rect`
     /// whose ray crosses the cell in front of its start.
+    #[cfg(test)]
     pub fn raster(&self, view: &View, emit: impl FnMut(usize, Segment)) {
+        self.raster_live(view, |_| true, emit)
+    }
+
+    /// [`Self::raster`] for the pixels where `live(index in rect)` holds: a
+    /// pixel that is already opaque enough (early termination) costs one
+    /// test, not its coverage and crossings.
+    #[inline]
+    pub fn raster_live(&self, view: &View, live: impl Fn(usize) -> bool, emit: impl FnMut(usize, Segment)) {
         if self.ortho {
-            self.raster_in::<true>(view, emit)
+            self.raster_in::<true>(view, live, emit)
         } else {
-            self.raster_in::<false>(view, emit)
+            self.raster_in::<false>(view, live, emit)
         }
     }
 
-    fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, Segment)) {
+    #[inline(always)]
+    fn raster_in<const ORTHO: bool>(&self, view: &View, live: impl Fn(usize) -> bool, mut emit: impl FnMut(usize, Segment)) {
         self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], |rows, i, x| {
+            if !live(i) {
+                return;
+            }
             if let Some(seg) = self.segment::<ORTHO>(rows, x) {
                 emit(i, seg);
             }

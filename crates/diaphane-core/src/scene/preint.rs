@@ -3,25 +3,24 @@
 //! segment's premultiplied colour and opacity in the continuous model, with the
 //! value taken linear along the segment.
 //!
-//! Entry `(i, j)` integrates the segment from value `v_i` to `v_j` (entry `i`
-//! at `vmin + i (vmax - vmin) / (n - 1)`): with `L(v) = ln(1 - α(v))` and the
-//! segment `s = dt / u` reference lengths long, it is cut into sub-segments no
-//! longer in value than half a table entry, each of constant `L` and colour
-//! (their midpoint's), composited exactly: `a = 1 - exp(L s / M)`,
-//! `C += T a c`, `T *= 1 - a`.  A constant segment is one sub-segment, exact
-//! for any length.  Read with bilinear interpolation; values outside the domain
-//! clamp, as the 1D table does.
+//! Entry `(i, j)` is the segment from value `v_i` to `v_j` (entry `i` at
+//! `vmin + i (vmax - vmin) / (n - 1)`), `s = dt / u` reference lengths long,
+//! integrated exactly in the continuous model by the mesh renderer's
+//! integrator ([`crate::mesh::Continuous`]: the segment cut at the transfer
+//! function's points, the optical depth in closed form, the colour from the
+//! mean transmittance).  Read with bilinear interpolation; values outside the
+//! domain clamp, as the 1D table does.
 
 use rayon::prelude::*;
 
 use super::transfer::TransferFunction;
 use crate::error::{invalid, Result};
+use crate::mesh::Continuous;
 
-/// Entries per axis of the pre-integrated table (256² × 16 bytes = 1 MiB).
+/// Entries per axis of the pre-integrated table (256² × 16 bytes = 1 MiB;
+/// 1024 entries gave the same PSNR to 0.02 dB on the head CT of
+/// benches/bench_preint.py).
 pub const PREINT_SIZE: usize = 256;
-
-/// Sub-segments per table entry the value crosses.
-const SUB: usize = 2;
 
 /// Ghost planes a brick needs on each side (low, high) when pre-integrating
 /// with lattice step `step` (in reference lengths): the back sample of a
@@ -46,7 +45,9 @@ pub struct PreTable {
 }
 
 impl PreTable {
-    /// Bake `tf` for segments of `step_ratio` reference lengths (`dt / u`).
+    /// Bake `tf` for segments of `step_ratio` reference lengths (`dt / u`):
+    /// every entry is the segment integrated exactly in the continuous model
+    /// ([`Continuous::segment`], the integrator of the mesh renderer).
     pub fn build(tf: &TransferFunction, n: usize, step_ratio: f64) -> Result<PreTable> {
         tf.validate()?;
         if n < 2 {
@@ -56,43 +57,14 @@ impl PreTable {
             return invalid(format!("step must be positive, got {step_ratio}"));
         }
         let (lo, hi) = tf.domain;
-        // the transfer function on a fine grid: SUB points per table entry
-        let fine = (n - 1) * SUB + 1;
-        let samples: Vec<([f64; 3], f64)> = (0..fine)
-            .map(|q| {
-                let v = lo + (hi - lo) * (q as f64 / (fine - 1) as f64);
-                let (c, a) = tf.eval(v);
-                // ln(1 - α), finite for a fully opaque point (it then absorbs
-                // everything within a millionth of a reference length)
-                let l = (1.0 - a as f64).max(1e-300).ln().max(-700.0);
-                ([c[0] as f64, c[1] as f64, c[2] as f64], l)
-            })
-            .collect();
-        let at = |x: f64| {
-            // x in [0, fine - 1]: linear between fine points
-            let i = (x.floor() as usize).min(fine - 2);
-            let f = x - i as f64;
-            let (a, b) = (&samples[i], &samples[i + 1]);
-            let c = [0, 1, 2].map(|ch| a.0[ch] * (1.0 - f) + b.0[ch] * f);
-            (c, a.1 * (1.0 - f) + b.1 * f)
-        };
+        let cont = Continuous::new(tf, 1.0)?;
+        let value = |i: usize| lo + (hi - lo) * (i as f64 / (n - 1) as f64);
         let mut rgba = vec![[0.0f32; 4]; n * n];
         rgba.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
+            let vf = value(i);
             for (j, e) in row.iter_mut().enumerate() {
-                let (x0, x1) = ((i * SUB) as f64, (j * SUB) as f64);
-                let m = (i.abs_diff(j) * SUB).max(1);
-                let len = step_ratio / m as f64;
-                let (mut t, mut c) = (1.0f64, [0.0f64; 3]);
-                for s in 0..m {
-                    let x = x0 + (x1 - x0) * ((s as f64 + 0.5) / m as f64);
-                    let (col, l) = at(x);
-                    let a = -(l * len).exp_m1(); // 1 - exp(L len), accurate when small
-                    for ch in 0..3 {
-                        c[ch] += t * a * col[ch];
-                    }
-                    t *= 1.0 - a;
-                }
-                *e = [c[0] as f32, c[1] as f32, c[2] as f32, (1.0 - t) as f32];
+                let (c, a) = cont.segment(vf, value(j), step_ratio);
+                *e = [c[0] as f32, c[1] as f32, c[2] as f32, a as f32];
             }
         });
         Ok(PreTable { n, lo32: lo as f32, scale: ((n - 1) as f64 / (hi - lo)) as f32, last: (n - 1) as f32, rgba })
