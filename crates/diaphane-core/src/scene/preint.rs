@@ -134,7 +134,7 @@ mod tests {
         // red runs 1 -> 0 along the segment: ∫0^s (1 - x/s) k e^(-kx) dx, k = -ln(1-a)
         let k = -(1.0 - a).ln();
         let red = (1.0 - (-k * s).exp()) - (1.0 - (1.0 + k * s) * (-k * s).exp()) / (k * s);
-        assert!((e[0] as f64 - red).abs() < 2e-3, "{} {red}", e[0]);
+        assert!((e[0] as f64 - red).abs() < 1e-5, "{} {red}", e[0]);
         // front and back swapped: red now rises, so less of it survives the absorption in front
         assert!(t.lookup(1.0, 0.0)[0] < e[0]);
     }
