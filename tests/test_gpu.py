@@ -332,3 +332,29 @@ def test_slices_perspective_near_ray_casting_and_seam_free_in_bricks():
     assert np.abs(bricked.rgba - sl.rgba).max() <= 1e-5
     imgs = run_threads(2, lambda c: render_sort_last(c, vol, cam, tf, 80, 64, renderer="gpu-slices"))
     assert np.abs(imgs[0].rgba - sl.rgba).max() <= 1e-5
+
+
+def test_jitter_offsets_are_the_cpus():
+    """jitter=True shifts each ray's lattice by the same per-pixel hash on the GPU
+    as on the CPU (DESIGN §6): the jittered images agree within the GPU
+    tolerance, in a sub-rectangle and with bricks too, while jitter visibly
+    changes the image; gpu-slices refuses it with a reason."""
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    for cam in (diaphane.Camera.fit(vol, 30, 20), diaphane.Camera.fit(vol, 200, -30, projection="orthographic")):
+        for kw in (dict(early_termination=None), dict(early_termination=None, shading=True),
+                   dict(rect=(7, 5, 50, 40), early_termination=None)):
+            a = diaphane.render(vol, cam, tf, W, H, step=1.5, jitter=True, **kw)
+            b = diaphane.render(vol, cam, tf, W, H, step=1.5, jitter=True, renderer="gpu", **kw)
+            compare(a.rgba, b.rgba, "r32float", f"jitter {kw}")
+            plain = diaphane.render(vol, cam, tf, W, H, step=1.5, renderer="gpu", **kw)
+            assert np.abs(plain.rgba - b.rgba).max() > 20 * tolerance("r32float")[0], "jitter changed nothing"
+    vol = volume(np.float32, dims=(96, 90, 84))
+    tf = tf_for(vol)
+    bricked = diaphane.render(vol, cam, tf, W, H, step=1.5, jitter=True, renderer="gpu", early_termination=None,
+                              gpu_budget=vol.array.nbytes // 4)
+    assert bricked.stats["gpu"]["bricks"] > 1
+    whole = diaphane.render(vol, cam, tf, W, H, step=1.5, jitter=True, early_termination=None)
+    compare(whole.rgba, bricked.rgba, "r32float", "jitter, bricks")
+    with pytest.raises(diaphane.SceneError, match="gpu-slices"):
+        diaphane.render(vol, cam, tf, W, H, jitter=True, renderer="gpu-slices")

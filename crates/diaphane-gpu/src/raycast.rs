@@ -36,6 +36,8 @@ pub(crate) struct Variant {
     manual: bool,
     /// gradients from filtered samples (see common.wgsl)
     filtered_gradient: bool,
+    /// each ray's lattice shifted by the pixel's jitter offset (DESIGN §6)
+    jitter: bool,
 }
 
 /// The ray caster's bind group layout and compiled pipelines.
@@ -65,6 +67,7 @@ fn pipeline(gpu: &Gpu, v: Variant) -> Arc<wgpu::ComputePipeline> {
             ("SKIP", flag(v.skip)),
             ("MANUAL", flag(v.manual)),
             ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
+            ("JITTER", flag(v.jitter)),
             ("BATCH", BATCH as f64),
             ("WG_X", WG as f64),
             ("WG_Y", WG as f64),
@@ -140,6 +143,7 @@ impl GpuVolume {
             skip: params.skipping,
             manual: self.manual,
             filtered_gradient: self.filtered_gradient(),
+            jitter: params.jitter,
         };
         let pipeline = pipeline(gpu, variant);
         let mut lp = self.start_passes();

@@ -23,6 +23,7 @@
 override METHOD: u32 = 0u;   // 0 composite, 1 maximum, 2 minimum, 3 average
 override SHADE: bool = false; // Blinn-Phong headlight (composite only)
 override SKIP: bool = true;   // empty-space skipping
+override JITTER: bool = false; // jittered ray starts (DESIGN §6)
 override BATCH: u32 = 4u;     // samples between two macrocell look-ups
 override WG_X: u32 = 8u;      // workgroup shape, chosen per view
 override WG_Y: u32 = 8u;
@@ -68,6 +69,23 @@ fn cell_exit(local: vec3<f32>, l: u32, u0: vec3<f32>, inv_du: vec3<f32>, du: vec
     return min(t.x, min(t.y, t.z));
 }
 
+// The lowbias32 hash and the jitter offset of full-image pixel (px, py), in
+// steps: the CPU's scene::jitter::offset, lowbias32(py * 65536 + px) / 2^32,
+// here to 24 bits (f32), so always below 1.
+fn lowbias32(x0: u32) -> u32 {
+    var x = x0;
+    x = x ^ (x >> 16u);
+    x = x * 0x7feb352du;
+    x = x ^ (x >> 15u);
+    x = x * 0x846ca68bu;
+    x = x ^ (x >> 16u);
+    return x;
+}
+
+fn jitter_offset(px: u32, py: u32) -> f32 {
+    return f32(lowbias32(py * 65536u + px) >> 8u) * (1.0 / 16777216.0);
+}
+
 // One ray: the accumulated state after this brick, and the samples it took.
 struct Ray {
     s: vec4<f32>,
@@ -82,7 +100,12 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
     }
     let ray = pixel_ray(px, py);
     let dir = ray.dir;
-    let u0 = (ray.start - P.origin) * P.inv_spacing;
+    var start = ray.start;
+    if (JITTER) {
+        // the lattice starts offset(px, py) steps along the ray, as on the CPU
+        start = start + dir * (jitter_offset(px, py) * P.dt);
+    }
+    let u0 = (start - P.origin) * P.inv_spacing;
     let du = dir * P.inv_spacing;
     let inv_du = vec3<f32>(1.0) / select(vec3<f32>(1.0), du, du != vec3<f32>(0.0));
     let dt = P.dt;

@@ -78,9 +78,10 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
         if len(rect) != 4:
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
     backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
-    for option in ("jitter", "preintegrated"):
-        if getattr(scene, option) and backend.name != "cpu":
-            raise SceneError(f"{option}=True is not supported by the {backend.name} renderer yet; use renderer='cpu'")
+    for option, able in (("jitter", ("cpu", "gpu")), ("preintegrated", ("cpu",))):
+        if getattr(scene, option) and backend.name not in able:
+            raise SceneError(f"{option}=True is not supported by the {backend.name} renderer yet; use "
+                             f"renderer={' or '.join(repr(b) for b in able)}")
     return backend.render(target, scene, rect=rect, threads=threads, progress=progress, **options)
 
 
