@@ -198,6 +198,23 @@ def test_the_preset_menu_changes_the_image(phantom):
     assert page.evaluate("document.getElementById('colormap').value") == "viridis"
 
 
+def test_the_jitter_and_preintegration_boxes_reach_the_server(phantom):
+    s = phantom
+    s.wait_frame(lambda f: f["w"] > 512, since=0)
+    s.click("#jitter")
+    assert s.server.state.scene.jitter
+    s.click("#preintegrated")
+    assert s.server.state.scene.preintegrated
+    # a projection turns pre-integration off, and the panel shows it
+    n = s.count()
+    s.page.select_option("#method", "mip")
+    s.wait_frame(lambda f: True, since=n)
+    s.page.wait_for_timeout(300)
+    assert s.server.state.scene.method == "mip" and not s.server.state.scene.preintegrated
+    assert s.page.evaluate("document.getElementById('preintegrated').checked") is False
+    assert s.page.evaluate("document.getElementById('jitter').checked") is True
+
+
 def test_orientation_labels_for_a_nifti_volume(tmp_path):
     nib = pytest.importorskip("nibabel", reason="pip install nibabel to write a NIfTI file")
     arr = diaphane.datasets.ct_phantom(32).array.transpose(2, 1, 0)  # nibabel's (x, y, z)

@@ -80,6 +80,29 @@ def test_clip_preset_and_tf_messages_change_the_scene():
         protocol.parse(json.dumps({"type": "tf", "opacities": [[0, 0]], "domain": [0, 1]}))
 
 
+def test_jitter_and_preintegration_switch_from_the_panel():
+    vol = diaphane.datasets.marschner_lobb(24)
+    st = initial_state(vol, (48, 40))
+    new, moving = st.apply(protocol.parse(json.dumps({"type": "settings", "jitter": True, "preintegrated": True})), 1)
+    assert new.scene.jitter and new.scene.preintegrated and not moving
+    echo = new.to_dict()
+    assert echo["jitter"] is True and echo["preintegrated"] is True
+    # the frames the viewer renders are those of render() with the same options
+    with open_driver(SelfComm(), vol) as driver:
+        got = driver.frame(new.scene)
+    want = diaphane.render(vol, new.scene.camera, new.scene.transfer_function, 48, 40, step=new.scene.step,
+                           shading=new.scene.shading, jitter=True, preintegrated=True)
+    assert np.abs(got.rgba - want.rgba).max() <= 1e-6
+    # a projection turns pre-integration off (the echo tells the panel); asking for both is refused
+    mip, _ = new.apply(protocol.parse(json.dumps({"type": "settings", "method": "mip"})), 1)
+    assert mip.scene.method == "mip" and not mip.scene.preintegrated and mip.scene.jitter
+    assert mip.to_dict()["preintegrated"] is False
+    with pytest.raises(SceneError, match="needs method='composite'"):
+        mip.apply(protocol.parse(json.dumps({"type": "settings", "preintegrated": True})), 1)
+    with pytest.raises(protocol.ProtocolError, match="jitter"):
+        protocol.parse(json.dumps({"type": "settings", "jitter": "yes"}))
+
+
 def test_a_scene_file_loads_at_the_view_size_and_bad_ones_are_named(tmp_path):
     vol = diaphane.datasets.marschner_lobb(16)
     st = initial_state(vol, (96, 64))

@@ -79,6 +79,9 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
     backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
     for option, able in (("jitter", ("cpu", "gpu")), ("preintegrated", ("cpu",))):
+        if getattr(scene, option) and backend.name == "projection":
+            raise SceneError(f"{option}=True does not apply to cell projection: it integrates each cell's segment "
+                             f"exactly, with no sampling lattice")
         if getattr(scene, option) and backend.name not in able:
             raise SceneError(f"{option}=True is not supported by the {backend.name} renderer yet; use "
                              f"renderer={' or '.join(repr(b) for b in able)}")

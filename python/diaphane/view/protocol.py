@@ -135,6 +135,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "tf": {"seq": (SEQ, False), "colormap": (_string(40), False), "opacities": (_points(2), True),
            "domain": (_vector(2, -1e30, 1e30), True), "colors": (_points(4), False), "name": (_string(40), False)},
     "settings": {"seq": (SEQ, False), "method": (_string(20), False), "shading": (_boolean, False),
+                 "jitter": (_boolean, False), "preintegrated": (_boolean, False),
                  "step": (_number(0.05, 4.0), False), "jpeg_quality": (_number(10, 100, True), False),
                  "interaction_scale": (_number(0.1, 1.0), False), "codec": (_choice("auto", *CODECS), False),
                  "size": (_vector(2, 16, 8192), False), "background": (_vector(3, 0, 1), False),

@@ -75,14 +75,19 @@ class Server:
         if msg["type"] in ("export", "snapshot"):  # what a viewer asks for itself (see control)
             raise SceneError(f"{msg['type']}: saving files is not available through a relay yet")
         with self.lock:
-            new, interacting = self.state.apply(msg, self.n_steps, self.driver.domain)
-            if new is self.state:
+            old = self.state
+            new, interacting = old.apply(msg, self.n_steps, self.driver.domain)
+            if new is old:
                 return
             self.state = new
             self.version += 1
             if interacting:
                 self.last_change = time.monotonic()
-        if msg["type"] in ECHOED:
+        # settings are not echoed (a slider being dragged), unless the server changed
+        # one the message did not name (a projection turns pre-integration off)
+        implied = msg["type"] == "settings" and "preintegrated" not in msg and \
+            new.scene.preintegrated != old.scene.preintegrated
+        if msg["type"] in ECHOED or implied:
             self.announce_state()
 
     def set_scene(self, **changes) -> None:

@@ -83,7 +83,7 @@ class ViewState:
         s, tf = self.scene, self.scene.transfer_function
         return {"camera": s.camera.to_dict(), "colormap": self.colormap,
                 "opacities": [list(p) for p in tf.opacities], "domain": list(tf.domain), "method": s.method,
-                "shading": bool(s.shading), "step": s.step, "jpeg_quality": self.jpeg_quality,
+                "shading": bool(s.shading), "jitter": s.jitter, "preintegrated": s.preintegrated, "step": s.step, "jpeg_quality": self.jpeg_quality,
                 "interaction_scale": self.interaction_scale, "codec": self.codec, "size": list(s.size),
                 "background": list(s.background) if not isinstance(s.background, str) else s.background,
                 "time": s.time_step, "playing": self.playing, "fps": self.fps, "loop": self.loop,
@@ -121,8 +121,12 @@ class ViewState:
                     scene_kw[key] = fields.pop(key)
             if "method" in scene_kw:
                 method_info(scene_kw["method"])
-            if "shading" in fields:
-                scene_kw["shading"] = bool(fields.pop("shading"))
+            for key in ("shading", "jitter", "preintegrated"):
+                if key in fields:
+                    scene_kw[key] = bool(fields.pop(key))
+            if scene_kw.get("method", "composite") != "composite" and "preintegrated" not in scene_kw:
+                # pre-integration composites segments: a projection turns it off (the echo says so)
+                scene_kw["preintegrated"] = False
             if "size" in fields:
                 w, h = fit_size(*fields.pop("size"), self.max_size)
                 scene_kw.update(width=w, height=h)

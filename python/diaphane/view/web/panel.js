@@ -58,6 +58,8 @@ export class Panel {
     this.editor.set(st.opacities.map(([v, a]) => [(v - lo) / (hi - lo), a]), info.histogram || [], colors);
     $("method").value = st.method;
     $("shading").checked = st.shading;
+    $("jitter").checked = !!st.jitter;
+    $("preintegrated").checked = !!st.preintegrated;
     for (const [id, v] of [["step", st.step], ["jpeg", st.jpeg_quality], ["scale", st.interaction_scale]]) {
       $(id).value = v; $(`${id}-v`).textContent = String(v);
     }
@@ -147,7 +149,9 @@ export class Panel {
     });
     for (const id of ["dom-lo", "dom-hi"]) $(id).addEventListener("change", () => this.sendTF());
     $("method").addEventListener("change", () => app.send({ type: "settings", method: $("method").value }));
-    $("shading").addEventListener("change", () => app.send({ type: "settings", shading: $("shading").checked }));
+    for (const key of ["shading", "jitter", "preintegrated"]) {
+      $(key).addEventListener("change", () => app.send({ type: "settings", [key]: $(key).checked }));
+    }
     for (const [id, key, num] of [["step", "step", parseFloat], ["jpeg", "jpeg_quality", (x) => parseInt(x, 10)],
                                   ["scale", "interaction_scale", parseFloat]]) {
       $(id).addEventListener("input", () => { $(`${id}-v`).textContent = $(id).value; app.send({ type: "settings", [key]: num($(id).value) }); });
