@@ -81,7 +81,12 @@ def interrupted_run(code: str, wait: float = 1.0, timeout: float = 120) -> str:
     import subprocess
     import sys
     import time
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    # a shell that starts a job in the background (no job control) leaves SIGINT
+    # ignored, and a Python started with SIGINT ignored never raises
+    # KeyboardInterrupt: the child gets the default disposition back, as a
+    # terminal's Ctrl-C would find it
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert p.stdout.readline().strip() == "ready"
     time.sleep(wait)
     p.send_signal(signal.SIGINT)
