@@ -83,7 +83,8 @@ class ViewState:
         s, tf = self.scene, self.scene.transfer_function
         return {"camera": s.camera.to_dict(), "colormap": self.colormap,
                 "opacities": [list(p) for p in tf.opacities], "domain": list(tf.domain), "method": s.method,
-                "shading": bool(s.shading), "jitter": s.jitter, "preintegrated": s.preintegrated, "step": s.step, "jpeg_quality": self.jpeg_quality,
+                "shading": bool(s.shading), "jitter": s.jitter, "preintegrated": s.preintegrated,
+                "step": s.step, "jpeg_quality": self.jpeg_quality,
                 "interaction_scale": self.interaction_scale, "codec": self.codec, "size": list(s.size),
                 "background": list(s.background) if not isinstance(s.background, str) else s.background,
                 "time": s.time_step, "playing": self.playing, "fps": self.fps, "loop": self.loop,
