@@ -127,15 +127,6 @@ fn render_with<'py>(py: Python<'py>, req: &Request<'_, 'py>, technique: Techniqu
     if !req.params.clip_planes.is_empty() {
         return Err(SceneError::new_err("clip planes are not available on the GPU backends yet; render them with renderer='cpu'"));
     }
-    if req.params.preintegrated {
-        return Err(SceneError::new_err("preintegrated=True is not available on the GPU backends yet; use renderer='cpu'"));
-    }
-    if req.params.jitter && matches!(technique, Technique::Slices) {
-        return Err(SceneError::new_err(
-            "jitter=True is not available with renderer='gpu-slices' (its planes come from one global set); \
-             use renderer='gpu' or 'cpu'",
-        ));
-    }
     let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)? };
     let control = Control::default();
     let start = Instant::now();

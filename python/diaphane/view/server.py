@@ -85,8 +85,10 @@ class Server:
                 self.last_change = time.monotonic()
         # settings are not echoed (a slider being dragged), unless the server changed
         # one the message did not name (a projection turns pre-integration off)
-        implied = msg["type"] == "settings" and "preintegrated" not in msg and \
-            new.scene.preintegrated != old.scene.preintegrated
+        implied = False
+        if msg["type"] == "settings":
+            before, after = old.to_dict(), new.to_dict()
+            implied = any(before.get(k) != v for k, v in after.items() if k not in msg)
         if msg["type"] in ECHOED or implied:
             self.announce_state()
 
