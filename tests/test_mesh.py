@@ -141,6 +141,37 @@ def test_threads_and_strips_change_no_bit():
         assert np.array_equal(tile.rgba, full.rgba[7:33, 10:41])
 
 
+def test_instruction_sets_change_no_bit(tmp_path):
+    """The cell projector's AVX2 build (its coverage loop and its integration
+    lanes) gives the portable build's image bit for bit, every method."""
+    code = (
+        "import sys, numpy as np\n"
+        "sys.path.insert(0, %r)\n"
+        "import diaphane, test_mesh as tm\n"
+        "mesh = tm.holed_block(8)\n"
+        "out = {}\n"
+        "for view in ('perspective', 'perspective-inside', 'orthographic'):\n"
+        "    cam = tm.CAMERAS[view](mesh)\n"
+        "    for method in ('composite', 'mip', 'average'):\n"
+        "        for et in (0.99, None):\n"
+        "            img = diaphane.render(mesh, cam, tm.tf(), 48, 40, method=method, early_termination=et)\n"
+        "            out[f'{view}-{method}-{et}'] = img.rgba\n"
+        "np.savez(sys.argv[1], **out)\n"
+        "print(diaphane._native.isa())\n" % os.path.dirname(__file__))
+    outs = {}
+    for isa in ("auto", "baseline"):
+        path = tmp_path / f"{isa}.npz"
+        r = subprocess.run([sys.executable, "-c", code, str(path)], env=dict(os.environ, DIAPHANE_ISA=isa),
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        outs[isa] = (r.stdout.strip(), dict(np.load(path)))
+    assert outs["baseline"][0] == "baseline"
+    base = outs["baseline"][1]
+    assert len(base) == 18 and base["perspective-composite-None"][..., 3].max() > 0.2
+    for key, img in outs["auto"][1].items():
+        assert np.array_equal(img, base[key]), f"{key}: {outs['auto'][0]} and baseline differ"
+
+
 def sticks():
     """Three tilted planks, each over the next where they cross: seen from
     above they are in front of one another in a cycle."""

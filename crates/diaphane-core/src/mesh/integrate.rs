@@ -18,6 +18,16 @@
 //!
 //! Nothing depends on a sampling step: the result is that of the model up to
 //! that quadrature, whatever the segment's length.
+//!
+//! Nearly every segment of a mesh lies on one piece and is *thin* (its
+//! optical depth and its change of β small): then the mean transmittance is
+//! Euler–Maclaurin's end-point sum ([`thin_mean`]), and that case runs in
+//! lanes ([`Continuous::thin_lanes`]): several segments at once, with `ln`
+//! and `exp` written in plain arithmetic ([`ln_pos`], [`exp_neg`], within a
+//! few units in the last place of the library's), so the segments are
+//! independent chains that the processor overlaps and the compiler
+//! vectorises.  A segment's result depends on its own inputs only, never on
+//! the segments it shares lanes with.
 
 use crate::error::{invalid, Result};
 use crate::scene::transfer::TransferFunction;
@@ -155,6 +165,96 @@ impl Continuous {
     /// Premultiplied colour and opacity of a segment of length `len` whose
     /// value runs linearly from `v0` to `v1`.
     pub fn segment(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
+        self.segment_inline(v0, v1, len)
+    }
+
+    /// [`Self::segment`], inlined into its caller (the cell projector's
+    /// per-pixel loop, compiled per instruction set).
+    #[inline(always)]
+    pub(crate) fn segment_inline(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
+        let (c, a, ok) = self.thin_lanes::<1>([v0], [v1], [len]);
+        if ok[0] {
+            return (c[0], a[0]);
+        }
+        self.general(v0, v1, len)
+    }
+
+    /// Segments `v0[k] → v1[k]` of length `len[k]` for `N` lanes at once:
+    /// those that lie on one piece of the transfer function and are thin
+    /// (the conditions of [`thin_mean`]; nearly every segment of a mesh whose
+    /// cells are about `unit_distance` long) are computed here, lane by lane
+    /// with the same operations ([`ln_pos`], [`exp_neg`] instead of the
+    /// library's, so the lanes are independent chains the processor
+    /// overlaps and the compiler may vectorise); `ok[k]` is false for the
+    /// others, which [`Self::segment`] computes by the general path.  A
+    /// lane's result depends on its own inputs only, so
+    /// `thin_lanes::<N>` and `thin_lanes::<1>` agree bit for bit.
+    #[inline(always)]
+    pub(crate) fn thin_lanes<const N: usize>(&self, v0: [f64; N], v1: [f64; N], len: [f64; N]) -> ([[f64; 3]; N], [f64; N], [bool; N]) {
+        let mut ok = [false; N];
+        let (mut ba, mut bb) = ([0.5f64; N], [0.5f64; N]);
+        let (mut ca, mut cb) = ([[0.0f64; 3]; N], [[0.0f64; 3]; N]);
+        let mut lu = [0.0f64; N];
+        for k in 0..N {
+            let (a, b) = (v0[k], v1[k]);
+            let p = self.piece_of(a);
+            let (k0, k1) = (self.knots[p], self.knots[p + 1]);
+            // one piece, and inside the domain (beyond it the piece's end
+            // values hold, which on_piece's clamp gives as well)
+            if len[k] > 0.0 && len[k] < f64::INFINITY && a >= k0 && b >= k0 && a <= k1 && b <= k1 {
+                let (x, cx) = self.on_piece(p, a);
+                let (y, cy) = self.on_piece(p, b);
+                if x > 0.0 && y > 0.0 {
+                    ok[k] = true;
+                    (ba[k], bb[k], ca[k], cb[k]) = (x, y, cx, cy);
+                    lu[k] = len[k] * self.inv_u;
+                }
+            }
+        }
+        let (mut ln_a, mut ln_b) = ([0.0f64; N], [0.0f64; N]);
+        for k in 0..N {
+            ln_a[k] = ln_pos(ba[k]);
+            ln_b[k] = ln_pos(bb[k]);
+        }
+        let mut t_end = [0.0f64; N];
+        let mut mean_t = [0.0f64; N];
+        for k in 0..N {
+            let (a, b, la, lb) = (ba[k], bb[k], ln_a[k], ln_b[k]);
+            // mean of ln β (mean_ln_of without its branches: both forms, one kept)
+            let (lo, hi) = (a.min(b), a.max(b));
+            let (l_lo, l_hi) = if a < b { (la, lb) } else { (lb, la) };
+            let r = (hi - lo) / (hi + lo);
+            let r2 = r * r;
+            let series = 0.5 * (la + lb) + r2 * (1.0 / 3.0 + r2 * (1.0 / 5.0 + r2 * (1.0 / 7.0 + r2 / 9.0)));
+            let d = hi - lo;
+            let formula = (hi * l_hi - lo * l_lo) / (if d > 0.0 { d } else { 1.0 }) - 1.0;
+            let mean_ln = if r < 1e-2 { series } else { formula };
+            let tau = -lu[k] * mean_ln;
+            let t = exp_neg(tau);
+            t_end[k] = t;
+            // thin_mean, the same conditions and sums
+            let db = b - a;
+            let (k0, k1) = (-lu[k] * la, -lu[k] * lb);
+            let bmin = lo;
+            ok[k] &= k0.max(k1) <= THIN_K && lu[k] * db.abs() <= THIN_KP * bmin && db.abs() <= THIN_RATIO * bmin;
+            let inv = db / (a * b);
+            let (a1, a3, a5) = em_terms(lu[k], k0, b * inv);
+            let (c1, c3, c5) = em_terms(lu[k], k1, a * inv);
+            mean_t[k] = 0.5 * (1.0 + t) - (c1 * t - a1) * EM1 + (c3 * t - a3) * EM3 - (c5 * t - a5) * EM5;
+        }
+        let mut rgb = [[0.0f64; 3]; N];
+        let mut alpha = [0.0f64; N];
+        for k in 0..N {
+            for c in 0..3 {
+                rgb[k][c] = ca[k][c] - cb[k][c] * t_end[k] + (cb[k][c] - ca[k][c]) * mean_t[k];
+            }
+            alpha[k] = 1.0 - t_end[k];
+        }
+        (rgb, alpha, ok)
+    }
+
+    /// [`Self::segment`] for the segments [`Self::thin_lanes`] leaves.
+    fn general(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
         if !(len > 0.0) {
             return ([0.0; 3], 0.0);
         }
@@ -266,6 +366,7 @@ fn mean_ln(a: f64, b: f64) -> f64 {
 /// One piece of optical length `lu = ℓ / u` on which β and the colour are
 /// linear: its emitted colour (for unit incoming transmittance) and its
 /// transmittance.
+#[inline]
 fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f64) {
     let ln_a = ba.ln();
     let ln_b = if bb == ba { ln_a } else { bb.ln() };
@@ -310,22 +411,74 @@ fn thin_mean(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64, t_end: f64) -> Opt
     if !(k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * bmin && b.abs() <= THIN_RATIO * bmin) {
         return None;
     }
-    // P1, P3, P5 at one end
-    let p = |k: f64, beta: f64| -> (f64, f64, f64) {
-        let r = b / beta;
-        let (k1, k2, k3, k4) = (-lu * r, lu * r * r, -2.0 * lu * r * r * r, 6.0 * lu * r * r * r * r);
-        let kk = k * k;
-        let p3 = -k2 + 3.0 * k * k1 - kk * k;
-        let p5 = -k4 + 10.0 * k1 * k2 + 5.0 * k * k3 - 15.0 * k * k1 * k1 - 10.0 * kk * k2 + 10.0 * kk * k * k1
-            - kk * kk * k;
-        (-k, p3, p5)
-    };
-    let (a1, a3, a5) = p(k0, ba);
-    let (c1, c3, c5) = p(k1, bb);
-    Some(
-        0.5 * (1.0 + t_end) - (c1 * t_end - a1) / 12.0 + (c3 * t_end - a3) / 720.0
-            - (c5 * t_end - a5) / 30240.0,
-    )
+    // P1, P3, P5 at each end, from r = β' / β there (one division for both ends)
+    let inv = b / (ba * bb);
+    let (a1, a3, a5) = em_terms(lu, k0, bb * inv);
+    let (c1, c3, c5) = em_terms(lu, k1, ba * inv);
+    Some(0.5 * (1.0 + t_end) - (c1 * t_end - a1) * EM1 + (c3 * t_end - a3) * EM3 - (c5 * t_end - a5) * EM5)
+}
+
+/// Euler–Maclaurin's weights.
+const EM1: f64 = 1.0 / 12.0;
+const EM3: f64 = 1.0 / 720.0;
+const EM5: f64 = 1.0 / 30240.0;
+
+/// `P1, P3, P5` of [`thin_mean`] at one end, where `k = -lu ln β` and `r = β' / β`.
+#[inline(always)]
+fn em_terms(lu: f64, k: f64, r: f64) -> (f64, f64, f64) {
+    let (k1, k2, k3, k4) = (-lu * r, lu * r * r, -2.0 * lu * r * r * r, 6.0 * lu * r * r * r * r);
+    let kk = k * k;
+    let p3 = -k2 + 3.0 * k * k1 - kk * k;
+    let p5 = -k4 + 10.0 * k1 * k2 + 5.0 * k * k3 - 15.0 * k * k1 * k1 - 10.0 * kk * k2 + 10.0 * kk * k * k1 - kk * kk * k;
+    (-k, p3, p5)
+}
+
+/// `ln x` for a positive normal `x`, from arithmetic alone (no library
+/// call, no branch: the same operations in every lane and on every
+/// instruction set): `x = m 2^e` with `m` in `[√½, √2)`, and
+/// `ln m = 2 atanh(s)`, `s = (m - 1) / (m + 1)`, `|s| <= 0.1716`, by its
+/// series to `s^23` (the next term is below 2e-17 of the result).
+#[inline(always)]
+pub(crate) fn ln_pos(x: f64) -> f64 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 52) & 0x7ff) as i64 - 1023;
+    let mut m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+    let big = m > std::f64::consts::SQRT_2;
+    m = if big { m * 0.5 } else { m };
+    e += big as i64;
+    let s = (m - 1.0) / (m + 1.0);
+    let z = s * s;
+    const C: [f64; 12] = [1.0 / 23.0, 1.0 / 21.0, 1.0 / 19.0, 1.0 / 17.0, 1.0 / 15.0, 1.0 / 13.0, 1.0 / 11.0, 1.0 / 9.0, 1.0 / 7.0,
+                          1.0 / 5.0, 1.0 / 3.0, 1.0];
+    let mut p = C[0];
+    for c in &C[1..] {
+        p = p * z + c;
+    }
+    2.0 * s * p + e as f64 * std::f64::consts::LN_2
+}
+
+/// `exp(-t)` for `t >= 0` (0 below `exp(-700)`), from arithmetic alone like
+/// [`ln_pos`]: `-t = k ln 2 + r`, `|r| <= ln 2 / 2`, `exp(r)` by its Taylor
+/// series to `r^14` (remainder below 3e-18), times `2^k`.
+#[inline(always)]
+pub(crate) fn exp_neg(t: f64) -> f64 {
+    const ROUND: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52: adding it rounds to an integer
+    let x = if t < 700.0 { -t } else { -700.0 };
+    let kf = (x * std::f64::consts::LOG2_E + ROUND) - ROUND;
+    // ln 2 in two parts (Cody and Waite): k · LN2_HI is exact for |k| < 2^11
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+    let r = (x - kf * LN2_HI) - kf * LN2_LO;
+    // 1 / n! for n = 14 down to 0
+    const C: [f64; 15] = [1.0 / 87_178_291_200.0, 1.0 / 6_227_020_800.0, 1.0 / 479_001_600.0, 1.0 / 39_916_800.0,
+                          1.0 / 3_628_800.0, 1.0 / 362_880.0, 1.0 / 40_320.0, 1.0 / 5_040.0, 1.0 / 720.0, 1.0 / 120.0,
+                          1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0];
+    let mut p = C[0];
+    for c in &C[1..] {
+        p = p * r + c;
+    }
+    let scale = f64::from_bits(((kf as i64 + 1023) as u64) << 52);
+    if t < 700.0 { p * scale } else { 0.0 }
 }
 
 /// `∫₀¹ exp(-depth(f)) df` by three-point Gauss–Legendre on sub-pieces over
@@ -480,6 +633,55 @@ mod tests {
         }
         let (rgb0, a0) = c.segment(0.1, 0.4, 5.0);
         assert_eq!((rgb0, a0), ([0.0; 3], 0.0));
+    }
+
+    #[test]
+    fn own_ln_and_exp_meet_the_library() {
+        let mut x = 0.3f64;
+        for i in 0..200_000 {
+            x = (x * 3.7 + 0.123).fract().max(1e-300);
+            let v = if i % 3 == 0 { x * 1e-3 } else if i % 3 == 1 { x } else { 1.0 - x * 1e-6 };
+            let (a, b) = (ln_pos(v), v.ln());
+            assert!((a - b).abs() <= 1e-15 * b.abs().max(1e-3), "ln {v}: {a} vs {b}");
+            let t = x * 40.0;
+            let (a, b) = (exp_neg(t), (-t).exp());
+            assert!((a - b).abs() <= 4e-16 * b, "exp -{t}: {a} vs {b}");
+        }
+        for v in [1.0, 0.5, 2.0, std::f64::consts::SQRT_2, 0.7071067811865476, f64::MIN_POSITIVE] {
+            assert!((ln_pos(v) - v.ln()).abs() <= 1e-15 * v.ln().abs().max(1.0), "{v}");
+        }
+        assert_eq!(ln_pos(1.0), 0.0);
+        assert_eq!(exp_neg(0.0), 1.0);
+        assert_eq!(exp_neg(800.0), 0.0);
+        assert_eq!(exp_neg(f64::INFINITY), 0.0);
+    }
+
+    #[test]
+    fn lanes_agree_with_one_lane_bit_for_bit() {
+        let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
+        let c = Continuous::new(&t, 0.2).unwrap();
+        let mut x = 0.77f64;
+        let mut rnd = move || {
+            x = (x * 7.13 + 0.37).fract();
+            x
+        };
+        let mut fast = 0;
+        for _ in 0..5000 {
+            let v0 = [rnd(), rnd(), rnd() * 1.2 - 0.1, rnd()];
+            let v1 = v0.map(|v| v + (rnd() - 0.5) * 0.02);
+            let len = [0.01 * rnd(), 0.05 * rnd(), 0.2 * rnd(), 0.0];
+            let (rgb, a, ok) = c.thin_lanes::<4>(v0, v1, len);
+            for k in 0..4 {
+                let (rgb1, a1, ok1) = c.thin_lanes::<1>([v0[k]], [v1[k]], [len[k]]);
+                assert_eq!(ok[k], ok1[0]);
+                if ok[k] {
+                    fast += 1;
+                    assert_eq!((rgb[k], a[k]), (rgb1[0], a1[0]));
+                    assert_eq!((rgb[k], a[k]), c.segment(v0[k], v1[k], len[k]));
+                }
+            }
+        }
+        assert!(fast > 10_000, "{fast}");
     }
 
     #[test]

@@ -48,6 +48,7 @@ use crate::scene::camera::Camera;
 use crate::error::{invalid, Error, Result};
 use crate::image::{PartialData, PartialImage, Rect};
 use crate::backend::Control;
+use crate::cpu::Isa;
 use crate::scene::methods::Method;
 use crate::scene::transfer::TransferFunction;
 use graph::Graph;
@@ -154,15 +155,8 @@ impl Accum {
                 if a >= *threshold || !(s.length > 0.0) {
                     return;
                 }
-                let (rgb, alpha) = cont.segment(s.v0, s.v1, s.length);
-                if !(alpha > 0.0) {
-                    return;
-                }
-                let w = 1.0 - a;
-                for k in 0..3 {
-                    st(&px[4 * i + k], ld(&px[4 * i + k]) + w * rgb[k] as f32);
-                }
-                st(&px[4 * i + 3], a + w * alpha as f32);
+                let (rgb, alpha) = cont.segment_inline(s.v0, s.v1, s.length);
+                composite(px, i, a, rgb, alpha);
             }
             Accum::Extreme { value, count, max } => {
                 let v = if *max { s.v0.max(s.v1) } else { s.v0.min(s.v1) } as f32;
@@ -253,17 +247,12 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     };
     control.tiles_total.store(g.kept, Ordering::Relaxed);
     control.tiles_done.store(0, Ordering::Relaxed);
+    let isa = crate::cpu::isa();
     let draw_cell = |t: u32| -> u64 {
         if mesh.has_nan(t as usize) {
             return 0;
         }
-        let cell = CellRaster::new(&view, mesh, t as usize);
-        let mut n = 0u64;
-        cell.raster_live(&view, |i| accum.live(i), |i, s| {
-            accum.apply(i, &s);
-            n += 1;
-        });
-        n
+        draw(isa, &view, mesh, t as usize, &accum)
     };
     let round = Round { sources: &g.sources, indegree: &g.indegree, total: g.kept, start, first_round: true, control };
     let outcome = parallel::run(&round, &mut stats.threads, draw_cell, |t, f| g.successors(mesh, t, f));
@@ -280,6 +269,124 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
         p.close(stats.wall_ns);
     }
     Ok((accum.into_image(params.width, params.height, r), stats))
+}
+
+/// Draw cell `t` into `accum`; returns the segments drawn.  The wider
+/// instruction sets give the same result bit for bit (IEEE operations, no
+/// fused multiply-add is formed, as for the ray caster's variants).
+fn draw(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+    match isa {
+        Isa::Baseline => draw_in(isa, view, mesh, t, accum),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: isa() returns these only when the CPU has AVX2 and BMI2.
+        Isa::Avx2 | Isa::Avx512 => unsafe { draw_avx2(isa, view, mesh, t, accum) },
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
+unsafe fn draw_avx2(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+    draw_in(isa, view, mesh, t, accum)
+}
+
+#[inline(always)]
+fn draw_in(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+    let cell = CellRaster::new(view, mesh, t);
+    let mut n = 0u64;
+    if let Accum::Color { px, cont, threshold } = accum {
+        // a cell gives each pixel one segment at most, so its segments can
+        // be integrated in lanes before any is composited
+        let mut lanes = Lanes::default();
+        cell.raster_live(view, #[inline(always)] |i| accum.live(i), #[inline(always)] |i, s| {
+            n += 1;
+            if s.length > 0.0 {
+                lanes.push(i, &s);
+                if lanes.n == LANES {
+                    lanes.flush(isa, px, cont, *threshold);
+                }
+            }
+        });
+        lanes.flush(isa, px, cont, *threshold);
+        return n;
+    }
+    cell.raster_live(view, |i| accum.live(i), |i, s| {
+        accum.apply(i, &s);
+        n += 1;
+    });
+    n
+}
+
+const LANES: usize = 4;
+
+/// Segments waiting to be integrated together ([`Continuous::thin_lanes`]).
+#[derive(Default)]
+struct Lanes {
+    n: usize,
+    px: [usize; LANES],
+    v0: [f64; LANES],
+    v1: [f64; LANES],
+    len: [f64; LANES],
+}
+
+impl Lanes {
+    #[inline(always)]
+    fn push(&mut self, i: usize, s: &Segment) {
+        let k = self.n;
+        (self.px[k], self.v0[k], self.v1[k], self.len[k]) = (i, s.v0, s.v1, s.length);
+        self.n += 1;
+    }
+
+    /// Integrate and composite what is waiting: the same per pixel as
+    /// [`Accum::apply`] (a lane's result depends on its own segment only).
+    #[inline(always)]
+    fn flush(&mut self, isa: Isa, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
+        if self.n == 0 {
+            return;
+        }
+        match isa {
+            Isa::Baseline => self.flush_in(px, cont, threshold),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as in draw().
+            Isa::Avx2 | Isa::Avx512 => unsafe { self.flush_avx2(px, cont, threshold) },
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
+    unsafe fn flush_avx2(&mut self, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
+        self.flush_in(px, cont, threshold)
+    }
+
+    #[inline(always)]
+    fn flush_in(&mut self, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
+        for k in self.n..LANES {
+            (self.v0[k], self.v1[k], self.len[k]) = (self.v0[0], self.v1[0], self.len[0]);
+        }
+        let (rgb, alpha, ok) = cont.thin_lanes::<LANES>(self.v0, self.v1, self.len);
+        for k in 0..self.n {
+            let i = self.px[k];
+            let a = ld(&px[4 * i + 3]);
+            if a >= threshold {
+                continue;
+            }
+            let (rgb, alpha) = if ok[k] { (rgb[k], alpha[k]) } else { cont.segment(self.v0[k], self.v1[k], self.len[k]) };
+            composite(px, i, a, rgb, alpha);
+        }
+        self.n = 0;
+    }
+}
+
+/// Pixel `i` (opacity `a`) takes a segment's colour and opacity behind what it holds.
+#[inline(always)]
+fn composite(px: &[AtomicU32], i: usize, a: f32, rgb: [f64; 3], alpha: f64) {
+    if !(alpha > 0.0) {
+        return;
+    }
+    let w = 1.0 - a;
+    for k in 0..3 {
+        st(&px[4 * i + k], ld(&px[4 * i + k]) + w * rgb[k] as f32);
+    }
+    st(&px[4 * i + 3], a + w * alpha as f32);
 }
 
 /// Draw the cells left when the graph stalled: condense the strongly

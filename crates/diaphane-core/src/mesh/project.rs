@@ -286,6 +286,7 @@ pub(crate) struct CellRaster {
 }
 
 impl CellRaster {
+    #[inline]
     pub fn new(view: &View, mesh: &TetMesh, t: usize) -> CellRaster {
         let gid = mesh.tets[t];
         let p = gid.map(|g| view.cam[g as usize]);
@@ -311,6 +312,7 @@ impl CellRaster {
 
     /// The pixel rows and, per row, the column runs to test (within `rect`).
     /// `None` when the cell's projection misses `rect`.
+    #[inline]
     pub fn bbox(&self, view: &View) -> Option<Rect> {
         bbox_of(view, &self.p)
     }
@@ -325,7 +327,7 @@ impl CellRaster {
     /// [`Self::raster`] for the pixels where `live(index in rect)` holds: a
     /// pixel that is already opaque enough (early termination) costs one
     /// test, not its coverage and crossings.
-    #[inline]
+    #[inline(always)]
     pub fn raster_live(&self, view: &View, live: impl Fn(usize) -> bool, emit: impl FnMut(usize, Segment)) {
         if self.ortho {
             self.raster_in::<true>(view, live, emit)
@@ -336,7 +338,7 @@ impl CellRaster {
 
     #[inline(always)]
     fn raster_in<const ORTHO: bool>(&self, view: &View, live: impl Fn(usize) -> bool, mut emit: impl FnMut(usize, Segment)) {
-        self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], |rows, i, x| {
+        self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], #[inline(always)] |rows, i, x| {
             if !live(i) {
                 return;
             }
@@ -522,6 +524,7 @@ impl CellRaster {
     }
 }
 
+#[inline]
 fn bbox_of(view: &View, p: &[[f64; 3]; 4]) -> Option<Rect> {
     if p.iter().all(|p| p[2] <= 0.0) {
         return None;
@@ -541,6 +544,7 @@ fn bbox_of(view: &View, p: &[[f64; 3]; 4]) -> Option<Rect> {
 
 /// Pixels whose centres may lie in `[lo, hi]` (continuous pixel coordinates),
 /// within `rect`; `None` when none.
+#[inline]
 fn pixel_range(lo: [f64; 2], hi: [f64; 2], rect: Rect) -> Option<Rect> {
     let m = |v: f64| 1e-3 + 1e-12 * v.abs();
     let first = |v: f64, a: u32, b: u32| -> u32 {
@@ -556,6 +560,7 @@ fn pixel_range(lo: [f64; 2], hi: [f64; 2], rect: Rect) -> Option<Rect> {
 }
 
 /// The column run of row `py` inside the convex hull of the projected points.
+#[inline]
 fn hull_run(pix: &[(f64, f64)], py: u32, bb: Rect) -> Option<(u32, u32)> {
     let yc = py as f64 + 0.5;
     let m = 1e-3 + 1e-12 * yc.abs();
