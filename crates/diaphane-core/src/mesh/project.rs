@@ -363,10 +363,11 @@ impl CellRaster {
         let rw = view.rect.width() as usize;
         let projectable = corners.iter().all(|&k| view.projectable(self.p[k]));
         let pix: [(f64, f64); N] = if projectable { corners.map(|k| view.pixel(self.p[k])) } else { [(0.0, 0.0); N] };
+        let hull = Hull::new(&pix);
         let mut runs = [(0u32, 0u32); 8];
         for py in bb.y0..bb.y1 {
             let n = if projectable {
-                hull_run(&pix, py, bb).map_or(0, |r| {
+                hull.run(py, bb).map_or(0, |r| {
                     runs[0] = r;
                     1
                 })
@@ -544,7 +545,7 @@ fn bbox_of(view: &View, p: &[[f64; 3]; 4]) -> Option<Rect> {
 
 /// Pixels whose centres may lie in `[lo, hi]` (continuous pixel coordinates),
 /// within `rect`; `None` when none.
-#[inline]
+#[inline(always)]
 fn pixel_range(lo: [f64; 2], hi: [f64; 2], rect: Rect) -> Option<Rect> {
     let m = |v: f64| 1e-3 + 1e-12 * v.abs();
     let first = |v: f64, a: u32, b: u32| -> u32 {
@@ -559,35 +560,63 @@ fn pixel_range(lo: [f64; 2], hi: [f64; 2], rect: Rect) -> Option<Rect> {
     (!r.is_empty()).then_some(r)
 }
 
-/// The column run of row `py` inside the convex hull of the projected points.
-#[inline]
-fn hull_run(pix: &[(f64, f64)], py: u32, bb: Rect) -> Option<(u32, u32)> {
-    let yc = py as f64 + 0.5;
-    let m = 1e-3 + 1e-12 * yc.abs();
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for i in 0..pix.len() {
-        for j in i + 1..pix.len() {
-            let (a, b) = (pix[i], pix[j]);
-            let (ylo, yhi) = (a.1.min(b.1), a.1.max(b.1));
+/// The projected corners' pairs (at most six), set up once per cell so that
+/// each pixel row costs no division.
+struct Hull {
+    /// Per pair: lowest and highest y, x at the lower end, dx/dy (NaN when
+    /// the pair is level within the margin), and its x range.
+    pairs: [[f64; 6]; 6],
+    n: usize,
+}
+
+/// Margin (pixels) by which a row's run is widened: it only has to contain
+/// every pixel the exact coverage test may accept.
+#[inline(always)]
+fn margin(v: f64) -> f64 {
+    1e-3 + 1e-12 * v.abs()
+}
+
+impl Hull {
+    #[inline(always)]
+    fn new(pix: &[(f64, f64)]) -> Hull {
+        let mut pairs = [[0.0; 6]; 6];
+        let mut n = 0;
+        for i in 0..pix.len() {
+            for j in i + 1..pix.len() {
+                let (a, b) = if pix[i].1 <= pix[j].1 { (pix[i], pix[j]) } else { (pix[j], pix[i]) };
+                let slope = if b.1 - a.1 <= margin(b.1) { f64::NAN } else { (b.0 - a.0) / (b.1 - a.1) };
+                pairs[n] = [a.1, b.1, a.0, slope, a.0.min(b.0), a.0.max(b.0)];
+                n += 1;
+            }
+        }
+        Hull { pairs, n }
+    }
+
+    /// The column run of row `py` inside the convex hull of the projected points.
+    #[inline(always)]
+    fn run(&self, py: u32, bb: Rect) -> Option<(u32, u32)> {
+        let yc = py as f64 + 0.5;
+        let m = margin(yc);
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &[ylo, yhi, x0, slope, xmin, xmax] in &self.pairs[..self.n] {
             if yc < ylo - m || yc > yhi + m {
                 continue;
             }
-            if yhi - ylo <= m {
-                lo = lo.min(a.0.min(b.0));
-                hi = hi.max(a.0.max(b.0));
+            if slope.is_nan() {
+                lo = lo.min(xmin);
+                hi = hi.max(xmax);
             } else {
-                let f = ((yc - a.1) / (b.1 - a.1)).clamp(0.0, 1.0);
-                let x = a.0 + (b.0 - a.0) * f;
+                let x = (x0 + slope * (yc - ylo)).clamp(xmin, xmax);
                 lo = lo.min(x);
                 hi = hi.max(x);
             }
         }
+        if lo > hi {
+            return None;
+        }
+        let r = pixel_range([lo, yc], [hi, yc], Rect::new(bb.x0, py, bb.x1, py + 1))?;
+        Some((r.x0, r.x1))
     }
-    if lo > hi {
-        return None;
-    }
-    let r = pixel_range([lo, yc], [hi, yc], Rect::new(bb.x0, py, bb.x1, py + 1))?;
-    Some((r.x0, r.x1))
 }
 
 fn merge_runs(runs: &mut [(u32, u32); 8], n: usize) -> usize {
