@@ -10,14 +10,17 @@ One mesh, one transfer function, one camera for everyone:
   units, opacity per ``unit_distance`` (ParaView's ScalarOpacityUnitDistance);
 - a perspective camera (view angle 30 degrees, azimuth 30, elevation 20).
 
-ParaView (``pvbatch`` under Xvfb, its own Python) renders with each of its
+ParaView (``pvbatch`` under Xvfb, its own Python, kept running as a server)
+renders with each of its
 unstructured mappers: ``Projected tetra`` (OpenGL; on this machine Mesa's
 llvmpipe), ``Z sweep`` and ``Bunyk ray cast`` (CPU), and ``Resample To Image``
 (resampled to a grid, ParaView's default size, and ray cast).  diaphane renders the same
-``.vtu`` read through meshio.  Timings alternate between diaphane and one
-pvbatch process per round (``--rounds``), each timing ``--reps`` frames per
-renderer after a warm-up; medians are reported, and ratios are only taken
-within this run.  ParaView's frame time is ``Render()``: its mapper's work plus
+``.vtu`` read through meshio.  Timings alternate frame by frame: after a
+warm-up of each, one diaphane frame, one frame of the mapper, and so on,
+``--rounds`` × ``--reps`` of each, mapper after mapper; medians are reported,
+and a mapper's ratio is its median over the median of the diaphane frames
+interleaved with it (this machine's speed drifts by tens of per cent within
+a minute, so frames taken in separate blocks do not compare).  ParaView's frame time is ``Render()``: its mapper's work plus
 drawing the image (its framebuffer is read only once, after the timing).
 
 Agreement: every renderer draws the view again at ``--check`` pixels, compared
@@ -106,21 +109,30 @@ def grab(w, h):
     a = vtk_to_numpy(w2i.GetOutput().GetPointData().GetScalars()).reshape(h, w, -1)[::-1, :, :3]
     return np.ascontiguousarray(a)
 
-out = {}
-for mapper in cfg["mappers"]:
-    d.SelectMapper = mapper
+# a server: one command per line from the pipe sys.argv[2] (pvbatch gives the
+# script no stdin), one answer per line ("@@ ...") on stdout, so that the caller
+# can alternate single frames with diaphane's
+i = 0
+print("@@ ready", flush=True)
+for line in open(sys.argv[2]):
+    cmd, _, arg = line.strip().partition(" ")
     w, h = cfg["pixels"]
-    frame(w, h)
-    times = []
-    for i in range(cfg["reps"]):
+    if cmd == "select":
+        d.SelectMapper = arg
+        frame(w, h)
+        print("@@ ok", flush=True)
+    elif cmd == "frame":
+        i += 1
         t0 = time.perf_counter()
         frame(w, h, nudge=1e-7 * ((i % 2) * 2 - 1))
-        times.append(time.perf_counter() - t0)
-    cw, ch = cfg["check"]
-    frame(cw, ch)
-    np.save(cfg["out"] + "/" + mapper.replace(" ", "_") + ".npy", grab(cw, ch))
-    out[mapper] = times
-json.dump(out, open(cfg["out"] + "/times.json", "w"))
+        print(f"@@ {time.perf_counter() - t0}", flush=True)
+    elif cmd == "check":
+        cw, ch = cfg["check"]
+        frame(cw, ch)
+        np.save(cfg["out"] + "/" + arg.replace(" ", "_") + ".npy", grab(cw, ch))
+        print("@@ ok", flush=True)
+    else:
+        break
 '''
 
 
@@ -225,20 +237,48 @@ def main() -> int:
     time.sleep(1.5)
     env = dict(os.environ, DISPLAY=":47", LP_NUM_THREADS=str(args.threads))
     times: dict[str, list[float]] = {"diaphane": []}
-    try:
+    paired: dict[str, list[float]] = {}
+    fifo = os.path.join(folder, "commands")
+    os.mkfifo(fifo)
+    pv = subprocess.Popen(["pvbatch", script, cfg_path, fifo], env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    commands = None
+
+    def ask(line: str) -> str:
+        commands.write(line + "\n")
+        commands.flush()
+        return answer()
+
+    def answer() -> str:
+        for out in pv.stdout:
+            if out.startswith("@@ "):
+                return out[3:].strip()
+        raise SystemExit(f"pvbatch failed: {pv.stderr.read()[-2000:]}")
+
+    def one_frame() -> float:
+        t0 = time.perf_counter()
         diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
-        for _ in range(args.rounds):
-            for _ in range(args.reps):
-                t0 = time.perf_counter()
-                diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
-                times["diaphane"].append(time.perf_counter() - t0)
-            p = subprocess.run(["pvbatch", script, cfg_path], env=env, capture_output=True, text=True)
-            if p.returncode != 0:
-                raise SystemExit(f"pvbatch failed: {p.stderr[-2000:]}")
-            with open(os.path.join(folder, "times.json")) as fh:
-                for k, v in json.load(fh).items():
-                    times.setdefault(k, []).extend(v)
+        return time.perf_counter() - t0
+
+    try:
+        answer()  # ready
+        commands = open(fifo, "w")
+        one_frame()
+        # one frame each in turn, so that both see the same state of a shared machine
+        for m in cfg["mappers"]:
+            ask(f"select {m}")
+            times[m], paired[m] = [], []
+            for _ in range(args.rounds * args.reps):
+                paired[m].append(one_frame())
+                times[m].append(float(ask("frame")))
+            ask(f"check {m}")
+            times["diaphane"].extend(paired[m])
+        commands.write("quit\n")
+        commands.close()
+        pv.wait(timeout=60)
     finally:
+        if pv.poll() is None:
+            pv.kill()
         xvfb.terminate()
     c = args.check
     want = reference_image(mesh, cam, tf, c, c, u)
@@ -248,15 +288,17 @@ def main() -> int:
     rows = []
     for name, ts in times.items():
         err = np.abs(images[name] - want)
-        rows.append({"renderer": name, "frame_s": statistics.median(ts), "frames": len(ts),
+        rows.append({"renderer": name, "frame_s": statistics.median(ts), "frames": len(ts), "times_s": ts,
                      "mean_abs": float(err.mean()), "p99_abs": float(np.percentile(err, 99)),
                      "max_abs": float(err.max())})
-    base = rows[0]["frame_s"]
+    # a mapper's ratio: against the diaphane frames interleaved with its own
+    ratio = {name: statistics.median(ts) / statistics.median(paired[name]) for name, ts in times.items() if name in paired}
+    ratio["diaphane"] = 1.0
     print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads, diaphane early termination "
           f"{args.early_termination}; agreement at {c}x{c} with the numpy reference (RGB 0..1)")
     print("| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['renderer']} | {r['frame_s'] * 1e3:.0f} | {r['frame_s'] / base:.2f} | {r['mean_abs']:.4f} | "
+        print(f"| {r['renderer']} | {r['frame_s'] * 1e3:.0f} | {ratio[r['renderer']]:.2f} | {r['mean_abs']:.4f} | "
               f"{r['p99_abs']:.4f} | {r['max_abs']:.3f} |")
     if args.json:
         with open(args.json, "w") as fh:
