@@ -254,7 +254,7 @@ impl Continuous {
     }
 
     /// [`Self::segment`] for the segments [`Self::thin_lanes`] leaves.
-    fn general(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
+    pub(crate) fn general(&self, v0: f64, v1: f64, len: f64) -> ([f64; 3], f64) {
         if !(len > 0.0) {
             return ([0.0; 3], 0.0);
         }

@@ -369,7 +369,7 @@ impl Lanes {
             if a >= threshold {
                 continue;
             }
-            let (rgb, alpha) = if ok[k] { (rgb[k], alpha[k]) } else { cont.segment(self.v0[k], self.v1[k], self.len[k]) };
+            let (rgb, alpha) = if ok[k] { (rgb[k], alpha[k]) } else { cont.general(self.v0[k], self.v1[k], self.len[k]) };
             composite(px, i, a, rgb, alpha);
         }
         self.n = 0;
