@@ -232,15 +232,9 @@ impl Continuous {
             let tau = -lu[k] * mean_ln;
             let t = exp_neg(tau);
             t_end[k] = t;
-            // thin_mean, the same conditions and sums
-            let db = b - a;
-            let (k0, k1) = (-lu[k] * la, -lu[k] * lb);
-            let bmin = lo;
-            ok[k] &= k0.max(k1) <= THIN_K && lu[k] * db.abs() <= THIN_KP * bmin && db.abs() <= THIN_RATIO * bmin;
-            let inv = db / (a * b);
-            let (a1, a3, a5) = em_terms(lu[k], k0, b * inv);
-            let (c1, c3, c5) = em_terms(lu[k], k1, a * inv);
-            mean_t[k] = 0.5 * (1.0 + t) - (c1 * t - a1) * EM1 + (c3 * t - a3) * EM3 - (c5 * t - a5) * EM5;
+            // thin_mean's test and sum, without its early return
+            ok[k] &= is_thin(lu[k], a, b, la, lb);
+            mean_t[k] = thin_sum(lu[k], a, b, la, lb, t);
         }
         let mut rgb = [[0.0f64; 3]; N];
         let mut alpha = [0.0f64; N];
@@ -405,17 +399,28 @@ fn piece(lu: f64, ba: f64, bb: f64, ca: [f64; 3], cb: [f64; 3]) -> ([f64; 3], f6
 /// at both ends, where the remainder is below 5e-7 (see the tests).
 #[inline(always)]
 fn thin_mean(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64, t_end: f64) -> Option<f64> {
+    is_thin(lu, ba, bb, ln_a, ln_b).then(|| thin_sum(lu, ba, bb, ln_a, ln_b, t_end))
+}
+
+/// [`thin_mean`]'s conditions.
+#[inline(always)]
+fn is_thin(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64) -> bool {
     let b = bb - ba;
     let (k0, k1) = (-lu * ln_a, -lu * ln_b);
     let bmin = ba.min(bb);
-    if !(k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * bmin && b.abs() <= THIN_RATIO * bmin) {
-        return None;
-    }
+    k0.max(k1) <= THIN_K && lu * b.abs() <= THIN_KP * bmin && b.abs() <= THIN_RATIO * bmin
+}
+
+/// [`thin_mean`]'s sum (meaningful where [`is_thin`] holds).
+#[inline(always)]
+fn thin_sum(lu: f64, ba: f64, bb: f64, ln_a: f64, ln_b: f64, t_end: f64) -> f64 {
+    let b = bb - ba;
+    let (k0, k1) = (-lu * ln_a, -lu * ln_b);
     // P1, P3, P5 at each end, from r = β' / β there (one division for both ends)
     let inv = b / (ba * bb);
     let (a1, a3, a5) = em_terms(lu, k0, bb * inv);
     let (c1, c3, c5) = em_terms(lu, k1, ba * inv);
-    Some(0.5 * (1.0 + t_end) - (c1 * t_end - a1) * EM1 + (c3 * t_end - a3) * EM3 - (c5 * t_end - a5) * EM5)
+    0.5 * (1.0 + t_end) - (c1 * t_end - a1) * EM1 + (c3 * t_end - a3) * EM3 - (c5 * t_end - a5) * EM5
 }
 
 /// Euler–Maclaurin's weights.
