@@ -358,3 +358,66 @@ def test_jitter_offsets_are_the_cpus():
     compare(whole.rgba, bricked.rgba, "r32float", "jitter, bricks")
     with pytest.raises(diaphane.SceneError, match="gpu-slices"):
         diaphane.render(vol, cam, tf, W, H, jitter=True, renderer="gpu-slices")
+
+
+def test_clip_planes_match_the_cpu():
+    """Clip planes (DESIGN §6) on the GPU: the ray caster trims each ray's lattice
+    range per plane as the CPU does (an estimate from the slope corrected on the
+    lattice points themselves), the slicer discards fragments whose point a plane
+    cuts away, so both give the CPU's clipped image: whole, in a sub-rectangle,
+    shaded, jittered, oriented, in bricks and in a sort-last run mixing a CPU and
+    a GPU rank.  The GPU decides a point in float32, the CPU in float64, so a
+    lattice point within float32 rounding of a plane (about 1e-6 voxel) may be
+    kept by one and cut by the other: as for brick faces, 0.1% of the pixels may
+    differ, within 2e-2."""
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    c = np.array(vol.center)
+    planes = [(tuple(c), (1.0, 0.3, -0.2)), (tuple(c + [0, 5, 0]), (0.0, -1.0, 0.1))]
+    bad = W * H // 1000
+    for cam in (diaphane.Camera.fit(vol, 35, 25), diaphane.Camera.fit(vol, 200, -30, projection="orthographic")):
+        for kw in (dict(early_termination=None), dict(early_termination=0.9, shading=True),
+                   dict(method="maximum"), dict(method="average", rect=(7, 5, 50, 40)),
+                   dict(early_termination=None, jitter=True, step=1.5)):
+            a = diaphane.render(vol, cam, tf, W, H, clip_planes=planes, **kw)
+            b = diaphane.render(vol, cam, tf, W, H, clip_planes=planes, renderer="gpu", **kw)
+            compare(a.rgba, b.rgba, "r32float", f"clip planes {kw}", bad_pixels=bad)
+            whole = diaphane.render(vol, cam, tf, W, H, renderer="gpu", **kw)
+            assert np.abs(whole.rgba - b.rgba).max() > 0.1, "the planes cut nothing away"
+    # one plane parallel to the rays of an orthographic view, one cutting everything
+    ortho = diaphane.Camera.fit(vol, 0, 0, projection="orthographic")
+    side = [(tuple(c), tuple(ortho.basis()[1]))]  # normal along the image's right: parallel to every ray
+    for pl in (side, [(tuple(c + [100, 0, 0]), (1.0, 0.0, 0.0))]):
+        a = diaphane.render(vol, ortho, tf, W, H, clip_planes=pl, early_termination=None)
+        b = diaphane.render(vol, ortho, tf, W, H, clip_planes=pl, early_termination=None, renderer="gpu")
+        compare(a.rgba, b.rgba, "r32float", f"clip plane {pl}", bad_pixels=bad)
+    assert b.rgba.max() == 0.0
+    # the slicer samples the ray caster's lattice in orthographic views
+    cam = diaphane.Camera.fit(vol, 35, 25, projection="orthographic")
+    a = diaphane.render(vol, cam, tf, W, H, clip_planes=planes, early_termination=None)
+    s = diaphane.render(vol, cam, tf, W, H, clip_planes=planes, renderer="gpu-slices")
+    compare(a.rgba, s.rgba, "r32float", "clip planes, slices", bad_pixels=bad)
+    # a rotated volume: the planes are carried into its index frame like the rays
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = diaphane.Volume(vol.array, spacing=vol.spacing, origin=vol.origin, direction=rot)
+    cam = diaphane.Camera.fit(turned, 60, 15)
+    pl = [(tuple(np.array(turned.center)), (0.2, 1.0, 0.4))]
+    a = diaphane.render(turned, cam, tf, W, H, clip_planes=pl, early_termination=None)
+    b = diaphane.render(turned, cam, tf, W, H, clip_planes=pl, early_termination=None, renderer="gpu")
+    compare(a.rgba, b.rgba, "r32float", "clip planes, rotated volume", bad_pixels=bad)
+    # bricks and a mixed sort-last run
+    big = volume(np.float32, dims=(96, 90, 84))
+    tf = tf_for(big)
+    c = np.array(big.center)
+    planes = [(tuple(c), (1.0, 0.3, -0.2))]
+    cam = diaphane.Camera.fit(big, 30, 20)
+    a = diaphane.render(big, cam, tf, W, H, clip_planes=planes, early_termination=None)
+    b = diaphane.render(big, cam, tf, W, H, clip_planes=planes, early_termination=None, renderer="gpu",
+                        gpu_budget=big.array.nbytes // 4)
+    assert b.stats["gpu"]["bricks"] > 4
+    compare(a.rgba, b.rgba, "r32float", "clip planes, bricks", bad_pixels=bad)
+    imgs = run_threads(2, lambda comm: render_sort_last(comm, big, cam, tf, W, H, clip_planes=planes,
+                                                        early_termination=None, renderer={0: "gpu", 1: "cpu"}))
+    compare(imgs[0].rgba, a.rgba, "r32float", "clip planes, mixed sort-last", bad_pixels=bad)
+    with pytest.raises(diaphane.SceneError, match="normal is zero"):
+        diaphane.render(big, cam, tf, W, H, clip_planes=[((0, 0, 0), (0, 0, 0))], renderer="gpu")

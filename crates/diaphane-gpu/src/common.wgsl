@@ -26,7 +26,8 @@ struct Params {
     shading: vec4<f32>,                     // ambient, diffuse, specular, shininess
     cells: vec3<u32>, transpose: u32,       // macrocells per axis; 1: invocation x runs along image y
     image: vec2<u32>, rect_origin: vec2<u32>,
-    rect_size: vec2<u32>, pad1: vec2<u32>,
+    rect_size: vec2<u32>, clip_count: u32, pad1: u32,
+    clip: array<vec4<f32>, 6>,              // voxel-space planes: u kept when dot(xyz, u) + w >= 0
 };
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -61,6 +62,21 @@ fn inside_axis(a: u32, v: f32) -> bool {
 
 fn inside(u: vec3<f32>) -> bool {
     return inside_axis(0u, u.x) && inside_axis(1u, u.y) && inside_axis(2u, u.z);
+}
+
+// Whether clip plane `c` (a row of P.clip) keeps voxel-space point `u`.
+fn plane_keeps(c: vec4<f32>, u: vec3<f32>) -> bool {
+    return dot(c.xyz, u) + c.w >= 0.0;
+}
+
+// Whether every clip plane keeps `u` (DESIGN §6).
+fn clip_keeps(u: vec3<f32>) -> bool {
+    for (var i = 0u; i < P.clip_count; i = i + 1u) {
+        if (!plane_keeps(P.clip[i], u)) {
+            return false;
+        }
+    }
+    return true;
 }
 
 fn point(u0: vec3<f32>, du: vec3<f32>, k: u32) -> vec3<f32> {

@@ -139,6 +139,7 @@ impl GpuVolume {
             return Err(GpuError::Invalid("GPU volume planned for other data".into()));
         }
         let frame = params.ray_frame(cpu.grid.origin).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        diaphane_core::cpu::clip::voxel_planes(params, &cpu.grid).map_err(|e| GpuError::Invalid(e.to_string()))?;
         self.begin_stats();
         Ok((frame, PartialImage::empty_for(params.width, params.height, params.rect, params.method)))
     }

@@ -4,6 +4,7 @@
 //! how it is filled for one pass (one brick) of a render.
 
 use diaphane_core::backend::RenderParams;
+use diaphane_core::cpu::clip::{voxel_planes, MAX_CLIP_PLANES};
 use diaphane_core::grid::volume::{Grid, Region};
 use diaphane_core::scene::camera::RayFrame;
 use diaphane_core::scene::transfer::Table;
@@ -59,17 +60,22 @@ pub struct Params {
     pub image: [u32; 2],
     pub rect_origin: [u32; 2],
     pub rect_size: [u32; 2],
-    pub pad1: [u32; 2],
+    /// clip planes in use (the first `clip_count` rows of `clip`)
+    pub clip_count: u32,
+    pub pad1: u32,
+    /// clip planes in voxel coordinates: `u` is kept when `xyz · u + w >= 0`
+    /// (the CPU's `VoxelPlane`, DESIGN §6)
+    pub clip: [[f32; 4]; MAX_CLIP_PLANES],
 }
 
-/// Bytes of [`Params`]: 16 rows of 16 bytes, checked at compile time against
+/// Bytes of [`Params`]: 22 rows of 16 bytes, checked at compile time against
 /// the struct (no padding can hide between 4-byte fields laid out in rows).
-pub const PARAMS_BYTES: usize = 16 * 16;
+pub const PARAMS_BYTES: usize = 22 * 16;
 const _: () = assert!(std::mem::size_of::<Params>() == PARAMS_BYTES);
 
 /// Slot stride of the per-pass uniform buffer (dynamic offsets must be
 /// multiples of the device's uniform offset alignment, at most 256).
-pub const SLOT_BYTES: u64 = 256;
+pub const SLOT_BYTES: u64 = 512;
 const _: () = assert!(PARAMS_BYTES as u64 <= SLOT_BYTES);
 
 impl Params {
@@ -98,6 +104,13 @@ impl Params {
         let sh = params.shading.unwrap_or_default();
         let r = params.rect;
         let s = grid.spacing;
+        // checked when the render started (GpuVolume::start)
+        let planes = voxel_planes(params, grid).unwrap_or_default();
+        let mut clip = [[0.0f32; 4]; MAX_CLIP_PLANES];
+        for (row, plane) in clip.iter_mut().zip(&planes) {
+            let (m, c) = plane.coefficients();
+            *row = [m[0] as f32, m[1] as f32, m[2] as f32, c as f32];
+        }
         Params {
             eye: v3(frame.eye),
             half_w: frame.half_w as f32,
@@ -129,7 +142,9 @@ impl Params {
             image: [params.width, params.height],
             rect_origin: [r.x0, r.y0],
             rect_size: [r.width(), r.height()],
-            pad1: [0; 2],
+            clip_count: planes.len() as u32,
+            pad1: 0,
+            clip,
         }
     }
 }
@@ -152,6 +167,21 @@ mod tests {
         assert_eq!(off(p.image.as_ptr() as *const u8), 14 * 16);
         assert_eq!(off(p.rect_origin.as_ptr() as *const u8), 14 * 16 + 8);
         assert_eq!(off(p.rect_size.as_ptr() as *const u8), 15 * 16);
+        assert_eq!(off(&p.clip_count as *const u32 as *const u8), 15 * 16 + 8);
+        assert_eq!(off(p.clip.as_ptr() as *const u8), 16 * 16);
+    }
+
+    /// `l` without what its `<...>` hold (`array<vec4<f32>, 6>` has a comma).
+    fn without_generics(l: &str) -> String {
+        let mut depth = 0;
+        l.chars()
+            .filter(|&c| {
+                depth += (c == '<') as i32;
+                let keep = depth == 0;
+                depth -= (c == '>') as i32;
+                keep
+            })
+            .collect()
     }
 
     /// The WGSL source declares the same fields in the same order.
@@ -160,10 +190,14 @@ mod tests {
         let src = include_str!("common.wgsl");
         let start = src.find("struct Params {").expect("struct Params in common.wgsl");
         let body = &src[start..start + src[start..].find("};").expect("end of struct")];
-        let names: Vec<&str> = body
+        let names: Vec<String> = body
             .lines()
             .skip(1)
-            .flat_map(|l| l.split("//").next().unwrap_or("").split(','))
+            .map(|l| without_generics(l.split("//").next().unwrap_or("")))
+            .collect::<Vec<String>>();
+        let names: Vec<&str> = names
+            .iter()
+            .flat_map(|l| l.split(','))
             .filter_map(|f| f.split(':').next().map(str::trim))
             .filter(|n| !n.is_empty())
             .collect();
@@ -171,7 +205,7 @@ mod tests {
             "eye", "half_w", "forward", "half_h", "right", "dt", "up", "threshold", "origin", "value_scale",
             "inv_spacing", "value_offset", "region_lo", "table_lo", "region_hi", "table_scale", "stored_lo",
             "table_last", "tex_size", "closed", "dims", "cell_shift", "grad_scale", "orthographic", "shading",
-            "cells", "transpose", "image", "rect_origin", "rect_size", "pad1",
+            "cells", "transpose", "image", "rect_origin", "rect_size", "clip_count", "pad1", "clip",
         ];
         assert_eq!(names, rust);
     }

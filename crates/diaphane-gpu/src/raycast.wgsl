@@ -144,6 +144,61 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
     if (k0 > k1 || !inside(point(u0, du, k0)) || !inside(point(u0, du, k1))) {
         return out;
     }
+    // clip planes trim the range at both ends (the CPU's cpu::clip::clip_range):
+    // along the ray a plane's function is linear in k, so its kept indices are
+    // a half-line, estimated from the slope and corrected on the points themselves
+    for (var i = 0u; i < P.clip_count; i = i + 1u) {
+        let c = P.clip[i];
+        let slope = dt * dot(c.xyz, du);
+        let est = -(dot(c.xyz, u0) + c.w) / slope;
+        if (slope > 0.0) {
+            // kept from the crossing on: the first kept index
+            var k = k0;
+            if (est > f32(k0)) {
+                k = u32(min(ceil(est), 4.0e9));
+            }
+            guard = 0u;
+            loop {
+                if (k <= k0 || guard >= 4u || !plane_keeps(c, point(u0, du, k - 1u))) { break; }
+                k = k - 1u;
+                guard = guard + 1u;
+            }
+            guard = 0u;
+            loop {
+                if (guard >= 4u || plane_keeps(c, point(u0, du, k))) { break; }
+                k = k + 1u;
+                guard = guard + 1u;
+            }
+            k0 = max(k0, k);
+        } else if (slope < 0.0) {
+            // kept up to the crossing: the last kept index
+            var k = k1;
+            if (est < f32(k1)) {
+                k = u32(max(floor(est), 0.0));
+            }
+            guard = 0u;
+            loop {
+                if (k >= k1 || guard >= 4u || !plane_keeps(c, point(u0, du, k + 1u))) { break; }
+                k = k + 1u;
+                guard = guard + 1u;
+            }
+            guard = 0u;
+            loop {
+                if (guard >= 4u || plane_keeps(c, point(u0, du, k))) { break; }
+                if (k == 0u) {
+                    return out; // even the ray's start is cut away
+                }
+                k = k - 1u;
+                guard = guard + 1u;
+            }
+            k1 = min(k1, k);
+        } else if (!plane_keeps(c, u0)) {
+            return out; // parallel to the plane: the start decides for the whole ray
+        }
+        if (k0 > k1) {
+            return out;
+        }
+    }
     let light = -dir;
     var k = k0;
     var n = 0u;

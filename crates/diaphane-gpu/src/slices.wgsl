@@ -9,10 +9,11 @@
 // position, half-open faces, as the ray caster decides), so bricks meet without
 // seams.  The point of a fragment is not interpolated from the polygon's
 // vertices but computed from its pixel's ray and its plane, the same in every
-// brick.  Opacity is corrected for the distance between planes along each
-// pixel's ray (dt / cos of its angle to the view direction); there is no early
-// ray termination and no empty-space skipping.  The projections blend with
-// max / min / add: value in red, sample count in alpha.
+// brick; clip planes are decided on the same point.  Opacity is corrected for
+// the distance between planes along each pixel's ray (dt / cos of its angle to
+// the view direction); there is no early ray termination and no empty-space
+// skipping.  The projections blend with max / min / add: value in red, sample
+// count in alpha.
 
 override METHOD: u32 = 0u;    // 0 composite, 1 maximum, 2 minimum, 3 average
 override SHADE: bool = false; // Blinn-Phong headlight (composite only)
@@ -57,7 +58,7 @@ fn fs(in: VertexOut) -> @location(0) vec4<f32> {
     let u0 = (ray.start - P.origin) * P.inv_spacing;
     let du = ray.dir * P.inv_spacing;
     let u = u0 + (d / cos_t) * du;
-    if (!inside(u)) {
+    if (!inside(u) || !clip_keeps(u)) {
         discard;
     }
     let local = u - P.stored_lo;

@@ -124,9 +124,6 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
 }
 
 fn render_with<'py>(py: Python<'py>, req: &Request<'_, 'py>, technique: Technique) -> PyResult<Bound<'py, PyDict>> {
-    if !req.params.clip_planes.is_empty() {
-        return Err(SceneError::new_err("clip planes are not available on the GPU backends yet; render them with renderer='cpu'"));
-    }
     let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)? };
     let control = Control::default();
     let start = Instant::now();

@@ -35,7 +35,7 @@ const CORRECT: usize = 4;
 
 /// A clip plane in voxel coordinates: `u` is kept when `m · u + c >= 0`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct VoxelPlane {
+pub struct VoxelPlane {
     m: [f64; 3],
     c: f64,
 }
@@ -51,6 +51,12 @@ impl VoxelPlane {
         VoxelPlane { m, c }
     }
 
+    /// `(m, c)`: the plane keeps `u` when `m · u + c >= 0` (for the GPU's
+    /// uniforms, which evaluate the same function in float32).
+    pub fn coefficients(&self) -> ([f64; 3], f64) {
+        (self.m, self.c)
+    }
+
     #[inline(always)]
     fn value(&self, u: [f64; 3]) -> f64 {
         self.m[0] * u[0] + self.m[1] * u[1] + self.m[2] * u[2] + self.c
@@ -64,7 +70,7 @@ impl VoxelPlane {
 
 /// The planes of `params` in voxel coordinates of `grid`, checked: at most
 /// [`MAX_CLIP_PLANES`], finite points, finite non-zero normals.
-pub(crate) fn voxel_planes(params: &RenderParams, grid: &Grid) -> Result<Vec<VoxelPlane>> {
+pub fn voxel_planes(params: &RenderParams, grid: &Grid) -> Result<Vec<VoxelPlane>> {
     let planes = &params.clip_planes;
     if planes.len() > MAX_CLIP_PLANES {
         return invalid(format!("at most {MAX_CLIP_PLANES} clip planes, got {}", planes.len()));
