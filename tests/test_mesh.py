@@ -223,6 +223,27 @@ def test_projection_of_a_volume_matches_the_ray_caster():
     assert np.nanmax(np.abs(mip.scalar - diaphane.render(vol, cam, t, 48, 40, method="mip", step=0.05).scalar)) < 0.02
 
 
+@pytest.mark.parametrize("direction", [[[0, -1, 0], [1, 0, 0], [0, 0, 1]], [[1, 0, 0], [0, -1, 0], [0, 0, 1]],
+                                       [[0.36, 0.48, -0.8], [-0.8, 0.6, 0], [0.48, 0.64, 0.6]]],
+                         ids=["rotation", "reflection", "oblique"])
+def test_projection_of_an_oriented_volume_stands_where_the_ray_caster_samples(direction):
+    """A volume's direction (DESIGN §6) places its cells in the world for cell
+    projection as for the ray caster (a reflection keeps the cells' orientation)."""
+    n = 20
+    g = np.linspace(-1, 1, n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+    vol = diaphane.Volume(arr, spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=np.array(direction, float))
+    t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
+    cam = diaphane.Camera.fit(vol, 60, 15)
+    ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None)
+    proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
+    assert proj.stats["cells"] == 6 * (n - 1) ** 3 and proj.stats["kept"] > 0
+    err = np.abs(proj.rgba - ray.rgba)
+    assert err.mean() <= 1 / 255, err.mean()
+    assert np.percentile(err, 99) <= 8 / 255, np.percentile(err, 99)
+
+
 def test_nan_values_make_their_cells_transparent():
     mesh = hex_block(5)
     f = mesh.point_data["f"].copy()

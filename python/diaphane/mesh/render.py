@@ -17,6 +17,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..errors import DataError, SceneError
+from ..model import orientation
 from ..model.image import Partial
 from ..model.scene import Scene
 from ..model.volume import Brick, Volume
@@ -106,10 +107,16 @@ def volume_as_mesh(volume) -> Mesh:
         raise DataError(f"{volume!r}: renderer='projection' splits the voxel cells into {n_tets} tetrahedra, more than "
                         f"the limit of {MAX_VOLUME_TETS}; use the ray caster (renderer='cpu') for volumes this large")
     sx, sy, sz = volume.spacing
-    ox, oy, oz = volume.origin
-    z, y, x = np.meshgrid(oz + sz * np.arange(nz), oy + sy * np.arange(ny), ox + sx * np.arange(nx), indexing="ij")
-    points = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    k, j, i = np.meshgrid(sz * np.arange(nz), sy * np.arange(ny), sx * np.arange(nx), indexing="ij")
+    local = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
+    # world = origin + direction · (i sx, j sy, k sz) (DESIGN §6): an oriented
+    # volume's cells stand where the ray caster samples them
+    d = orientation.matrix(volume.direction)
+    points = np.asarray(volume.origin, np.float64) + (local if orientation.is_identity(volume.direction) else local @ d.T)
+    tets = kuhn_tetrahedra(volume.dims)
+    if np.linalg.det(d) < 0:
+        tets = tets[:, [0, 2, 1, 3]]  # a reflection turns every cell inside out: keep VTK's orientation
     values = np.asarray(volume.array, dtype=np.float32).reshape(-1)
-    mesh = Mesh.from_tetrahedra(points, kuhn_tetrahedra(volume.dims), {"value": values}, name=volume.name)
+    mesh = Mesh.from_tetrahedra(points, np.ascontiguousarray(tets), {"value": values}, name=volume.name)
     volume._as_mesh = mesh
     return mesh
