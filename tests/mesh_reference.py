@@ -48,8 +48,25 @@ def _tf_eval(tf, v):
     return rgb, np.interp(v, o[:, 0], o[:, 1])
 
 
-def segments(points, tets, values, per_cell, o, d):
-    """Segments (t0, t1, v0, v1) of one ray through every tetrahedron it crosses, sorted."""
+def kept_range(planes, o, d):
+    """The ray parameters [lo, hi] that every clip plane ``(q, n)`` keeps
+    (``n · (p - q) >= 0``, DESIGN §6), lo > hi when none."""
+    lo, hi = 0.0, np.inf
+    for q, n in planes:
+        q, n = np.asarray(q, float), np.asarray(n, float)
+        c, s = n @ (o - q), n @ d
+        if s > 0:
+            lo = max(lo, -c / s)
+        elif s < 0:
+            hi = min(hi, -c / s)
+        elif c < 0:
+            return np.inf, -np.inf
+    return lo, hi
+
+
+def segments(points, tets, values, per_cell, o, d, planes=()):
+    """Segments (t0, t1, v0, v1) of one ray through every tetrahedron it crosses
+    (the parts the clip planes keep), sorted."""
     p = points[tets]
     p0 = p[:, 0]
     m = np.stack([p[:, 1] - p0, p[:, 2] - p0, p[:, 3] - p0], axis=-1)  # columns
@@ -63,7 +80,9 @@ def segments(points, tets, values, per_cell, o, d):
     lo = np.where(b > 0, root, -np.inf).max(axis=1)
     hi = np.where(b < 0, root, np.inf).min(axis=1)
     flat_out = ((b == 0) & (a < 0)).any(axis=1)
-    lo = np.maximum(lo, 0.0)
+    keep_lo, keep_hi = kept_range(planes, o, d)
+    lo = np.maximum(lo, keep_lo)
+    hi = np.minimum(hi, keep_hi)
     ok = (hi > lo) & ~flat_out
     idx = np.flatnonzero(ok)
     t0, t1 = lo[idx], hi[idx]
@@ -78,7 +97,7 @@ def segments(points, tets, values, per_cell, o, d):
 
 
 def render(points, tets, values, camera, tf, width, height, unit_distance, method="composite",
-           per_cell=False, substeps=48):
+           per_cell=False, substeps=48, clip_planes=()):
     """Premultiplied RGBA (H, W, 4) for composite, else (value (H, W), hit (H, W) bool)."""
     points = np.asarray(points, float)
     tets = np.asarray(tets, np.int64)
@@ -88,7 +107,7 @@ def render(points, tets, values, camera, tf, width, height, unit_distance, metho
     val = np.full((height, width), np.nan)
     for y in range(height):
         for x in range(width):
-            t0, t1, v0, v1 = segments(points, tets, values, per_cell, o[y, x], d[y, x])
+            t0, t1, v0, v1 = segments(points, tets, values, per_cell, o[y, x], d[y, x], clip_planes)
             if len(t0) == 0:
                 continue
             if method == "mip":

@@ -149,14 +149,6 @@ def test_scene_files_and_bad_planes(tmp_path):
         diaphane.Scene.load(tmp_path / "bad.json")
 
 
-def test_cell_projection_refuses_clip_planes():
-    """Cell projection has no sampling lattice to decide per sample; the GPU
-    backends take clip planes (tests/test_gpu.py::test_clip_planes_match_the_cpu)."""
-    vol = diaphane.datasets.marschner_lobb(12)
-    with pytest.raises(SceneError, match="cell projection"):
-        diaphane.render(vol, width=8, height=8, renderer="projection", clip_planes=[((0, 0, 0), (1, 0, 0))])
-
-
 def test_the_command_line_clips(tmp_path):
     out, cut = tmp_path / "a.png", tmp_path / "b.png"
     base = [sys.executable, "-m", "diaphane", "render", "--demo", "marschner-lobb", "--demo-size", "24",

@@ -127,6 +127,70 @@ def test_projections_match_the_reference(method, view):
     assert np.abs(img.scalar[hit] - want[hit]).max() < 1e-5
 
 
+PLANES = [((0.5, 0.5, 0.45), (0.3, -1.0, 0.8)), ((0.62, 0.5, 0.5), (-1.0, 0.2, 0.1))]
+
+
+@pytest.mark.parametrize("shape", ["convex", "holed"])
+@pytest.mark.parametrize("view", list(CAMERAS))
+def test_clip_planes_cut_each_ray_where_the_reference_does(shape, view):
+    """Clip planes (DESIGN §6) on a mesh keep the part of each ray on the planes'
+    non-negative sides, exactly: the reference clips its rays' parameter range
+    by the same planes.  Projections clip the same way; a crop box is its six
+    axis planes; threads and strips still agree bit for bit."""
+    mesh = MESHES[shape]()
+    cam = CAMERAS[view](mesh)
+    w, h = 32, 24
+    tets, _ = mesh.tetrahedra()
+    img = diaphane.render(mesh, cam, tf(), w, h, early_termination=None, unit_distance=0.2, clip_planes=PLANES)
+    want = ref.render(mesh.points, tets, mesh.point_data["f"], cam, tf(), w, h, 0.2, clip_planes=PLANES)
+    covered = (want[..., 3] > 0) | (img.rgba[..., 3] > 0)
+    assert covered.sum() > w * h // 8
+    err = np.abs(img.rgba - want)[covered].max()
+    assert err <= TOL, f"{shape} {view}: max abs error {err:.2e}"
+    whole = diaphane.render(mesh, cam, tf(), w, h, early_termination=None, unit_distance=0.2)
+    assert np.abs(whole.rgba - img.rgba).max() > 0.05, "the planes cut nothing away"
+    if view == "perspective":
+        mip = diaphane.render(mesh, cam, tf(), w, h, method="mip", clip_planes=PLANES)
+        want = ref.render(mesh.points, tets, mesh.point_data["f"], cam, tf(), w, h, 0.2, method="mip",
+                          clip_planes=PLANES)
+        hit = ~np.isnan(want)
+        assert np.array_equal(hit, ~np.isnan(mip.scalar))
+        assert np.abs(mip.scalar[hit] - want[hit]).max() < 1e-5
+        box = ((0.1, 0.2, 0.15), (0.8, 0.7, 0.9))
+        axes = [(box[0], (1, 0, 0)), (box[0], (0, 1, 0)), (box[0], (0, 0, 1)),
+                (box[1], (-1, 0, 0)), (box[1], (0, -1, 0)), (box[1], (0, 0, -1))]
+        cropped = diaphane.render(mesh, cam, tf(), w, h, crop=box, unit_distance=0.2)
+        assert np.array_equal(cropped.rgba, diaphane.render(mesh, cam, tf(), w, h, clip_planes=axes,
+                                                            unit_distance=0.2).rgba)
+        with pytest.raises(diaphane.SceneError, match="no voxels"):
+            diaphane.render(mesh, cam, tf(), w, h, crop=box, crop_space="voxel")
+        one = diaphane.render(mesh, cam, tf(), w, h, clip_planes=PLANES, threads=1)
+        two = diaphane.render(mesh, cam, tf(), w, h, clip_planes=PLANES, threads=2)
+        strip = diaphane.render(mesh, cam, tf(), w, h, clip_planes=PLANES, rect=(0, 5, w, 17))
+        assert np.array_equal(one.rgba, two.rgba) and np.array_equal(strip.rgba, one.rgba[5:17])
+
+
+def test_clip_planes_and_crop_on_a_volume_by_projection():
+    """renderer='projection' on a regular volume clips like the ray caster (fine
+    step, ERT off), for planes and for a crop in voxels of an oriented volume."""
+    n = 20
+    g = np.linspace(-1, 1, n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    vol = diaphane.Volume(arr, spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=rot)
+    t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
+    cam = diaphane.Camera.fit(vol, 60, 15)
+    c = tuple(vol.center)
+    for kw in (dict(clip_planes=[(c, (0.3, 1.0, -0.4))]), dict(crop=((3, 2, 4), (15, 17, 12)), crop_space="voxel")):
+        ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None, **kw)
+        proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None, **kw)
+        err = np.abs(proj.rgba - ray.rgba)
+        assert err.mean() <= 1 / 255 and np.percentile(err, 99) <= 8 / 255, (kw, err.mean(), np.percentile(err, 99))
+        whole = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
+        assert np.abs(whole.rgba - proj.rgba).max() > 0.05, kw
+
+
 def test_threads_and_strips_change_no_bit():
     mesh = holed_block(8)
     for cam in (CAMERAS["perspective"](mesh), CAMERAS["perspective-inside"](mesh)):

@@ -109,7 +109,7 @@ fn profile_dict<'py>(py: Python<'py>, p: &mesh::ThreadProfile) -> PyResult<Bound
 /// `threads`: one execution profile per thread, in seconds).
 #[pyfunction]
 #[pyo3(signature = (mesh, camera, width, height, tf, *, rect=None, method="composite", unit_distance=1.0,
-    early_termination=None, threads=None, progress=None))]
+    early_termination=None, threads=None, progress=None, clip_planes=None))]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn render_mesh<'py>(
     py: Python<'py>,
@@ -124,6 +124,7 @@ pub(crate) fn render_mesh<'py>(
     early_termination: Option<f32>,
     threads: Option<usize>,
     progress: Option<Bound<'py, PyAny>>,
+    clip_planes: Option<Vec<([f64; 3], [f64; 3])>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let cam = camera_of(&camera)?;
     let method = method_of(method)?;
@@ -146,6 +147,7 @@ pub(crate) fn render_mesh<'py>(
         method,
         unit_distance,
         early_termination,
+        clip_planes: clip_planes.unwrap_or_default(),
     };
     let pool = pool(threads)?;
     let control = Control::default();

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import DataError, SceneError
 from ..model import orientation
 from ..model.image import Partial
-from ..model.scene import Scene
+from ..model.scene import Scene, crop_value
 from ..model.volume import Brick, Volume
 from .mesh import Mesh
 
@@ -52,10 +52,6 @@ def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = N
                          "for parallel cell projection)")
     if scene.shading is not False:
         raise SceneError("shading is not available for cell projection (meshes and renderer='projection')")
-    if scene.crop is not None:
-        raise SceneError("crop is not available for cell projection (meshes and renderer='projection')")
-    if scene.clip_planes:
-        raise SceneError("clip planes are not available for cell projection (meshes and renderer='projection')")
     if isinstance(target, Volume):
         mesh, u = volume_as_mesh(target), min(target.spacing)
     elif isinstance(target, Mesh):
@@ -65,7 +61,8 @@ def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = N
     info = scene.method_info
     out = _native.render_mesh(mesh.native(), scene.camera.native(), scene.width, scene.height,
                               scene.transfer_function.native(), rect=rect, method=info["name"], unit_distance=u,
-                              early_termination=scene.early_termination, threads=threads, progress=progress)
+                              early_termination=scene.early_termination, threads=threads, progress=progress,
+                              clip_planes=world_planes(target, scene) or None)
     keys = ("seconds", "segments", "cells", "kept", "face_edges", "gap_edges", "boundary_fragments", "cycles",
             "cycle_cells", "largest_cycle", "setup_seconds")
     stats = {k: out[k] for k in keys}
@@ -76,6 +73,34 @@ def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = N
     return Partial(method=info["name"], kind=out["kind"], rect=tuple(out["rect"]), size=scene.size,
                    bbox=out["bbox"], rgba=out.get("rgba"), value=out.get("value"), count=out.get("count"),
                    stats=stats)
+
+
+def world_planes(target: Any, scene: Scene) -> list:
+    """The scene's clip planes and crop box as world-space ``(point, normal)``
+    planes (DESIGN §6: the crop box is six axis planes).  Each ray keeps the
+    part of it that every plane keeps, so the cut is exact, not per sample.  A
+    crop in voxels needs a volume, whose index axes (its direction) the
+    planes follow."""
+    planes = [(tuple(map(float, q)), tuple(map(float, n))) for q, n in scene.clip_planes]
+    box = crop_value(scene.crop)
+    if box is None:
+        return planes
+    lo, hi = (np.asarray(b, np.float64) for b in box)
+    if scene.crop_space == "voxel":
+        if not isinstance(target, Volume):
+            raise SceneError(f"crop_space='voxel' needs a volume; {target!r} has no voxels: give the crop in world "
+                             f"units (crop_space='world')")
+        d = orientation.matrix(target.direction)
+        s, o = np.asarray(target.spacing, np.float64), np.asarray(target.origin, np.float64)
+        lo, hi, axes = o + d @ (lo * s), o + d @ (hi * s), d.T
+    elif scene.crop_space == "world":
+        axes = np.eye(3)
+    else:
+        raise SceneError(f"crop_space must be 'world' or 'voxel', got {scene.crop_space!r}")
+    for a in range(3):
+        planes.append((tuple(map(float, lo)), tuple(map(float, axes[a]))))
+        planes.append((tuple(map(float, hi)), tuple(map(float, -axes[a]))))
+    return planes
 
 
 def kuhn_tetrahedra(dims: Sequence[int]) -> np.ndarray:

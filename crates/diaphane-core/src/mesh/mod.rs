@@ -67,7 +67,14 @@ pub struct MeshParams {
     pub unit_distance: f64,
     /// Stop adding to a pixel once its opacity reaches this; `None`: exact.
     pub early_termination: Option<f32>,
+    /// World-space `(point, normal)` planes: each ray keeps the part of it on
+    /// the non-negative side of every plane (DESIGN §6; a crop box comes as
+    /// six of them), at most [`MAX_PLANES`].
+    pub clip_planes: Vec<([f64; 3], [f64; 3])>,
 }
+
+/// The most planes a mesh render takes: six clip planes and a crop box's six.
+pub const MAX_PLANES: usize = 12;
 
 #[derive(Debug, Clone, Default)]
 pub struct MeshStats {
@@ -232,9 +239,18 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     if !(params.unit_distance > 0.0 && params.unit_distance.is_finite()) {
         return invalid(format!("unit_distance must be a positive length, got {}", params.unit_distance));
     }
+    if params.clip_planes.len() > MAX_PLANES {
+        return invalid(format!("at most {MAX_PLANES} clip planes (crop included), got {}", params.clip_planes.len()));
+    }
+    for (i, (q, n)) in params.clip_planes.iter().enumerate() {
+        if !q.iter().chain(n).all(|v| v.is_finite()) || n.iter().all(|&v| v == 0.0) {
+            return invalid(format!("clip plane {i}: point {q:?} and normal {n:?} must be finite, the normal not zero"));
+        }
+    }
     let start = Instant::now();
     let accum = Accum::new(r.area(), params, tf)?;
-    let view = View::new(mesh, &frame, r);
+    let mut view = View::new(mesh, &frame, r);
+    view.clip_to(&frame, &params.clip_planes);
     let g = Graph::build(mesh, &view);
     let mut stats = MeshStats {
         cells: mesh.len(),

@@ -115,6 +115,9 @@ pub(crate) struct View {
     pub xs: Vec<f64>,
     pub ys: Vec<f64>,
     pub cam: Vec<[f64; 3]>,
+    /// With clip planes: per pixel of `rect`, the closed range of depths its
+    /// ray keeps ([`Self::clip_to`]).
+    pub clip: Option<Vec<(f64, f64)>>,
 }
 
 impl View {
@@ -147,7 +150,55 @@ impl View {
             xs,
             ys,
             cam,
+            clip: None,
         }
+    }
+
+    /// Keep, of each pixel's ray, the depths on the non-negative side of every
+    /// world-space plane `(q, n)`.  Along the ray `eye + t (X r + Y u + f)`
+    /// (orthographic: `eye + X r + Y u + t f`) a plane's function
+    /// `n · (p - q)` is linear in the depth `t`, so each plane keeps a closed
+    /// half-line of depths and all of them an interval, computed once per
+    /// pixel from the pixel and the planes alone: every cell, strip and thread
+    /// clips a ray at the same depths.
+    pub fn clip_to(&mut self, frame: &RayFrame, planes: &[([f64; 3], [f64; 3])]) {
+        use rayon::prelude::*;
+        if planes.is_empty() {
+            self.clip = None;
+            return;
+        }
+        let (e, r, u, f) = (frame.eye, frame.right, frame.up, frame.forward);
+        // per plane: n · (eye - q) and n along the frame's axes
+        let coef: Vec<[f64; 4]> = planes
+            .iter()
+            .map(|&(q, n)| {
+                let n = crate::geom::Vec3::from_array(n);
+                [n.dot(e - crate::geom::Vec3::from_array(q)), n.dot(r), n.dot(u), n.dot(f)]
+            })
+            .collect();
+        let (xs, ys, ortho) = (&self.xs, &self.ys, self.ortho);
+        let w = xs.len();
+        self.clip = Some(
+            (0..w * ys.len())
+                .into_par_iter()
+                .map(|i| {
+                    let (x, y) = (xs[i % w], ys[i / w]);
+                    let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+                    for &[c, nr, nu, nf] in &coef {
+                        // n · (p - q) = c0 + t s
+                        let (c0, s) = if ortho { (c + x * nr + y * nu, nf) } else { (c, x * nr + y * nu + nf) };
+                        if s > 0.0 {
+                            lo = lo.max(-c0 / s);
+                        } else if s < 0.0 {
+                            hi = hi.min(-c0 / s);
+                        } else if !(c0 >= 0.0) {
+                            return (f64::INFINITY, f64::NEG_INFINITY);
+                        }
+                    }
+                    (lo, hi)
+                })
+                .collect(),
+        );
     }
 
     /// Continuous pixel coordinates of a camera-space point (perspective: z > 0).
@@ -275,6 +326,26 @@ pub struct Segment {
     pub length: f64,
 }
 
+impl Segment {
+    /// The part of the segment within the depths `[lo, hi]` (None when it
+    /// has none of positive length); the value is linear in depth along the
+    /// ray, so the new ends' values and the length follow by interpolation.
+    #[inline(always)]
+    pub fn clipped(self, (lo, hi): (f64, f64)) -> Option<Segment> {
+        if self.t0 >= lo && self.t1 <= hi {
+            return Some(self);
+        }
+        let (a, b) = (self.t0.max(lo), self.t1.min(hi));
+        if !(a < b) {
+            return None;
+        }
+        let d = self.t1 - self.t0;
+        let (fa, fb) = ((a - self.t0) / d, (b - self.t0) / d);
+        let dv = self.v1 - self.v0;
+        Some(Segment { t0: a, t1: b, v0: self.v0 + dv * fa, v1: self.v0 + dv * fb, length: self.length * (fb - fa) })
+    }
+}
+
 /// One cell made ready to rasterize.
 pub(crate) struct CellRaster {
     p: [[f64; 3]; 4],
@@ -343,7 +414,14 @@ impl CellRaster {
                 return;
             }
             if let Some(seg) = self.segment::<ORTHO>(rows, x) {
-                emit(i, seg);
+                match &view.clip {
+                    None => emit(i, seg),
+                    Some(c) => {
+                        if let Some(seg) = seg.clipped(c[i]) {
+                            emit(i, seg)
+                        }
+                    }
+                }
             }
         });
     }

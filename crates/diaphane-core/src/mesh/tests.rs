@@ -27,6 +27,7 @@ fn params(method: Method, proj: Projection, pos: [f64; 3]) -> MeshParams {
         method,
         unit_distance: 0.2,
         early_termination: None,
+        clip_planes: Vec::new(),
     }
 }
 
