@@ -17,7 +17,7 @@ use crate::grid::volume::Voxel;
 use crate::scene::preint::PreTable;
 
 use super::accumulate::Composite;
-use super::{Ctx, Loc, March};
+use super::{Ctx, Loc, March, BATCH};
 
 impl<T: Voxel> Ctx<'_, T> {
     /// Value and location of lattice point `k`, clamped into the stored box
@@ -102,8 +102,11 @@ impl<T: Voxel> Ctx<'_, T> {
     /// The segment from value `vf` to `vb`, or None where it adds nothing.
     #[inline(always)]
     fn segment(&self, m: &March<Composite<'_>>, pt: &PreTable, vf: f32, vb: f32) -> Option<[f32; 4]> {
-        (!(vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb))))
-            .then(|| pt.lookup(vf, vb))
+        if vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb)) {
+            None
+        } else {
+            Some(pt.lookup(vf, vb))
+        }
     }
 
     /// March a ray through pre-integrated segments; `m.k ..= m.k1` are the
@@ -131,7 +134,7 @@ impl<T: Voxel> Ctx<'_, T> {
                 front = Some((vb, lb));
             }
         }
-        while k <= m.k1 {
+        'walk: while k <= m.k1 {
             if SKIP {
                 let l = self.cell_of(self.point(&m.r, k));
                 let c = [l[0] >> self.shift, l[1] >> self.shift, l[2] >> self.shift];
@@ -149,27 +152,41 @@ impl<T: Voxel> Ctx<'_, T> {
                     }
                 }
             }
-            let (vf, lf) = match front.take() {
-                Some(s) => s,
-                None => self.sample_clamped(m, k),
-            };
-            m.samples += 1;
-            let next = self.point(&m.r, k + 1);
-            let (vb, lb) = self.sample_clamped(m, k + 1);
-            let (vb_cut, len) = if self.in_domain(next) {
-                (vb, 1.0)
-            } else {
-                // the ray leaves the domain inside this segment
-                let t_k = (k as i64) as f64 * self.dt;
-                (self.sample_at_t(m, t_out).0, (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
-            };
-            if let Some(e) = self.segment(m, pt, vf, vb_cut) {
-                if self.add_segment::<SHADE>(m, e, lf, len) {
-                    break;
-                }
+            // a batch of segments: the back samples first (independent
+            // loads the processor overlaps), then the segments in order.  The
+            // skipping test runs once per batch: a segment inside a transparent
+            // cell is transparent (its values stay in the cell's range), so
+            // taking it instead of skipping it adds exactly nothing.
+            let k_end = (k + BATCH as u64 - 1).min(m.k1);
+            let n = (k_end - k + 1) as usize;
+            let mut back = [(0.0f32, Loc { l: [0; 3], f: [0.0; 3] }); BATCH];
+            for (i, b) in back.iter_mut().enumerate().take(n) {
+                *b = self.sample_clamped(m, k + 1 + i as u64);
             }
-            front = Some((vb, lb));
-            k += 1;
+            for (i, &(vb, lb)) in back.iter().enumerate().take(n) {
+                let kk = k + i as u64;
+                let (vf, lf) = match front.take() {
+                    Some(s) => s,
+                    None => self.sample_clamped(m, kk),
+                };
+                m.samples += 1;
+                let next = self.point(&m.r, kk + 1);
+                let (vb_cut, len) = if self.in_domain(next) {
+                    (vb, 1.0)
+                } else {
+                    // the ray leaves the domain inside this segment
+                    let t_k = (kk as i64) as f64 * self.dt;
+                    (self.sample_at_t(m, t_out).0, (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
+                };
+                if let Some(e) = self.segment(m, pt, vf, vb_cut) {
+                    if self.add_segment::<SHADE>(m, e, lf, len) {
+                        k = kk;
+                        break 'walk;
+                    }
+                }
+                front = Some((vb, lb));
+            }
+            k = k_end + 1;
         }
         m.k = k;
     }

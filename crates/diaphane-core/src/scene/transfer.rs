@@ -269,6 +269,7 @@ impl Table {
     /// Whether every value in `[vmin, vmax]` has zero opacity.  Conservative: it
     /// looks at every entry the interpolation of any value in the range can
     /// touch, plus one neighbour on each side against rounding.
+    #[inline]
     pub fn transparent_over(&self, vmin: f32, vmax: f32) -> bool {
         if !(vmin <= vmax) {
             return true; // no finite value in the cell
