@@ -238,3 +238,29 @@ def test_render_api_takes_a_memory_budget(zstore):
         assert img.stats["brick_reads"] > 0 and img.stats["memory_budget"] == 300_000
     with pytest.raises(SceneError, match="volume must be a diaphane.Volume"):
         diaphane.render(open_source(zstore), scene=scene)
+
+
+@pytest.mark.parametrize("direction", [[[0, -1, 0], [1, 0, 0], [0, 0, 1]], [[1, 0, 0], [0, -1, 0], [0, 0, 1]],
+                                       [[0.36, 0.48, -0.8], [-0.8, 0.6, 0], [0.48, 0.64, 0.6]]],
+                         ids=["rotation", "reflection", "oblique"])
+def test_an_oriented_volume_out_of_core_equals_in_core(direction):
+    """The bricks of an oriented volume (DESIGN §6) are boxes of its index frame:
+    they are ordered, culled and clipped there (the camera moved into it), so a
+    budget changes no pixel, alone and in a sort-last run."""
+    vol = diaphane.Volume(smooth_field((40, 36, 30), seed=2), spacing=(1.0, 1.2, 0.9), origin=(-3, 1, 2),
+                          direction=np.array(direction, float))
+    for cam in (diaphane.Camera.fit(vol, 40, 25), diaphane.Camera.fit(vol, 200, -30, projection="orthographic")):
+        for method in ("composite", "mip"):
+            ref = diaphane.render(vol, cam, width=48, height=40, method=method, early_termination=None)
+            ooc = diaphane.render(vol, cam, width=48, height=40, method=method, early_termination=None,
+                                  memory_budget=60_000)
+            assert ooc.stats["bricks"] > 8
+            assert np.abs(ooc.rgba - ref.rgba).max() <= 2e-5, (method, np.abs(ooc.rgba - ref.rgba).max())
+    scene = Scene(cam, diaphane.TransferFunction.default(vol.value_range), 48, 40, early_termination=None)
+    ref = diaphane.render(vol, scene=scene)
+
+    def body(comm):
+        with SortLastDriver(comm, vol, memory_budget=60_000) as d:
+            return d.frame(scene)
+
+    assert np.abs(run_threads(2, body)[0].rgba - ref.rgba).max() <= 2e-5

@@ -25,12 +25,14 @@ import math
 import threading
 import time
 from collections import OrderedDict
+from types import SimpleNamespace
 from typing import Any, Sequence
 
 import numpy as np
 
 from ..decompose.kdtree import _GridTree
 from ..errors import SceneError
+from ..model import orientation
 from ..model.image import Partial
 from ..model.scene import Scene
 from ..model.volume import Brick, Volume, grow_box
@@ -131,7 +133,23 @@ class BrickGrid:
         return len(self.owned)
 
     def order(self, camera) -> list[int]:
-        return self.tree.visibility_order(camera, self.tree_origin)
+        """The bricks front to back.  An oriented source's bricks are boxes of its
+        index frame: the eye and view direction are moved into that frame
+        (about the volume's origin) before the tree is walked."""
+        if orientation.is_identity(self.direction):
+            return self.tree.visibility_order(camera, self.tree_origin)
+        moved = SimpleNamespace(
+            position=tuple(orientation.to_index_frame(camera.position, self.origin, self.direction)),
+            direction=tuple(orientation.vector_to_index_frame(camera.direction, self.direction)),
+            orthographic=camera.orthographic)
+        return self.tree.visibility_order(moved, self.tree_origin)
+
+    def rect(self, camera, width: int, height: int, i: int) -> tuple[int, int, int, int]:
+        """The pixels brick ``i``'s owned box may cover (in its index frame,
+        placed by the source's direction)."""
+        from .. import _native
+        direction = None if orientation.is_identity(self.direction) else orientation.matrix(self.direction).tolist()
+        return _native.box_rect(camera.native(), width, height, *self.bounds(i), direction, self.origin)
 
     def pieces(self, box: Box) -> list[tuple[int | None, Box]]:
         """``box`` cut along the brick grid: ``(brick, part)`` for the parts inside
@@ -413,7 +431,6 @@ class OutOfCore:
                rect: Sequence[int] | None = None, **options: Any) -> Partial:
         """The partial image of the grid's box for ``scene`` (its camera and transfer
         function set), brick by brick; ``options`` go to the renderer."""
-        from .. import _native
         from ..composite.blend import blend_into, empty_partial
         from .api import render_scene_partial
         info = scene.method_info
@@ -424,10 +441,9 @@ class OutOfCore:
             order = order[::-1]
         acc = empty_partial(info["name"], scene.size, full)
         samples, t0 = 0, time.perf_counter()
-        cam = scene.camera.native()
         rects = {}
         for i in order:  # bricks outside the view are not read
-            r = _native.box_rect(cam, w, h, *grid.bounds(i))
+            r = grid.rect(scene.camera, w, h, i)
             r = (max(r[0], full[0]), max(r[1], full[1]), min(r[2], full[2]), min(r[3], full[3]))
             if r[2] > r[0] and r[3] > r[1]:
                 rects[i] = r
