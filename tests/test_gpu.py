@@ -421,3 +421,27 @@ def test_clip_planes_match_the_cpu():
     compare(imgs[0].rgba, a.rgba, "r32float", "clip planes, mixed sort-last", bad_pixels=bad)
     with pytest.raises(diaphane.SceneError, match="normal is zero"):
         diaphane.render(big, cam, tf, W, H, clip_planes=[((0, 0, 0), (0, 0, 0))], renderer="gpu")
+
+
+@pytest.mark.filterwarnings("ignore:.*NaN voxels")
+def test_nan_voxels_are_transparent_as_on_the_cpu():
+    """A NaN voxel makes its cells transparent (DESIGN §2) on the GPU too: the
+    shader tests NaN by its bits, since compilers may fold `v != v` away
+    (lavapipe did, and NaN samples were composited as the domain's low end).
+    The transfer function is opaque at the low end so that a NaN taken for a
+    value shows; every method, and the slicer on the ray caster's lattice."""
+    a = np.linspace(0, 1, 24 * 20 * 16, dtype=np.float32).reshape(16, 20, 24)
+    a[6:9, 8:12, 10:14] = np.nan
+    a[0, 0, :] = np.nan
+    vol = diaphane.Volume(a, spacing=(1.0, 1.1, 0.9))
+    tf = diaphane.TransferFunction(colors=[(0, 1, 0, 0), (1, 0, 0, 1)], opacities=[(0, 0.6), (0.5, 0.0), (1, 0.0)])
+    for cam in (diaphane.Camera.fit(vol, 30, 20), diaphane.Camera.fit(vol, -50, 10, projection="orthographic")):
+        for method in diaphane.method_names():
+            c = diaphane.render(vol, cam, tf, W, H, method=method, early_termination=None)
+            g = diaphane.render(vol, cam, tf, W, H, method=method, early_termination=None, renderer="gpu")
+            compare(c.rgba, g.rgba, "r32float", f"NaN voxels, {method}")
+            if c.scalar is not None:
+                assert np.array_equal(np.isnan(c.scalar), np.isnan(g.scalar)), method
+    c = diaphane.render(vol, cam, tf, W, H, early_termination=None)
+    s = diaphane.render(vol, cam, tf, W, H, renderer="gpu-slices")
+    compare(c.rgba, s.rgba, "r32float", "NaN voxels, slices")

@@ -64,6 +64,12 @@ fn inside(u: vec3<f32>) -> bool {
     return inside_axis(0u, u.x) && inside_axis(1u, u.y) && inside_axis(2u, u.z);
 }
 
+// Whether `v` is NaN, from its bits: shader compilers may assume no NaN and
+// fold `v != v` to false (lavapipe did: NaN voxels were composited as values).
+fn is_nan(v: f32) -> bool {
+    return (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
+}
+
 // Whether clip plane `c` (a row of P.clip) keeps voxel-space point `u`.
 fn plane_keeps(c: vec4<f32>, u: vec3<f32>) -> bool {
     return dot(c.xyz, u) + c.w >= 0.0;

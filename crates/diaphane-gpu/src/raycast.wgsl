@@ -220,7 +220,7 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
             let local = point(u0, du, k) - P.stored_lo;
             let v = value(local);
             k = k + 1u;
-            if (v != v) {
+            if (is_nan(v)) {
                 continue; // NaN: transparent
             }
             n = n + 1u;

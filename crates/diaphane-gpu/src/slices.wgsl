@@ -63,7 +63,7 @@ fn fs(in: VertexOut) -> @location(0) vec4<f32> {
     }
     let local = u - P.stored_lo;
     let v = value(local);
-    if (v != v) {
+    if (is_nan(v)) {
         discard; // NaN: transparent
     }
     if (METHOD != 0u) {
