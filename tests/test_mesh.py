@@ -308,6 +308,26 @@ def test_projection_of_an_oriented_volume_stands_where_the_ray_caster_samples(di
     assert np.percentile(err, 99) <= 8 / 255, np.percentile(err, 99)
 
 
+@pytest.mark.filterwarnings("ignore:.*NaN voxels")
+def test_projection_of_a_volume_with_nan_drops_the_cells_the_ray_caster_drops():
+    """A NaN voxel makes the eight voxel cells around it transparent (DESIGN §2):
+    cell projection drops all six tetrahedra of each such cell, so it matches the
+    ray caster (it used to drop only the tetrahedra touching the NaN corner)."""
+    n = 16
+    g = np.linspace(-1, 1, n)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+    arr[np.random.default_rng(5).random(arr.shape) < 0.02] = np.nan
+    vol = diaphane.Volume(arr, spacing=(2 / (n - 1),) * 3, origin=(-1, -1, -1))
+    t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
+    cam = diaphane.Camera.fit(vol, 30, 20)
+    ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None)
+    proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
+    err = np.abs(proj.rgba - ray.rgba)
+    assert err.mean() <= 1 / 255 and np.percentile(err, 99) <= 8 / 255, (err.mean(), np.percentile(err, 99))
+    assert proj.stats["cells"] < 6 * (n - 1) ** 3
+
+
 def test_nan_values_make_their_cells_transparent():
     mesh = hex_block(5)
     f = mesh.point_data["f"].copy()

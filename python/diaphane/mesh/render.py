@@ -142,6 +142,19 @@ def volume_as_mesh(volume) -> Mesh:
     if np.linalg.det(d) < 0:
         tets = tets[:, [0, 2, 1, 3]]  # a reflection turns every cell inside out: keep VTK's orientation
     values = np.asarray(volume.array, dtype=np.float32).reshape(-1)
+    nan = np.isnan(values)
+    if nan.any():
+        # a voxel cell with a NaN among its eight corners is transparent (DESIGN §2,
+        # as for the ray caster): all six of its tetrahedra go, not only those
+        # that touch the NaN corner
+        c = nan.reshape(nz, ny, nx)
+        cell = np.zeros((nz - 1, ny - 1, nx - 1), bool)
+        for dz in (0, 1):
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    cell |= c[dz:nz - 1 + dz, dy:ny - 1 + dy, dx:nx - 1 + dx]
+        # kuhn_tetrahedra lists the cells x slowest, z fastest, six times over
+        tets = tets[~np.tile(cell.transpose(2, 1, 0).ravel(), 6)]
     mesh = Mesh.from_tetrahedra(points, np.ascontiguousarray(tets), {"value": values}, name=volume.name)
     volume._as_mesh = mesh
     return mesh
