@@ -252,3 +252,25 @@ def test_render_api_takes_a_level(store, smooth):
     assert np.abs(got.rgba - want.rgba).max() <= 1e-6
     mem = diaphane.render(smooth, scene=scene, level=1)  # an in-memory volume's own level 1
     assert np.abs(mem.rgba - want.rgba).max() <= 1e-6
+
+
+def test_an_oriented_volume_keeps_its_direction_in_the_pyramid(smooth, tmp_path):
+    """NGFF 0.4 has no rotation: writing an oriented volume warns, keeps the
+    direction in the store's own 'diaphane' attributes and reads it back, so
+    every level stands where the in-memory levels do (their first voxel moved
+    along the turned index axes) and renders the same."""
+    from diaphane.errors import DataWarning
+    d = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    vol = diaphane.Volume(np.asarray(smooth.array), spacing=smooth.spacing, origin=smooth.origin, direction=d)
+    path = str(tmp_path / "turned.zarr")
+    with pytest.warns(DataWarning, match="no rotation"):
+        write_pyramid(vol, path, levels=3, chunks=16)
+    cam = diaphane.Camera.fit(vol, 30, 20)
+    for k in range(3):
+        written = open_volume(path, level=k)
+        mem = levels_of(vol).get(k)
+        assert np.allclose(np.asarray(written.direction), d)
+        assert np.allclose(written.origin, mem.origin) and np.allclose(written.spacing, mem.spacing)
+        a = diaphane.render(mem, cam, width=40, height=32, early_termination=None)
+        b = diaphane.render(written, cam, width=40, height=32, early_termination=None)
+        assert np.abs(a.rgba - b.rgba).max() <= 1e-5, k

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError, DataFileNotFound
+from ..model.orientation import as_direction
 from ._common import ReaderSource, box_nbytes, check_dims, check_dtype, need, physical_memory, to_native
 
 EXTENSIONS = (".ome.zarr",)
@@ -170,6 +171,11 @@ class OmeZarrSource(ReaderSource):
                                "axes": "".join(axes), "channels": n_channels,
                                "ngff": "0.5" if "ome" in group.attrs else str(m.get("version", "0.4"))})
         self.level, self.channel, self.n_channels = k, channel, n_channels
+        # NGFF 0.4/0.5 has no rotation: diaphane's pyramids keep an oriented
+        # volume's direction in their own attributes (io.pyramid.write_pyramid)
+        extra = group.attrs.get("diaphane")
+        if isinstance(extra, dict) and extra.get("direction") is not None:
+            self.direction = as_direction(extra["direction"], f"{path}: attribute diaphane.direction")
         #: the image's level paths, finest first (what :class:`~diaphane.io.pyramid.Levels` walks)
         self.pyramid = tuple(str(d["path"]) for d in datasets)
         if k > 0 and spacing is None:  # a coarse level is as opaque as level 0 (DESIGN §6)

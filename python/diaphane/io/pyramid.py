@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import os
 import shutil
+import warnings
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, DataWarning
+from ..model import orientation
 
 #: the reductions :func:`reduce2` knows, and what each is for
 REDUCTIONS = {
@@ -98,11 +100,16 @@ def level_dims(dims: Sequence[int], k: int) -> tuple[int, int, int]:
     return tuple(out)  # type: ignore[return-value]
 
 
-def level_geometry(spacing: Sequence[float], origin: Sequence[float], k: int) -> tuple[tuple, tuple]:
-    """(spacing, origin) of level ``k``: ``2^k · s`` and ``origin + (2^k − 1)/2 · s``."""
+def level_geometry(spacing: Sequence[float], origin: Sequence[float], k: int,
+                   direction: Any = None) -> tuple[tuple, tuple]:
+    """(spacing, origin) of level ``k``: ``2^k · s`` and ``origin + (2^k − 1)/2 · s``,
+    the offset along the index axes (turned by ``direction`` for an oriented volume)."""
     f = float(2 ** k)
     sp = tuple(float(s) * f for s in spacing)
-    org = tuple(float(o) + 0.5 * (f - 1.0) * float(s) for o, s in zip(origin, spacing))
+    offset = np.array([0.5 * (f - 1.0) * float(s) for s in spacing])
+    if not orientation.is_identity(direction):
+        offset = orientation.matrix(direction) @ offset
+    org = tuple(float(o) + float(d) for o, d in zip(origin, offset))
     return sp, org
 
 
@@ -197,6 +204,11 @@ def write_pyramid(source: Any, out: str, *, levels: int | None = None, reduce: s
         if not overwrite:
             raise DataError(f"{out}: already exists (give overwrite=True / --overwrite to replace it)")
         shutil.rmtree(out) if os.path.isdir(out) else os.remove(out)
+    direction = getattr(source, "direction", None)
+    if not orientation.is_identity(direction):
+        warnings.warn(f"{out}: NGFF 0.4 has no rotation; the volume's direction "
+                      f"({orientation.describe(direction)}) is kept in the store's 'diaphane' attributes, which "
+                      f"diaphane reads and other NGFF readers ignore", DataWarning, stacklevel=2)
     group = zarr.open_group(out, mode="w", zarr_format=2)
     spacing, origin = tuple(source.spacing), tuple(source.origin)
     dtype = np.dtype(source.dtype)
@@ -208,7 +220,7 @@ def write_pyramid(source: Any, out: str, *, levels: int | None = None, reduce: s
         ch = tuple(min(chunks, s) for s in shape[-3:])
         arrays.append(group.create_array(str(k), shape=shape, chunks=((1,) if n_steps > 1 else ()) + ch,
                                          dtype=dtype, compressors=compressor, fill_value=0))
-        sp, org = level_geometry(spacing, origin, k)
+        sp, org = level_geometry(spacing, origin, k, direction)
         infos.append(LevelInfo(str(k), sp, org))
     slab = 2 * chunks
     for t in range(n_steps):
@@ -219,6 +231,8 @@ def write_pyramid(source: Any, out: str, *, levels: int | None = None, reduce: s
                 progress(t, k)
     name = os.path.basename(str(getattr(source, "path", None) or getattr(source, "name", None) or "volume"))
     group.attrs.update(ngff_metadata(name, infos, n_steps > 1, how))
+    if not orientation.is_identity(direction):
+        group.attrs["diaphane"] = {"direction": [list(map(float, row)) for row in orientation.matrix(direction)]}
     return infos
 
 
