@@ -264,3 +264,36 @@ def test_an_oriented_volume_out_of_core_equals_in_core(direction):
             return d.frame(scene)
 
     assert np.abs(run_threads(2, body)[0].rgba - ref.rgba).max() <= 2e-5
+
+
+def test_budgets_of_two_or_three_bricks_never_hang(tmp_path):
+    """With room for only two or three bricks the read-ahead could hold the room
+    the frame's own brick waited for, and both waited for ever (an audit found
+    it at 60 kB).  The frame's brick now comes first (a brick read ahead and not
+    yet taken is dropped), and a budget that cannot make progress is an error,
+    never a wait without end."""
+    import threading
+    a = (np.random.default_rng(0).random((36, 44, 52)) * 1000).astype(np.float32)
+    path = str(tmp_path / "small.zarr")
+    z = zarr.open_array(path, mode="w", shape=a.shape, chunks=(12, 16, 16), dtype=a.dtype, zarr_format=2)
+    z[:] = a
+    vol = diaphane.Volume(a)
+    tf = diaphane.TransferFunction.preset("viridis", (0, 1000), "ramp", 0.2)
+    cam = diaphane.Camera.fit(vol, 40, 25)
+    ref = diaphane.render(vol, cam, tf, 48, 40, early_termination=None)
+    for budget in (40_000, 45_000, 60_000, 100_000):
+        out = {}
+
+        def run():
+            try:
+                out["img"] = diaphane.render(open_source(path), cam, tf, 48, 40, early_termination=None,
+                                             memory_budget=budget)
+            except Exception as exc:  # noqa: BLE001 - reported below
+                out["err"] = exc
+
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        th.join(120)
+        assert not th.is_alive(), f"memory_budget={budget}: the render hangs"
+        assert "err" not in out, out.get("err")
+        assert np.abs(out["img"].rgba - ref.rgba).max() <= 2e-5, budget

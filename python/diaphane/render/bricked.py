@@ -207,14 +207,29 @@ class BrickCache:
     def _evictable(self) -> int:
         return sum(self.sizes[k] for k in self.lru if not self.pins.get(k))
 
-    def _reserve(self, n: int) -> None:
-        """Make room for ``n`` bytes, evicting the least recently used unpinned bricks."""
+    def _reserve(self, n: int, key: tuple, frame: bool) -> None:
+        """Make room for ``n`` bytes of brick ``key``, evicting the least recently
+        used unpinned bricks.  The frame's own brick (``frame``) comes before the
+        reader's: when nothing else can go, a brick read ahead and not yet taken
+        is dropped (the frame reads it again when it gets there), so the reader
+        can never hold the room the frame waits for."""
         if n > self.budget:
             raise SceneError(f"one brick with its ghost layers, as it is read, ({n} bytes) exceeds the memory budget of "
                              f"{self.budget} bytes; give a larger budget")
         while self.used + n > self.budget:
             victim = next((k for k in self.lru if not self.pins.get(k)), None)
+            if victim is None and frame:
+                victim = next((k for k in reversed(self.lru) if k in self.ahead and self.pins.get(k) == 1), None)
+                if victim is not None:
+                    self.ahead.discard(victim)
+                    self.pins.pop(victim, None)
+                    self.stats["dropped_ahead"] = self.stats.get("dropped_ahead", 0) + 1
             if victim is None:
+                if frame and not (self.loading - {key}):
+                    # nothing is being read that could free room: waiting would never end
+                    raise SceneError(f"the memory budget of {self.budget} bytes cannot hold the bricks in use "
+                                     f"({self.used} bytes) and the next one as it is read ({n} bytes); give a "
+                                     f"larger budget")
                 self.cond.wait(0.05)  # every cached brick is in use: wait for one to be released
                 continue
             del self.lru[victim]
@@ -223,11 +238,11 @@ class BrickCache:
         self.used += n
         self.peak = max(self.peak, self.used)
 
-    def _start(self, key: tuple, n: int) -> None:
+    def _start(self, key: tuple, n: int, frame: bool = True) -> None:
         self.loading.add(key)
         self.sizes[key] = n
         try:
-            self._reserve(n)
+            self._reserve(n, key, frame)
         except BaseException:
             self.loading.discard(key)
             self.sizes.pop(key, None)
@@ -349,7 +364,7 @@ class BrickCache:
                     if self.position >= idx or key in self.lru or key in self.loading:
                         continue  # the frame got there first
                     try:
-                        self._start(key, n)
+                        self._start(key, n, frame=False)
                     except BaseException as exc:  # noqa: BLE001 - re-raised by get()
                         self.error = exc
                         return
