@@ -220,3 +220,20 @@ def test_cli_channel_tf_on_an_ome_zarr_with_channels(tmp_path, capsys):
     assert max(o for _, o in scene.transfer_function.tfs[1].opacities) == 0
     assert main(["render", path, "-o", str(out), "--channel-tf", "7:off"]) == 2
     assert "C in 0..1" in capsys.readouterr().err
+
+
+def test_a_list_of_transfer_functions_works_wherever_a_channel_transfer_does():
+    """render() took one transfer function per channel as a plain list; the
+    scene (and so sort-last and sort-first) refused it.  Now a list is a
+    ChannelTransfer everywhere."""
+    from diaphane.parallel.sortlast import render_sort_last
+    a = diaphane.Volume(smooth_field((13, 12, 11), seed=6), (1.0, 0.9, 1.1), (0, 0, 0))
+    b = diaphane.Volume(smooth_field((13, 12, 11), seed=7), (1.0, 0.9, 1.1), (0, 0, 0))
+    vol = diaphane.MultiChannel([a, b])
+    tfs = [ramp_tf(*a.value_range, alpha=0.15), ramp_tf(*b.value_range, alpha=0.1)]
+    cam = diaphane.Camera.fit(vol, 30, 20)
+    ref = diaphane.render(vol, cam, diaphane.ChannelTransfer(tfs), W, H, early_termination=None)
+    assert np.array_equal(diaphane.render(vol, cam, tfs, W, H, early_termination=None).rgba, ref.rgba)
+    assert isinstance(diaphane.Scene(cam, tfs, W, H).transfer_function, diaphane.ChannelTransfer)
+    img = run_threads(2, lambda comm: render_sort_last(comm, vol, cam, tfs, W, H, early_termination=None))[0]
+    assert np.abs(img.rgba - ref.rgba).max() <= 1e-5

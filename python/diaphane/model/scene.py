@@ -205,6 +205,9 @@ class Scene:
     def __post_init__(self) -> None:
         if self.camera is not None and not isinstance(self.camera, Camera):
             raise SceneError(f"camera must be a diaphane.Camera, got {type(self.camera).__name__}")
+        if isinstance(self.transfer_function, (list, tuple)):
+            # one transfer function per channel, as render() takes them
+            object.__setattr__(self, "transfer_function", ChannelTransfer(self.transfer_function))
         if self.transfer_function is not None and not isinstance(self.transfer_function,
                                                                  (TransferFunction, ChannelTransfer)):
             raise SceneError(f"tf must be a diaphane.TransferFunction, got {type(self.transfer_function).__name__}")
