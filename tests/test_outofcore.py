@@ -297,3 +297,23 @@ def test_budgets_of_two_or_three_bricks_never_hang(tmp_path):
         assert not th.is_alive(), f"memory_budget={budget}: the render hangs"
         assert "err" not in out, out.get("err")
         assert np.abs(out["img"].rgba - ref.rgba).max() <= 2e-5, budget
+
+
+def test_pre_integrated_frames_out_of_core_store_the_ghosts_they_need(zstore):
+    """Pre-integration reads each segment's back sample up to a step beyond the
+    owned box (DESIGN §6: ⌈step⌉ + 1 ghost planes): the bricks are made again
+    with them instead of refusing the frame, and the image is the in-core one,
+    alone, in a sort-last run and at a step that needs three planes."""
+    vol = open_source(zstore).volume(0)
+    for step in (0.5, 1.5):
+        scene = scene_for(vol, preintegrated=True, step=step)
+        ref = in_core(zstore, scene)
+        img = diaphane.render(open_source(zstore), scene=scene, memory_budget=250_000)
+        assert img.stats["bricks"] > 4
+        assert np.abs(img.rgba - ref.rgba).max() <= 2e-5, step
+
+        def body(comm):
+            with SortLastDriver(comm, open_source(zstore), memory_budget=250_000) as d:
+                return d.frame(scene)
+
+        assert np.abs(run_threads(2, body)[0].rgba - ref.rgba).max() <= 2e-5, step

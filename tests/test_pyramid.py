@@ -274,3 +274,20 @@ def test_an_oriented_volume_keeps_its_direction_in_the_pyramid(smooth, tmp_path)
         a = diaphane.render(mem, cam, width=40, height=32, early_termination=None)
         b = diaphane.render(written, cam, width=40, height=32, early_termination=None)
         assert np.abs(a.rgba - b.rgba).max() <= 1e-5, k
+
+
+def test_pre_integrated_coarse_levels_in_parallel_equal_serial(store):
+    """A coarse level's bricks get the ghost planes pre-integration needs
+    (⌈step⌉ + 1), as level 0's do: sort-last at every level equals serial."""
+    src = open_source(store)
+    scene = _scene(src.volume(0), preintegrated=True)
+    with SingleDriver(SelfComm(), src) as d:
+        serial = [d.frame(scene.replace(level=k)) for k in range(3)]
+
+    def body(comm):
+        with SortLastDriver(comm, open_source(store)) as d:
+            return [d.frame(scene.replace(level=k)) for k in range(3)]
+
+    par = run_threads(3, body)[0]
+    for k in range(3):
+        assert np.abs(par[k].rgba - serial[k].rgba).max() <= 1e-5, k

@@ -46,6 +46,19 @@ class LevelData:
         self.trees: dict[int, KdTree] = dict(trees or {})
         self.ooc = None if memory_budget is None else OutOfCore(int(memory_budget), brick=brick)
         self._bricks: dict[int, tuple[int, Any]] = {}
+        #: the largest pre-integrated step the bricks' ghost layers cover (None: shading ghosts only)
+        self.preint_step: float | None = None
+
+    def fit(self, scene: Scene) -> None:
+        """Store more ghost planes when a pre-integrated frame needs them
+        (⌈step⌉ + 1 on both sides, DESIGN §6): the bricks of every level are made
+        again, in core and out of core."""
+        if not scene.preintegrated or (self.preint_step is not None and scene.step <= self.preint_step):
+            return
+        self.preint_step = float(scene.step)
+        self._bricks.clear()
+        if self.ooc is not None:
+            self.ooc.set_preintegrate_step(self.preint_step)
 
     @property
     def count(self) -> int:
@@ -85,9 +98,9 @@ class LevelData:
         d = self.data(k)
         owned = self.owned(k)
         if isinstance(d, Volume):
-            b = Brick.of(d, owned, shading=True)
+            b = Brick.of(d, owned, shading=True, preintegrate_step=self.preint_step)
         else:
-            stored = grow_box(owned, d.dims, shading=True)
+            stored = grow_box(owned, d.dims, shading=True, preintegrate_step=self.preint_step)
             b = Brick(d.read_brick(stored, t), stored, owned, d.dims, d.spacing, d.origin, d.direction,
                       d.opacity_unit)
         self._bricks[k] = (t, b)
@@ -109,6 +122,7 @@ class LevelData:
         """This rank's box of level ``scene.level`` rendered out of core into ``rect``."""
         from ..render.api import render_scene_partial
         k, t = scene.level, scene.time_step
+        self.fit(scene)
         if self.ooc is None:
             return render_scene_partial(self.brick(k, t), scene, rect=rect, **options)
         d = self.data(k)

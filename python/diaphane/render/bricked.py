@@ -103,7 +103,7 @@ class BrickGrid:
     """The bricks of ``box`` of one source (one level of the data): owned and stored boxes."""
 
     def __init__(self, source: Any, box: Box | None, budget: int, brick: int | None = None,
-                 shading: bool = True) -> None:
+                 shading: bool = True, preintegrate_step: float | None = None) -> None:
         self.source = source
         self.dims = tuple(int(d) for d in source.dims)
         self.box: Box = tuple((0, d) for d in self.dims) if box is None else \
@@ -121,7 +121,7 @@ class BrickGrid:
         lo3 = [lo for lo, _ in self.box]
         self.owned: list[Box] = [tuple((a + o, b + o) for (a, b), o in zip(leaf, lo3))  # type: ignore[misc]
                                  for leaf in self.tree.leaves]
-        self.stored: list[Box] = [grow_box(b, self.dims, shading) for b in self.owned]
+        self.stored: list[Box] = [grow_box(b, self.dims, shading, preintegrate_step) for b in self.owned]
         self.nbytes = [math.prod(hi - lo for lo, hi in s) * itemsize for s in self.stored]
         self.owned_nbytes = [math.prod(hi - lo for lo, hi in b) * itemsize for b in self.owned]
         self.tree_origin = tuple(o + lo * s for o, lo, s in zip(self.origin, lo3, self.spacing))
@@ -417,14 +417,25 @@ class OutOfCore:
         self.budget, self.box, self.brick = int(budget), box, brick
         self.cache = BrickCache(budget, prefetch=prefetch)
         self.grids: dict[int, BrickGrid] = {}
+        self.preintegrate_step: float | None = None
         self.reverse = False
         self.frames = 0
 
     def grid(self, level: int, source: Any, box: Box | None = None) -> BrickGrid:
         g = self.grids.get(level)
         if g is None:
-            g = self.grids[level] = BrickGrid(source, self.box if box is None else box, self.budget, self.brick)
+            g = self.grids[level] = BrickGrid(source, self.box if box is None else box, self.budget, self.brick,
+                                              preintegrate_step=self.preintegrate_step)
         return g
+
+    def set_preintegrate_step(self, step: float | None) -> None:
+        """Ghost layers for pre-integrating at ``step`` (DESIGN §6): the grids are
+        made again and the cached bricks, stored with fewer planes, dropped."""
+        if step == self.preintegrate_step:
+            return
+        self.preintegrate_step = step
+        self.grids.clear()
+        self.cache.clear()
 
     def bricks(self, grid: BrickGrid, level: int, t: int, order: Sequence[int]):
         """``(i, brick)`` in ``order``, each pinned while the caller uses it, the
