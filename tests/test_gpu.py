@@ -445,3 +445,41 @@ def test_nan_voxels_are_transparent_as_on_the_cpu():
     c = diaphane.render(vol, cam, tf, W, H, early_termination=None)
     s = diaphane.render(vol, cam, tf, W, H, renderer="gpu-slices")
     compare(c.rgba, s.rgba, "r32float", "NaN voxels, slices")
+
+
+def test_pre_integration_matches_the_cpu():
+    """preintegrated=True on the GPU ray caster (DESIGN §6, the CPU's walk):
+    segments [p_k, p_k+1] from the same baked table (uploaded after the 1D
+    table, with its non-zero counts for the transparency test), the back sample
+    read from ⌈step⌉ + 1 ghost planes, the domain's faces cutting the first
+    and last segments, a jump resuming one point early.  The CPU's image within
+    the GPU tolerance: views, shading, steps, jitter, skipping off, a
+    sub-rectangle, bricks within a budget and a mixed sort-last run;
+    gpu-slices refuses it."""
+    vol = volume(np.float32)
+    tf = tf_for(vol)
+    for cam in (diaphane.Camera.fit(vol, 35, 25), diaphane.Camera.fit(vol, 200, -30, projection="orthographic")):
+        for kw in (dict(), dict(shading=True), dict(step=1.5), dict(step=0.5, jitter=True),
+                   dict(skipping=False), dict(rect=(7, 5, 50, 40), early_termination=0.9)):
+            kw = {"early_termination": None, **kw}
+            a = diaphane.render(vol, cam, tf, W, H, preintegrated=True, **kw)
+            b = diaphane.render(vol, cam, tf, W, H, preintegrated=True, renderer="gpu", **kw)
+            compare(a.rgba, b.rgba, "r32float", f"preintegrated {kw}")
+            plain = diaphane.render(vol, cam, tf, W, H, renderer="gpu", **kw)
+            assert np.abs(plain.rgba - b.rgba).max() > 20 * tolerance("r32float")[0], "pre-integration changed nothing"
+    big = volume(np.float32, dims=(96, 90, 84))
+    tf = tf_for(big)
+    cam = diaphane.Camera.fit(big, 30, 20)
+    a = diaphane.render(big, cam, tf, W, H, preintegrated=True, early_termination=None)
+    # the 256² pre-integrated table takes 1 MiB of the budget
+    b = diaphane.render(big, cam, tf, W, H, preintegrated=True, early_termination=None, renderer="gpu",
+                        gpu_budget=big.array.nbytes // 2 + (1 << 20))
+    assert b.stats["gpu"]["bricks"] > 2 and b.stats["gpu"]["peak_bytes"] <= big.array.nbytes // 2 + (1 << 20)
+    compare(a.rgba, b.rgba, "r32float", "preintegrated, bricks")
+    imgs = run_threads(2, lambda comm: render_sort_last(comm, big, cam, tf, W, H, preintegrated=True,
+                                                        early_termination=None, renderer={0: "gpu", 1: "cpu"}))
+    compare(imgs[0].rgba, a.rgba, "r32float", "preintegrated, mixed sort-last", bad_pixels=W * H // 1000)
+    with pytest.raises(diaphane.SceneError, match="gpu-slices"):
+        diaphane.render(big, cam, tf, W, H, preintegrated=True, renderer="gpu-slices")
+    with pytest.raises(diaphane.DiaphaneError, match="composite"):
+        diaphane.render(big, cam, tf, W, H, preintegrated=True, method="mip", renderer="gpu")

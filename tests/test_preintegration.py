@@ -126,8 +126,9 @@ def test_refused_where_it_does_not_apply(tmp_path):
     cam, tf = cameras(vol)["front"], tf_for(vol)
     with pytest.raises(diaphane.SceneError, match="preintegrated.*composite"):
         diaphane.render(vol, cam, tf, 37, 29, method="mip", preintegrated=True)
-    with pytest.raises(diaphane.SceneError, match="preintegrated=True is not supported by the gpu"):
-        diaphane.render(vol, cam, tf, 37, 29, preintegrated=True, renderer="gpu")
+    # the GPU ray caster pre-integrates (tests/test_gpu.py); its slicer does not
+    with pytest.raises(diaphane.SceneError, match="preintegrated=True is not supported by the gpu-slices"):
+        diaphane.render(vol, cam, tf, 37, 29, preintegrated=True, renderer="gpu-slices")
     scene = diaphane.Scene(cam, tf, 37, 29, preintegrated=True)
     back = diaphane.Scene.load(scene.save(tmp_path / "s.json"))
     assert back.preintegrated is True and back.key() == scene.key()

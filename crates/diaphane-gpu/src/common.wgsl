@@ -28,6 +28,8 @@ struct Params {
     image: vec2<u32>, rect_origin: vec2<u32>,
     rect_size: vec2<u32>, clip_count: u32, pad1: u32,
     clip: array<vec4<f32>, 6>,              // voxel-space planes: u kept when dot(xyz, u) + w >= 0
+    pre_lo: f32, pre_scale: f32,            // pre-integrated table: value of entry 0, entries per unit
+    pre_n: u32, nz_base: u32,               // its entries per axis; where the 1D table's nonzero counts start
 };
 
 @group(0) @binding(0) var<uniform> P: Params;

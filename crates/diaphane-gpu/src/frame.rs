@@ -6,6 +6,7 @@
 //! sequence of frames of one size allocates nothing; every replacement bumps
 //! `generation`, which tells the bricks' cached bind groups they are stale.
 
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::transfer::Table;
 
 use crate::device::{map_read, Gpu};
@@ -155,14 +156,18 @@ impl FrameBuffers {
         }
     }
 
-    /// Upload the table if it differs from the one on the device.
-    pub fn upload_table(&mut self, gpu: &Gpu, table: &Table) {
-        if self.table_entries == table.rgba {
+    /// Upload the table if it differs from the one on the device; with a
+    /// pre-integrated table, the 1D table is followed by its entries and by
+    /// the 1D table's prefix counts of non-zero opacity (in `.x`), which the
+    /// shader's transparency test reads ([`table_entries`]).
+    pub fn upload_table(&mut self, gpu: &Gpu, table: &Table, preint: Option<&PreTable>) {
+        let entries = table_entries(table, preint);
+        if self.table_entries == entries {
             return;
         }
-        let bytes: Vec<u8> = table.rgba.iter().flat_map(|e| e.iter().flat_map(|v| v.to_le_bytes())).collect();
+        let bytes: Vec<u8> = entries.iter().flat_map(|e| e.iter().flat_map(|v| v.to_le_bytes())).collect();
         gpu.queue.write_buffer(self.table(), 0, &bytes);
-        self.table_entries.clone_from(&table.rgba);
+        self.table_entries = entries;
     }
 
     pub fn acc(&self) -> &wgpu::Buffer {
@@ -216,4 +221,15 @@ impl FrameBuffers {
         Ok(Some(ns))
     }
 
+}
+
+/// The entries of the table buffer: the 1D table, then (pre-integrating) the
+/// pre-integrated table row by row and the 1D table's non-zero prefix counts.
+pub(crate) fn table_entries(table: &Table, preint: Option<&PreTable>) -> Vec<[f32; 4]> {
+    let mut out = table.rgba.clone();
+    if let Some(p) = preint {
+        out.extend_from_slice(p.entries());
+        out.extend(table.nonzero_counts().iter().map(|&c| [c as f32, 0.0, 0.0, 0.0]));
+    }
+    out
 }

@@ -71,6 +71,10 @@ pub struct GpuOptions {
     pub budget: Option<u64>,
     /// Force a texture format (tests of each format).
     pub format: Option<Format>,
+    /// Ghost planes (low, high) each GPU brick stores around what it owns:
+    /// None for the shading ghosts; pre-integration needs ⌈step⌉ + 1 on both
+    /// sides (`diaphane_core::scene::preint::ghost_layers`).
+    pub ghosts: Option<(usize, usize)>,
 }
 
 /// What one render did and what it cost.
@@ -116,7 +120,8 @@ impl GpuVolume {
     /// Plan the GPU bricks of a CPU brick (one unless limits or the budget say otherwise).
     pub fn new<T: GpuVoxel>(gpu: &Gpu, cpu: &Brick<'_, T>, opts: &GpuOptions) -> Result<GpuVolume> {
         let (format, manual) = gpu.choose_format::<T>(opts.format)?;
-        let res = Residency::plan(gpu, cpu, format, opts.budget)?;
+        let ghosts = opts.ghosts.unwrap_or(diaphane_core::grid::volume::ghost_layers(true));
+        let res = Residency::plan(gpu, cpu, format, opts.budget, ghosts)?;
         let d = cpu.data;
         Ok(GpuVolume {
             key: (d.shape(), d.strides()),
@@ -142,6 +147,46 @@ impl GpuVolume {
         diaphane_core::cpu::clip::voxel_planes(params, &cpu.grid).map_err(|e| GpuError::Invalid(e.to_string()))?;
         self.begin_stats();
         Ok((frame, PartialImage::empty_for(params.width, params.height, params.rect, params.method)))
+    }
+
+    /// The pre-integrated table of a render that pre-integrates (None when it
+    /// does not), after the checks the CPU makes: composite only, the table
+    /// given, the ghost planes stored by the CPU brick and by every GPU brick.
+    fn check_preint<'t, T: GpuVoxel>(
+        &self,
+        cpu: &Brick<'_, T>,
+        params: &RenderParams,
+        preint: Option<&'t diaphane_core::scene::preint::PreTable>,
+    ) -> Result<Option<&'t diaphane_core::scene::preint::PreTable>> {
+        if !params.preintegrated {
+            return Ok(None);
+        }
+        if params.method != diaphane_core::scene::methods::Method::Composite {
+            return Err(GpuError::Invalid(format!(
+                "preintegrated needs the composite method, got {}",
+                params.method.info().name
+            )));
+        }
+        let Some(pt) = preint else {
+            return Err(GpuError::Invalid("preintegrated render without a pre-integrated table".into()));
+        };
+        let shade = params.shading.is_some();
+        let layers = diaphane_core::scene::preint::ghost_layers(params.step, shade);
+        let why = format!("pre-integrated at step {}", params.step);
+        cpu.check_layers(layers, &why).map_err(|e| GpuError::Invalid(e.to_string()))?;
+        let dims = cpu.grid.dims;
+        for b in &self.res.bricks {
+            for a in 0..3 {
+                let lo = b.leaf.owned.lo[a].saturating_sub(layers.0).max(cpu.stored.lo[a]);
+                let hi = (b.leaf.owned.hi[a] + layers.1).min(dims[a]).min(cpu.stored.hi[a]);
+                if b.stored.lo[a] > lo || b.stored.hi[a] < hi {
+                    return Err(GpuError::Invalid(format!(
+                        "the GPU bricks store fewer ghost planes than {why} needs (planned for another step)"
+                    )));
+                }
+            }
+        }
+        Ok(Some(pt))
     }
 
     /// Whether gradients come from filtered samples: not where the shader

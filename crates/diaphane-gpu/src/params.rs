@@ -7,6 +7,7 @@ use diaphane_core::backend::RenderParams;
 use diaphane_core::cpu::clip::{voxel_planes, MAX_CLIP_PLANES};
 use diaphane_core::grid::volume::{Grid, Region};
 use diaphane_core::scene::camera::RayFrame;
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::transfer::Table;
 
 use crate::device::Format;
@@ -66,11 +67,18 @@ pub struct Params {
     /// clip planes in voxel coordinates: `u` is kept when `xyz · u + w >= 0`
     /// (the CPU's `VoxelPlane`, DESIGN §6)
     pub clip: [[f32; 4]; MAX_CLIP_PLANES],
+    /// pre-integrated table (after the 1D table in the table buffer): the
+    /// value of entry 0, entries per data unit, entries per axis
+    pub pre_lo: f32,
+    pub pre_scale: f32,
+    pub pre_n: u32,
+    /// where the 1D table's prefix counts of non-zero opacity start
+    pub nz_base: u32,
 }
 
-/// Bytes of [`Params`]: 22 rows of 16 bytes, checked at compile time against
+/// Bytes of [`Params`]: 23 rows of 16 bytes, checked at compile time against
 /// the struct (no padding can hide between 4-byte fields laid out in rows).
-pub const PARAMS_BYTES: usize = 22 * 16;
+pub const PARAMS_BYTES: usize = 23 * 16;
 const _: () = assert!(std::mem::size_of::<Params>() == PARAMS_BYTES);
 
 /// Slot stride of the per-pass uniform buffer (dynamic offsets must be
@@ -97,6 +105,7 @@ impl Params {
         b: &GpuBrick,
         format: Format,
         table: &Table,
+        preint: Option<&PreTable>,
     ) -> Params {
         let v3 = |v: diaphane_core::geom::Vec3| [v.x as f32, v.y as f32, v.z as f32];
         let f3 = |v: [f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
@@ -145,6 +154,10 @@ impl Params {
             clip_count: planes.len() as u32,
             pad1: 0,
             clip,
+            pre_lo: preint.map_or(0.0, |p| p.axis().0),
+            pre_scale: preint.map_or(0.0, |p| p.axis().1),
+            pre_n: preint.map_or(0, |p| p.len() as u32),
+            nz_base: preint.map_or(0, |p| (table.len() + p.len() * p.len()) as u32),
         }
     }
 }
@@ -169,6 +182,8 @@ mod tests {
         assert_eq!(off(p.rect_size.as_ptr() as *const u8), 15 * 16);
         assert_eq!(off(&p.clip_count as *const u32 as *const u8), 15 * 16 + 8);
         assert_eq!(off(p.clip.as_ptr() as *const u8), 16 * 16);
+        assert_eq!(off(&p.pre_lo as *const f32 as *const u8), 22 * 16);
+        assert_eq!(off(&p.nz_base as *const u32 as *const u8), 22 * 16 + 12);
     }
 
     /// `l` without what its `<...>` hold (`array<vec4<f32>, 6>` has a comma).
@@ -205,7 +220,8 @@ mod tests {
             "eye", "half_w", "forward", "half_h", "right", "dt", "up", "threshold", "origin", "value_scale",
             "inv_spacing", "value_offset", "region_lo", "table_lo", "region_hi", "table_scale", "stored_lo",
             "table_last", "tex_size", "closed", "dims", "cell_shift", "grad_scale", "orthographic", "shading",
-            "cells", "transpose", "image", "rect_origin", "rect_size", "clip_count", "pad1", "clip",
+            "cells", "transpose", "image", "rect_origin", "rect_size", "clip_count", "pad1", "clip", "pre_lo",
+            "pre_scale", "pre_n", "nz_base",
         ];
         assert_eq!(names, rust);
     }

@@ -10,6 +10,7 @@ use diaphane_core::backend::{Control, RenderParams};
 use diaphane_core::grid::kdtree;
 use diaphane_core::grid::volume::{Brick, Grid, IndexBox, Region};
 use diaphane_core::scene::camera::RayFrame;
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::transfer::Table;
 
 use crate::device::{Gpu, GpuVoxel};
@@ -46,6 +47,8 @@ pub(crate) struct Job<'a, 'b, T: GpuVoxel> {
     pub gpu: &'a Gpu,
     pub cpu: &'a Brick<'b, T>,
     pub table: &'a Table,
+    /// the pre-integrated table when `params.preintegrated`
+    pub preint: Option<&'a PreTable>,
     pub params: &'a RenderParams,
     pub frame: RayFrame,
     pub control: &'a Control,
@@ -123,7 +126,7 @@ impl GpuVolume {
         }
         self.res.ensure(gpu, job.cpu, bi, job.table)?;
         let b = &self.res.bricks[bi];
-        let mut p = Params::for_pass(job.params, &job.frame, &job.cpu.grid, region, b, self.res.format, job.table);
+        let mut p = Params::for_pass(job.params, &job.frame, &job.cpu.grid, region, b, self.res.format, job.table, job.preint);
         adjust(&mut p);
         gpu.queue.write_buffer(self.frame.uniform(), n as u64 * SLOT_BYTES, p.as_bytes());
         Ok(())

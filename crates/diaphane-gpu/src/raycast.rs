@@ -11,6 +11,7 @@ use diaphane_core::backend::{Control, RenderParams};
 use diaphane_core::grid::volume::{Brick, Grid, Region};
 use diaphane_core::image::{PartialData, PartialImage, Rect};
 use diaphane_core::scene::methods::Method;
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::transfer::Table;
 
 use crate::device::{flag, map_read, Gpu, GpuVoxel, Pipelines};
@@ -38,6 +39,8 @@ pub(crate) struct Variant {
     filtered_gradient: bool,
     /// each ray's lattice shifted by the pixel's jitter offset (DESIGN §6)
     jitter: bool,
+    /// pre-integrated segments (DESIGN §6)
+    preint: bool,
 }
 
 /// The ray caster's bind group layout and compiled pipelines.
@@ -68,6 +71,7 @@ fn pipeline(gpu: &Gpu, v: Variant) -> Arc<wgpu::ComputePipeline> {
             ("MANUAL", flag(v.manual)),
             ("FILTERED_GRADIENT", flag(v.filtered_gradient)),
             ("JITTER", flag(v.jitter)),
+            ("PREINT", flag(v.preint)),
             ("BATCH", BATCH as f64),
             ("WG_X", WG as f64),
             ("WG_Y", WG as f64),
@@ -110,22 +114,24 @@ impl GpuVolume {
         gpu: &Gpu,
         cpu: &Brick<'_, T>,
         table: &Table,
+        preint: Option<&PreTable>,
         params: &RenderParams,
         control: &Control,
     ) -> Result<(PartialImage, GpuStats)> {
         let (frame, mut image) = self.start(cpu, params)?;
+        let preint = self.check_preint(cpu, params, preint)?;
         let r = params.rect;
         let passes = self.visible_bricks(&cpu.grid, params);
         if r.area() == 0 || passes.is_empty() {
             return Ok((image, self.end_stats(0)));
         }
-        let job = Job { gpu, cpu, table, params, frame, control };
+        let job = Job { gpu, cpu, table, preint, params, frame, control };
         scoped(gpu, || self.cast(&job, &passes, &mut image))?;
         Ok((image, self.end_stats(passes.len())))
     }
 
     fn cast<T: GpuVoxel>(&mut self, job: &Job<'_, '_, T>, passes: &[(usize, Region)], image: &mut PartialImage) -> Result<()> {
-        let Job { gpu, cpu, table, params, .. } = *job;
+        let Job { gpu, cpu, table, preint, params, .. } = *job;
         let frame = &job.frame;
         let r = params.rect;
         let (rw, rh) = (r.width(), r.height());
@@ -134,9 +140,10 @@ impl GpuVolume {
             < memory_stride(pixel(frame.right, params.width) * frame.half_w, &cpu.grid);
         let (dx, dy) = if transpose { (rh.div_ceil(WG), rw.div_ceil(WG)) } else { (rw.div_ceil(WG), rh.div_ceil(WG)) };
         let npix = r.area();
-        let size = FrameSize { pixels: npix, rows: dy as usize, passes: passes.len(), entries: table.len() };
+        let entries = crate::frame::table_entries(table, preint).len();
+        let size = FrameSize { pixels: npix, rows: dy as usize, passes: passes.len(), entries };
         self.frame.prepare(gpu, &mut self.res, size)?;
-        self.frame.upload_table(gpu, table);
+        self.frame.upload_table(gpu, table, preint);
         let variant = Variant {
             method: method_id(params.method),
             shade: params.shading.is_some() && params.method == Method::Composite,
@@ -144,6 +151,7 @@ impl GpuVolume {
             manual: self.manual,
             filtered_gradient: self.filtered_gradient(),
             jitter: params.jitter,
+            preint: preint.is_some(),
         };
         let pipeline = pipeline(gpu, variant);
         let mut lp = self.start_passes();

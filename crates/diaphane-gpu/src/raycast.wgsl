@@ -24,6 +24,7 @@ override METHOD: u32 = 0u;   // 0 composite, 1 maximum, 2 minimum, 3 average
 override SHADE: bool = false; // Blinn-Phong headlight (composite only)
 override SKIP: bool = true;   // empty-space skipping
 override JITTER: bool = false; // jittered ray starts (DESIGN §6)
+override PREINT: bool = false; // pre-integrated segments (composite only; DESIGN §6)
 override BATCH: u32 = 4u;     // samples between two macrocell look-ups
 override WG_X: u32 = 8u;      // workgroup shape, chosen per view
 override WG_Y: u32 = 8u;
@@ -200,6 +201,9 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
         }
     }
     let light = -dir;
+    if (PREINT) {
+        return march_preint(s, u0, du, inv_du, k0, k1, light);
+    }
     var k = k0;
     var n = 0u;
     var done = false;
@@ -250,6 +254,160 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
     out.s = s;
     out.samples = n;
     return out;
+}
+
+// Pre-integration (DESIGN §6), as the CPU's cpu::preint: the lattice segment
+// [p_k, p_k+1] belongs to the brick owning its front sample p_k, and its colour
+// and opacity come from the pre-integrated table at (value at p_k, value at
+// p_k+1); the back sample is read from the ghost planes, clamped only at the
+// domain's faces, where the first and last segments are cut (their opacity
+// corrected to their length).  A jump lands one point early, so the segment
+// into a cell that is not transparent is kept; a segment is taken only where
+// the 1D table is not transparent over its values (the CPU's transparent_over).
+
+// value at global voxel point u, clamped into the stored box
+fn value_clamped(u: vec3<f32>) -> f32 {
+    return value(clamp(u - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0)));
+}
+
+fn in_domain(u: vec3<f32>) -> bool {
+    return all(u >= vec3<f32>(0.0)) && all(u <= P.dims - vec3<f32>(1.0));
+}
+
+fn transparent_over(vmin: f32, vmax: f32) -> bool {
+    let n = u32(P.table_last) + 1u;
+    let x0 = clamp((vmin - P.table_lo) * P.table_scale, 0.0, P.table_last);
+    let x1 = clamp((vmax - P.table_lo) * P.table_scale, 0.0, P.table_last);
+    let i0 = max(u32(x0), 1u) - 1u;
+    let i1 = min(u32(x1) + 2u, n - 1u);
+    return tf[P.nz_base + i1 + 1u].x - tf[P.nz_base + i0].x == 0.0;
+}
+
+fn pre_coord(v: f32) -> vec2<f32> {
+    let last = f32(P.pre_n - 1u);
+    let x = min(max((v - P.pre_lo) * P.pre_scale, 0.0), last);
+    let i = min(u32(x), P.pre_n - 2u);
+    return vec2<f32>(f32(i), x - f32(i));
+}
+
+fn pre_lookup(vf: f32, vb: f32) -> vec4<f32> {
+    let a = pre_coord(vf);
+    let b = pre_coord(vb);
+    let base = u32(P.table_last) + 1u;
+    let r0 = base + u32(a.x) * P.pre_n + u32(b.x);
+    let r1 = r0 + P.pre_n;
+    let lo = tf[r0] * (1.0 - b.y) + tf[r0 + 1u] * b.y;
+    let hi = tf[r1] * (1.0 - b.y) + tf[r1 + 1u] * b.y;
+    return lo * (1.0 - a.y) + hi * a.y;
+}
+
+// One segment from value vf to vb covering `len` of a full step, lit at the
+// local point `lit`, behind the state s.
+fn add_segment(s: vec4<f32>, vf: f32, vb: f32, len: f32, lit: vec3<f32>, light: vec3<f32>) -> vec4<f32> {
+    if (is_nan(vf) || is_nan(vb) || transparent_over(min(vf, vb), max(vf, vb))) {
+        return s;
+    }
+    var e = pre_lookup(vf, vb);
+    if (len < 1.0) {
+        let a = 1.0 - pow(max(1.0 - e.w, 0.0), max(len, 0.0));
+        let scale = select(0.0, a / e.w, e.w > 0.0);
+        e = vec4<f32>(e.xyz * scale, a);
+    }
+    if (!(e.w > 0.0)) {
+        return s;
+    }
+    var c = e.xyz;
+    if (SHADE) {
+        // light the straight colour e / α, then premultiply again
+        c = shade(e.xyz / e.w, gradient(lit), light) * e.w;
+    }
+    let w = 1.0 - s.w;
+    return vec4<f32>(s.xyz + w * c, s.w + w * e.w);
+}
+
+fn march_preint(s_in: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>, k0: u32, k1: u32,
+                light: vec3<f32>) -> Ray {
+    var s = s_in;
+    let dt = P.dt;
+    // where the ray enters and leaves the whole domain
+    var t_in = 0.0;
+    var t_out = BIG;
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if (du[a] != 0.0) {
+            let ta = (0.0 - u0[a]) * inv_du[a];
+            let tb = (P.dims[a] - 1.0 - u0[a]) * inv_du[a];
+            t_in = max(t_in, min(ta, tb));
+            t_out = min(t_out, max(ta, tb));
+        }
+    }
+    var n = 0u;
+    var k = k0;
+    var have_front = false;
+    var vf = 0.0;
+    var lf = vec3<f32>(0.0);
+    if (k0 > 0u && !in_domain(point(u0, du, k0 - 1u))) {
+        // the piece from the domain's face to the first lattice point
+        let len = (f32(k0) * dt - t_in) / dt;
+        if (len > 0.0) {
+            let pb = point(u0, du, k0);
+            let vb = value_clamped(pb);
+            let lb = clamp(pb - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+            let ve = value_clamped(u0 + t_in * du);
+            s = add_segment(s, ve, vb, min(len, 1.0), lb, light);
+            if (s.w >= P.threshold) {
+                return Ray(s, n);
+            }
+            vf = vb;
+            lf = lb;
+            have_front = true;
+        }
+    }
+    var done = false;
+    loop {
+        if (k > k1 || done) { break; }
+        if (SKIP) {
+            let local = point(u0, du, k) - P.stored_lo;
+            let level = skip_level(local, s);
+            if (level > 0u) {
+                let t_exit = cell_exit(local, level - 1u, u0, inv_du, du);
+                let land = u32(clamp(ceil(t_exit / dt - 1e-3), 0.0, 4.0e9));
+                // one point early: the segment into the next cell is kept
+                if (land > 0u && land - 1u > k) {
+                    k = land - 1u;
+                    have_front = false;
+                    continue;
+                }
+            }
+        }
+        for (var b = 0u; b < BATCH; b = b + 1u) {
+            if (k > k1) { break; }
+            if (!have_front) {
+                let pf = point(u0, du, k);
+                vf = value_clamped(pf);
+                lf = clamp(pf - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+            }
+            let pb = point(u0, du, k + 1u);
+            let vb = value_clamped(pb);
+            var vb_cut = vb;
+            var len = 1.0;
+            if (!in_domain(pb)) {
+                // the ray leaves the domain inside this segment
+                vb_cut = value_clamped(u0 + t_out * du);
+                len = clamp((t_out - f32(k) * dt) / dt, 0.0, 1.0);
+            }
+            n = n + 1u;
+            s = add_segment(s, vf, vb_cut, len, lf, light);
+            if (s.w >= P.threshold) {
+                done = true;
+                break;
+            }
+            vf = vb;
+            lf = clamp(pb - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+            have_front = true;
+            k = k + 1u;
+        }
+    }
+    return Ray(s, n);
 }
 
 // The accumulator starts at zero for every method (count 0 marks a projection's

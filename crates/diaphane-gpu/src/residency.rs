@@ -72,7 +72,13 @@ impl Residency {
     /// Plan the bricks of a CPU brick: one unless the device's 3D texture limit
     /// or the budget say otherwise (a brick takes at most a third of the budget,
     /// leaving room for its cell buffers and the frame's buffers).
-    pub fn plan<T: GpuVoxel>(gpu: &Gpu, cpu: &Brick<'_, T>, format: Format, budget: Option<u64>) -> Result<Residency> {
+    pub fn plan<T: GpuVoxel>(
+        gpu: &Gpu,
+        cpu: &Brick<'_, T>,
+        format: Format,
+        budget: Option<u64>,
+        (glo, ghi): (usize, usize),
+    ) -> Result<Residency> {
         let max3d = gpu.summary.max_texture_3d as usize;
         let dims = cpu.grid.dims;
         let stored_bounds = cpu.stored;
@@ -91,11 +97,20 @@ impl Residency {
             }
             c
         };
-        let leaves = kdtree::split_until(cpu.owned, &|b: &IndexBox| fits(&clip(b.grown(dims, true))))
+        // the ghost planes around an owned box (within the domain)
+        let grown = |b: &IndexBox| {
+            let mut g = *b;
+            for a in 0..3 {
+                g.lo[a] = b.lo[a].saturating_sub(glo);
+                g.hi[a] = (b.hi[a] + ghi).min(dims[a]);
+            }
+            g
+        };
+        let leaves = kdtree::split_until(cpu.owned, &|b: &IndexBox| fits(&clip(grown(b))))
             .map_err(|_| GpuError::Invalid("a brick of one voxel plane does not fit the GPU limits".into()))?;
         let mut bricks = Vec::with_capacity(leaves.len());
         for leaf in leaves {
-            let stored = clip(leaf.owned.grown(dims, true));
+            let stored = clip(grown(&leaf.owned));
             let sub = cpu
                 .data
                 .sub(

@@ -194,6 +194,11 @@ impl GpuVolume {
         control: &Control,
     ) -> Result<(PartialImage, GpuStats)> {
         let (frame, mut image) = self.start(cpu, params)?;
+        if params.preintegrated {
+            return Err(crate::GpuError::Invalid(
+                "gpu-slices does not pre-integrate (its planes are not the rays' lattice); use renderer='gpu'".into(),
+            ));
+        }
         let r = params.rect;
         let grid = cpu.grid;
         let dt = params.step * grid.min_spacing();
@@ -212,7 +217,7 @@ impl GpuVolume {
         if r.area() == 0 || passes.is_empty() {
             return Ok((image, self.end_stats(0)));
         }
-        let job = Job { gpu, cpu, table, params, frame, control };
+        let job = Job { gpu, cpu, table, preint: None, params, frame, control };
         scoped(gpu, || self.slice(&job, &passes, &mut image))?;
         self.stats.samples = fragments as u64;
         Ok((image, self.end_stats(passes.len())))
@@ -232,7 +237,7 @@ impl GpuVolume {
             if gpu.summary.float32_blendable { wgpu::TextureFormat::Rgba32Float } else { wgpu::TextureFormat::Rgba16Float };
         let texel = if gpu.summary.float32_blendable { 16 } else { 8 };
         self.frame.prepare_common(gpu, &mut self.res, passes.len(), table.len())?;
-        self.frame.upload_table(gpu, table);
+        self.frame.upload_table(gpu, table, None);
         let st = &mut self.slices;
         // one brick's planes at a time: the buffer holds the largest brick's
         let nv = passes.iter().map(|(_, _, r)| (r.end - r.start) as usize).max().unwrap_or(0);

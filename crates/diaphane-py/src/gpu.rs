@@ -23,7 +23,7 @@ use crate::{DiaphaneError, GpuUnavailable, RenderCancelled, SceneError};
 type Device = Mutex<std::result::Result<diaphane_gpu::Gpu, String>>;
 
 /// What a handle's GPU volume was planned for: budget, format, adapter index.
-pub(crate) type GpuKey = (Option<u64>, Option<diaphane_gpu::Format>, usize);
+pub(crate) type GpuKey = (Option<u64>, Option<diaphane_gpu::Format>, usize, Option<(usize, usize)>);
 
 static GPUS: OnceLock<Mutex<Vec<(usize, &'static Device)>>> = OnceLock::new();
 
@@ -99,6 +99,7 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
     view: StridedView<'_, T>,
     owned: IndexBox,
     table: &Table,
+    preint: Option<&diaphane_core::scene::preint::PreTable>,
     params: &RenderParams,
     opts: &diaphane_gpu::GpuOptions,
     device: Option<usize>,
@@ -109,7 +110,7 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
         .map_err(|e| diaphane_gpu::GpuError::Invalid(e.to_string()))?;
     let guard = gpu(device).lock().unwrap_or_else(|p| p.into_inner());
     let g = guard.as_ref().map_err(|e| diaphane_gpu::GpuError::NoAdapter(e.clone()))?;
-    let key: GpuKey = (opts.budget, opts.format, g.summary.index);
+    let key: GpuKey = (opts.budget, opts.format, g.summary.index, opts.ghosts);
     let mut slot = volume.gpu.lock().unwrap_or_else(|p| p.into_inner());
     let fresh = !matches!(slot.as_ref(), Some((k, _)) if *k == key);
     if fresh {
@@ -118,17 +119,20 @@ fn gpu_render<T: diaphane_gpu::GpuVoxel>(
     }
     let (_, gv) = slot.as_mut().expect("just set");
     match technique {
-        Technique::RayCast => gv.render(g, &brick, table, params, control),
+        Technique::RayCast => gv.render(g, &brick, table, preint, params, control),
         Technique::Slices => gv.render_slices(g, &brick, table, params, control),
     }
 }
 
 fn render_with<'py>(py: Python<'py>, req: &Request<'_, 'py>, technique: Technique) -> PyResult<Bound<'py, PyDict>> {
-    let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)? };
+    // pre-integration reads each segment's back sample from ⌈step⌉ + 1 ghost planes
+    let ghosts = req.params.preintegrated.then(|| diaphane_core::scene::preint::ghost_layers(req.params.step, true));
+    let opts = diaphane_gpu::GpuOptions { budget: req.gpu_budget, format: format_of(req.gpu_format)?, ghosts };
     let control = Control::default();
     let start = Instant::now();
     let (volume, owned, table, params, device) = (req.volume, req.owned, req.table, req.params, req.gpu_device);
-    let work = || with_view!(volume, v => gpu_render(volume, v, owned, table, params, &opts, device, technique, &control));
+    let preint = req.preint.as_deref();
+    let work = || with_view!(volume, v => gpu_render(volume, v, owned, table, preint, params, &opts, device, technique, &control));
     let (image, st) = run_interruptible(py, &control, None, None, work)?.map_err(gpu_err)?;
     let d = partial_dict(py, image)?;
     d.set_item("samples", st.samples)?;

@@ -78,7 +78,7 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
         if len(rect) != 4:
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
     backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
-    for option, able in (("jitter", ("cpu", "gpu")), ("preintegrated", ("cpu",))):
+    for option, able in (("jitter", ("cpu", "gpu")), ("preintegrated", ("cpu", "gpu"))):
         if getattr(scene, option) and backend.name == "projection":
             raise SceneError(f"{option}=True does not apply to cell projection: it integrates each cell's segment "
                              f"exactly, with no sampling lattice")

@@ -78,6 +78,17 @@ impl PreTable {
         self.n == 0
     }
 
+    /// The value of entry 0 and the entries per data unit (float32, as
+    /// [`Self::lookup`] uses them; for the GPU's copy).
+    pub fn axis(&self) -> (f32, f32) {
+        (self.lo32, self.scale)
+    }
+
+    /// The entries, row-major: `(front i, back j)` at `i * len() + j`.
+    pub fn entries(&self) -> &[[f32; 4]] {
+        &self.rgba
+    }
+
     #[inline(always)]
     fn coord(&self, v: f32) -> (usize, f32) {
         let x = ((v - self.lo32) * self.scale).max(0.0).min(self.last);

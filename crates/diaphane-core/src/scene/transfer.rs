@@ -282,6 +282,12 @@ impl Table {
         self.nonzero[i1 + 1] - self.nonzero[i0] == 0
     }
 
+    /// `nonzero_counts()[j]`: the entries below `j` with non-zero opacity
+    /// (what [`Self::transparent_over`] reads; for the GPU's copy).
+    pub fn nonzero_counts(&self) -> &[u32] {
+        &self.nonzero
+    }
+
     /// A hash of the table contents, used to cache classifications.
     pub fn fingerprint(&self) -> u64 {
         let mut h: u64 = 0xcbf29ce484222325;
