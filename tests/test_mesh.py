@@ -173,20 +173,15 @@ def test_clip_planes_cut_each_ray_where_the_reference_does(shape, view):
 def test_clip_planes_and_crop_on_a_volume_by_projection():
     """renderer='projection' on a regular volume clips like the ray caster (fine
     step, ERT off), for planes and for a crop in voxels of an oriented volume."""
-    n = 20
-    g = np.linspace(-1, 1, n)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    vol = diaphane.Volume(arr, spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=rot)
+    vol = diaphane.Volume(wavy(20), spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=rot)
     t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
     cam = diaphane.Camera.fit(vol, 60, 15)
     c = tuple(vol.center)
     for kw in (dict(clip_planes=[(c, (0.3, 1.0, -0.4))]), dict(crop=((3, 2, 4), (15, 17, 12)), crop_space="voxel")):
         ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None, **kw)
         proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None, **kw)
-        err = np.abs(proj.rgba - ray.rgba)
-        assert err.mean() <= 1 / 255 and np.percentile(err, 99) <= 8 / 255, (kw, err.mean(), np.percentile(err, 99))
+        near_the_ray_caster(proj, ray, kw)
         whole = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
         assert np.abs(whole.rgba - proj.rgba).max() > 0.05, kw
 
@@ -270,19 +265,27 @@ def test_cycles_are_found_and_drawn_in_depth_order():
                                                     unit_distance=0.2, threads=1).rgba)
 
 
-def test_projection_of_a_volume_matches_the_ray_caster():
-    n = 24
+def wavy(n):
+    """A smooth field on n³ points of [-1, 1]³, indexed [z, y, x]."""
     g = np.linspace(-1, 1, n)
     z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
-    vol = diaphane.Volume(arr, spacing=(2 / (n - 1),) * 3, origin=(-1, -1, -1))
+    return (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+
+
+def near_the_ray_caster(proj, ray, what=""):
+    """Cell projection against the ray caster at a fine step: mean ≤ 1/255, p99 ≤ 8/255."""
+    err = np.abs(proj.rgba - ray.rgba)
+    assert err.mean() <= 1 / 255 and np.percentile(err, 99) <= 8 / 255, (what, err.mean(), np.percentile(err, 99))
+
+
+def test_projection_of_a_volume_matches_the_ray_caster():
+    n = 24
+    vol = diaphane.Volume(wavy(n), spacing=(2 / (n - 1),) * 3, origin=(-1, -1, -1))
     t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
     cam = diaphane.Camera.fit(vol, 30, 20)
     ray = diaphane.render(vol, cam, t, 96, 80, step=0.05, early_termination=None)
     proj = diaphane.render(vol, cam, t, 96, 80, renderer="projection", early_termination=None)
-    err = np.abs(proj.rgba - ray.rgba)
-    assert err.mean() <= 1 / 255, err.mean()
-    assert np.percentile(err, 99) <= 8 / 255, np.percentile(err, 99)
+    near_the_ray_caster(proj, ray)
     mip = diaphane.render(vol, cam, t, 48, 40, method="mip", renderer="projection")
     assert np.nanmax(np.abs(mip.scalar - diaphane.render(vol, cam, t, 48, 40, method="mip", step=0.05).scalar)) < 0.02
 
@@ -294,18 +297,13 @@ def test_projection_of_an_oriented_volume_stands_where_the_ray_caster_samples(di
     """A volume's direction (DESIGN §6) places its cells in the world for cell
     projection as for the ray caster (a reflection keeps the cells' orientation)."""
     n = 20
-    g = np.linspace(-1, 1, n)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
-    vol = diaphane.Volume(arr, spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=np.array(direction, float))
+    vol = diaphane.Volume(wavy(n), spacing=(0.1, 0.12, 0.09), origin=(1, 2, 3), direction=np.array(direction, float))
     t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
     cam = diaphane.Camera.fit(vol, 60, 15)
     ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None)
     proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
     assert proj.stats["cells"] == 6 * (n - 1) ** 3 and proj.stats["kept"] > 0
-    err = np.abs(proj.rgba - ray.rgba)
-    assert err.mean() <= 1 / 255, err.mean()
-    assert np.percentile(err, 99) <= 8 / 255, np.percentile(err, 99)
+    near_the_ray_caster(proj, ray)
 
 
 @pytest.mark.filterwarnings("ignore:.*NaN voxels")
@@ -314,17 +312,14 @@ def test_projection_of_a_volume_with_nan_drops_the_cells_the_ray_caster_drops():
     cell projection drops all six tetrahedra of each such cell, so it matches the
     ray caster (it used to drop only the tetrahedra touching the NaN corner)."""
     n = 16
-    g = np.linspace(-1, 1, n)
-    z, y, x = np.meshgrid(g, g, g, indexing="ij")
-    arr = (0.5 + 0.4 * np.sin(2 * x) * np.cos(1.5 * y) + 0.2 * z).astype(np.float32)
+    arr = wavy(n)
     arr[np.random.default_rng(5).random(arr.shape) < 0.02] = np.nan
     vol = diaphane.Volume(arr, spacing=(2 / (n - 1),) * 3, origin=(-1, -1, -1))
     t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
     cam = diaphane.Camera.fit(vol, 30, 20)
     ray = diaphane.render(vol, cam, t, 64, 56, step=0.05, early_termination=None)
     proj = diaphane.render(vol, cam, t, 64, 56, renderer="projection", early_termination=None)
-    err = np.abs(proj.rgba - ray.rgba)
-    assert err.mean() <= 1 / 255 and np.percentile(err, 99) <= 8 / 255, (err.mean(), np.percentile(err, 99))
+    near_the_ray_caster(proj, ray)
     assert proj.stats["cells"] < 6 * (n - 1) ** 3
 
 

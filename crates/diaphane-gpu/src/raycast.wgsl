@@ -70,6 +70,21 @@ fn cell_exit(local: vec3<f32>, l: u32, u0: vec3<f32>, inv_du: vec3<f32>, du: vec
     return min(t.x, min(t.y, t.z));
 }
 
+const NO_JUMP: u32 = 0xffffffffu;
+
+// Where a ray at lattice point k jumps to: the first lattice point at or (a
+// hair) before the exit of the highest transparent pyramid cell holding it,
+// or NO_JUMP when it takes samples there.
+fn jump_target(k: u32, s: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>) -> u32 {
+    let local = point(u0, du, k) - P.stored_lo;
+    let level = skip_level(local, s);
+    if (level == 0u) {
+        return NO_JUMP;
+    }
+    let t_exit = cell_exit(local, level - 1u, u0, inv_du, du);
+    return u32(clamp(ceil(t_exit / P.dt - 1e-3), 0.0, 4.0e9));
+}
+
 // The lowbias32 hash and the jitter offset of full-image pixel (px, py), in
 // steps: the CPU's scene::jitter::offset, lowbias32(py * 65536 + px) / 2^32,
 // here to 24 bits (f32), so always below 1.
@@ -210,12 +225,9 @@ fn trace(px: u32, py: u32, s_in: vec4<f32>) -> Ray {
     loop {
         if (k > k1 || done) { break; }
         if (SKIP) {
-            let local = point(u0, du, k) - P.stored_lo;
-            let level = skip_level(local, s);
-            if (level > 0u) {
-                let t_exit = cell_exit(local, level - 1u, u0, inv_du, du);
-                let kn = u32(clamp(ceil(t_exit / dt - 1e-3), 0.0, 4.0e9));
-                k = max(k + 1u, kn);
+            let land = jump_target(k, s, u0, du, inv_du);
+            if (land != NO_JUMP) {
+                k = max(k + 1u, land);
                 continue;
             }
         }
@@ -366,17 +378,12 @@ fn march_preint(s_in: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>
     loop {
         if (k > k1 || done) { break; }
         if (SKIP) {
-            let local = point(u0, du, k) - P.stored_lo;
-            let level = skip_level(local, s);
-            if (level > 0u) {
-                let t_exit = cell_exit(local, level - 1u, u0, inv_du, du);
-                let land = u32(clamp(ceil(t_exit / dt - 1e-3), 0.0, 4.0e9));
-                // one point early: the segment into the next cell is kept
-                if (land > 0u && land - 1u > k) {
-                    k = land - 1u;
-                    have_front = false;
-                    continue;
-                }
+            let land = jump_target(k, s, u0, du, inv_du);
+            // one point early: the segment into the next cell is kept
+            if (land != NO_JUMP && land > 0u && land - 1u > k) {
+                k = land - 1u;
+                have_front = false;
+                continue;
             }
         }
         for (var b = 0u; b < BATCH; b = b + 1u) {
