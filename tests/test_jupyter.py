@@ -73,10 +73,10 @@ def test_the_python_side_reads_and_sets_the_state(tmp_path):
         assert v.transfer_function == tf
         assert "<iframe" in v._repr_html_() and v.url in repr(v)
         # a frame that cannot render is an error of the snapshot, and the viewer goes on
-        v._server.set_scene(renderer="projection", clip_planes=[((0, 0, 0), (0, 0, 1))])
-        with pytest.raises(SceneError, match="clip planes are not available for cell projection"):
+        v._server.set_scene(renderer="projection", shading=True)
+        with pytest.raises(SceneError, match="shading is not available for cell projection"):
             v.snapshot(16, 16)
-        v._server.set_scene(renderer="cpu")
+        v._server.set_scene(renderer="cpu", shading=False)
         assert v.snapshot(16, 16).rgba.shape == (16, 16, 4)
     with pytest.raises(SceneError, match="closed"):
         v.snapshot()
