@@ -33,6 +33,7 @@ pub mod parallel;
 pub mod predicates;
 mod project;
 pub mod tetra;
+mod view;
 
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::Instant;
