@@ -72,10 +72,17 @@ impl VoxelPlane {
 /// [`MAX_CLIP_PLANES`], finite points, finite non-zero normals.
 pub fn voxel_planes(params: &RenderParams, grid: &Grid) -> Result<Vec<VoxelPlane>> {
     let planes = &params.clip_planes;
-    if planes.len() > MAX_CLIP_PLANES {
-        return invalid(format!("at most {MAX_CLIP_PLANES} clip planes, got {}", planes.len()));
+    check_planes(planes, MAX_CLIP_PLANES, "")?;
+    Ok(planes.iter().map(|(q, n)| VoxelPlane::of(*q, *n, grid)).collect())
+}
+
+/// World-space `(point, normal)` planes checked: at most `max` (`what` says
+/// what the count includes), finite points, finite non-zero normals.  The ray
+/// caster's and the cell projector's planes go through it.
+pub fn check_planes(planes: &[([f64; 3], [f64; 3])], max: usize, what: &str) -> Result<()> {
+    if planes.len() > max {
+        return invalid(format!("at most {max} clip planes{what}, got {}", planes.len()));
     }
-    let mut out = Vec::with_capacity(planes.len());
     for (i, (q, n)) in planes.iter().enumerate() {
         if !q.iter().chain(n.iter()).all(|v| v.is_finite()) {
             return invalid(format!("clip plane {i}: point {q:?} and normal {n:?} must be finite"));
@@ -83,9 +90,8 @@ pub fn voxel_planes(params: &RenderParams, grid: &Grid) -> Result<Vec<VoxelPlane
         if n.iter().all(|&v| v == 0.0) {
             return invalid(format!("clip plane {i}: the normal is zero"));
         }
-        out.push(VoxelPlane::of(*q, *n, grid));
     }
-    Ok(out)
+    Ok(())
 }
 
 /// The part of the lattice range `[k0, k1]` of ray `r` that every plane keeps

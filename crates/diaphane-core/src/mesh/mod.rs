@@ -240,14 +240,7 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     if !(params.unit_distance > 0.0 && params.unit_distance.is_finite()) {
         return invalid(format!("unit_distance must be a positive length, got {}", params.unit_distance));
     }
-    if params.clip_planes.len() > MAX_PLANES {
-        return invalid(format!("at most {MAX_PLANES} clip planes (crop included), got {}", params.clip_planes.len()));
-    }
-    for (i, (q, n)) in params.clip_planes.iter().enumerate() {
-        if !q.iter().chain(n).all(|v| v.is_finite()) || n.iter().all(|&v| v == 0.0) {
-            return invalid(format!("clip plane {i}: point {q:?} and normal {n:?} must be finite, the normal not zero"));
-        }
-    }
+    crate::cpu::clip::check_planes(&params.clip_planes, MAX_PLANES, " (crop included)")?;
     let start = Instant::now();
     let accum = Accum::new(r.area(), params, tf)?;
     let mut view = View::new(mesh, &frame, r);
