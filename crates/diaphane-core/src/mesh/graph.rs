@@ -144,12 +144,12 @@ fn facing(mesh: &TetMesh, view: &View, t: usize, f: usize) -> i32 {
 /// empty space, with the in-degrees they add; returns the CSR arrays and the
 /// number of boundary crossings.
 fn gap_edges(mesh: &TetMesh, view: &View, keep: &[bool], indeg: &mut [u32]) -> (Vec<u32>, Vec<u32>, usize) {
-    // (pixel, depth, 0 = exit / 1 = entry, cell)
-    let mut frags: Vec<(u32, f64, u8, u32)> = mesh
+    // (pixel, depth, 0 = exit / 1 = entry, cell), per boundary face
+    let per_face: Vec<Vec<(u32, f64, u8, u32)>> = mesh
         .boundary
         .par_iter()
         .filter(|(t, _)| keep[*t as usize])
-        .flat_map_iter(|&(t, f)| {
+        .map(|&(t, f)| {
             let cell = CellRaster::new(view, mesh, t as usize);
             let mut out = Vec::new();
             FaceRaster::new(&cell, f as usize).raster(view, |i, depth, exit| {
@@ -158,16 +158,65 @@ fn gap_edges(mesh: &TetMesh, view: &View, keep: &[bool], indeg: &mut [u32]) -> (
             out
         })
         .collect();
-    let n_frags = frags.len();
-    frags.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)).then(a.3.cmp(&b.3)));
-    let mut edges: Vec<(u32, u32)> = frags
-        .par_windows(2)
-        .filter_map(|w| {
-            let (x, y) = (w[0], w[1]);
-            (x.0 == y.0 && x.2 == 0 && y.2 == 1 && x.3 != y.3).then_some((x.3, y.3))
+    // bucket the crossings by pixel (a counting sort: the pixels are the
+    // rectangle's, and most hold a few crossings), then order each pixel's by
+    // depth, kind and cell, the total order that makes the edges independent
+    // of how the faces were visited
+    let area = view.rect.area();
+    let mut start = vec![0u32; area + 1];
+    for frags in &per_face {
+        for f in frags {
+            start[f.0 as usize + 1] += 1;
+        }
+    }
+    for i in 0..area {
+        start[i + 1] += start[i];
+    }
+    let n_frags = start[area] as usize;
+    let mut fill = start.clone();
+    let mut sorted = vec![(0.0f64, 0u8, 0u32); n_frags];
+    for frags in &per_face {
+        for &(px, d, kind, cell) in frags {
+            let at = &mut fill[px as usize];
+            sorted[*at as usize] = (d, kind, cell);
+            *at += 1;
+        }
+    }
+    drop(per_face);
+    // per pixel: sort its crossings, then every exit followed by an entry of
+    // another cell is an edge; pixels go in parallel chunks
+    let chunk = 4096usize;
+    let mut pieces = Vec::with_capacity(area.div_ceil(chunk));
+    let mut rest: &mut [(f64, u8, u32)] = &mut sorted;
+    for px0 in (0..area).step_by(chunk) {
+        let px1 = (px0 + chunk).min(area);
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut((start[px1] - start[px0]) as usize);
+        pieces.push((px0, px1, head));
+        rest = tail;
+    }
+    let bounds = &start;
+    let mut edges: Vec<(u32, u32)> = pieces
+        .into_par_iter()
+        .flat_map_iter(|(px0, px1, part)| {
+            let mut out: Vec<(u32, u32)> = Vec::new();
+            let base = bounds[px0] as usize;
+            for px in px0..px1 {
+                let (a, b) = (bounds[px] as usize - base, bounds[px + 1] as usize - base);
+                if b - a < 2 {
+                    continue;
+                }
+                let fr = &mut part[a..b];
+                fr.sort_unstable_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
+                for w in fr.windows(2) {
+                    if w[0].1 == 0 && w[1].1 == 1 && w[0].2 != w[1].2 && out.last() != Some(&(w[0].2, w[1].2)) {
+                        out.push((w[0].2, w[1].2));
+                    }
+                }
+            }
+            out
         })
         .collect();
-    drop(frags);
+    drop(sorted);
     edges.par_sort_unstable();
     edges.dedup();
     let mut start = vec![0u32; mesh.len() + 1];
