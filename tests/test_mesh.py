@@ -98,6 +98,32 @@ def test_composite_matches_the_reference(shape, view):
         assert img.stats["gap_edges"] > 0  # rays leave the mesh and enter it again
 
 
+@pytest.mark.parametrize("view", ["perspective", "perspective-inside", "orthographic"])
+def test_cells_of_zero_opacity_are_skipped_and_change_nothing(view):
+    # a band of opacity: cells whose values all lie where the opacity is zero
+    # are not rasterised; the image still matches the reference, and a band
+    # whose floor is a little above zero draws every cell
+    mesh = holed_block(8)
+    cam = CAMERAS[view](mesh)
+    w, h = 32, 24
+    colors = [(0.0, 0.1, 0.3, 0.9), (0.55, 0.9, 0.8, 0.2), (1.2, 0.9, 0.1, 0.1)]
+    band = diaphane.TransferFunction(colors=colors, opacities=[(0.0, 0.0), (0.5, 0.0), (0.6, 0.7), (0.7, 0.0), (1.2, 0.0)],
+                                     domain=(0.0, 1.2))
+    floor = diaphane.TransferFunction(colors=colors, opacities=[(0.0, 1e-3), (0.5, 1e-3), (0.6, 0.7), (0.7, 1e-3), (1.2, 1e-3)],
+                                      domain=(0.0, 1.2))
+    img = diaphane.render(mesh, cam, band, w, h, early_termination=None, unit_distance=0.2)
+    tets, _ = mesh.tetrahedra()
+    want = ref.render(mesh.points, tets, mesh.point_data["f"], cam, band, w, h, 0.2)
+    covered = (want[..., 3] > 0) | (img.rgba[..., 3] > 0)
+    assert covered.sum() > w * h // 8
+    assert np.abs(img.rgba - want)[covered].max() <= TOL
+    every = diaphane.render(mesh, cam, floor, w, h, early_termination=None, unit_distance=0.2)
+    assert img.stats["segments"] < 0.8 * every.stats["segments"], (img.stats["segments"], every.stats["segments"])
+    # threads and strips still agree bit for bit
+    two = diaphane.render(mesh, cam, band, w, h, early_termination=None, unit_distance=0.2, threads=2)
+    assert np.array_equal(img.rgba, two.rgba)
+
+
 def test_degenerate_views_are_counted_once():
     mesh = hex_block(4)
     # the eye on a vertex shared by many cells

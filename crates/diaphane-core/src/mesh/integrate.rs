@@ -131,6 +131,20 @@ impl Continuous {
         Ok(Continuous { knots, beta, color, inv_width, inv_u: 1.0 / unit_distance, bucket, bucket_scale })
     }
 
+    /// Whether every value in `[lo, hi]` has zero opacity (so a segment
+    /// whose values stay there adds nothing: β = 1, transmittance 1, no
+    /// colour).  The range is widened by a few units in the last place, for
+    /// the rounding of values interpolated inside a cell.
+    pub fn transparent(&self, lo: f64, hi: f64) -> bool {
+        if !(lo <= hi) {
+            return false;
+        }
+        let eps = 16.0 * f64::EPSILON * lo.abs().max(hi.abs());
+        let (p0, p1) = (self.piece_of(lo - eps), self.piece_of(hi + eps));
+        // piece_of clamps below and above the domain, where the end pieces' end values hold
+        (p0..=p1).all(|p| self.beta[p] == [1.0, 1.0])
+    }
+
     /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
     #[inline(always)]
     fn on_piece(&self, i: usize, v: f64) -> (f64, [f64; 3]) {
@@ -659,6 +673,23 @@ mod tests {
         assert_eq!(exp_neg(0.0), 1.0);
         assert_eq!(exp_neg(800.0), 0.0);
         assert_eq!(exp_neg(f64::INFINITY), 0.0);
+    }
+
+    #[test]
+    fn transparent_ranges_are_those_of_zero_opacity_only() {
+        let tf = TransferFunction {
+            opacities: vec![(0.0, 0.0), (0.5, 0.0), (0.6, 0.7), (0.7, 0.0), (1.2, 0.0)],
+            domain: (0.0, 1.2),
+            ..tf(vec![])
+        };
+        let c = Continuous::new(&tf, 1.0).unwrap();
+        assert!(c.transparent(0.1, 0.45));
+        assert!(c.transparent(-5.0, 0.3), "below the domain the first point's opacity holds");
+        assert!(c.transparent(0.75, 9.0), "above it the last point's");
+        assert!(!c.transparent(0.45, 0.52));
+        assert!(!c.transparent(0.4, 0.8), "a range holding the band");
+        assert!(!c.transparent(0.5, 0.5), "a value at the knot where opacity starts to rise");
+        assert!(!c.transparent(f64::NAN, 0.1));
     }
 
     #[test]

@@ -262,6 +262,15 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
         if mesh.has_nan(t as usize) {
             return 0;
         }
+        if let Accum::Color { cont, .. } = &accum {
+            // a cell whose values all have zero opacity adds nothing to any
+            // pixel: skip its coverage and integration (the graph still
+            // releases its successors)
+            let (lo, hi) = mesh.value_bounds(t as usize);
+            if cont.transparent(lo, hi) {
+                return 0;
+            }
+        }
         draw(isa, &view, mesh, t as usize, &accum)
     };
     let round = Round { sources: &g.sources, indegree: &g.indegree, total: g.kept, start, first_round: true, control };

@@ -239,8 +239,12 @@ pub(crate) struct CellRaster {
     p: [[f64; 3]; 4],
     val: [f64; 4],
     edges: [Edge; 6],
-    /// Each face's vertices in global index order.
-    sorted: [[usize; 3]; 4],
+    /// Per face, what [`Self::crossing`] reads for its vertices `a, b, c`
+    /// in global index order: the edges `b c`, `a c`, `a b`, and the
+    /// vertices' depths and values, gathered once per cell.
+    face_edge: [[u8; 3]; 4],
+    face_z: [[f64; 3]; 4],
+    face_v: [[f64; 3]; 4],
     ortho: bool,
 }
 
@@ -259,7 +263,10 @@ impl CellRaster {
             v.sort_unstable_by_key(|&k| gid[k]);
             v
         });
-        CellRaster { p, val, edges, sorted, ortho: view.ortho }
+        let face_edge = sorted.map(|[a, b, c]| [EDGE_OF[b][c] as u8, EDGE_OF[a][c] as u8, EDGE_OF[a][b] as u8]);
+        let face_z = sorted.map(|f| f.map(|k| p[k][2]));
+        let face_v = sorted.map(|f| f.map(|k| val[k]));
+        CellRaster { p, val, edges, face_edge, face_z, face_v, ortho: view.ortho }
     }
 
     /// Whether the cell's projection may meet `view.rect` in front of the eye
@@ -430,19 +437,19 @@ impl CellRaster {
     /// in global vertex order (so both cells of the face compute the same).
     #[inline(always)]
     fn crossing(&self, f: usize, val: &[f64; 6]) -> (f64, f64) {
-        let [a, b, c] = self.sorted[f];
-        // value of the global-order edge i -> j
-        let s = |i: usize, j: usize| val[EDGE_OF[i][j]];
-        let la = s(b, c);
-        let lb = -s(a, c);
-        let lc = s(a, b);
+        // the edges b c, a c, a b of the sorted vertices, in global order
+        let [ea, eb, ec] = self.face_edge[f];
+        let la = val[ea as usize];
+        let lb = -val[eb as usize];
+        let lc = val[ec as usize];
         let sum = la + lb + lc;
         if sum == 0.0 {
             return (f64::NAN, f64::NAN);
         }
         let inv = 1.0 / sum;
-        let t = (la * self.p[a][2] + lb * self.p[b][2] + lc * self.p[c][2]) * inv;
-        let value = (la * self.val[a] + lb * self.val[b] + lc * self.val[c]) * inv;
+        let (z, v) = (&self.face_z[f], &self.face_v[f]);
+        let t = (la * z[0] + lb * z[1] + lc * z[2]) * inv;
+        let value = (la * v[0] + lb * v[1] + lc * v[2]) * inv;
         (t, value)
     }
 

@@ -139,6 +139,21 @@ impl TetMesh {
         }
     }
 
+    /// The least and greatest value of cell `t` (NaN when one is NaN).
+    #[inline]
+    pub fn value_bounds(&self, t: usize) -> (f64, f64) {
+        match &self.values {
+            Values::Point(v) => {
+                let q = self.tets[t].map(|i| v[i as usize] as f64);
+                if q.iter().any(|x| x.is_nan()) {
+                    return (f64::NAN, f64::NAN);
+                }
+                (q[0].min(q[1]).min(q[2].min(q[3])), q[0].max(q[1]).max(q[2].max(q[3])))
+            }
+            Values::Cell(v) => (v[t] as f64, v[t] as f64),
+        }
+    }
+
     /// Whether any value of the cell is NaN (the cell is then transparent).
     pub fn has_nan(&self, t: usize) -> bool {
         match &self.values {
