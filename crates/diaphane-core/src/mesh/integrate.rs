@@ -65,6 +65,33 @@ pub struct Continuous {
     /// of the domain: finding a value's piece is then a short scan.
     bucket: Vec<u32>,
     bucket_scale: f64,
+    /// The same per piece in one record (what [`Self::thin_lanes`] reads).
+    pieces: Vec<Piece>,
+}
+
+/// One piece of the transfer function: its value interval, `1 / width`, and
+/// β and colour at its two ends.
+#[derive(Debug, Clone, Copy)]
+struct Piece {
+    k0: f64,
+    k1: f64,
+    inv_width: f64,
+    beta: [f64; 2],
+    color: [[f64; 3]; 2],
+}
+
+impl Piece {
+    /// [`Continuous::on_piece`], the same operations.
+    #[inline(always)]
+    fn at(&self, v: f64) -> (f64, [f64; 3]) {
+        let f = ((v - self.k0) * self.inv_width).clamp(0.0, 1.0);
+        let [b0, b1] = self.beta;
+        let [c0, c1] = self.color;
+        (
+            b0 + (b1 - b0) * f,
+            [c0[0] + (c1[0] - c0[0]) * f, c0[1] + (c1[1] - c0[1]) * f, c0[2] + (c1[2] - c0[2]) * f],
+        )
+    }
 }
 
 const BUCKETS: usize = 256;
@@ -127,8 +154,11 @@ impl Continuous {
                 (knots.partition_point(|&k| k <= v).saturating_sub(1)).min(beta.len() - 1) as u32
             })
             .collect();
-        let inv_width = knots.windows(2).map(|w| 1.0 / (w[1] - w[0])).collect();
-        Ok(Continuous { knots, beta, color, inv_width, inv_u: 1.0 / unit_distance, bucket, bucket_scale })
+        let inv_width: Vec<f64> = knots.windows(2).map(|w| 1.0 / (w[1] - w[0])).collect();
+        let pieces = (0..beta.len())
+            .map(|i| Piece { k0: knots[i], k1: knots[i + 1], inv_width: inv_width[i], beta: beta[i], color: color[i] })
+            .collect();
+        Ok(Continuous { knots, beta, color, inv_width, inv_u: 1.0 / unit_distance, bucket, bucket_scale, pieces })
     }
 
     /// Whether every value in `[lo, hi]` has zero opacity (so a segment
@@ -210,19 +240,20 @@ impl Continuous {
         let (mut ca, mut cb) = ([[0.0f64; 3]; N], [[0.0f64; 3]; N]);
         let mut lu = [0.0f64; N];
         for k in 0..N {
+            // without branches: every lane reads its piece, the conditions
+            // only pick what it keeps
             let (a, b) = (v0[k], v1[k]);
-            let p = self.piece_of(a);
-            let (k0, k1) = (self.knots[p], self.knots[p + 1]);
+            let pc = &self.pieces[self.piece_of(a)];
             // one piece, and inside the domain (beyond it the piece's end
             // values hold, which on_piece's clamp gives as well)
-            if len[k] > 0.0 && len[k] < f64::INFINITY && a >= k0 && b >= k0 && a <= k1 && b <= k1 {
-                let (x, cx) = self.on_piece(p, a);
-                let (y, cy) = self.on_piece(p, b);
-                if x > 0.0 && y > 0.0 {
-                    ok[k] = true;
-                    (ba[k], bb[k], ca[k], cb[k]) = (x, y, cx, cy);
-                    lu[k] = len[k] * self.inv_u;
-                }
+            let one = (len[k] > 0.0) & (len[k] < f64::INFINITY) & (a >= pc.k0) & (b >= pc.k0) & (a <= pc.k1) & (b <= pc.k1);
+            let (x, cx) = pc.at(a);
+            let (y, cy) = pc.at(b);
+            let good = one & (x > 0.0) & (y > 0.0);
+            ok[k] = good;
+            if good {
+                (ba[k], bb[k], ca[k], cb[k]) = (x, y, cx, cy);
+                lu[k] = len[k] * self.inv_u;
             }
         }
         let (mut ln_a, mut ln_b) = ([0.0f64; N], [0.0f64; N]);
