@@ -295,21 +295,21 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
 /// fused multiply-add is formed, as for the ray caster's variants).
 fn draw(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
     match isa {
-        Isa::Baseline => draw_in(isa, view, mesh, t, accum),
+        Isa::Baseline => draw_in(view, mesh, t, accum),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: isa() returns these only when the CPU has AVX2 and BMI2.
-        Isa::Avx2 | Isa::Avx512 => unsafe { draw_avx2(isa, view, mesh, t, accum) },
+        Isa::Avx2 | Isa::Avx512 => unsafe { draw_avx2(view, mesh, t, accum) },
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
-unsafe fn draw_avx2(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
-    draw_in(isa, view, mesh, t, accum)
+unsafe fn draw_avx2(view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+    draw_in(view, mesh, t, accum)
 }
 
 #[inline(always)]
-fn draw_in(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+fn draw_in(view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
     let cell = CellRaster::new(view, mesh, t);
     let mut n = 0u64;
     if let Accum::Color { px, cont, threshold } = accum {
@@ -321,11 +321,14 @@ fn draw_in(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u6
             if s.length > 0.0 {
                 lanes.push(i, &s);
                 if lanes.n == LANES {
-                    lanes.flush(isa, px, cont, *threshold);
+                    // inlined here, so compiled for the caller's instruction set
+                    lanes.flush_in(px, cont, *threshold);
                 }
             }
         });
-        lanes.flush(isa, px, cont, *threshold);
+        if lanes.n > 0 {
+            lanes.flush_in(px, cont, *threshold);
+        }
         return n;
     }
     cell.raster_live(view, |i| accum.live(i), |i, s| {
@@ -357,25 +360,7 @@ impl Lanes {
 
     /// Integrate and composite what is waiting: the same per pixel as
     /// [`Accum::apply`] (a lane's result depends on its own segment only).
-    #[inline(always)]
-    fn flush(&mut self, isa: Isa, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
-        if self.n == 0 {
-            return;
-        }
-        match isa {
-            Isa::Baseline => self.flush_in(px, cont, threshold),
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as in draw().
-            Isa::Avx2 | Isa::Avx512 => unsafe { self.flush_avx2(px, cont, threshold) },
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
-    unsafe fn flush_avx2(&mut self, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
-        self.flush_in(px, cont, threshold)
-    }
-
+    /// Inlined into the cell loop, so compiled for its instruction set.
     #[inline(always)]
     fn flush_in(&mut self, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
         for k in self.n..LANES {

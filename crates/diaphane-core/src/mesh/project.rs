@@ -133,18 +133,21 @@ impl Edge {
     /// The edge's side function on the pixel row `y`: its value along the row is
     /// linear in `X`, so the parts that depend on `y` alone are computed once.
     /// Every caller goes through this, so all cells compute the same numbers.
+    /// `xmax` bounds `|X|` over the pixels the row will be asked about: the
+    /// error bound of the floating-point value is taken there once for the
+    /// row (a larger bound only sends more pixels to the exact predicate,
+    /// whose sign the filter's agrees with).
     #[inline(always)]
-    fn row<const ORTHO: bool>(&self, y: f64) -> RowEdge {
+    fn row<const ORTHO: bool>(&self, y: f64, xmax: f64) -> RowEdge {
         if ORTHO {
             // orient2d(p, q, (x, y)) = (px - x)(qy - y) - (py - y)(qx - x)
-            RowEdge { a: self.q[1] - y, b: self.p[1] - y, pa: 0.0, pb: 0.0, y }
+            RowEdge { a: self.q[1] - y, b: self.p[1] - y, bound: 0.0, y }
         } else {
             // x m0 + (m2 - y m1), bounded by ERR3 times its permanent
             RowEdge {
                 a: self.m[0],
                 b: self.m[2] - y * self.m[1],
-                pa: ERR3 * self.perm[0],
-                pb: ERR3 * (y.abs() * self.perm[1] + self.perm[2]),
+                bound: xmax * (ERR3 * self.perm[0]) + ERR3 * (y.abs() * self.perm[1] + self.perm[2]),
                 y,
             }
         }
@@ -171,7 +174,7 @@ impl Edge {
             (0.0, if dy != 0.0 { dy.signum() as i8 } else { dx.signum() as i8 * (dx != 0.0) as i8 })
         } else {
             let v = x * r.a + r.b;
-            if v.abs() > x.abs() * r.pa + r.pb {
+            if v.abs() > r.bound {
                 return (v, if v > 0.0 { 1 } else { -1 });
             }
             self.side_slow(v, x, r.y)
@@ -198,8 +201,8 @@ impl Edge {
 struct RowEdge {
     a: f64,
     b: f64,
-    pa: f64,
-    pb: f64,
+    /// Perspective: the filter's error bound for every `|X| <= xmax`.
+    bound: f64,
     y: f64,
 }
 
@@ -352,7 +355,10 @@ impl CellRaster {
             }
             let iy = (py - view.rect.y0) as usize;
             let y = view.ys[iy];
-            let rows = self.edges.map(|e| e.row::<ORTHO>(y));
+            // X grows with the column, so |X| is largest at a run's ends
+            let ax = |px: u32| view.xs[(px - view.rect.x0) as usize].abs();
+            let xmax = runs[..n].iter().fold(0.0f64, |m, &(x0, x1)| m.max(ax(x0)).max(ax(x1 - 1)));
+            let rows = self.edges.map(|e| e.row::<ORTHO>(y, xmax));
             for &(x0, x1) in &runs[..n] {
                 for px in x0..x1 {
                     let ix = (px - view.rect.x0) as usize;
