@@ -54,23 +54,18 @@ const OPAQUE: f64 = 1e-14;
 pub struct Continuous {
     /// Piece boundaries in value: the domain's ends and every point inside.
     knots: Vec<f64>,
-    /// Per piece, `β = 1 - α` and the colour at its two ends (limits from
-    /// inside the piece, so steps in the transfer function stay steps).
-    beta: Vec<[f64; 2]>,
-    color: Vec<[[f64; 3]; 2]>,
-    /// 1 / width of each piece.
-    inv_width: Vec<f64>,
     inv_u: f64,
     /// The piece at the start of each of [`BUCKETS`] equal value intervals
     /// of the domain: finding a value's piece is then a short scan.
     bucket: Vec<u32>,
     bucket_scale: f64,
-    /// The same per piece in one record (what [`Self::thin_lanes`] reads).
+    /// The pieces between consecutive knots.
     pieces: Vec<Piece>,
 }
 
 /// One piece of the transfer function: its value interval, `1 / width`, and
-/// β and colour at its two ends.
+/// `β = 1 - α` and the colour at its two ends (limits from inside the piece,
+/// so steps in the transfer function stay steps).
 #[derive(Debug, Clone, Copy)]
 struct Piece {
     k0: f64,
@@ -81,7 +76,7 @@ struct Piece {
 }
 
 impl Piece {
-    /// [`Continuous::on_piece`], the same operations.
+    /// β and colour at `v` (the piece's linear function; its end values beyond it).
     #[inline(always)]
     fn at(&self, v: f64) -> (f64, [f64; 3]) {
         let f = ((v - self.k0) * self.inv_width).clamp(0.0, 1.0);
@@ -139,26 +134,26 @@ impl Continuous {
         let op: Vec<(f64, [f64; 1])> = tf.opacities.iter().map(|&(v, a)| (v, [a as f64])).collect();
         let col: Vec<(f64, [f64; 3])> =
             tf.colors.iter().map(|&(v, c)| (v, [c[0] as f64, c[1] as f64, c[2] as f64])).collect();
-        let mut beta = Vec::with_capacity(knots.len() - 1);
-        let mut color = Vec::with_capacity(knots.len() - 1);
+        let mut pieces = Vec::with_capacity(knots.len() - 1);
         for w in knots.windows(2) {
             let (a0, a1) = ends(&op, w[0], w[1]);
-            beta.push([1.0 - a0[0], 1.0 - a1[0]]);
             let (c0, c1) = ends(&col, w[0], w[1]);
-            color.push([c0, c1]);
+            pieces.push(Piece {
+                k0: w[0],
+                k1: w[1],
+                inv_width: 1.0 / (w[1] - w[0]),
+                beta: [1.0 - a0[0], 1.0 - a1[0]],
+                color: [c0, c1],
+            });
         }
         let bucket_scale = BUCKETS as f64 / (hi - lo);
         let bucket = (0..BUCKETS)
             .map(|b| {
                 let v = lo + b as f64 / bucket_scale;
-                (knots.partition_point(|&k| k <= v).saturating_sub(1)).min(beta.len() - 1) as u32
+                (knots.partition_point(|&k| k <= v).saturating_sub(1)).min(pieces.len() - 1) as u32
             })
             .collect();
-        let inv_width: Vec<f64> = knots.windows(2).map(|w| 1.0 / (w[1] - w[0])).collect();
-        let pieces = (0..beta.len())
-            .map(|i| Piece { k0: knots[i], k1: knots[i + 1], inv_width: inv_width[i], beta: beta[i], color: color[i] })
-            .collect();
-        Ok(Continuous { knots, beta, color, inv_width, inv_u: 1.0 / unit_distance, bucket, bucket_scale, pieces })
+        Ok(Continuous { knots, inv_u: 1.0 / unit_distance, bucket, bucket_scale, pieces })
     }
 
     /// Whether every value in `[lo, hi]` has zero opacity (so a segment
@@ -172,19 +167,13 @@ impl Continuous {
         let eps = 16.0 * f64::EPSILON * lo.abs().max(hi.abs());
         let (p0, p1) = (self.piece_of(lo - eps), self.piece_of(hi + eps));
         // piece_of clamps below and above the domain, where the end pieces' end values hold
-        (p0..=p1).all(|p| self.beta[p] == [1.0, 1.0])
+        (p0..=p1).all(|p| self.pieces[p].beta == [1.0, 1.0])
     }
 
     /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
     #[inline(always)]
     fn on_piece(&self, i: usize, v: f64) -> (f64, [f64; 3]) {
-        let f = ((v - self.knots[i]) * self.inv_width[i]).clamp(0.0, 1.0);
-        let [b0, b1] = self.beta[i];
-        let [c0, c1] = self.color[i];
-        (
-            b0 + (b1 - b0) * f,
-            [c0[0] + (c1[0] - c0[0]) * f, c0[1] + (c1[1] - c0[1]) * f, c0[2] + (c1[2] - c0[2]) * f],
-        )
+        self.pieces[i].at(v)
     }
 
     /// The piece holding the open value interval between two knots-or-ends.
@@ -195,7 +184,7 @@ impl Continuous {
         if !(x >= 0.0) {
             return 0;
         }
-        let last = self.beta.len() - 1;
+        let last = self.pieces.len() - 1;
         if x >= BUCKETS as f64 {
             return last;
         }
