@@ -259,14 +259,15 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     control.tiles_done.store(0, Ordering::Relaxed);
     let isa = crate::cpu::isa();
     let draw_cell = |t: u32| -> u64 {
-        if mesh.has_nan(t as usize) {
+        // NaN bounds: a NaN value, the cell is transparent
+        let (lo, hi) = mesh.value_bounds(t as usize);
+        if lo.is_nan() {
             return 0;
         }
         if let Accum::Color { cont, .. } = &accum {
             // a cell whose values all have zero opacity adds nothing to any
             // pixel: skip its coverage and integration (the graph still
             // releases its successors)
-            let (lo, hi) = mesh.value_bounds(t as usize);
             if cont.transparent(lo, hi) {
                 return 0;
             }
