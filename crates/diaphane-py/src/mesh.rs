@@ -167,6 +167,7 @@ pub(crate) fn render_mesh<'py>(
     d.set_item("face_edges", st.face_edges)?;
     d.set_item("gap_edges", st.gap_edges)?;
     d.set_item("boundary_fragments", st.boundary_fragments)?;
+    d.set_item("hidden", st.hidden)?;
     d.set_item("cycles", st.cycles)?;
     d.set_item("cycle_cells", st.cycle_cells)?;
     d.set_item("largest_cycle", st.largest_cycle)?;

@@ -63,7 +63,7 @@ def project_partial(target: Any, scene: Scene, *, rect: Sequence[int] | None = N
                               scene.transfer_function.native(), rect=rect, method=info["name"], unit_distance=u,
                               early_termination=scene.early_termination, threads=threads, progress=progress,
                               clip_planes=world_planes(target, scene) or None)
-    keys = ("seconds", "segments", "cells", "kept", "face_edges", "gap_edges", "boundary_fragments", "cycles",
+    keys = ("seconds", "segments", "cells", "kept", "face_edges", "gap_edges", "boundary_fragments", "hidden", "cycles",
             "cycle_cells", "largest_cycle", "setup_seconds")
     stats = {k: out[k] for k in keys}
     stats["renderer"] = "projection"

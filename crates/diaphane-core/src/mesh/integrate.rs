@@ -170,6 +170,20 @@ impl Continuous {
         (p0..=p1).all(|p| self.pieces[p].beta == [1.0, 1.0])
     }
 
+    /// The piece whose open value interval holds all of `[lo, hi]` widened
+    /// by a few units in the last place (as for [`Self::transparent`]), if
+    /// one does: a cell whose value range that is gives every segment inside
+    /// it that piece, so [`Self::thin_lanes_on`] need not look it up.
+    pub fn piece_holding(&self, lo: f64, hi: f64) -> Option<usize> {
+        if !(lo <= hi) {
+            return None;
+        }
+        let eps = 16.0 * f64::EPSILON * lo.abs().max(hi.abs());
+        let p = self.piece_of(lo - eps);
+        let pc = &self.pieces[p];
+        (pc.k0 < lo - eps && hi + eps < pc.k1).then_some(p)
+    }
+
     /// β and colour at `v` on piece `i` (its linear function; constant beyond the domain).
     #[inline(always)]
     fn on_piece(&self, i: usize, v: f64) -> (f64, [f64; 3]) {
@@ -224,6 +238,22 @@ impl Continuous {
     /// `thin_lanes::<N>` and `thin_lanes::<1>` agree bit for bit.
     #[inline(always)]
     pub(crate) fn thin_lanes<const N: usize>(&self, v0: [f64; N], v1: [f64; N], len: [f64; N]) -> ([[f64; 3]; N], [f64; N], [bool; N]) {
+        self.lanes_in::<N, false>(0, v0, v1, len)
+    }
+
+    /// [`Self::thin_lanes`] for segments whose values should lie strictly
+    /// inside piece `p` (from [`Self::piece_holding`]): no lookup.  A lane
+    /// whose values do lie there gets what `thin_lanes` gives it (the piece
+    /// `thin_lanes` finds is `p`), bit for bit; the others come back not
+    /// `ok`, for [`Self::segment`].
+    #[inline(always)]
+    pub(crate) fn thin_lanes_on<const N: usize>(&self, p: usize, v0: [f64; N], v1: [f64; N], len: [f64; N]) -> ([[f64; 3]; N], [f64; N], [bool; N]) {
+        self.lanes_in::<N, true>(p, v0, v1, len)
+    }
+
+    #[inline(always)]
+    fn lanes_in<const N: usize, const ON: bool>(&self, p: usize, v0: [f64; N], v1: [f64; N], len: [f64; N]) -> ([[f64; 3]; N], [f64; N], [bool; N]) {
+        let fixed = &self.pieces[if ON { p } else { 0 }];
         let mut ok = [false; N];
         let (mut ba, mut bb) = ([0.5f64; N], [0.5f64; N]);
         let (mut ca, mut cb) = ([[0.0f64; 3]; N], [[0.0f64; 3]; N]);
@@ -232,10 +262,16 @@ impl Continuous {
             // without branches: every lane reads its piece, the conditions
             // only pick what it keeps
             let (a, b) = (v0[k], v1[k]);
-            let pc = &self.pieces[self.piece_of(a)];
+            let pc = if ON { fixed } else { &self.pieces[self.piece_of(a)] };
             // one piece, and inside the domain (beyond it the piece's end
-            // values hold, which on_piece's clamp gives as well)
-            let one = (len[k] > 0.0) & (len[k] < f64::INFINITY) & (a >= pc.k0) & (b >= pc.k0) & (a <= pc.k1) & (b <= pc.k1);
+            // values hold, which on_piece's clamp gives as well); on a
+            // given piece, strictly inside it (where piece_of finds it)
+            let inside = if ON {
+                (a > pc.k0) & (b > pc.k0) & (a < pc.k1) & (b < pc.k1)
+            } else {
+                (a >= pc.k0) & (b >= pc.k0) & (a <= pc.k1) & (b <= pc.k1)
+            };
+            let one = (len[k] > 0.0) & (len[k] < f64::INFINITY) & inside;
             let (x, cx) = pc.at(a);
             let (y, cy) = pc.at(b);
             let good = one & (x > 0.0) & (y > 0.0);
@@ -757,6 +793,46 @@ mod tests {
             }
         }
         assert!(fast > 10_000, "{fast}");
+    }
+
+    #[test]
+    fn lanes_on_a_given_piece_agree_with_the_lookup() {
+        let t = tf(vec![(0.0, 0.0), (0.3, 0.05), (0.6, 0.8), (0.7, 0.1), (1.0, 0.4)]);
+        let c = Continuous::new(&t, 0.2).unwrap();
+        // its points and the colour's (0.5) cut the domain at 0.3, 0.5, 0.6, 0.7
+        assert_eq!(c.piece_holding(0.31, 0.49), Some(1));
+        assert_eq!(c.piece_holding(0.29, 0.31), None, "a range across a point");
+        assert_eq!(c.piece_holding(0.3, 0.35), None, "a range from a point");
+        assert_eq!(c.piece_holding(-0.2, -0.1), None, "below the domain");
+        assert_eq!(c.piece_holding(f64::NAN, 0.4), None);
+        let mut x = 0.31f64;
+        let mut rnd = move || {
+            x = (x * 7.13 + 0.37).fract();
+            x
+        };
+        let (mut fast, mut left) = (0, 0);
+        for _ in 0..5000 {
+            // values near and beyond piece 3's ends (0.6, 0.7) too
+            let v0 = [0.6 + 0.1 * rnd(), 0.6 + 0.1 * rnd(), 0.58 + 0.14 * rnd(), 0.6];
+            let v1 = v0.map(|v| v + (rnd() - 0.5) * 0.01);
+            let len = [0.01 * rnd(), 0.05 * rnd(), 0.02 * rnd(), 0.01];
+            let (rgb, a, ok) = c.thin_lanes_on::<4>(3, v0, v1, len);
+            let (rgb1, a1, ok1) = c.thin_lanes::<4>(v0, v1, len);
+            for k in 0..4 {
+                let strictly_inside = [v0[k], v1[k]].iter().all(|&v| v > 0.6 && v < 0.7);
+                if strictly_inside {
+                    assert_eq!(ok[k], ok1[k]);
+                }
+                if ok[k] {
+                    fast += 1;
+                    assert!(strictly_inside);
+                    assert_eq!((rgb[k], a[k]), (rgb1[k], a1[k]));
+                } else {
+                    left += 1;
+                }
+            }
+        }
+        assert!(fast > 10_000 && left > 1000, "{fast} {left}");
     }
 
     #[test]

@@ -35,7 +35,7 @@ mod project;
 pub mod tetra;
 mod view;
 
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -86,6 +86,9 @@ pub struct MeshStats {
     pub face_edges: usize,
     pub gap_edges: usize,
     pub boundary_fragments: usize,
+    /// Cells skipped because every pixel they may cover was already opaque
+    /// (early termination, [`Tiles`]).
+    pub hidden: usize,
     /// Strongly connected components of more than one cell, their cells, the largest.
     pub cycles: usize,
     pub cycle_cells: usize,
@@ -99,9 +102,72 @@ pub struct MeshStats {
 /// Per-pixel accumulators of a method, written with relaxed atomics (see
 /// [`parallel`] for why no two threads write one pixel at once).
 enum Accum {
-    Color { px: Vec<AtomicU32>, cont: Continuous, threshold: f32 },
+    Color { px: Vec<AtomicU32>, cont: Continuous, threshold: f32, tiles: Tiles },
     Extreme { value: Vec<AtomicU32>, count: Vec<AtomicU32>, max: bool },
     Average { sum_vl: Vec<AtomicU64>, sum_l: Vec<AtomicU64>, sum_v: Vec<AtomicU64>, count: Vec<AtomicU32> },
+}
+
+/// Early termination by tiles: per tile of `TILE`² pixels of the rect, how
+/// many of its pixels are still live (opacity below the threshold).  A cell
+/// whose box lies on tiles with none live cannot add to any pixel, so it is
+/// skipped before its set-up (a third of the cells of a typical frame lie
+/// wholly behind opaque pixels).  A count only falls, once per pixel, when
+/// the composite that takes the pixel past the threshold is written; a
+/// pixel a cell may cover is written only by cells before it or after it in
+/// the graph, so a count a cell reads as zero is zero for every pixel it
+/// covers, whichever cells run beside it.  The image is the same bit for
+/// bit: the skipped pixels are the ones the per-pixel test skips.
+struct Tiles {
+    live: Vec<AtomicU32>,
+    /// Tiles per row of the rect, and the rect's width in pixels.
+    across: usize,
+    width: usize,
+    /// Off when early termination is: nothing is ever skipped.
+    on: bool,
+}
+
+const TILE_SHIFT: u32 = 3;
+const TILE: usize = 1 << TILE_SHIFT;
+
+impl Tiles {
+    fn new(rect: Rect, threshold: f32) -> Tiles {
+        let (w, h) = (rect.width() as usize, rect.height() as usize);
+        let on = threshold.is_finite();
+        let (across, down) = if on { (w.div_ceil(TILE), h.div_ceil(TILE)) } else { (0, 0) };
+        // every pixel starts transparent: live where 0 is below the threshold
+        let start = (0.0 < threshold) as usize;
+        let live = (0..across * down)
+            .map(|k| {
+                let (tx, ty) = (k % across, k / across);
+                let cols = TILE.min(w - tx * TILE);
+                let rows = TILE.min(h - ty * TILE);
+                AtomicU32::new((start * cols * rows) as u32)
+            })
+            .collect();
+        Tiles { live, across, width: w, on }
+    }
+
+    /// Pixel `i` of the rect has just become opaque.
+    #[inline(always)]
+    fn retire(&self, i: usize) {
+        if self.on {
+            let (x, y) = (i % self.width, i / self.width);
+            self.live[(y >> TILE_SHIFT) * self.across + (x >> TILE_SHIFT)].fetch_sub(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Whether no pixel of `bb` (image pixels, within `rect`) is live.
+    #[inline(always)]
+    fn all_dead(&self, rect: Rect, bb: Rect) -> bool {
+        if !self.on {
+            return false;
+        }
+        let tx0 = ((bb.x0 - rect.x0) >> TILE_SHIFT) as usize;
+        let tx1 = ((bb.x1 - 1 - rect.x0) >> TILE_SHIFT) as usize;
+        let ty0 = ((bb.y0 - rect.y0) >> TILE_SHIFT) as usize;
+        let ty1 = ((bb.y1 - 1 - rect.y0) >> TILE_SHIFT) as usize;
+        (ty0..=ty1).all(|ty| self.live[ty * self.across + tx0..=ty * self.across + tx1].iter().all(|c| c.load(Ordering::Relaxed) == 0))
+    }
 }
 
 fn f32s(n: usize, v: f32) -> Vec<AtomicU32> {
@@ -128,12 +194,15 @@ fn add64(a: &AtomicU64, v: f64) {
 }
 
 impl Accum {
-    fn new(n: usize, p: &MeshParams, tf: &TransferFunction) -> Result<Accum> {
+    fn new(rect: Rect, p: &MeshParams, tf: &TransferFunction) -> Result<Accum> {
+        let n = rect.area();
+        let threshold = p.early_termination.unwrap_or(f32::INFINITY);
         Ok(match p.method {
             Method::Composite => Accum::Color {
                 px: f32s(4 * n, 0.0),
                 cont: Continuous::new(tf, p.unit_distance)?,
-                threshold: p.early_termination.unwrap_or(f32::INFINITY),
+                threshold,
+                tiles: Tiles::new(rect, threshold),
             },
             Method::Maximum | Method::Minimum => Accum::Extreme {
                 value: f32s(n, 0.0),
@@ -158,13 +227,13 @@ impl Accum {
     #[inline(always)]
     fn apply(&self, i: usize, s: &Segment) {
         match self {
-            Accum::Color { px, cont, threshold } => {
+            Accum::Color { px, cont, threshold, tiles } => {
                 let a = ld(&px[4 * i + 3]);
                 if a >= *threshold || !(s.length > 0.0) {
                     return;
                 }
                 let (rgb, alpha) = cont.segment_inline(s.v0, s.v1, s.length);
-                composite(px, i, a, rgb, alpha);
+                composite(px, tiles, *threshold, i, a, rgb, alpha);
             }
             Accum::Extreme { value, count, max } => {
                 let v = if *max { s.v0.max(s.v1) } else { s.v0.min(s.v1) } as f32;
@@ -242,7 +311,7 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     }
     crate::cpu::clip::check_planes(&params.clip_planes, MAX_PLANES, " (crop included)")?;
     let start = Instant::now();
-    let accum = Accum::new(r.area(), params, tf)?;
+    let accum = Accum::new(r, params, tf)?;
     let mut view = View::new(mesh, &frame, r);
     view.clip_to(&frame, &params.clip_planes);
     let g = Graph::build(mesh, &view);
@@ -258,21 +327,38 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     control.tiles_total.store(g.kept, Ordering::Relaxed);
     control.tiles_done.store(0, Ordering::Relaxed);
     let isa = crate::cpu::isa();
+    let hidden = AtomicUsize::new(0);
     let draw_cell = |t: u32| -> u64 {
         // NaN bounds: a NaN value, the cell is transparent
         let (lo, hi) = mesh.value_bounds(t as usize);
         if lo.is_nan() {
             return 0;
         }
-        if let Accum::Color { cont, .. } = &accum {
+        let mut piece = None;
+        if let Accum::Color { cont, tiles, .. } = &accum {
             // a cell whose values all have zero opacity adds nothing to any
             // pixel: skip its coverage and integration (the graph still
             // releases its successors)
             if cont.transparent(lo, hi) {
                 return 0;
             }
+            // no pixel it may cover is live: skip its set-up too
+            let Some(bb) = CellRaster::bbox_of_cell(&view, mesh, t as usize) else { return 0 };
+            if tiles.all_dead(view.rect, bb) {
+                debug_assert!(
+                    {
+                        let mut live = false;
+                        CellRaster::new(&view, mesh, t as usize).raster_live(&view, |i| accum.live(i), |_, _| live = true);
+                        !live
+                    },
+                    "cell {t} was taken as hidden but covers a live pixel"
+                );
+                hidden.fetch_add(1, Ordering::Relaxed);
+                return 0;
+            }
+            piece = cont.piece_holding(lo, hi);
         }
-        draw(isa, &view, mesh, t as usize, &accum)
+        draw(isa, &view, mesh, t as usize, piece, &accum)
     };
     let round = Round { sources: &g.sources, indegree: &g.indegree, total: g.kept, start, first_round: true, control };
     let outcome = parallel::run(&round, &mut stats.threads, draw_cell, |t, f| g.successors(mesh, t, f));
@@ -284,6 +370,7 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
         }
     }
     stats.wall_ns = start.elapsed().as_nanos() as u64;
+    stats.hidden = hidden.into_inner();
     stats.segments = stats.threads.iter().map(|p| p.segments).sum();
     for p in &mut stats.threads {
         p.close(stats.wall_ns);
@@ -291,29 +378,31 @@ pub fn render(mesh: &TetMesh, tf: &TransferFunction, params: &MeshParams, contro
     Ok((accum.into_image(params.width, params.height, r), stats))
 }
 
-/// Draw cell `t` into `accum`; returns the segments drawn.  The wider
-/// instruction sets give the same result bit for bit (IEEE operations, no
-/// fused multiply-add is formed, as for the ray caster's variants).
-fn draw(isa: Isa, view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+/// Draw cell `t` into `accum`; returns the segments drawn.  `piece`: the
+/// transfer function's piece that holds all of the cell's values, if one
+/// does ([`Continuous::piece_holding`]).  The wider instruction sets give
+/// the same result bit for bit (IEEE operations, no fused multiply-add is
+/// formed, as for the ray caster's variants).
+fn draw(isa: Isa, view: &View, mesh: &TetMesh, t: usize, piece: Option<usize>, accum: &Accum) -> u64 {
     match isa {
-        Isa::Baseline => draw_in(view, mesh, t, accum),
+        Isa::Baseline => draw_in(view, mesh, t, piece, accum),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: isa() returns these only when the CPU has AVX2 and BMI2.
-        Isa::Avx2 | Isa::Avx512 => unsafe { draw_avx2(view, mesh, t, accum) },
+        Isa::Avx2 | Isa::Avx512 => unsafe { draw_avx2(view, mesh, t, piece, accum) },
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,avx2,bmi1,bmi2,lzcnt,popcnt")]
-unsafe fn draw_avx2(view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
-    draw_in(view, mesh, t, accum)
+unsafe fn draw_avx2(view: &View, mesh: &TetMesh, t: usize, piece: Option<usize>, accum: &Accum) -> u64 {
+    draw_in(view, mesh, t, piece, accum)
 }
 
 #[inline(always)]
-fn draw_in(view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
+fn draw_in(view: &View, mesh: &TetMesh, t: usize, piece: Option<usize>, accum: &Accum) -> u64 {
     let cell = CellRaster::new(view, mesh, t);
     let mut n = 0u64;
-    if let Accum::Color { px, cont, threshold } = accum {
+    if let Accum::Color { px, cont, threshold, tiles } = accum {
         // a cell gives each pixel one segment at most, so its segments can
         // be integrated in lanes before any is composited
         let mut lanes = Lanes::default();
@@ -323,12 +412,12 @@ fn draw_in(view: &View, mesh: &TetMesh, t: usize, accum: &Accum) -> u64 {
                 lanes.push(i, &s);
                 if lanes.n == LANES {
                     // inlined here, so compiled for the caller's instruction set
-                    lanes.flush_in(px, cont, *threshold);
+                    lanes.flush_in(px, tiles, cont, piece, *threshold);
                 }
             }
         });
         if lanes.n > 0 {
-            lanes.flush_in(px, cont, *threshold);
+            lanes.flush_in(px, tiles, cont, piece, *threshold);
         }
         return n;
     }
@@ -363,27 +452,38 @@ impl Lanes {
     /// [`Accum::apply`] (a lane's result depends on its own segment only).
     /// Inlined into the cell loop, so compiled for its instruction set.
     #[inline(always)]
-    fn flush_in(&mut self, px: &[AtomicU32], cont: &Continuous, threshold: f32) {
+    fn flush_in(&mut self, px: &[AtomicU32], tiles: &Tiles, cont: &Continuous, piece: Option<usize>, threshold: f32) {
         for k in self.n..LANES {
             (self.v0[k], self.v1[k], self.len[k]) = (self.v0[0], self.v1[0], self.len[0]);
         }
-        let (rgb, alpha, ok) = cont.thin_lanes::<LANES>(self.v0, self.v1, self.len);
+        let (rgb, alpha, ok) = match piece {
+            Some(p) => cont.thin_lanes_on::<LANES>(p, self.v0, self.v1, self.len),
+            None => cont.thin_lanes::<LANES>(self.v0, self.v1, self.len),
+        };
         for k in 0..self.n {
             let i = self.px[k];
             let a = ld(&px[4 * i + 3]);
             if a >= threshold {
                 continue;
             }
-            let (rgb, alpha) = if ok[k] { (rgb[k], alpha[k]) } else { cont.general(self.v0[k], self.v1[k], self.len[k]) };
-            composite(px, i, a, rgb, alpha);
+            let (rgb, alpha) = if ok[k] {
+                (rgb[k], alpha[k])
+            } else if piece.is_some() {
+                // not strictly inside the cell's piece: what thin_lanes would give
+                cont.segment_inline(self.v0[k], self.v1[k], self.len[k])
+            } else {
+                cont.general(self.v0[k], self.v1[k], self.len[k])
+            };
+            composite(px, tiles, threshold, i, a, rgb, alpha);
         }
         self.n = 0;
     }
 }
 
-/// Pixel `i` (opacity `a`) takes a segment's colour and opacity behind what it holds.
+/// Pixel `i` (opacity `a`, below `threshold`) takes a segment's colour and
+/// opacity behind what it holds; its tile learns when it becomes opaque.
 #[inline(always)]
-fn composite(px: &[AtomicU32], i: usize, a: f32, rgb: [f64; 3], alpha: f64) {
+fn composite(px: &[AtomicU32], tiles: &Tiles, threshold: f32, i: usize, a: f32, rgb: [f64; 3], alpha: f64) {
     if !(alpha > 0.0) {
         return;
     }
@@ -391,7 +491,11 @@ fn composite(px: &[AtomicU32], i: usize, a: f32, rgb: [f64; 3], alpha: f64) {
     for k in 0..3 {
         st(&px[4 * i + k], ld(&px[4 * i + k]) + w * rgb[k] as f32);
     }
-    st(&px[4 * i + 3], a + w * alpha as f32);
+    let na = a + w * alpha as f32;
+    st(&px[4 * i + 3], na);
+    if na >= threshold {
+        tiles.retire(i);
+    }
 }
 
 /// Draw the cells left when the graph stalled: condense the strongly

@@ -272,6 +272,13 @@ impl CellRaster {
         CellRaster { p, val, edges, face_edge, face_z, face_v, ortho: view.ortho }
     }
 
+    /// The pixels of `view.rect` the cell may cover ([`Self::bbox`], without
+    /// setting up the edges).
+    #[inline]
+    pub fn bbox_of_cell(view: &View, mesh: &TetMesh, t: usize) -> Option<Rect> {
+        bbox_of(view, &mesh.tets[t].map(|g| view.cam[g as usize]))
+    }
+
     /// Whether the cell's projection may meet `view.rect` in front of the eye
     /// (what [`Self::bbox`] says, without setting up the edges).
     pub fn visible(view: &View, mesh: &TetMesh, t: usize) -> bool {

@@ -91,3 +91,37 @@ fn a_hole_orders_across_the_gap() {
     assert_eq!(one.data, two.data);
     assert!(st.gap_edges > 0, "{st:?}");
 }
+
+#[test]
+fn early_termination_skips_hidden_cells_and_changes_no_live_pixel() {
+    // dense enough that most rays turn opaque within a few cells
+    let mesh = cube_mesh(8, |p| (p[0] * 0.5 + p[1] * 0.3 + p[2] * 0.2) as f32);
+    let mut p = params(Method::Composite, Projection::Perspective { fov_deg: 40.0 }, [2.3, -1.9, 1.7]);
+    p.unit_distance = 0.01;
+    let (full, _) = render_with(&mesh, &p, 1);
+    p.early_termination = Some(0.9);
+    let (one, st) = render_with(&mesh, &p, 1);
+    let (three, st3) = render_with(&mesh, &p, 3);
+    assert_eq!(one.data, three.data);
+    assert!(st.hidden > st.kept / 10 && st3.hidden > 0, "{} of {} cells hidden", st.hidden, st.kept);
+    let (PartialData::Color(e), PartialData::Color(f)) = (&one.data, &full.data) else { unreachable!() };
+    let mut stopped = 0;
+    for (pe, pf) in e.chunks(4).zip(f.chunks(4)) {
+        if pe[3] < 0.9 {
+            // never reached the threshold: every segment was taken
+            assert_eq!(pe, pf);
+        } else {
+            stopped += 1;
+            assert!(pe[3] <= pf[3] + 1e-6, "{pe:?} {pf:?}");
+        }
+    }
+    assert!(stopped > 100, "{stopped}");
+    // strips skip by their own tiles
+    for (y0, y1) in [(0, 11), (11, 30)] {
+        let mut q = p.clone();
+        q.rect = Rect::new(0, y0, 40, y1);
+        let (strip, _) = render_with(&mesh, &q, 2);
+        let (PartialData::Color(s), PartialData::Color(e)) = (&strip.data, &one.data) else { unreachable!() };
+        assert_eq!(s[..], e[y0 as usize * 160..y1 as usize * 160]);
+    }
+}
