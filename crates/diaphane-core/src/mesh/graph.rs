@@ -140,72 +140,88 @@ fn facing(mesh: &TetMesh, view: &View, t: usize, f: usize) -> i32 {
     }
 }
 
+/// Rows of the rectangle per band of [`gap_edges`].
+const BAND_ROWS: u32 = 16;
+
 /// Edges between cells that follow each other along a pixel's ray across
 /// empty space, with the in-degrees they add; returns the CSR arrays and the
 /// number of boundary crossings.
+///
+/// The rectangle is cut into bands of rows that are worked on in parallel:
+/// each band rasterises the boundary faces that may reach it (only its own
+/// rows), buckets its crossings by pixel, orders each pixel's by depth and
+/// turns every exit followed by an entry into an edge.  The edges depend on
+/// the pixels alone, not on the bands or the order the faces were visited.
 fn gap_edges(mesh: &TetMesh, view: &View, keep: &[bool], indeg: &mut [u32]) -> (Vec<u32>, Vec<u32>, usize) {
-    // (pixel, depth, 0 = exit / 1 = entry, cell), per boundary face
-    let per_face: Vec<Vec<(u32, f64, u8, u32)>> = mesh
+    let rect = view.rect;
+    let rw = rect.width() as usize;
+    let bands = rect.height().div_ceil(BAND_ROWS) as usize;
+    // the boundary faces that may cover a pixel, with the bands their cell's rows meet
+    let faces: Vec<(u32, u8, u32, u32)> = mesh
         .boundary
         .par_iter()
         .filter(|(t, _)| keep[*t as usize])
-        .map(|&(t, f)| {
-            let cell = CellRaster::new(view, mesh, t as usize);
-            let mut out = Vec::new();
-            FaceRaster::new(&cell, f as usize).raster(view, |i, depth, exit| {
-                out.push((i as u32, depth, (!exit) as u8, t));
-            });
-            out
+        .filter_map(|&(t, f)| {
+            let bb = CellRaster::bbox_of_cell(view, mesh, t as usize)?;
+            Some((t, f, (bb.y0 - rect.y0) / BAND_ROWS, (bb.y1 - 1 - rect.y0) / BAND_ROWS))
         })
         .collect();
-    // bucket the crossings by pixel (a counting sort: the pixels are the
-    // rectangle's, and most hold a few crossings), then order each pixel's by
-    // depth, kind and cell, the total order that makes the edges independent
-    // of how the faces were visited
-    let area = view.rect.area();
-    let mut start = vec![0u32; area + 1];
-    for frags in &per_face {
-        for f in frags {
-            start[f.0 as usize + 1] += 1;
+    let mut band_start = vec![0usize; bands + 1];
+    for &(_, _, b0, b1) in &faces {
+        for b in b0..=b1 {
+            band_start[b as usize + 1] += 1;
         }
     }
-    for i in 0..area {
-        start[i + 1] += start[i];
+    for b in 0..bands {
+        band_start[b + 1] += band_start[b];
     }
-    let n_frags = start[area] as usize;
-    let mut fill = start.clone();
-    let mut sorted = vec![(0.0f64, 0u8, 0u32); n_frags];
-    for frags in &per_face {
-        for &(px, d, kind, cell) in frags {
-            let at = &mut fill[px as usize];
-            sorted[*at as usize] = (d, kind, cell);
-            *at += 1;
+    let mut fill = band_start.clone();
+    let mut band_faces = vec![0u32; band_start[bands]];
+    for (k, &(_, _, b0, b1)) in faces.iter().enumerate() {
+        for b in b0..=b1 {
+            band_faces[fill[b as usize]] = k as u32;
+            fill[b as usize] += 1;
         }
     }
-    drop(per_face);
-    // per pixel: sort its crossings, then every exit followed by an entry of
-    // another cell is an edge; pixels go in parallel chunks
-    let chunk = 4096usize;
-    let mut pieces = Vec::with_capacity(area.div_ceil(chunk));
-    let mut rest: &mut [(f64, u8, u32)] = &mut sorted;
-    for px0 in (0..area).step_by(chunk) {
-        let px1 = (px0 + chunk).min(area);
-        let (head, tail) = std::mem::take(&mut rest).split_at_mut((start[px1] - start[px0]) as usize);
-        pieces.push((px0, px1, head));
-        rest = tail;
-    }
-    let bounds = &start;
-    let mut edges: Vec<(u32, u32)> = pieces
+    let per_band: Vec<(Vec<(u32, u32)>, usize)> = (0..bands)
         .into_par_iter()
-        .flat_map_iter(|(px0, px1, part)| {
+        .map(|b| {
+            let y0 = rect.y0 + b as u32 * BAND_ROWS;
+            let y1 = (y0 + BAND_ROWS).min(rect.y1);
+            let first = (y0 - rect.y0) as usize * rw;
+            let area = (y1 - y0) as usize * rw;
+            // (pixel in the band, depth, 0 = exit / 1 = entry, cell)
+            let mut frags: Vec<(u32, f64, u8, u32)> = Vec::new();
+            for &k in &band_faces[band_start[b]..band_start[b + 1]] {
+                let (t, f, _, _) = faces[k as usize];
+                let cell = CellRaster::new(view, mesh, t as usize);
+                FaceRaster::new(&cell, f as usize).raster(view, (y0, y1), |i, depth, exit| {
+                    frags.push(((i - first) as u32, depth, (!exit) as u8, t));
+                });
+            }
+            // bucket by pixel (a counting sort), then order each pixel's
+            // crossings by depth, kind and cell: a total order, so the edges
+            // do not depend on the order the faces were visited
+            let mut start = vec![0u32; area + 1];
+            for fr in &frags {
+                start[fr.0 as usize + 1] += 1;
+            }
+            for i in 0..area {
+                start[i + 1] += start[i];
+            }
+            let mut at = start.clone();
+            let mut sorted = vec![(0.0f64, 0u8, 0u32); frags.len()];
+            for &(px, d, kind, cell) in &frags {
+                sorted[at[px as usize] as usize] = (d, kind, cell);
+                at[px as usize] += 1;
+            }
             let mut out: Vec<(u32, u32)> = Vec::new();
-            let base = bounds[px0] as usize;
-            for px in px0..px1 {
-                let (a, b) = (bounds[px] as usize - base, bounds[px + 1] as usize - base);
+            for px in 0..area {
+                let (a, b) = (start[px] as usize, start[px + 1] as usize);
                 if b - a < 2 {
                     continue;
                 }
-                let fr = &mut part[a..b];
+                let fr = &mut sorted[a..b];
                 fr.sort_unstable_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
                 for w in fr.windows(2) {
                     if w[0].1 == 0 && w[1].1 == 1 && w[0].2 != w[1].2 && out.last() != Some(&(w[0].2, w[1].2)) {
@@ -213,10 +229,11 @@ fn gap_edges(mesh: &TetMesh, view: &View, keep: &[bool], indeg: &mut [u32]) -> (
                     }
                 }
             }
-            out
+            (out, frags.len())
         })
         .collect();
-    drop(sorted);
+    let n_frags = per_band.iter().map(|b| b.1).sum();
+    let mut edges: Vec<(u32, u32)> = per_band.into_iter().flat_map(|b| b.0).collect();
     edges.par_sort_unstable();
     edges.dedup();
     let mut start = vec![0u32; mesh.len() + 1];

@@ -314,7 +314,7 @@ impl CellRaster {
 
     #[inline(always)]
     fn raster_in<const ORTHO: bool>(&self, view: &View, live: impl Fn(usize) -> bool, mut emit: impl FnMut(usize, Segment)) {
-        self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], #[inline(always)] |rows, i, x| {
+        self.for_each_pixel::<4, ORTHO>(view, [0, 1, 2, 3], (0, u32::MAX), #[inline(always)] |rows, i, x| {
             if !live(i) {
                 return;
             }
@@ -333,16 +333,19 @@ impl CellRaster {
 
     /// Call `f(index in rect, X, Y)` for every pixel of `view.rect` that the
     /// corners `corners` (all four, or one face's three) may cover: the rows of
-    /// the cell's box, in each the run inside the corners' projected hull (or,
-    /// for a cell that does not project, the runs where its faces may be).
+    /// the cell's box (those of them in `[rows.0, rows.1)`), in each the run
+    /// inside the corners' projected hull (or, for a cell that does not
+    /// project, the runs where its faces may be).
     #[inline(always)]
     fn for_each_pixel<const N: usize, const ORTHO: bool>(
         &self,
         view: &View,
         corners: [usize; N],
+        rows: (u32, u32),
         mut f: impl FnMut(&[RowEdge; 6], usize, f64),
     ) {
-        let Some(bb) = self.bbox(view) else { return };
+        let Some(mut bb) = self.bbox(view) else { return };
+        (bb.y0, bb.y1) = (bb.y0.max(rows.0), bb.y1.min(rows.1));
         let rw = view.rect.width() as usize;
         let projectable = corners.iter().all(|&k| view.projectable(self.p[k]));
         let pix: [(f64, f64); N] = if projectable { corners.map(|k| view.pixel(self.p[k])) } else { [(0.0, 0.0); N] };
@@ -631,19 +634,19 @@ impl<'c> FaceRaster<'c> {
         FaceRaster { cell, face }
     }
 
-    /// Call `emit(index in rect, depth, exit)` for every pixel whose ray
-    /// crosses the face in front of its start.
-    pub fn raster(&self, view: &View, emit: impl FnMut(usize, f64, bool)) {
+    /// Call `emit(index in rect, depth, exit)` for every pixel of the rows
+    /// `[rows.0, rows.1)` whose ray crosses the face in front of its start.
+    pub fn raster(&self, view: &View, rows: (u32, u32), emit: impl FnMut(usize, f64, bool)) {
         if self.cell.ortho {
-            self.raster_in::<true>(view, emit)
+            self.raster_in::<true>(view, rows, emit)
         } else {
-            self.raster_in::<false>(view, emit)
+            self.raster_in::<false>(view, rows, emit)
         }
     }
 
-    fn raster_in<const ORTHO: bool>(&self, view: &View, mut emit: impl FnMut(usize, f64, bool)) {
+    fn raster_in<const ORTHO: bool>(&self, view: &View, rows: (u32, u32), mut emit: impl FnMut(usize, f64, bool)) {
         let c = self.cell;
-        c.for_each_pixel::<3, ORTHO>(view, FACES[self.face], |rows, i, x| {
+        c.for_each_pixel::<3, ORTHO>(view, FACES[self.face], rows, |rows, i, x| {
             let mut val = [0.0f64; 6];
             let mut all = [0i8; 3];
             for (k, &(e, d)) in FACE_EDGES[self.face].iter().enumerate() {
