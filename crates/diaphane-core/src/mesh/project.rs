@@ -153,6 +153,21 @@ impl Edge {
         }
     }
 
+    /// The side value in global order and whether its floating-point sign is
+    /// sure (the filter of [`Self::side`], which then returns that value).
+    #[inline(always)]
+    fn side_fast<const ORTHO: bool>(&self, r: &RowEdge, x: f64) -> (f64, bool) {
+        if ORTHO {
+            let l = (self.p[0] - x) * r.a;
+            let rr = r.b * (self.q[0] - x);
+            let v = l - rr;
+            (v, v.abs() > ERR2 * (l.abs() + rr.abs()))
+        } else {
+            let v = x * r.a + r.b;
+            (v, v.abs() > r.bound)
+        }
+    }
+
     /// The side value in global order and its exact, perturbed sign, at `x`
     /// on the row `r` (from [`Self::row`]).
     #[inline(always)]
@@ -248,6 +263,8 @@ pub(crate) struct CellRaster {
     face_edge: [[u8; 3]; 4],
     face_z: [[f64; 3]; 4],
     face_v: [[f64; 3]; 4],
+    /// Bit `e`: local edge `e` runs against global order.
+    flips: u8,
     ortho: bool,
 }
 
@@ -269,7 +286,8 @@ impl CellRaster {
         let face_edge = sorted.map(|[a, b, c]| [EDGE_OF[b][c] as u8, EDGE_OF[a][c] as u8, EDGE_OF[a][b] as u8]);
         let face_z = sorted.map(|f| f.map(|k| p[k][2]));
         let face_v = sorted.map(|f| f.map(|k| val[k]));
-        CellRaster { p, val, edges, face_edge, face_z, face_v, ortho: view.ortho }
+        let flips = (0..6).fold(0u8, |m, e| m | ((edges[e].flip as u8) << e));
+        CellRaster { p, val, edges, face_edge, face_z, face_v, flips, ortho: view.ortho }
     }
 
     /// The pixels of `view.rect` the cell may cover ([`Self::bbox`], without
@@ -381,19 +399,20 @@ impl CellRaster {
     /// The segment of the ray `(x, y)` in this cell, clipped to the ray's start.
     #[inline(always)]
     fn segment<const ORTHO: bool>(&self, rows: &[RowEdge; 6], x: f64) -> Option<Segment> {
+        // the six side values and their filters, without a branch: where
+        // every filter holds, each sign is the value's ([`Edge::side`]'s
+        // first return), and the pattern's bits are flipped where a local
+        // edge runs against global order
         let mut val = [0.0f64; 6];
-        let mut signs = [0i8; 6];
-        let mut pat = 0usize;
-        let mut degenerate = false;
+        let mut raw = 0usize;
+        let mut sure = true;
         for e in 0..6 {
-            let (v, s) = self.edges[e].side::<ORTHO>(&rows[e], x);
+            let (v, ok) = self.edges[e].side_fast::<ORTHO>(&rows[e], x);
             val[e] = v;
-            let s = if self.edges[e].flip { -s } else { s };
-            signs[e] = s;
-            pat |= ((s > 0) as usize) << e;
-            degenerate |= s == 0;
+            raw |= ((v > 0.0) as usize) << e;
+            sure &= ok;
         }
-        let (entry, exit) = if degenerate { faces_of(&signs) } else { FACE_TABLE[pat] };
+        let (entry, exit) = if sure { FACE_TABLE[raw ^ self.flips as usize] } else { self.faces_exact::<ORTHO>(rows, x, &mut val) };
         if exit == NO_FACE {
             return None;
         }
@@ -422,6 +441,25 @@ impl CellRaster {
         let y = rows[0].y;
         let scale = if ORTHO { 1.0 } else { (x * x + y * y + 1.0).sqrt() };
         Some(Segment { t0, t1, v0, v1, length: (t1 - t0) * scale })
+    }
+
+    /// Entered and left face where a filter of [`Self::segment`] failed: the
+    /// exact signs, perturbed where zero ([`Edge::side`]), and their values.
+    #[cold]
+    #[inline(never)]
+    fn faces_exact<const ORTHO: bool>(&self, rows: &[RowEdge; 6], x: f64, val: &mut [f64; 6]) -> (u8, u8) {
+        let mut signs = [0i8; 6];
+        let mut pat = 0usize;
+        let mut degenerate = false;
+        for e in 0..6 {
+            let (v, s) = self.edges[e].side::<ORTHO>(&rows[e], x);
+            val[e] = v;
+            let s = if self.edges[e].flip { -s } else { s };
+            signs[e] = s;
+            pat |= ((s > 0) as usize) << e;
+            degenerate |= s == 0;
+        }
+        if degenerate { faces_of(&signs) } else { FACE_TABLE[pat] }
     }
 
     /// The cell's linear field at the eye (the origin of camera coordinates),
