@@ -21,7 +21,8 @@ warm-up of each, one diaphane frame, one frame of the mapper, and so on,
 and a mapper's ratio is its median over the median of the diaphane frames
 interleaved with it (this machine's speed drifts by tens of per cent within
 a minute, so frames taken in separate blocks do not compare).  ParaView's frame time is ``Render()``: its mapper's work plus
-drawing the image (its framebuffer is read only once, after the timing).
+drawing the image, up to ``WaitForCompletion()`` (OpenGL may return before
+llvmpipe has drawn it; its framebuffer is read only once, after the timing).
 
 Agreement: every renderer draws the view again at ``--check`` pixels, compared
 (RGB over black, 0..1) with the independent numpy ray–tetrahedron integrator
@@ -100,6 +101,10 @@ def frame(w, h, nudge=0.0):
     v.CameraViewAngle = cam["fov"]
     v.CameraParallelProjection = 0
     Render(v)
+    # OpenGL may return before the image is drawn (llvmpipe's threads go
+    # on rasterising): wait for it, so the frame is timed whole and its tail
+    # does not run into the next diaphane frame
+    v.GetRenderWindow().WaitForCompletion()
 
 def grab(w, h):
     w2i = vtk.vtkWindowToImageFilter()
@@ -234,7 +239,12 @@ def main() -> int:
         fh.write(PV_SCRIPT)
     xvfb = subprocess.Popen(["Xvfb", ":47", "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.5)
+    # wait for the display's socket (a busy machine may take seconds)
+    for _ in range(100):
+        if os.path.exists("/tmp/.X11-unix/X47"):
+            break
+        time.sleep(0.1)
+    time.sleep(0.5)
     env = dict(os.environ, DISPLAY=":47", LP_NUM_THREADS=str(args.threads))
     times: dict[str, list[float]] = {"diaphane": []}
     paired: dict[str, list[float]] = {}
