@@ -8,7 +8,10 @@ One mesh, one transfer function, one camera for everyone:
   point field ``p`` of tests/test_mesh.py, written to one ``.vtu``;
 - the transfer function: three colour points and four opacity points in data
   units, opacity per ``unit_distance`` (ParaView's ScalarOpacityUnitDistance);
-- a perspective camera (view angle 30 degrees, azimuth 30, elevation 20).
+- a perspective camera (view angle 30 degrees, azimuth 30, elevation 20), or
+  with ``--orbit N`` N of them around the mesh (azimuth 30 + 360 k / N): the
+  frames cycle through the views, each diaphane frame on the same view as the
+  mapper's frame beside it, and agreement is measured over all the views.
 
 ParaView (``pvbatch`` under Xvfb, its own Python, kept running as a server)
 renders with each of its
@@ -91,9 +94,10 @@ pwf = GetOpacityTransferFunction("p")
 pwf.Points = [x for p in cfg["opacities"] for x in (p[0], p[1], 0.5, 0.0)]
 d.ScalarOpacityFunction = pwf
 d.ScalarOpacityUnitDistance = cfg["unit_distance"]
-cam = cfg["camera"]
+cams = cfg["cameras"]
 
-def frame(w, h, nudge=0.0):
+def frame(w, h, nudge=0.0, k=0):
+    cam = cams[k]
     v.ViewSize = [w, h]
     v.CameraPosition = [c + nudge for c in cam["position"]]
     v.CameraFocalPoint = cam["focal_point"]
@@ -129,12 +133,13 @@ for line in open(sys.argv[2]):
     elif cmd == "frame":
         i += 1
         t0 = time.perf_counter()
-        frame(w, h, nudge=1e-7 * ((i % 2) * 2 - 1))
+        frame(w, h, nudge=1e-7 * ((i % 2) * 2 - 1), k=int(arg))
         print(f"@@ {time.perf_counter() - t0}", flush=True)
     elif cmd == "check":
+        k, _, name = arg.partition(" ")
         cw, ch = cfg["check"]
-        frame(cw, ch)
-        np.save(cfg["out"] + "/" + arg.replace(" ", "_") + ".npy", grab(cw, ch))
+        frame(cw, ch, k=int(k))
+        np.save(cfg["out"] + "/" + name.replace(" ", "_") + f"_{k}.npy", grab(cw, ch))
         print("@@ ok", flush=True)
     else:
         break
@@ -218,6 +223,9 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--mappers", default=",".join(MAPPERS))
     ap.add_argument("--early-termination", default="0.99", help="diaphane's (default 0.99, as render(); off: exact)")
+    ap.add_argument("--orbit", type=int, default=1,
+                    help="views around the mesh (azimuth 30 + 360 k / N, elevation 20): frames cycle through "
+                         "them, each pair of frames on the same view; agreement over all of them")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args()
     et = None if args.early_termination == "off" else float(args.early_termination)
@@ -227,9 +235,11 @@ def main() -> int:
     tf = transfer_function()
     u = mesh.median_edge_length
     w = h = args.pixels
-    cam = diaphane.Camera.fit(mesh, 30, 20)
+    if args.orbit < 1:
+        ap.error(f"--orbit must be at least 1, got {args.orbit}")
+    cams = [diaphane.Camera.fit(mesh, 30 + 360 * k / args.orbit, 20) for k in range(args.orbit)]
     cfg = {"file": path, "colors": [list(p) for p in tf.colors], "opacities": [list(p) for p in tf.opacities],
-           "unit_distance": u, "camera": cam.to_dict(), "pixels": [w, h], "check": [args.check, args.check],
+           "unit_distance": u, "cameras": [c.to_dict() for c in cams], "pixels": [w, h], "check": [args.check, args.check],
            "reps": args.reps, "mappers": args.mappers.split(","), "out": folder}
     cfg_path = os.path.join(folder, "cfg.json")
     with open(cfg_path, "w") as fh:
@@ -265,9 +275,9 @@ def main() -> int:
                 return out[3:].strip()
         raise SystemExit(f"pvbatch failed: {pv.stderr.read()[-2000:]}")
 
-    def one_frame() -> float:
+    def one_frame(k: int = 0) -> float:
         t0 = time.perf_counter()
-        diaphane.render(mesh, cam, tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
+        diaphane.render(mesh, cams[k], tf, w, h, unit_distance=u, threads=args.threads, early_termination=et)
         return time.perf_counter() - t0
 
     try:
@@ -278,10 +288,12 @@ def main() -> int:
         for m in cfg["mappers"]:
             ask(f"select {m}")
             times[m], paired[m] = [], []
-            for _ in range(args.rounds * args.reps):
-                paired[m].append(one_frame())
-                times[m].append(float(ask("frame")))
-            ask(f"check {m}")
+            for i in range(args.rounds * args.reps):
+                k = i % args.orbit
+                paired[m].append(one_frame(k))
+                times[m].append(float(ask(f"frame {k}")))
+            for k in range(args.orbit):
+                ask(f"check {k} {m}")
             times["diaphane"].extend(paired[m])
         commands.write("quit\n")
         commands.close()
@@ -291,10 +303,13 @@ def main() -> int:
             pv.kill()
         xvfb.terminate()
     c = args.check
-    want = reference_image(mesh, cam, tf, c, c, u)
-    images = {"diaphane": diaphane.render(mesh, cam, tf, c, c, unit_distance=u, early_termination=et).rgba[..., :3]}
+    # every view's image, stacked: the errors are over all of them
+    want = np.stack([reference_image(mesh, cam, tf, c, c, u) for cam in cams])
+    images = {"diaphane": np.stack([diaphane.render(mesh, cam, tf, c, c, unit_distance=u, early_termination=et)
+                                    .rgba[..., :3] for cam in cams])}
     for m in cfg["mappers"]:
-        images[m] = np.load(os.path.join(folder, m.replace(" ", "_") + ".npy")).astype(float) / 255
+        images[m] = np.stack([np.load(os.path.join(folder, m.replace(" ", "_") + f"_{k}.npy"))
+                              for k in range(args.orbit)]).astype(float) / 255
     rows = []
     for name, ts in times.items():
         err = np.abs(images[name] - want)
@@ -304,7 +319,8 @@ def main() -> int:
     # a mapper's ratio: against the diaphane frames interleaved with its own
     ratio = {name: statistics.median(ts) / statistics.median(paired[name]) for name, ts in times.items() if name in paired}
     ratio["diaphane"] = 1.0
-    print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {args.threads} threads, diaphane early termination "
+    views = "one view" if args.orbit == 1 else f"an orbit of {args.orbit} views"
+    print(f"mesh: {mesh.n_cells} tetrahedra, {w}x{h}, {views}, {args.threads} threads, diaphane early termination "
           f"{args.early_termination}; agreement at {c}x{c} with the numpy reference (RGB 0..1)")
     print("| renderer | frame ms | x diaphane | mean abs | p99 abs | max abs |\n|---|---|---|---|---|---|")
     for r in rows:
@@ -313,7 +329,7 @@ def main() -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"cells": mesh.n_cells, "pixels": w, "threads": args.threads, "unit_distance": u,
-                       "rows": rows}, fh, indent=2)
+                       "orbit": [c.to_dict() for c in cams], "rows": rows}, fh, indent=2)
     shutil.rmtree(folder, ignore_errors=True)
     return 0
 

@@ -172,13 +172,11 @@ impl Edge {
     /// on the row `r` (from [`Self::row`]).
     #[inline(always)]
     fn side<const ORTHO: bool>(&self, r: &RowEdge, x: f64) -> (f64, i8) {
+        let (v, sure) = self.side_fast::<ORTHO>(r, x);
+        if sure {
+            return (v, if v > 0.0 { 1 } else { -1 });
+        }
         if ORTHO {
-            let l = (self.p[0] - x) * r.a;
-            let rr = r.b * (self.q[0] - x);
-            let v = l - rr;
-            if v.abs() > ERR2 * (l.abs() + rr.abs()) {
-                return (v, if v > 0.0 { 1 } else { -1 });
-            }
             let s = orient2d_exact([self.p[0], self.p[1]], [self.q[0], self.q[1]], [x, r.y]);
             if s != 0 {
                 return (v, s as i8);
@@ -188,10 +186,6 @@ impl Edge {
             let dx = self.p[0] - self.q[0];
             (0.0, if dy != 0.0 { dy.signum() as i8 } else { dx.signum() as i8 * (dx != 0.0) as i8 })
         } else {
-            let v = x * r.a + r.b;
-            if v.abs() > r.bound {
-                return (v, if v > 0.0 { 1 } else { -1 });
-            }
             self.side_slow(v, x, r.y)
         }
     }
