@@ -28,6 +28,7 @@
 //! step applies.
 
 pub mod integrate;
+mod fastmath;
 mod graph;
 pub mod parallel;
 pub mod predicates;
@@ -119,11 +120,10 @@ enum Accum {
 /// bit: the skipped pixels are the ones the per-pixel test skips.
 struct Tiles {
     live: Vec<AtomicU32>,
-    /// Tiles per row of the rect, and the rect's width in pixels.
+    /// Tiles per row of the rect, and the rect's width in pixels.  No tile
+    /// when early termination is off: nothing is ever skipped.
     across: usize,
     width: usize,
-    /// Off when early termination is: nothing is ever skipped.
-    on: bool,
 }
 
 const TILE_SHIFT: u32 = 3;
@@ -144,13 +144,13 @@ impl Tiles {
                 AtomicU32::new((start * cols * rows) as u32)
             })
             .collect();
-        Tiles { live, across, width: w, on }
+        Tiles { live, across, width: w }
     }
 
     /// Pixel `i` of the rect has just become opaque.
     #[inline(always)]
     fn retire(&self, i: usize) {
-        if self.on {
+        if !self.live.is_empty() {
             let (x, y) = (i % self.width, i / self.width);
             self.live[(y >> TILE_SHIFT) * self.across + (x >> TILE_SHIFT)].fetch_sub(1, Ordering::Relaxed);
         }
@@ -159,7 +159,7 @@ impl Tiles {
     /// Whether no pixel of `bb` (image pixels, within `rect`) is live.
     #[inline(always)]
     fn all_dead(&self, rect: Rect, bb: Rect) -> bool {
-        if !self.on {
+        if self.live.is_empty() {
             return false;
         }
         let tx0 = ((bb.x0 - rect.x0) >> TILE_SHIFT) as usize;
