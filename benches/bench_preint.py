@@ -32,7 +32,8 @@ CT_PATH = "/usr/share/doc/invesalius-examples/examples/Cranium.inv3"
 CT_TF = {"colors": [(-1024, 0, 0, 0), (-200, 0.8, 0.5, 0.4), (300, 1, 0.9, 0.8), (2986, 1, 1, 1)],
          "opacities": [(-1024, 0), (-300, 0), (-100, 0.05), (100, 0.0), (250, 0), (600, 0.4), (2986, 0.8)]}
 
-VARIANTS = (("plain 0.5", 0.5, False), ("plain 1.0", 1.0, False), ("pre 1.0", 1.0, True), ("pre 0.5", 0.5, True))
+VARIANTS = (("plain 0.25", 0.25, False), ("plain 0.5", 0.5, False), ("plain 1.0", 1.0, False),
+            ("pre 1.0", 1.0, True), ("pre 0.5", 0.5, True))
 
 
 def main(argv=None) -> int:
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--ref-step", type=float, default=0.05)
     ap.add_argument("--azimuths", default="0,45", help="orbit azimuths of the Marschner-Lobb scenes")
+    ap.add_argument("--early-termination", default="0.99",
+                    help="of the variants (the reference has none): a threshold, or 'off'")
     args = ap.parse_args(argv)
     import diaphane
 
@@ -63,7 +66,9 @@ def main(argv=None) -> int:
     else:
         print(f"(no {CT_PATH}: apt-get install invesalius-examples for the real volume)")
     n, T = args.size, args.threads
-    print(f"{n}x{n}, {T} threads, reference: plain at {args.ref_step} voxels, early termination off")
+    et = None if args.early_termination == "off" else float(args.early_termination)
+    print(f"{n}x{n}, {T} threads, reference: plain at {args.ref_step} voxels, early termination off; "
+          f"variants: early termination {args.early_termination}")
     print(f"{'scene':>12} " + " ".join(f"{name:>22}" for name, _, _ in VARIANTS))
     for label, vol, cam, tf in scenes:
         ref = diaphane.render(vol, cam, tf, n, n, step=args.ref_step, early_termination=None, threads=T)
@@ -73,7 +78,8 @@ def main(argv=None) -> int:
         for _ in range(args.reps + 1):  # the first round warms up (tables, macrocells, bricked copy)
             for name, step, pre in VARIANTS:
                 t0 = time.perf_counter()
-                images[name] = diaphane.render(vol, cam, tf, n, n, step=step, preintegrated=pre, threads=T)
+                images[name] = diaphane.render(vol, cam, tf, n, n, step=step, preintegrated=pre, threads=T,
+                                               early_termination=et)
                 times[name].append(time.perf_counter() - t0)
         cells = []
         for name, _, _ in VARIANTS:

@@ -32,6 +32,7 @@ from diaphane.errors import GpuUnavailable
 from diaphane.render import gpu_info, gpu_unavailable_reason
 
 from conftest import interrupted_run, smooth_field
+import test_preintegration
 
 if gpu_info() is None:
     pytest.skip(f"no GPU adapter: {gpu_unavailable_reason()}", allow_module_level=True)
@@ -406,6 +407,14 @@ def test_clip_planes_match_the_cpu():
     b = diaphane.render(turned, cam, tf, W, H, clip_planes=pl, early_termination=None, renderer="gpu")
     compare(a.rgba, b.rgba, "r32float", "clip planes, rotated volume", bad_pixels=bad)
     # bricks and a mixed sort-last run
+    # thin plates: segments cut into pieces where the field bends
+    plates, ptf = test_preintegration.thin_plates()
+    for cam in (diaphane.Camera.fit(plates, 30, 25), diaphane.Camera.fit(plates, 75, -40)):
+        for kw in (dict(), dict(shading=True)):
+            a = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, **kw)
+            b = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, renderer="gpu",
+                                **kw)
+            compare(a.rgba, b.rgba, "r32float", f"preintegrated thin plates {kw}")
     big = volume(np.float32, dims=(96, 90, 84))
     tf = tf_for(big)
     c = np.array(big.center)
@@ -467,6 +476,14 @@ def test_pre_integration_matches_the_cpu():
             compare(a.rgba, b.rgba, "r32float", f"preintegrated {kw}")
             plain = diaphane.render(vol, cam, tf, W, H, renderer="gpu", **kw)
             assert np.abs(plain.rgba - b.rgba).max() > 20 * tolerance("r32float")[0], "pre-integration changed nothing"
+    # thin plates: segments cut into pieces where the field bends
+    plates, ptf = test_preintegration.thin_plates()
+    for cam in (diaphane.Camera.fit(plates, 30, 25), diaphane.Camera.fit(plates, 75, -40)):
+        for kw in (dict(), dict(shading=True)):
+            a = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, **kw)
+            b = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, renderer="gpu",
+                                **kw)
+            compare(a.rgba, b.rgba, "r32float", f"preintegrated thin plates {kw}")
     big = volume(np.float32, dims=(96, 90, 84))
     tf = tf_for(big)
     cam = diaphane.Camera.fit(big, 30, 20)

@@ -2,8 +2,9 @@
 front sample and reads its back sample from ghost layers (⌈step⌉ + 1 planes),
 so split volumes (sort-last at N = 3 with every strategy, in process and under
 mpiexec; sort-first) render the image of the whole; skipping changes nothing;
-on a smooth field a step of one voxel beats plain sampling at half a voxel
-against the continuous model; other methods and the GPU refuse it."""
+a step of one voxel beats plain sampling at half a voxel against the
+continuous model, on a smooth field and on thin plates (segments cut into
+pieces where the field bends); other methods and gpu-slices refuse it."""
 
 from __future__ import annotations
 
@@ -119,6 +120,35 @@ def test_a_voxel_step_beats_plain_half_voxel_steps_on_a_smooth_field():
     half = psnr(diaphane.render(vol, cam, tf, 96, 96, step=0.5, early_termination=None), ref)
     pre = psnr(diaphane.render(vol, cam, tf, 96, 96, step=1.0, preintegrated=True, early_termination=None), ref)
     assert pre >= half + 3, (pre, half)  # 61.9 against 48.2 dB when written
+
+
+def thin_plates(n=40):
+    """CT-like: air (-1000) with one-voxel plates of bone (500) along an axis and
+    a skew plane, and a shell of 300: between two samples a step apart the
+    trilinear field rises to a peak the chord of the two values cuts off."""
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float64),) * 3, indexing="ij")
+    a = np.full((n, n, n), -1000.0)
+    a[:, :, 12] = 500.0
+    a[np.abs(x + 0.7 * y - 0.4 * z - 30) < 0.5] = 500.0
+    a[np.abs(np.sqrt((x - 24) ** 2 + (y - 20) ** 2 + (z - 21) ** 2) - 11) < 0.6] = 300.0
+    tf = diaphane.TransferFunction(colors=[(-1000, 0.2, 0.2, 0.2), (0, 0.9, 0.6, 0.5), (500, 1, 1, 1)],
+                                   opacities=[(-1000, 0), (-200, 0), (500, 0.6)], domain=(-1000, 500))
+    return diaphane.Volume(a.astype(np.float32)), tf
+
+
+def test_a_voxel_step_follows_thin_plates_between_its_samples():
+    """Where the field bends away from the chord (the tangents at a segment's
+    ends), the segment is cut into pieces with the field sampled between them:
+    against the continuous model, a step of one voxel then beats plain
+    sampling at half a voxel on sharp, CT-like data too (44.6 / 44.0 dB
+    against 38.9 / 35.9 when written; the chord alone gave 24.8 / 21.0)."""
+    vol, tf = thin_plates()
+    for az, el in ((30, 25), (75, -40)):
+        cam = diaphane.Camera.fit(vol, az, el)
+        ref = diaphane.render(vol, cam, tf, 96, 96, step=0.02, early_termination=None)
+        half = psnr(diaphane.render(vol, cam, tf, 96, 96, step=0.5, early_termination=None), ref)
+        pre = psnr(diaphane.render(vol, cam, tf, 96, 96, step=1.0, preintegrated=True, early_termination=None), ref)
+        assert pre >= half + 3, (az, el, pre, half)
 
 
 def test_refused_where_it_does_not_apply(tmp_path):

@@ -337,6 +337,83 @@ fn add_segment(s: vec4<f32>, vf: f32, vb: f32, len: f32, lit: vec3<f32>, light: 
     return vec4<f32>(s.xyz + w * c, s.w + w * e.w);
 }
 
+// A segment is cut into pieces where the field bends away from the chord by
+// more than BEND_ENTRIES table entries, into at most MAX_PIECES (the CPU's
+// scene::preint::pieces).
+const BEND_ENTRIES: f32 = 2.0;
+const MAX_PIECES: u32 = 8u;
+
+fn pieces(bend: f32) -> u32 {
+    let d = bend / BEND_ENTRIES;
+    if (!(d > 1.0)) {
+        return 1u; // NaN too
+    }
+    return min(u32(ceil(d)), MAX_PIECES);
+}
+
+fn local_of(u: vec3<f32>) -> vec3<f32> {
+    return clamp(u - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+}
+
+// The derivative of the trilinear field along du at a local point, from the
+// cell's eight texels (the CPU's slope_at).
+fn slope(local: vec3<f32>, du: vec3<f32>) -> f32 {
+    let n = vec3<i32>(P.tex_size);
+    let c = clamp(vec3<i32>(floor(local)), vec3<i32>(0), n - vec3<i32>(2));
+    let f = clamp(local - vec3<f32>(c), vec3<f32>(0.0), vec3<f32>(1.0));
+    let c000 = texel(c);
+    let c100 = texel(c + vec3<i32>(1, 0, 0));
+    let c010 = texel(c + vec3<i32>(0, 1, 0));
+    let c110 = texel(c + vec3<i32>(1, 1, 0));
+    let c001 = texel(c + vec3<i32>(0, 0, 1));
+    let c101 = texel(c + vec3<i32>(1, 0, 1));
+    let c011 = texel(c + vec3<i32>(0, 1, 1));
+    let c111 = texel(c + vec3<i32>(1, 1, 1));
+    let gx = mix(mix(c100 - c000, c110 - c010, f.y), mix(c101 - c001, c111 - c011, f.y), f.z);
+    let gy = mix(mix(c010 - c000, c110 - c100, f.x), mix(c011 - c001, c111 - c101, f.x), f.z);
+    let gz = mix(mix(c001, c101, f.x), mix(c011, c111, f.x), f.y) - mix(mix(c000, c100, f.x), mix(c010, c110, f.x), f.y);
+    return gx * du.x + gy * du.y + gz * du.z;
+}
+
+// The segment from (vf at local lf, ray parameter t0) to (vb at local lb),
+// `len` of a full step, lit at `lit` (the CPU's take): one look-up where the
+// field runs close to the chord, else equal pieces with the field sampled
+// between them.
+fn take_segment(s: vec4<f32>, vf: f32, lf: vec3<f32>, vb: f32, lb: vec3<f32>, lit: vec3<f32>, t0: f32, len: f32,
+                u0: vec3<f32>, du: vec3<f32>, light: vec3<f32>) -> vec4<f32> {
+    if (is_nan(vf) || is_nan(vb) || transparent_over(min(vf, vb), max(vf, vb))) {
+        return s;
+    }
+    let h = len * P.dt;
+    let rise = vb - vf;
+    let bend = max(abs(slope(lf, du) * h - rise), abs(slope(lb, du) * h - rise));
+    let n = pieces(bend * P.pre_scale);
+    if (n == 1u) {
+        return add_segment(s, vf, vb, len, lit, light);
+    }
+    let piece = len / f32(n);
+    let dtp = h / f32(n);
+    var st = s;
+    var va = vf;
+    var la = lit;
+    for (var j = 1u; j <= n; j = j + 1u) {
+        var vc = vb;
+        var lc = lb;
+        if (j < n) {
+            let u = u0 + (t0 + f32(j) * dtp) * du;
+            vc = value_clamped(u);
+            lc = local_of(u);
+        }
+        st = add_segment(st, va, vc, piece, la, light);
+        if (st.w >= P.threshold) {
+            return st;
+        }
+        va = vc;
+        la = lc;
+    }
+    return st;
+}
+
 fn march_preint(s_in: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>, k0: u32, k1: u32,
                 light: vec3<f32>) -> Ray {
     var s = s_in;
@@ -363,9 +440,9 @@ fn march_preint(s_in: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>
         if (len > 0.0) {
             let pb = point(u0, du, k0);
             let vb = value_clamped(pb);
-            let lb = clamp(pb - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
-            let ve = value_clamped(u0 + t_in * du);
-            s = add_segment(s, ve, vb, min(len, 1.0), lb, light);
+            let lb = local_of(pb);
+            let pe = u0 + t_in * du;
+            s = take_segment(s, value_clamped(pe), local_of(pe), vb, lb, lb, t_in, min(len, 1.0), u0, du, light);
             if (s.w >= P.threshold) {
                 return Ray(s, n);
             }
@@ -391,25 +468,28 @@ fn march_preint(s_in: vec4<f32>, u0: vec3<f32>, du: vec3<f32>, inv_du: vec3<f32>
             if (!have_front) {
                 let pf = point(u0, du, k);
                 vf = value_clamped(pf);
-                lf = clamp(pf - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+                lf = local_of(pf);
             }
             let pb = point(u0, du, k + 1u);
             let vb = value_clamped(pb);
             var vb_cut = vb;
+            var lb_cut = local_of(pb);
             var len = 1.0;
             if (!in_domain(pb)) {
                 // the ray leaves the domain inside this segment
-                vb_cut = value_clamped(u0 + t_out * du);
+                let pe = u0 + t_out * du;
+                vb_cut = value_clamped(pe);
+                lb_cut = local_of(pe);
                 len = clamp((t_out - f32(k) * dt) / dt, 0.0, 1.0);
             }
             n = n + 1u;
-            s = add_segment(s, vf, vb_cut, len, lf, light);
+            s = take_segment(s, vf, lf, vb_cut, lb_cut, lf, f32(k) * dt, len, u0, du, light);
             if (s.w >= P.threshold) {
                 done = true;
                 break;
             }
             vf = vb;
-            lf = clamp(pb - P.stored_lo, vec3<f32>(0.0), P.tex_size - vec3<f32>(1.0));
+            lf = local_of(pb);
             have_front = true;
             k = k + 1u;
         }

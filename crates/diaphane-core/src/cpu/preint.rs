@@ -109,6 +109,49 @@ impl<T: Voxel> Ctx<'_, T> {
         }
     }
 
+    /// The segment from `front` (value and location) to `back`, starting at
+    /// ray parameter `t0` and `len` of a full step long (`span`), lit at
+    /// `lit`; true when the ray is finished.  One table look-up where the trilinear field runs close
+    /// to the chord between the two values; where it bends away (the
+    /// tangents at the ends, [`crate::scene::preint::pieces`]), the segment
+    /// is cut into equal pieces with the field sampled between them, each
+    /// looked up and corrected to its length, so the image follows the
+    /// continuous model instead of the chord.
+    #[inline(always)]
+    fn take<const SHADE: bool>(
+        &self,
+        m: &mut March<Composite<'_>>,
+        pt: &PreTable,
+        front: (f32, Loc),
+        back: (f32, Loc),
+        lit: Loc,
+        span: (f64, f32),
+    ) -> bool {
+        let ((vf, lf), (vb, lb), (t0, len)) = (front, back, span);
+        if vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb)) {
+            return false;
+        }
+        let h = len * self.dt as f32;
+        let rise = vb - vf;
+        let (s0, s1) = (self.slope_at(lf.l, lf.f, m.r.du), self.slope_at(lb.l, lb.f, m.r.du));
+        let n = pt.pieces((s0 * h - rise).abs().max((s1 * h - rise).abs()));
+        if n == 1 {
+            return self.add_segment::<SHADE>(m, pt.lookup(vf, vb), lit, len);
+        }
+        let (piece, dtp) = (len / n as f32, len as f64 * self.dt / n as f64);
+        let (mut va, mut la) = (vf, lit);
+        for j in 1..=n {
+            let (vc, lc) = if j == n { (vb, lb) } else { self.sample_at_t(m, t0 + j as f64 * dtp) };
+            if let Some(e) = self.segment(m, pt, va, vc) {
+                if self.add_segment::<SHADE>(m, e, la, piece) {
+                    return true;
+                }
+            }
+            (va, la) = (vc, lc);
+        }
+        false
+    }
+
     /// March a ray through pre-integrated segments; `m.k ..= m.k1` are the
     /// lattice points in the region (the segments' front samples).  The
     /// domain's faces cut the first and last segments of a ray: the piece
@@ -125,11 +168,10 @@ impl<T: Voxel> Ctx<'_, T> {
             let len = ((t_k - t_in) * self.inv_dt) as f32;
             if len > 0.0 {
                 let (vb, lb) = self.sample_clamped(m, k);
-                let (ve, _) = self.sample_at_t(m, t_in);
-                if let Some(e) = self.segment(m, pt, ve, vb) {
-                    if self.add_segment::<SHADE>(m, e, lb, len.min(1.0)) {
-                        return;
-                    }
+                let entry = self.sample_at_t(m, t_in);
+                // lit at its back sample, the first lattice point
+                if self.take::<SHADE>(m, pt, entry, (vb, lb), lb, (t_in, len.min(1.0))) {
+                    return;
                 }
                 front = Some((vb, lb));
             }
@@ -171,18 +213,16 @@ impl<T: Voxel> Ctx<'_, T> {
                 };
                 m.samples += 1;
                 let next = self.point(&m.r, kk + 1);
+                let t_k = (kk as i64) as f64 * self.dt;
                 let (vb_cut, len) = if self.in_domain(next) {
-                    (vb, 1.0)
+                    ((vb, lb), 1.0)
                 } else {
                     // the ray leaves the domain inside this segment
-                    let t_k = (kk as i64) as f64 * self.dt;
-                    (self.sample_at_t(m, t_out).0, (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
+                    (self.sample_at_t(m, t_out), (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
                 };
-                if let Some(e) = self.segment(m, pt, vf, vb_cut) {
-                    if self.add_segment::<SHADE>(m, e, lf, len) {
-                        k = kk;
-                        break 'walk;
-                    }
+                if self.take::<SHADE>(m, pt, (vf, lf), vb_cut, lf, (t_k, len)) {
+                    k = kk;
+                    break 'walk;
                 }
                 front = Some((vb, lb));
             }

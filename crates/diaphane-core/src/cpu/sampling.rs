@@ -71,6 +71,33 @@ impl<T: Voxel> Ctx<'_, T> {
         unsafe { value_in(&self.data, self.strides, off, f) }
     }
 
+    /// The derivative of the trilinear field along `du` (voxel units per unit
+    /// of ray parameter) at a sample of cell `l`, fraction `f`.
+    #[inline(always)]
+    pub(super) fn slope_at(&self, l: [usize; 3], f: [f32; 3], du: [f64; 3]) -> f32 {
+        let [sx, sy, sz] = self.strides;
+        let off = self.local_offset(l);
+        // SAFETY: `off` addresses a stored cell, whose 8 corners are stored.
+        let c = unsafe {
+            [
+                self.data.at_offset(off),
+                self.data.at_offset(off + sx),
+                self.data.at_offset(off + sy),
+                self.data.at_offset(off + sx + sy),
+                self.data.at_offset(off + sz),
+                self.data.at_offset(off + sx + sz),
+                self.data.at_offset(off + sy + sz),
+                self.data.at_offset(off + sx + sy + sz),
+            ]
+        };
+        let gx = lerp(lerp(c[1] - c[0], c[3] - c[2], f[1]), lerp(c[5] - c[4], c[7] - c[6], f[1]), f[2]);
+        let gy = lerp(lerp(c[2] - c[0], c[3] - c[1], f[0]), lerp(c[6] - c[4], c[7] - c[5], f[0]), f[2]);
+        let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
+        let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
+        let gz = x1 - x0;
+        gx * du[0] as f32 + gy * du[1] as f32 + gz * du[2] as f32
+    }
+
     /// Central-difference gradient at a sample (cell at global index `g`, local
     /// offset `off`, fraction `f`); one-sided only at the faces of the whole domain.
     pub(super) fn gradient(&self, g: [i64; 3], off: isize, f: [f32; 3]) -> [f32; 3] {

@@ -22,6 +22,30 @@ use crate::mesh::Continuous;
 /// benches/bench_preint.py).
 pub const PREINT_SIZE: usize = 256;
 
+/// A segment is cut into pieces where the field bends away from the chord by
+/// more than this many table entries (see [`pieces`]).
+pub const BEND_ENTRIES: f32 = 2.0;
+/// The most pieces a segment is cut into.
+pub const MAX_PIECES: u32 = 8;
+
+/// The pieces a segment is cut into, from `bend` in table entries: the larger
+/// of the two gaps between the chord's rise and each end's tangent (the
+/// trilinear field's derivative along the ray times the segment's length),
+/// one piece per [`BEND_ENTRIES`], at most [`MAX_PIECES`].  The table assumes
+/// the value linear along a segment; where the field curves (a thin plate of
+/// bone between two samples of air, the side of a ring) the chord cuts the
+/// curve and the segment gets too little opacity, always in the same
+/// direction.  A linear stretch has tangents equal to the chord: one piece.
+#[inline(always)]
+pub fn pieces(bend: f32) -> u32 {
+    let d = bend / BEND_ENTRIES;
+    if d.is_nan() || d <= 1.0 {
+        1
+    } else {
+        (d.ceil() as u32).min(MAX_PIECES)
+    }
+}
+
 /// Ghost planes a brick needs on each side (low, high) when pre-integrating
 /// with lattice step `step` (in reference lengths): the back sample of a
 /// segment owned by the brick lies up to `step` voxels outside it and is read
@@ -68,6 +92,13 @@ impl PreTable {
             }
         });
         Ok(PreTable { n, lo32: lo as f32, scale: ((n - 1) as f64 / (hi - lo)) as f32, last: (n - 1) as f32, rgba })
+    }
+
+    /// The pieces a segment is cut into when its value departs from the
+    /// chord by `bend` (data units, see [`pieces`]).
+    #[inline(always)]
+    pub fn pieces(&self, bend: f32) -> u32 {
+        pieces(bend * self.scale)
     }
 
     pub fn len(&self) -> usize {
@@ -148,6 +179,20 @@ mod tests {
         assert!((e[0] as f64 - red).abs() < 1e-5, "{} {red}", e[0]);
         // front and back swapped: red now rises, so less of it survives the absorption in front
         assert!(t.lookup(1.0, 0.0)[0] < e[0]);
+    }
+
+    #[test]
+    fn a_segment_is_cut_where_the_field_bends() {
+        assert_eq!(pieces(0.0), 1);
+        assert_eq!(pieces(BEND_ENTRIES), 1);
+        assert_eq!(pieces(BEND_ENTRIES * 1.01), 2);
+        assert_eq!(pieces(BEND_ENTRIES * 3.0), 3);
+        assert_eq!(pieces(1e9), MAX_PIECES);
+        assert_eq!(pieces(f32::NAN), 1);
+        assert_eq!(pieces(f32::INFINITY), MAX_PIECES);
+        // in data units through the table's scale (entries per unit)
+        let t = PreTable::build(&tf(0.3), 256, 1.0).unwrap();
+        assert_eq!(t.pieces(2.9 * BEND_ENTRIES / 255.0), 3);
     }
 
     #[test]
