@@ -19,30 +19,49 @@ use crate::scene::preint::PreTable;
 use super::accumulate::Composite;
 use super::{Ctx, Loc, March, BATCH};
 
+/// One end of a segment: its value, where it fell, and the field's slope
+/// along the ray there (per unit of ray parameter).
+#[derive(Clone, Copy)]
+struct End {
+    v: f32,
+    loc: Loc,
+    slope: f32,
+}
+
 impl<T: Voxel> Ctx<'_, T> {
-    /// Value and location of lattice point `k`, clamped into the stored box
-    /// (only a back sample beyond the domain's faces is ever moved by it).
+    /// Point `u` clamped into the stored box (only a back sample beyond the
+    /// domain's faces is ever moved by it).
     #[inline(always)]
-    fn sample_clamped(&self, m: &March<Composite<'_>>, k: u64) -> (f32, Loc) {
-        let mut u = self.point(&m.r, k);
+    fn clamped(&self, mut u: [f64; 3]) -> Loc {
         for (a, x) in u.iter_mut().enumerate() {
             *x = x.max(self.stored_lo[a] as f64).min(self.plane_hi[a] as f64);
         }
-        let l = self.locate(u);
-        (self.value_at(self.local_offset(l.l), l.f), l)
+        self.locate(u)
     }
 
-    /// Value at ray parameter `t`, clamped into the stored box (for the
-    /// points where the ray crosses the domain's faces).
+    /// Value, location and slope along the ray of lattice point `k`, clamped
+    /// into the stored box.
     #[inline(always)]
-    fn sample_at_t(&self, m: &March<Composite<'_>>, t: f64) -> (f32, Loc) {
+    fn sample_clamped(&self, m: &March<Composite<'_>>, k: u64) -> End {
+        let loc = self.clamped(self.point(&m.r, k));
+        let (v, slope) = self.value_slope(loc.l, loc.f, m.r.du);
+        End { v, loc, slope }
+    }
+
+    /// The point at ray parameter `t` (where the ray crosses the domain's
+    /// faces, or between the pieces of a segment), clamped into the stored box.
+    #[inline(always)]
+    fn at_t(&self, m: &March<Composite<'_>>, t: f64) -> Loc {
         let r = &m.r;
-        let mut u = [r.u0[0] + t * r.du[0], r.u0[1] + t * r.du[1], r.u0[2] + t * r.du[2]];
-        for (a, x) in u.iter_mut().enumerate() {
-            *x = x.max(self.stored_lo[a] as f64).min(self.plane_hi[a] as f64);
-        }
-        let l = self.locate(u);
-        (self.value_at(self.local_offset(l.l), l.f), l)
+        self.clamped([r.u0[0] + t * r.du[0], r.u0[1] + t * r.du[1], r.u0[2] + t * r.du[2]])
+    }
+
+    /// [`Self::sample_clamped`] at ray parameter `t`.
+    #[inline(always)]
+    fn end_at_t(&self, m: &March<Composite<'_>>, t: f64) -> End {
+        let loc = self.at_t(m, t);
+        let (v, slope) = self.value_slope(loc.l, loc.f, m.r.du);
+        End { v, loc, slope }
     }
 
     /// Whether a point lies in the whole domain (closed box of voxel centres).
@@ -118,30 +137,26 @@ impl<T: Voxel> Ctx<'_, T> {
     /// looked up and corrected to its length, so the image follows the
     /// continuous model instead of the chord.
     #[inline(always)]
-    fn take<const SHADE: bool>(
-        &self,
-        m: &mut March<Composite<'_>>,
-        pt: &PreTable,
-        front: (f32, Loc),
-        back: (f32, Loc),
-        lit: Loc,
-        span: (f64, f32),
-    ) -> bool {
-        let ((vf, lf), (vb, lb), (t0, len)) = (front, back, span);
+    fn take<const SHADE: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, front: &End, back: &End, lit: Loc, span: (f64, f32)) -> bool {
+        let ((vf, vb), (t0, len)) = ((front.v, back.v), span);
         if vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb)) {
             return false;
         }
         let h = len * self.dt as f32;
         let rise = vb - vf;
-        let (s0, s1) = (self.slope_at(lf.l, lf.f, m.r.du), self.slope_at(lb.l, lb.f, m.r.du));
-        let n = pt.pieces((s0 * h - rise).abs().max((s1 * h - rise).abs()));
+        let n = pt.pieces((front.slope * h - rise).abs().max((back.slope * h - rise).abs()));
         if n == 1 {
             return self.add_segment::<SHADE>(m, pt.lookup(vf, vb), lit, len);
         }
         let (piece, dtp) = (len / n as f32, len as f64 * self.dt / n as f64);
         let (mut va, mut la) = (vf, lit);
         for j in 1..=n {
-            let (vc, lc) = if j == n { (vb, lb) } else { self.sample_at_t(m, t0 + j as f64 * dtp) };
+            let (vc, lc) = if j == n {
+                (vb, back.loc)
+            } else {
+                let l = self.at_t(m, t0 + j as f64 * dtp);
+                (self.value_at(self.local_offset(l.l), l.f), l)
+            };
             if let Some(e) = self.segment(m, pt, va, vc) {
                 if self.add_segment::<SHADE>(m, e, la, piece) {
                     return true;
@@ -160,20 +175,19 @@ impl<T: Voxel> Ctx<'_, T> {
     /// where the ray leaves (their opacity corrected to their length).
     #[inline(always)]
     pub(super) fn march_preint<const SHADE: bool, const SKIP: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
-        let mut front: Option<(f32, Loc)> = None;
+        let mut front: Option<End> = None;
         let mut k = m.k;
         let (t_in, t_out) = self.domain_span(m);
         if k > 0 && !self.in_domain(self.point(&m.r, k - 1)) {
             let t_k = (k as i64) as f64 * self.dt;
             let len = ((t_k - t_in) * self.inv_dt) as f32;
             if len > 0.0 {
-                let (vb, lb) = self.sample_clamped(m, k);
-                let entry = self.sample_at_t(m, t_in);
+                let b = self.sample_clamped(m, k);
                 // lit at its back sample, the first lattice point
-                if self.take::<SHADE>(m, pt, entry, (vb, lb), lb, (t_in, len.min(1.0))) {
+                if self.take::<SHADE>(m, pt, &self.end_at_t(m, t_in), &b, b.loc, (t_in, len.min(1.0))) {
                     return;
                 }
-                front = Some((vb, lb));
+                front = Some(b);
             }
         }
         'walk: while k <= m.k1 {
@@ -201,30 +215,31 @@ impl<T: Voxel> Ctx<'_, T> {
             // taking it instead of skipping it adds exactly nothing.
             let k_end = (k + BATCH as u64 - 1).min(m.k1);
             let n = (k_end - k + 1) as usize;
-            let mut back = [(0.0f32, Loc { l: [0; 3], f: [0.0; 3] }); BATCH];
+            let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
             for (i, b) in back.iter_mut().enumerate().take(n) {
                 *b = self.sample_clamped(m, k + 1 + i as u64);
             }
-            for (i, &(vb, lb)) in back.iter().enumerate().take(n) {
+            for (i, b) in back.iter().enumerate().take(n) {
                 let kk = k + i as u64;
-                let (vf, lf) = match front.take() {
+                let f = match front.take() {
                     Some(s) => s,
                     None => self.sample_clamped(m, kk),
                 };
                 m.samples += 1;
                 let next = self.point(&m.r, kk + 1);
                 let t_k = (kk as i64) as f64 * self.dt;
-                let (vb_cut, len) = if self.in_domain(next) {
-                    ((vb, lb), 1.0)
+                let done = if self.in_domain(next) {
+                    self.take::<SHADE>(m, pt, &f, b, f.loc, (t_k, 1.0))
                 } else {
                     // the ray leaves the domain inside this segment
-                    (self.sample_at_t(m, t_out), (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0))
+                    let len = (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0);
+                    self.take::<SHADE>(m, pt, &f, &self.end_at_t(m, t_out), f.loc, (t_k, len))
                 };
-                if self.take::<SHADE>(m, pt, (vf, lf), vb_cut, lf, (t_k, len)) {
+                if done {
                     k = kk;
                     break 'walk;
                 }
-                front = Some((vb, lb));
+                front = Some(*b);
             }
             k = k_end + 1;
         }

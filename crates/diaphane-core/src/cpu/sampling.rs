@@ -71,10 +71,12 @@ impl<T: Voxel> Ctx<'_, T> {
         unsafe { value_in(&self.data, self.strides, off, f) }
     }
 
-    /// The derivative of the trilinear field along `du` (voxel units per unit
-    /// of ray parameter) at a sample of cell `l`, fraction `f`.
+    /// The trilinear value of a sample (cell `l`, fraction `f`) and the
+    /// field's derivative along `du` (voxel units per unit of ray parameter),
+    /// from one load of the cell's eight corners; the value is
+    /// [`Self::value_at`]'s, bit for bit.
     #[inline(always)]
-    pub(super) fn slope_at(&self, l: [usize; 3], f: [f32; 3], du: [f64; 3]) -> f32 {
+    pub(super) fn value_slope(&self, l: [usize; 3], f: [f32; 3], du: [f64; 3]) -> (f32, f32) {
         let [sx, sy, sz] = self.strides;
         let off = self.local_offset(l);
         // SAFETY: `off` addresses a stored cell, whose 8 corners are stored.
@@ -94,8 +96,8 @@ impl<T: Voxel> Ctx<'_, T> {
         let gy = lerp(lerp(c[2] - c[0], c[3] - c[1], f[0]), lerp(c[6] - c[4], c[7] - c[5], f[0]), f[2]);
         let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
         let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
-        let gz = x1 - x0;
-        gx * du[0] as f32 + gy * du[1] as f32 + gz * du[2] as f32
+        let slope = gx * du[0] as f32 + gy * du[1] as f32 + (x1 - x0) * du[2] as f32;
+        (trilinear(c, f), slope)
     }
 
     /// Central-difference gradient at a sample (cell at global index `g`, local
