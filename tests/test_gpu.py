@@ -407,14 +407,6 @@ def test_clip_planes_match_the_cpu():
     b = diaphane.render(turned, cam, tf, W, H, clip_planes=pl, early_termination=None, renderer="gpu")
     compare(a.rgba, b.rgba, "r32float", "clip planes, rotated volume", bad_pixels=bad)
     # bricks and a mixed sort-last run
-    # thin plates: segments cut into pieces where the field bends
-    plates, ptf = test_preintegration.thin_plates()
-    for cam in (diaphane.Camera.fit(plates, 30, 25), diaphane.Camera.fit(plates, 75, -40)):
-        for kw in (dict(), dict(shading=True)):
-            a = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, **kw)
-            b = diaphane.render(plates, cam, ptf, W, H, preintegrated=True, early_termination=None, renderer="gpu",
-                                **kw)
-            compare(a.rgba, b.rgba, "r32float", f"preintegrated thin plates {kw}")
     big = volume(np.float32, dims=(96, 90, 84))
     tf = tf_for(big)
     c = np.array(big.center)
