@@ -132,7 +132,8 @@ impl<T: Voxel> TileJob<'_, T> {
         }
     }
 
-    /// The pixel loop: `walk` marches a started ray to its end.  (A walk is a
+    /// The pixel loop: `walk` marches started rays to their ends, two at a
+    /// time (each ray's image is the same as alone: the rays share nothing).  (A walk is a
     /// type with an always-inlined method, not a closure: a closure's body is
     /// compiled without the tile loop's target features.)
     #[inline(always)]
@@ -146,6 +147,7 @@ impl<T: Voxel> TileJob<'_, T> {
         let (ctx, r, cull) = (self.ctx, self.rect, self.cull);
         let rw = r.width() as usize;
         let (mut samples, mut rays) = (0u64, 0u64);
+        let mut pending: Option<(usize, March<A>)> = None;
         let col_major = self.col_major;
         let (outer, inner) =
             if col_major { (tile.x0..tile.x1, tile.y0..tile.y1) } else { (tile.y0..tile.y1, tile.x0..tile.x1) };
@@ -161,15 +163,26 @@ impl<T: Voxel> TileJob<'_, T> {
                 // jitter: the lattice starts offset(px, py) steps along the ray
                 let st = if self.params.jitter { st + d * (jitter::offset(px, py) * ctx.dt) } else { st };
                 match ctx.start(st, d, make(d)) {
-                    Ok(mut m) => {
-                        walk.walk(&mut m);
-                        samples += m.samples;
-                        rays += 1;
-                        store(idx, &m.acc);
-                    }
+                    // two rays marched side by side: one's loads overlap the other's work
+                    Ok(mut m) => match pending.take() {
+                        None => pending = Some((idx, m)),
+                        Some((i0, mut m0)) => {
+                            walk.walk2(&mut m0, &mut m);
+                            samples += m0.samples + m.samples;
+                            rays += 2;
+                            store(i0, &m0.acc);
+                            store(idx, &m.acc);
+                        }
+                    },
                     Err(acc) => store(idx, &acc),
                 }
             }
+        }
+        if let Some((i0, mut m0)) = pending {
+            walk.walk(&mut m0);
+            samples += m0.samples;
+            rays += 1;
+            store(i0, &m0.acc);
         }
         (samples, rays)
     }
@@ -178,6 +191,13 @@ impl<T: Voxel> TileJob<'_, T> {
 /// How a started ray is marched to its end.
 pub(super) trait Walk<A> {
     fn walk(&self, m: &mut March<A>);
+
+    /// Two independent rays to their ends.
+    #[inline(always)]
+    fn walk2(&self, a: &mut March<A>, b: &mut March<A>) {
+        self.walk(a);
+        self.walk(b);
+    }
 }
 
 /// The lattice walk of [`Ctx::step`] (batches, skipping).
@@ -189,6 +209,21 @@ impl<A: Accumulate, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> 
     #[inline(always)]
     fn walk(&self, m: &mut March<A>) {
         while !self.ctx.step::<A, SHADE, SKIP, V>(m) {}
+    }
+
+    /// A step of each in turn while both go on, then the survivor alone.
+    #[inline(always)]
+    fn walk2(&self, a: &mut March<A>, b: &mut March<A>) {
+        loop {
+            let da = self.ctx.step::<A, SHADE, SKIP, V>(a);
+            let db = self.ctx.step::<A, SHADE, SKIP, V>(b);
+            match (da, db) {
+                (false, false) => {}
+                (true, true) => return,
+                (true, false) => return self.walk(b),
+                (false, true) => return self.walk(a),
+            }
+        }
     }
 }
 
