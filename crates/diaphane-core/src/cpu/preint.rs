@@ -151,18 +151,20 @@ impl<T: Voxel> Ctx<'_, T> {
         let (piece, dtp) = (len / n as f32, len as f64 * self.dt / n as f64);
         let (mut va, mut la) = (vf, lit);
         for j in 1..=n {
-            let (vc, lc) = if j == n {
-                (vb, back.loc)
-            } else {
-                let l = self.at_t(m, t0 + j as f64 * dtp);
-                (self.value_at(self.local_offset(l.l), l.f), l)
+            // the last piece ends at the back sample; the others at the field between
+            let next = if j < n { Some(self.at_t(m, t0 + j as f64 * dtp)) } else { None };
+            let vc = match next {
+                Some(l) => self.value_at(self.local_offset(l.l), l.f),
+                None => vb,
             };
             if let Some(e) = self.segment(m, pt, va, vc) {
                 if self.add_segment::<SHADE>(m, e, la, piece) {
                     return true;
                 }
             }
-            (va, la) = (vc, lc);
+            if let Some(l) = next {
+                (va, la) = (vc, l);
+            }
         }
         false
     }

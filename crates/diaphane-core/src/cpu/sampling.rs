@@ -77,21 +77,8 @@ impl<T: Voxel> Ctx<'_, T> {
     /// [`Self::value_at`]'s, bit for bit.
     #[inline(always)]
     pub(super) fn value_slope(&self, l: [usize; 3], f: [f32; 3], du: [f64; 3]) -> (f32, f32) {
-        let [sx, sy, sz] = self.strides;
-        let off = self.local_offset(l);
-        // SAFETY: `off` addresses a stored cell, whose 8 corners are stored.
-        let c = unsafe {
-            [
-                self.data.at_offset(off),
-                self.data.at_offset(off + sx),
-                self.data.at_offset(off + sy),
-                self.data.at_offset(off + sx + sy),
-                self.data.at_offset(off + sz),
-                self.data.at_offset(off + sx + sz),
-                self.data.at_offset(off + sy + sz),
-                self.data.at_offset(off + sx + sy + sz),
-            ]
-        };
+        // SAFETY: a located cell is stored, with its 8 corners.
+        let c = unsafe { corners_in(&self.data, self.strides, self.local_offset(l)) };
         let gx = lerp(lerp(c[1] - c[0], c[3] - c[2], f[1]), lerp(c[5] - c[4], c[7] - c[6], f[1]), f[2]);
         let gy = lerp(lerp(c[2] - c[0], c[3] - c[1], f[0]), lerp(c[6] - c[4], c[7] - c[5], f[0]), f[2]);
         let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
@@ -179,8 +166,17 @@ pub(super) unsafe fn gradient_in<T: Voxel>(
 /// The cell's 8 corners must be stored in `data`.
 #[inline(always)]
 pub(super) unsafe fn value_in<T: Voxel>(data: &StridedView<'_, T>, s: [isize; 3], off: isize, f: [f32; 3]) -> f32 {
+    trilinear(corners_in(data, s, off), f)
+}
+
+/// The 8 corners of the cell at element offset `off`, x fastest.
+///
+/// # Safety
+/// As [`value_in`].
+#[inline(always)]
+unsafe fn corners_in<T: Voxel>(data: &StridedView<'_, T>, s: [isize; 3], off: isize) -> [f32; 8] {
     let [sx, sy, sz] = s;
-    let c = [
+    [
         data.at_offset(off),
         data.at_offset(off + sx),
         data.at_offset(off + sy),
@@ -189,8 +185,7 @@ pub(super) unsafe fn value_in<T: Voxel>(data: &StridedView<'_, T>, s: [isize; 3]
         data.at_offset(off + sx + sz),
         data.at_offset(off + sy + sz),
         data.at_offset(off + sx + sy + sz),
-    ];
-    trilinear(c, f)
+    ]
 }
 
 #[inline(always)]
