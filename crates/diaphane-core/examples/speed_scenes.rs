@@ -6,6 +6,10 @@
 //!
 //! cargo run --profile profiling --example speed_scenes -p diaphane-core -- \
 //!     [a|bench] [size] [threads] [reps] [azimuths, e.g. 0,45,90]   (SHADE=1 for shading)
+//!
+//! Other switches (environment): BRICKS=1 the bricked copy, NOSKIP=1 no empty-space
+//! skipping, NOET=1 no early termination, EMPTY=1 a fully transparent transfer
+//! function, N=edge the volume's size (256), TILE=WxH a fixed tile shape.
 
 use std::time::Instant;
 
@@ -81,7 +85,7 @@ fn main() {
         Some(s) => s.split(',').map(|a| a.parse().expect("azimuths in degrees")).collect(),
         None => (0..8).map(|i| 45.0 * i as f64).collect(),
     };
-    let n = 256;
+    let n: usize = std::env::var("N").map(|v| v.parse().expect("N: the volume's edge in voxels")).unwrap_or(256);
     let data = marschner_lobb(n);
     let s = 2.0 / (n - 1) as f64;
     let view = StridedView::from_slice(&data, [n, n, n]).unwrap();
@@ -115,6 +119,11 @@ fn main() {
         let mut params = RenderParams::new(cam, size, size);
         params.step = step;
         params.skipping = std::env::var("NOSKIP").is_err();
+        if let Ok(t) = std::env::var("TILE") {
+            let v: Vec<u32> = t.split('x').map(|x| x.parse().expect("TILE: WxH in pixels, e.g. 16x16")).collect();
+            assert!(v.len() == 2 && v[0] > 0 && v[1] > 0, "TILE: WxH in pixels, e.g. 16x16");
+            params.tile = Some([v[0], v[1]]);
+        }
         if std::env::var("NOET").is_ok() {
             params.early_termination = None;
         }

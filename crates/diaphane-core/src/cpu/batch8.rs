@@ -6,6 +6,7 @@
 
 use std::arch::x86_64::_mm256_setzero_ps;
 
+use crate::grid::bricks::BRICK_SIDE;
 use crate::grid::volume::Voxel;
 
 use crate::scene::shading::Shading;
@@ -17,6 +18,10 @@ use super::{shade8, simd, Ctx, March};
 /// eight lanes in a row (lanes without opacity add exactly nothing), others
 /// sample by sample.
 const DENSE: u32 = 3;
+
+/// Element strides of y and z in a brick of the bricked copy.
+const BSY: isize = BRICK_SIDE as isize;
+const BSZ: isize = (BRICK_SIDE * BRICK_SIDE) as isize;
 
 impl<T: Voxel> Ctx<'_, T> {
     /// The batch of points `k .. k + 8` of `m` (its next points); true when the
@@ -74,18 +79,30 @@ impl<T: Voxel> Ctx<'_, T> {
                 // at once (a ray that ends inside the batch wastes a few lanes)
                 let mut g = [[0.0f32; 8]; 3];
                 let [sx, sy, sz] = self.strides;
-                let mut cell = (-1i32, [_mm256_setzero_ps(); 3]);
+                // the cell whose corner gradients are held: its offset in the copy,
+                // or -1 - its offset in the brick's own voxels
+                let mut cell = (i64::MIN, [_mm256_setzero_ps(); 3]);
                 let mut todo = keep;
                 while todo != 0 {
                     let i = todo.trailing_zeros() as usize;
                     todo &= todo - 1;
-                    let gi = if T::IS_F32 && sx == 1 && lanes.inner >> i & 1 != 0 {
+                    let gi = if lanes.inner >> i & 1 != 0 && lanes.binner >> i & 1 != 0 {
+                        // a cell with a cell of its brick of the copy on every
+                        // side: its corners' neighbours are in that brick, a few
+                        // cache lines (the copy holds the same voxels)
+                        if lanes.boff[i] as i64 != cell.0 {
+                            let p = src.offset(lanes.boff[i] as isize);
+                            cell = (lanes.boff[i] as i64, shade8::corners(p, BSY, BSZ, self.grad_scale));
+                        }
+                        shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])
+                    } else if T::IS_F32 && sx == 1 && lanes.inner >> i & 1 != 0 {
                         // an interior cell of the brick has its neighbour planes
                         // stored (the ghost check); consecutive samples in one
                         // cell share its corner gradients
-                        if lanes.off[i] != cell.0 {
+                        let key = -1 - lanes.off[i] as i64;
+                        if key != cell.0 {
                             let p = (self.data.as_ptr() as *const f32).offset(lanes.off[i] as isize);
-                            cell = (lanes.off[i], shade8::corners(p, sy, sz, self.grad_scale));
+                            cell = (key, shade8::corners(p, sy, sz, self.grad_scale));
                         }
                         shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])
                     } else {

@@ -45,6 +45,14 @@ pub(super) struct Lanes {
     pub f: [[f32; 8]; 3],
     /// Bit i: point i's cell is interior (see [`Batch8::inner_hi`]).
     pub inner: u32,
+    /// Element offset of each point's cell in the bricked copy (when the
+    /// values came from one).
+    pub boff: [i32; 8],
+    /// Bit i: point i's cell has a cell of its own brick of the copy on every
+    /// side (brick-local index 1 ..= `BRICK_CELLS - 2` per axis), so the
+    /// voxels its corner gradients difference lie in that brick; 0 without a
+    /// bricked copy.
+    pub binner: u32,
 }
 
 impl Batch8 {
@@ -157,6 +165,7 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
 unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Lanes {
     let mul = |v: __m256i, s: i32| _mm256_mullo_epi32(v, _mm256_set1_epi32(s));
     let own = _mm256_add_epi32(_mm256_add_epi32(mul(l[0], b.strides[0]), mul(l[1], b.strides[1])), mul(l[2], b.strides[2]));
+    let mut binner = _mm256_setzero_si256();
     let (off, [sx, sy, sz]) = match b.bricks {
         None => (own, b.strides),
         Some(nb) => {
@@ -174,6 +183,17 @@ unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3]
                 let inner = [1, side, side * side][a];
                 let b = _mm256_srli_epi32::<{ BRICK_SHIFT as i32 }>(l[a]);
                 off = _mm256_add_epi32(off, mul(b, brick_stride[a] - cells * inner));
+            }
+            // brick-local index c in 1 ..= cells - 2: (c - 1) < cells - 2 unsigned,
+            // as a signed compare of c - 1 against -1 < .. < cells - 2
+            binner = _mm256_set1_epi32(-1);
+            for la in l {
+                let c = _mm256_sub_epi32(_mm256_and_si256(la, _mm256_set1_epi32(cells - 1)), _mm256_set1_epi32(1));
+                let ok = _mm256_and_si256(
+                    _mm256_cmpgt_epi32(c, _mm256_set1_epi32(-1)),
+                    _mm256_cmpgt_epi32(_mm256_set1_epi32(cells - 2), c),
+                );
+                binner = _mm256_and_si256(binner, ok);
             }
             (off, [1, side, side * side])
         }
@@ -207,6 +227,8 @@ unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3]
         off: [0; 8],
         f: [[0.0; 8]; 3],
         inner: _mm256_movemask_ps(_mm256_castsi256_ps(inner)) as u32,
+        boff: o,
+        binner: _mm256_movemask_ps(_mm256_castsi256_ps(binner)) as u32,
     };
     _mm256_storeu_ps(out.vals.as_mut_ptr(), v);
     _mm256_storeu_si256(out.off.as_mut_ptr() as *mut __m256i, own);
