@@ -10,7 +10,10 @@
 //! corners, and eight pairs for the rows beyond it in y and z.  Every lane
 //! performs the scalar operations in the scalar order (difference, then scale;
 //! lerps `a (1 - f) + b f` along x, y, z), so the gradient is the same bit for
-//! bit; consecutive samples in one cell reuse its corner gradients.
+//! bit; consecutive samples in one cell reuse its corner gradients.  The
+//! twelve loads read the bricked copy when the cell has a cell of its own
+//! brick on every side (then all of them lie in that brick's few cache lines),
+//! else the brick's own voxels.
 //!
 //! The factors likewise take the operations of [`Shading::factors`] lane by
 //! lane, so a batch shades exactly as the scalar path does.
