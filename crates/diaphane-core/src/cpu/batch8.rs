@@ -86,23 +86,25 @@ impl<T: Voxel> Ctx<'_, T> {
                 while todo != 0 {
                     let i = todo.trailing_zeros() as usize;
                     todo &= todo - 1;
-                    let gi = if lanes.inner >> i & 1 != 0 && lanes.binner >> i & 1 != 0 {
-                        // a cell with a cell of its brick of the copy on every
-                        // side: its corners' neighbours are in that brick, a few
-                        // cache lines (the copy holds the same voxels)
-                        if lanes.boff[i] as i64 != cell.0 {
-                            let p = src.offset(lanes.boff[i] as isize);
-                            cell = (lanes.boff[i] as i64, shade8::corners(p, BSY, BSZ, self.grad_scale));
-                        }
-                        shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])
-                    } else if T::IS_F32 && sx == 1 && lanes.inner >> i & 1 != 0 {
-                        // an interior cell of the brick has its neighbour planes
-                        // stored (the ghost check); consecutive samples in one
-                        // cell share its corner gradients
-                        let key = -1 - lanes.off[i] as i64;
+                    let inner = lanes.inner >> i & 1 != 0;
+                    // where the twelve loads of an interior cell read: the copy
+                    // when the cell has a cell of its brick there on every side
+                    // (the corners' neighbours are then in that brick, a few
+                    // cache lines; the copy holds the same voxels), else the
+                    // brick's own float32 voxels (the ghost check stores the
+                    // neighbour planes); the key names the cell held
+                    let at = if inner && lanes.binner >> i & 1 != 0 {
+                        Some((lanes.boff[i] as i64, src.offset(lanes.boff[i] as isize), BSY, BSZ))
+                    } else if T::IS_F32 && sx == 1 && inner {
+                        let p = (self.data.as_ptr() as *const f32).offset(lanes.off[i] as isize);
+                        Some((-1 - lanes.off[i] as i64, p, sy, sz))
+                    } else {
+                        None
+                    };
+                    let gi = if let Some((key, p, ys, zs)) = at {
+                        // consecutive samples in one cell share its corner gradients
                         if key != cell.0 {
-                            let p = (self.data.as_ptr() as *const f32).offset(lanes.off[i] as isize);
-                            cell = (key, shade8::corners(p, sy, sz, self.grad_scale));
+                            cell = (key, shade8::corners(p, ys, zs, self.grad_scale));
                         }
                         shade8::blend(&cell.1, [lanes.f[0][i], lanes.f[1][i], lanes.f[2][i]])
                     } else {
