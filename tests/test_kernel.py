@@ -2,7 +2,9 @@
 
 A volume (or a brick of one) rendered a second time is sampled from the CPU
 renderer's bricked copy (``stats["bricked"]``); every voxel type then takes the
-eight-lane batch.  Those images must equal, bit for bit, the images of the same
+eight-lane batch, and from a transfer function's second render on a batch whose
+cells cannot reach its opaque ranges is rejected before a corner is loaded
+(``stats["visible_cells"]``).  Those images must equal, bit for bit, the images of the same
 scenes sampled in place (``brick_budget=0``): every method, shading on and off,
 early termination on and off, NaN voxels, a strided array, and one brick of a
 split volume with its ghost layers.
@@ -49,7 +51,9 @@ def test_bricked_copy_changes_nothing(name):
         assert fast.stats["bricked"]
         slow = diaphane.render(vol, cam, tf, 48, 40, brick_budget=0, **kw)
         assert not slow.stats["bricked"]
+        assert fast.stats["visible_cells"] and not slow.stats["visible_cells"]
         assert np.array_equal(fast.rgba, slow.rgba, equal_nan=True), f"{name} {kw}"
+        assert fast.stats["samples"] == slow.stats["samples"], f"{name} {kw}"
         if fast.scalar is not None:
             assert np.array_equal(fast.scalar, slow.scalar, equal_nan=True), f"{name} {kw}"
     assert fast.rgba[..., 3].max() > 0.05

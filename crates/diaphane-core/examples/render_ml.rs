@@ -65,7 +65,7 @@ fn main() {
         params.tile = Some([t, t]);
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: None, preint: None };
+    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: None, visible: None, preint: None };
     for _ in 0..reps {
         let t = Instant::now();
         let (img, stats) = pool.install(|| render(&brick, &prep, &params, &Control::default())).unwrap();

@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use diaphane_core::cpu::{render, Control, Prepared, RenderParams};
 use diaphane_core::geom::Vec3;
-use diaphane_core::grid::bricks::BrickedVolume;
+use diaphane_core::grid::bricks::{BrickedVolume, VisibleCells};
 use diaphane_core::grid::macrocell::MacrocellGrid;
 use diaphane_core::grid::volume::{Brick, StridedView};
 use diaphane_core::scene::camera::{Camera, Projection};
@@ -104,7 +104,13 @@ fn main() {
         eprintln!("bricked copy: {:.1} ms, {} MB", t.elapsed().as_secs_f64() * 1e3, BrickedVolume::bytes_for([n; 3]) >> 20);
         b
     });
-    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref(), preint: None };
+    let visible = bricked.as_ref().filter(|_| std::env::var("VISIBLE").is_ok()).and_then(|b| {
+        let t = Instant::now();
+        let v = VisibleCells::build(b, table.opaque_ranges()?);
+        eprintln!("visible cells: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        Some(v)
+    });
+    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref(), visible: visible.as_ref(), preint: None };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let el = 30f64.to_radians();
     let (mut total, mut total_cpu) = (0.0, 0.0);

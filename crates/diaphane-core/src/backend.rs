@@ -6,7 +6,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize};
 
-use crate::grid::bricks::BrickedVolume;
+use crate::grid::bricks::{BrickedVolume, VisibleCells};
 use crate::grid::macrocell::{Classification, MacrocellGrid};
 use crate::image::Rect;
 use crate::scene::camera::Camera;
@@ -120,6 +120,10 @@ pub struct Prepared<'a> {
     /// A bricked float32 copy of the brick's voxels, if it has one: values are
     /// then sampled from it (the same values, fewer cache misses).
     pub bricked: Option<&'a BrickedVolume>,
+    /// Which cells of `bricked` can give a value with opacity under `table`
+    /// ([`VisibleCells::build`] with its opaque ranges), if built: batches
+    /// of cells that cannot are rejected without loading a corner.
+    pub visible: Option<&'a VisibleCells>,
     /// The pre-integrated table of `table`'s transfer function for this step
     /// (needed when `RenderParams::preintegrated`).
     pub preint: Option<&'a PreTable>,

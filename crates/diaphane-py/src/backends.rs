@@ -201,19 +201,24 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
         let (bricked, built_bricks) = volume.bricked(budget);
-        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, preint };
+        // the visible-cell mask from a transfer function's second render on
+        let (visible, built_visible) = match bricked {
+            Some(bv) if !classified => volume.visible(bv, table),
+            _ => (None, false),
+        };
+        let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, visible: visible.as_deref(), preint };
         with_view!(volume, v => {
             let brick = Brick::new(v, volume.grid, volume.stored_lo, owned)?;
             match channels {
                 None => cpu::render(&brick, &prep, params, &control),
                 Some(spec) => spec.render(&brick, &prep, params, &control),
             }
-            .map(|r| (r, (classified, bricked.is_some(), built_bricks)))
+            .map(|r| (r, (classified, bricked.is_some(), built_bricks, visible.is_some(), built_visible)))
         })
     };
     let result = run_interruptible(py, &control, req.progress, pool.as_deref(), work)?;
     let seconds = start.elapsed().as_secs_f64();
-    let ((image, stats), (classified, bricked, built_bricks)) = result.map_err(to_py)?;
+    let ((image, stats), (classified, bricked, built_bricks, visible, built_visible)) = result.map_err(to_py)?;
     let d = partial_dict(py, image)?;
     d.set_item("samples", stats.samples)?;
     d.set_item("rays", stats.rays)?;
@@ -230,5 +235,7 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     d.set_item("classified", classified)?;
     d.set_item("bricked", bricked)?;
     d.set_item("built_bricks", built_bricks)?;
+    d.set_item("visible_cells", visible)?;
+    d.set_item("built_visible_cells", built_visible)?;
     Ok(d)
 }

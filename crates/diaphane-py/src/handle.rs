@@ -9,7 +9,7 @@ use numpy::{IntoPyArray, PyArray1, PyArrayDescrMethods, PyArrayMethods, PyUntype
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
-use diaphane_core::grid::bricks::BrickedVolume;
+use diaphane_core::grid::bricks::{BrickedVolume, VisibleCells};
 use diaphane_core::grid::cost;
 use diaphane_core::grid::macrocell::{self, Classification, MacrocellGrid};
 use diaphane_core::grid::volume::{Grid, StridedView, Voxel};
@@ -53,6 +53,9 @@ pub(crate) struct VolumeHandle {
     pub(crate) classes: Mutex<Option<(u64, Arc<Classification>)>>,
     /// The CPU renderer's bricked copy of the voxels (built at the second render).
     pub(crate) bricked: OnceLock<BrickedVolume>,
+    /// Which cells of the bricked copy can give a value with opacity, for the
+    /// transfer function of the given fingerprint (built at its second render).
+    pub(crate) visible: Mutex<Option<(u64, Arc<VisibleCells>)>>,
     /// CPU renders asked of this handle so far.
     pub(crate) cpu_renders: AtomicU32,
     /// GPU bricks, residency and frame buffers, planned for one (budget, format, device) choice.
@@ -102,6 +105,25 @@ impl VolumeHandle {
             with_view!(self, v => BrickedVolume::build(&v))
         });
         (Some(b), built)
+    }
+
+    /// The visible-cell mask of the bricked copy `bv` for `table`, and whether
+    /// it had to be built; None when the table has more opaque ranges than the
+    /// mask tests.  Built only when asked (the caller asks from the second
+    /// render with one transfer function on, so dragging through transfer
+    /// functions does not pay a pass over the volume per frame).
+    pub(crate) fn visible(&self, bv: &BrickedVolume, table: &Table) -> (Option<Arc<VisibleCells>>, bool) {
+        let Some(ranges) = table.opaque_ranges() else { return (None, false) };
+        let key = table.fingerprint();
+        let mut guard = self.visible.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((k, v)) = guard.as_ref() {
+            if *k == key && v.ranges == *ranges {
+                return (Some(v.clone()), false);
+            }
+        }
+        let v = Arc::new(VisibleCells::build(bv, ranges));
+        *guard = Some((key, v.clone()));
+        (Some(v), true)
     }
 
     /// The classification for `table`, and whether it had to be computed.
@@ -195,6 +217,7 @@ impl VolumeHandle {
             cells: OnceLock::new(),
             classes: Mutex::new(None),
             bricked: OnceLock::new(),
+            visible: Mutex::new(None),
             cpu_renders: AtomicU32::new(0),
             gpu: Mutex::new(None),
         })

@@ -121,7 +121,7 @@ def ray_cast(target: Volume | Brick, scene: Scene, backend: str, *, rect=None, t
                          brick_budget=None if brick_budget is None else int(brick_budget), jitter=scene.jitter,
                          preintegrated=scene.preintegrated)
     stats = {k: out[k] for k in ("samples", "rays", "tiles", "seconds", "built_macrocells", "classified")}
-    stats.update({k: out[k] for k in ("bricked", "built_bricks") if k in out})
+    stats.update({k: out[k] for k in ("bricked", "built_bricks", "visible_cells", "built_visible_cells") if k in out})
     stats["renderer"] = backend
     if "gpu" in out:
         stats["gpu"] = out["gpu"]
@@ -305,7 +305,11 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     brick_budget : int, optional
         Bytes the CPU renderer's bricked copy of the volume may take (default
         2 GiB, or ``DIAPHANE_BRICK_BUDGET``; 0: never).  The copy is built at a
-        volume's second render and changes no pixel, only speed.
+        volume's second render and changes no pixel, only speed.  With it, from
+        a transfer function's second render on, a mask of the cells that can
+        reach its opaque values (one bit per cell, 1/38 of the copy) lets the
+        renderer reject runs of samples without loading their voxels
+        (``stats["visible_cells"]``).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
     level : int

@@ -45,7 +45,17 @@ impl<T: Voxel> Ctx<'_, T> {
             (Some(_), Some(bv)) => bv.as_ptr(),
             _ => self.data.as_ptr() as *const f32,
         };
-        let lanes = if V == 2 { simd::values8_512(b, src, r.u0, r.du, k) } else { simd::values8(b, src, r.u0, r.du, k) };
+        // the visible-cell mask of the copy, for a method with the table it was built for
+        let vis = match (self.visible, acc.opacity_table().is_some() && b.bricks.is_some()) {
+            (Some(vc), true) => vc.as_ptr(),
+            _ => std::ptr::null(),
+        };
+        let lanes = if V == 2 { simd::values8_512(b, src, vis, r.u0, r.du, k) } else { simd::values8(b, src, vis, r.u0, r.du, k) };
+        let Some(lanes) = lanes else {
+            // no cell of the batch is visible: eight finite samples without opacity
+            m.samples += 8;
+            return m.k > m.k1;
+        };
         let (vals, finite) = (lanes.vals, lanes.finite);
         // samples before lane i, and all of them
         let upto = |i: usize| (finite & ((2u32 << i) - 1)).count_ones() as u64;

@@ -45,7 +45,7 @@ use rayon::prelude::*;
 
 pub use crate::backend::{Control, Prepared, RenderParams, RenderStats, WorkerProfile};
 use crate::error::{invalid, Error, Result};
-use crate::grid::bricks::BrickedVolume;
+use crate::grid::bricks::{BrickedVolume, VisibleCells};
 use crate::grid::macrocell::MacrocellGrid;
 use crate::grid::volume::{Brick, Region, StridedView, Voxel};
 use crate::image::{PartialImage, Rect};
@@ -83,6 +83,9 @@ pub(crate) struct Ctx<'a, T> {
     grad_scale: [f32; 3],
     /// The bricked copy of the stored box the eight-lane batch samples, if any.
     bricked: Option<&'a BrickedVolume>,
+    /// Which cells of the bricked copy can give a value with opacity under
+    /// the render's table, if known.
+    visible: Option<&'a VisibleCells>,
     /// Lane constants of the eight-wide AVX2 batch (float32 bricks whose
     /// offsets fit in i32).
     #[cfg(target_arch = "x86_64")]
@@ -205,6 +208,14 @@ fn render_with<T: Voxel>(
     if matches!(prepared.bricked, Some(bv) if bv.shape != brick.data.shape()) {
         return Err(Error::Shape("bricked copy does not belong to this brick".into()));
     }
+    if let Some(vc) = prepared.visible {
+        if !matches!(prepared.bricked, Some(bv) if bv.bricks == vc.bricks) {
+            return Err(Error::Shape("visible-cell mask does not belong to this brick's bricked copy".into()));
+        }
+        if prepared.table.opaque_ranges() != Some(&vc.ranges) {
+            return Err(Error::Shape("visible-cell mask was built for another transfer function".into()));
+        }
+    }
 
     let g = &brick.grid;
     let mut region = Region::owned_voxels(g, &brick.owned);
@@ -273,6 +284,7 @@ fn render_with<T: Voxel>(
             (0.5 / g.spacing[2]) as f32,
         ],
         bricked: prepared.bricked,
+        visible: prepared.visible,
         #[cfg(target_arch = "x86_64")]
         batch8: None,
     };

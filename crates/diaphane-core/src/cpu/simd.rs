@@ -96,7 +96,7 @@ impl Batch8 {
 /// The CPU must have AVX2; `data` must be the brick's float32 voxels such that
 /// every stored cell's eight corners are readable at the offsets `Batch8` gives.
 #[inline(always)]
-pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
+pub(super) unsafe fn values8(b: &Batch8, data: *const f32, vis: *const u32, u0: [f64; 3], du: [f64; 3], k: u64) -> Option<Lanes> {
     let dt = _mm256_set1_pd(b.dt);
     // (k + i) as f64 exactly, as the scalar path's i64 -> f64 conversion gives
     let kf = _mm256_set1_pd((k as i64) as f64);
@@ -120,7 +120,7 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f6
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
         l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, l, f, inner)
+    corners8(b, data, vis, l, f, inner)
 }
 
 /// Lanes of `g` (global cell indices) in `1 ..= inner_hi`, as all-ones lanes.
@@ -139,7 +139,7 @@ unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
 /// # Safety
 /// As [`values8`], and the CPU must have AVX-512 F, VL and DQ.
 #[inline(always)]
-pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Lanes {
+pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, vis: *const u32, u0: [f64; 3], du: [f64; 3], k: u64) -> Option<Lanes> {
     let kf = _mm512_set1_pd((k as i64) as f64);
     let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
     let mut l = [_mm256_setzero_si256(); 3];
@@ -152,7 +152,7 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
         l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, l, f, inner)
+    corners8(b, data, vis, l, f, inner)
 }
 
 /// The trilinear values of the cells `l` (local indices per axis) at fractions
@@ -162,7 +162,7 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, u0: [f64; 3], du:
 /// # Safety
 /// As [`values8`].
 #[inline(always)]
-unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Lanes {
+unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Option<Lanes> {
     let mul = |v: __m256i, s: i32| _mm256_mullo_epi32(v, _mm256_set1_epi32(s));
     let own = _mm256_add_epi32(_mm256_add_epi32(mul(l[0], b.strides[0]), mul(l[1], b.strides[1])), mul(l[2], b.strides[2]));
     let mut binner = _mm256_setzero_si256();
@@ -183,6 +183,27 @@ unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3]
                 let inner = [1, side, side * side][a];
                 let b = _mm256_srli_epi32::<{ BRICK_SHIFT as i32 }>(l[a]);
                 off = _mm256_add_epi32(off, mul(b, brick_stride[a] - cells * inner));
+            }
+            if !vis.is_null() {
+                // the cells' bits in the visible-cell mask (brick n, cell c of
+                // it: bit 4096 n + c), gathered as the 32-bit words holding them;
+                // none set: no value of the batch can have opacity
+                let m = _mm256_set1_epi32(cells - 1);
+                let c = _mm256_or_si256(
+                    _mm256_and_si256(l[0], m),
+                    _mm256_or_si256(
+                        _mm256_slli_epi32::<{ BRICK_SHIFT as i32 }>(_mm256_and_si256(l[1], m)),
+                        _mm256_slli_epi32::<{ 2 * BRICK_SHIFT as i32 }>(_mm256_and_si256(l[2], m)),
+                    ),
+                );
+                let bk = |a: usize| _mm256_srli_epi32::<{ BRICK_SHIFT as i32 }>(l[a]);
+                let n = _mm256_add_epi32(bk(0), _mm256_add_epi32(mul(bk(1), nb[0]), mul(bk(2), nb[0] * nb[1])));
+                let bit = _mm256_or_si256(_mm256_slli_epi32::<{ 3 * BRICK_SHIFT as i32 }>(n), c);
+                let w = _mm256_i32gather_epi32::<4>(vis as *const i32, _mm256_srli_epi32::<5>(bit));
+                let set = _mm256_sllv_epi32(w, _mm256_sub_epi32(_mm256_set1_epi32(31), _mm256_and_si256(bit, _mm256_set1_epi32(31))));
+                if _mm256_movemask_ps(_mm256_castsi256_ps(set)) == 0 {
+                    return None;
+                }
             }
             // brick-local index c in 1 ..= cells - 2: (c - 1) < cells - 2 unsigned,
             // as a signed compare of c - 1 against -1 < .. < cells - 2
@@ -235,7 +256,7 @@ unsafe fn corners8(b: &Batch8, data: *const f32, l: [__m256i; 3], f: [__m256; 3]
     for a in 0..3 {
         _mm256_storeu_ps(out.f[a].as_mut_ptr(), f[a]);
     }
-    out
+    Some(out)
 }
 
 /// Eight values classified against `table` as [`Table::coord`] and

@@ -215,7 +215,7 @@ impl Table {
     /// Closed value intervals (at most four, padded with empty ones) outside
     /// which [`Self::coord`] + [`Self::alpha_at`] give exactly zero; `None` when
     /// the opacity has more separate runs than that.
-    pub(crate) fn opaque_ranges(&self) -> Option<&[[f32; 2]; 4]> {
+    pub fn opaque_ranges(&self) -> Option<&[[f32; 2]; 4]> {
         self.ranges.as_ref()
     }
 
