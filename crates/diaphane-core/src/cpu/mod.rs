@@ -17,7 +17,11 @@
 //! macrocell grid: when a sample falls in a macrocell the method may skip, the
 //! walk jumps to the first lattice sample at or beyond the macrocell's exit, so
 //! skipping never moves a sample; the jump stops a hair short of the exit and the
-//! sample it lands on is classified by its own position again.
+//! sample it lands on is classified by its own position again.  Inside a
+//! macrocell that is not transparent, the eight-lane batch may still reject
+//! its samples before loading a voxel, when the visible-cell mask
+//! (`grid::bricks::VisibleCells`) says none of their cells can reach an opaque
+//! value; that, too, moves no sample and changes no value.
 //!
 //! Rays are grouped into tiles (16×16 by default) scheduled over rayon by work
 //! stealing; each tile checks a cancel flag so a long render can be stopped.
