@@ -51,7 +51,8 @@ def test_bricked_copy_changes_nothing(name):
         assert fast.stats["bricked"]
         slow = diaphane.render(vol, cam, tf, 48, 40, brick_budget=0, **kw)
         assert not slow.stats["bricked"]
-        assert fast.stats["visible_cells"] and not slow.stats["visible_cells"]
+        # the mask is built for (and read by) composite only
+        assert fast.stats["visible_cells"] == ("method" not in kw) and not slow.stats["visible_cells"]
         assert np.array_equal(fast.rgba, slow.rgba, equal_nan=True), f"{name} {kw}"
         assert fast.stats["samples"] == slow.stats["samples"], f"{name} {kw}"
         if fast.scalar is not None:

@@ -201,9 +201,13 @@ fn render_cpu<'py>(py: Python<'py>, req: &Request<'_, 'py>) -> PyResult<Bound<'p
     let work = || -> Result<_, Error> {
         let (classes, classified) = volume.classification(table);
         let (bricked, built_bricks) = volume.bricked(budget);
-        // the visible-cell mask from a transfer function's second render on
+        // the visible-cell mask from a transfer function's second render on,
+        // for what reads it: plain composite samples of one scalar volume
+        let reads_mask = params.method == diaphane_core::scene::methods::Method::Composite
+            && !params.preintegrated
+            && channels.is_none();
         let (visible, built_visible) = match bricked {
-            Some(bv) if !classified => volume.visible(bv, table),
+            Some(bv) if !classified && reads_mask => volume.visible(bv, table),
             _ => (None, false),
         };
         let prep = Prepared { cells: volume.cells(), table, classes: &classes, bricked, visible: visible.as_deref(), preint };
