@@ -306,10 +306,10 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
         Bytes the CPU renderer's bricked copy of the volume may take (default
         2 GiB, or ``DIAPHANE_BRICK_BUDGET``; 0: never).  The copy is built at a
         volume's second render and changes no pixel, only speed.  With it, from
-        a transfer function's second render on, composite renders keep a mask of the cells that can
-        reach its opaque values (one bit per cell, 1/38 of the copy) that lets
-        the renderer reject runs of samples without loading their voxels
-        (``stats["visible_cells"]``).
+        a transfer function's second render on, composite renders keep a mask
+        of the cells that can reach its opaque values (one bit per cell, 1/38
+        of the copy) that lets the renderer reject runs of samples without
+        loading their voxels (``stats["visible_cells"]``).
     scene : Scene, optional
         All the settings at once; the keyword settings above are then ignored.
     level : int
