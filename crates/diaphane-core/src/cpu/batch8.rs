@@ -45,9 +45,10 @@ impl<T: Voxel> Ctx<'_, T> {
             (Some(_), Some(bv)) => bv.as_ptr(),
             _ => self.data.as_ptr() as *const f32,
         };
-        // the visible-cell mask of the copy, for a method with the table it was built for
-        let vis = match (self.visible, acc.opacity_table().is_some() && b.bricks.is_some()) {
-            (Some(vc), true) => vc.as_ptr(),
+        // the visible-cell mask of the copy (read only when the values come
+        // from it), for a method with the table it was built for
+        let vis = match self.visible {
+            Some(vc) if acc.opacity_table().is_some() => vc.as_ptr(),
             _ => std::ptr::null(),
         };
         let lanes = if V == 2 { simd::values8_512(b, src, vis, r.u0, r.du, k) } else { simd::values8(b, src, vis, r.u0, r.du, k) };

@@ -32,6 +32,14 @@ pub const BRICK_SIDE: usize = BRICK_CELLS + 1;
 /// Voxels per brick.
 pub const BRICK_VOXELS: usize = BRICK_SIDE * BRICK_SIDE * BRICK_SIDE;
 
+/// The brick (its index, x fastest, in a copy of `bricks` per axis) holding
+/// local cell `l`, and the cell's index in it per axis.
+#[inline(always)]
+fn brick_of(bricks: [usize; 3], l: [usize; 3]) -> (usize, [usize; 3]) {
+    let b = l.map(|v| v >> BRICK_SHIFT);
+    ((b[2] * bricks[1] + b[1]) * bricks[0] + b[0], l.map(|v| v & (BRICK_CELLS - 1)))
+}
+
 /// The voxels of a stored box, bricked (see the module documentation).
 #[derive(Debug, Clone)]
 pub struct BrickedVolume {
@@ -85,11 +93,8 @@ impl BrickedVolume {
     /// the last plane of its axis).
     #[inline(always)]
     pub fn cell_offset(&self, l: [usize; 3]) -> usize {
-        let b = l.map(|v| v >> BRICK_SHIFT);
-        let i = l.map(|v| v & (BRICK_CELLS - 1));
-        ((b[2] * self.bricks[1] + b[1]) * self.bricks[0] + b[0]) * BRICK_VOXELS
-            + (i[2] * BRICK_SIDE + i[1]) * BRICK_SIDE
-            + i[0]
+        let (n, i) = brick_of(self.bricks, l);
+        n * BRICK_VOXELS + (i[2] * BRICK_SIDE + i[1]) * BRICK_SIDE + i[0]
     }
 
     /// The corner `(dx, dy, dz)` (each 0 or 1) of the cell at `offset`.
@@ -168,13 +173,9 @@ impl VisibleCells {
 
     /// Whether local cell `l` is marked.
     pub fn visible(&self, l: [usize; 3]) -> bool {
-        let b = l.map(|v| v >> BRICK_SHIFT);
-        let c = l.map(|v| v & (BRICK_CELLS - 1));
-        let n = ((((b[2] * self.bricks[1] + b[1]) * self.bricks[0] + b[0]) << (3 * BRICK_SHIFT))
-            | (c[2] << (2 * BRICK_SHIFT))
-            | (c[1] << BRICK_SHIFT)
-            | c[0]) as usize;
-        self.words[n >> 5] >> (n & 31) & 1 != 0
+        let (n, c) = brick_of(self.bricks, l);
+        let bit = (n << (3 * BRICK_SHIFT)) | (c[2] << (2 * BRICK_SHIFT)) | (c[1] << BRICK_SHIFT) | c[0];
+        self.words[bit >> 5] >> (bit & 31) & 1 != 0
     }
 }
 
