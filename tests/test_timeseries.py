@@ -75,7 +75,8 @@ def test_order_and_budget_under_random_delays(series_setup):
 
 
 def test_prefetch_hides_the_read_time(tmp_path):
-    """64 steps stored as files, 6 ms of latency on every read: with the reads
+    """64 steps stored as files, 6 ms of latency on every read (less where a
+    step renders in under 15 ms): with the reads
     overlapped the run is faster by most of the total read time (shown per
     stage: the render loop no longer waits for data).  The renders use one
     thread so that the reader has a core of its own, and each setting runs
@@ -87,7 +88,12 @@ def test_prefetch_hides_the_read_time(tmp_path):
     ser = open_series(str(tmp_path / "s*.npy"))
     tf = diaphane.TransferFunction.preset("viridis", ser.value_range(), "flat", 0.05)
     cam = diaphane.Camera.fit(diaphane.Volume(arr[0]))
-    read_latency = 0.006
+    # the latency stays below the render time of a step (6 ms where a render
+    # takes 15 ms or more), so the scene is render-bound on a fast machine too
+    vol0 = diaphane.Volume(arr[0])
+    t_render = min(diaphane.render(vol0, cam, tf, 112, 112, early_termination=None, step=0.25,
+                                   threads=1).stats["seconds"] for _ in range(5))
+    read_latency = min(0.006, 0.4 * t_render)
     runs: dict[bool, list] = {True: [], False: []}
     for _ in range(2):
         for prefetch in (True, False):
