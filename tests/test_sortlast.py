@@ -88,6 +88,10 @@ def test_parallel_equals_serial(strategy, n, scene, artifacts):
             raise AssertionError(f"{strategy} N={n} {key}: max difference {err:.3g} (images in {folder})")
         if key[1] == "mip":
             assert np.array_equal(np.isnan(img.scalar), np.isnan(ref.scalar))
+        # the display rank's bounding rectangle of the final image: that of its non-empty pixels
+        ys, xs = np.nonzero(img.rgba[..., 3] > 0)
+        want = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1) if ys.size else None
+        assert img.bbox == want == ref.bbox, (strategy, n, key, img.bbox, want, ref.bbox)
 
 
 @pytest.mark.parametrize("strategy", list(STRATEGIES))

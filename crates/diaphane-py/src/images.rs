@@ -179,6 +179,29 @@ pub(crate) fn blend_scalar(
         .map_err(to_py)
 }
 
+/// Bounding rectangle `(x0, y0, x1, y1)` of the non-empty pixels of an RGBA image
+/// (H×W×4, by alpha) or of a count image (H×W), in the array's own pixel
+/// coordinates; None when every pixel is empty.
+#[pyfunction]
+pub(crate) fn content_bbox(py: Python<'_>, image: &Bound<'_, PyAny>) -> PyResult<Option<(u32, u32, u32, u32)>> {
+    let r = if let Ok(rgba) = image.extract::<PyReadonlyArray3<'_, f32>>() {
+        let width = rgba.shape()[1];
+        if rgba.shape()[2] != 4 {
+            return Err(ShapeError::new_err(format!("an RGBA image has 4 channels, got {}", rgba.shape()[2])));
+        }
+        let s = contiguous_f32(&rgba, "image")?;
+        py.detach(|| dimage::bbox::color_bbox(s, width))
+    } else {
+        let count: PyReadonlyArray2<'_, u32> = image.extract().map_err(|_| {
+            ShapeError::new_err("content_bbox takes an H×W×4 float32 RGBA image or an H×W uint32 count image")
+        })?;
+        let width = count.shape()[1];
+        let s = count.as_slice().map_err(|_| ShapeError::new_err("count image must be C-contiguous"))?;
+        py.detach(|| dimage::bbox::count_bbox(s, width))
+    };
+    Ok(r.map(|b| (b.x0, b.y0, b.x1, b.y1)))
+}
+
 /// Run-length code of the empty / non-empty pixels of an RGBA image (by alpha)
 /// or of a count image: returns (runs uint32, number of non-empty pixels).
 #[pyfunction]

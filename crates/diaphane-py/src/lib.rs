@@ -53,6 +53,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(images::blend_color, m)?)?;
     m.add_function(wrap_pyfunction!(images::blend_scalar, m)?)?;
     m.add_function(wrap_pyfunction!(images::runs_of, m)?)?;
+    m.add_function(wrap_pyfunction!(images::content_bbox, m)?)?;
     m.add_function(wrap_pyfunction!(registry::methods, m)?)?;
     m.add_function(wrap_pyfunction!(images::box_rect, m)?)?;
     m.add_function(wrap_pyfunction!(registry::bake_table, m)?)?;

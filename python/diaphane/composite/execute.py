@@ -10,8 +10,7 @@ codec ``codec`` (``--wire-codec``: none, or shuffled lz4/zstd, or float16).
 
 from __future__ import annotations
 
-import numpy as np
-
+from .. import _native
 from ..errors import ParallelError
 from ..model.image import Partial
 from ..transport.wire import Scratch, decode, encode, max_message_bytes
@@ -151,10 +150,5 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
 
 
 def _bbox(p: Partial):
-    full = (p.rgba[..., 3] > 0) if p.kind == "color" else (p.count > 0)
-    ys, xs = np.nonzero(full)
-    if ys.size == 0:
-        return None
-    return (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-
-
+    """The bounding rectangle of ``p``'s non-empty pixels in its array's coordinates (None: all empty)."""
+    return _native.content_bbox(p.rgba if p.kind == "color" else p.count)

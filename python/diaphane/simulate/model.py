@@ -21,8 +21,9 @@ node is assumed to have cores as fast as this machine's (say otherwise with
 * ``message``: the fixed software cost of one message on each side (Python,
   the wire header, the transport's request), measured with one-pixel pieces;
 * ``bbox_pixel`` / ``bbox_covered_pixel``: finding the bounding box of the
-  final image, per pixel scanned and per non-empty pixel found (the index
-  arrays of ``nonzero``: a dense image costs more than twice an empty one);
+  final image, per pixel scanned and per non-empty pixel found (the native
+  scan reads an empty row's alphas once and stops at a full row's first and
+  last non-empty pixel, so the second is next to nothing);
 * ``frame``: the fixed software cost of one frame's compositing on each rank
   beyond the model's messages (the rectangles' allgather in Python, the set-up
   of ``execute`` and ``gather``), timed on tiny images under ``mpiexec``;
@@ -68,13 +69,13 @@ class Costs:
     frame: float = 1.7e-5
     round: float = 2.5e-6
     oversubscribed_wait: float = 1.6e-3
-    bbox_pixel: float = 2.6e-9
-    bbox_covered_pixel: float = 4.2e-9
+    bbox_pixel: float = 4.9e-10
+    bbox_covered_pixel: float = 1e-12
     net_latency: float = 7.0e-6
     net_bandwidth: float = 2.06e9
     #: where the numbers come from (a machine, a date), for the reports
-    source: str = ("the development machine's calibration (2 cores, x86_64, cpu clock, 2026-12-15); "
-                   "run `diaphane bench --calibrate` for this one's")
+    source: str = ("the development machine's calibration (2 cores, x86_64, cpu clock, 2026-12-15; "
+                   "the bounding box's native scan 2026-12-24); run `diaphane bench --calibrate` for this one's")
 
     def __post_init__(self) -> None:
         for f in fields(self):

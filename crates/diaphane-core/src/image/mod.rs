@@ -6,6 +6,7 @@
 //! count 0), and the colour map is applied once, after the last composite
 //! (DESIGN §2).  `over(front, back) = front + (1 - front.alpha) * back`.
 
+pub mod bbox;
 pub mod blend;
 pub mod finish;
 pub mod png;
@@ -110,34 +111,12 @@ impl PartialImage {
     /// Recompute `bbox` from the pixels.
     pub fn update_bbox(&mut self) {
         let w = self.rect.width() as usize;
-        let mut bb = Rect::default();
-        let mut any = false;
-        let rows = self.rect.height() as usize;
-        for y in 0..rows {
-            let (mut first, mut last) = (usize::MAX, 0usize);
-            for x in 0..w {
-                let i = y * w + x;
-                let full = match &self.data {
-                    PartialData::Color(c) => c[i * 4 + 3] > 0.0,
-                    PartialData::Scalar { count, .. } => count[i] > 0,
-                };
-                if full {
-                    first = first.min(x);
-                    last = x;
-                }
-            }
-            if first != usize::MAX {
-                let row = Rect::new(
-                    self.rect.x0 + first as u32,
-                    self.rect.y0 + y as u32,
-                    self.rect.x0 + last as u32 + 1,
-                    self.rect.y0 + y as u32 + 1,
-                );
-                bb = if any { bb.union(&row) } else { row };
-                any = true;
-            }
-        }
-        self.bbox = any.then_some(bb);
+        let local = match &self.data {
+            PartialData::Color(c) => bbox::color_bbox(c, w),
+            PartialData::Scalar { count, .. } => bbox::count_bbox(count, w),
+        };
+        let (x, y) = (self.rect.x0, self.rect.y0);
+        self.bbox = local.map(|r| Rect::new(r.x0 + x, r.y0 + y, r.x1 + x, r.y1 + y));
     }
 
     /// Blend `src` into `self` over the overlap of their rectangles.  For `Over`,
