@@ -139,6 +139,50 @@ def test_traffic_matches_the_textbook(strategy):
             assert got["idle_ranks"] == 0
 
 
+def _random_frame(n: int, seed: int, size=(64, 48)):
+    """Rectangles (some empty, some off to one side) and a shuffled visibility order."""
+    rng = np.random.default_rng(seed)
+    rects = []
+    for _ in range(n):
+        if rng.random() < 0.2:
+            rects.append((0, 0, 0, 0))
+            continue
+        x0, y0 = int(rng.integers(0, size[0] - 1)), int(rng.integers(0, size[1] - 1))
+        rects.append((x0, y0, int(rng.integers(x0 + 1, size[0] + 1)), int(rng.integers(y0 + 1, size[1] + 1))))
+    return rects, [int(r) for r in rng.permutation(n)], size
+
+
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_a_ranks_own_plan_is_its_part_of_the_whole_plan(strategy):
+    """``plan(..., rank=r)`` (what each rank builds per frame) holds exactly rank r's
+    sends, receives, merges, regions and spans of the full plan, in the same order,
+    and every rank's pieces; asking it about another rank's transfers is an error."""
+    for n in (1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 16, 17, 24, 27, 64, 100):
+        for seed in range(2):
+            rects, order, size = _random_frame(n, 100 * n + seed)
+            opts = [{}] + ([{"root": n - 1}] if strategy == "serial" else []) + \
+                ([{"full": True, "align": 16}] if strategy == "direct-send" else []) + \
+                ([{"k": 3}] if strategy == "radix-k" else []) + \
+                ([{"factors": [2, 3, 4]}] if strategy == "radix-k" and n == 24 else [])
+            for o in opts:
+                whole = STRATEGIES[strategy].plan(rects, order, size, **o)
+                assert whole.rank is None
+                for r in range(n):
+                    mine = STRATEGIES[strategy].plan(rects, order, size, rank=r, **o)
+                    assert mine.rank == r and len(mine.rounds) == len(whole.rounds), (n, r)
+                    assert (mine.pieces, mine.start, mine.order, mine.notes) == \
+                        (whole.pieces, whole.start, whole.order, whole.notes), (n, r)
+                    for a, b in zip(mine.rounds, whole.rounds):
+                        assert a.sends(r) == b.sends(r) and a.receives(r) == b.receives(r), (n, r, o)
+                        assert a.expect.get(r) == b.expect.get(r), (n, r, o)
+                        assert a.keep.get(r) == b.keep.get(r) and a.span.get(r) == b.span.get(r), (n, r, o)
+                    if n > 1 and mine.rounds:
+                        with pytest.raises(ValueError, match=f"built for rank {r}"):
+                            mine.rounds[0].sends((r + 1) % n)
+    with pytest.raises(ValueError, match="rank 5"):
+        STRATEGIES[strategy].plan([(0, 0, 4, 4)] * 3, [0, 1, 2], (8, 8), rank=5)
+
+
 def test_empty_ranks_send_nothing_and_nobody_waits(scene):
     """Zoomed into one corner, most bricks project outside the image: their ranks
     send no byte in any strategy, and the result is still exact."""

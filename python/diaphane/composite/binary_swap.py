@@ -7,13 +7,13 @@ After the rounds each of the P active ranks holds 1/P of the image."""
 from __future__ import annotations
 
 from .plan import EMPTY, Layout, Plan, Round, Transfer, is_empty
-from .radix_k import rounds_for
+from .radix_k import final_regions, rounds_for
 
 NAME = "binary-swap"
 
 
-def plan(rects, order, size, **_) -> Plan:
-    lay = Layout(rects, order, size)
+def plan(rects, order, size, rank: int | None = None, **_) -> Plan:
+    lay = Layout(rects, order, size, rank)
     n = lay.n
     p2 = 1 << (n.bit_length() - 1)
     extra = n - p2
@@ -26,22 +26,28 @@ def plan(rects, order, size, **_) -> Plan:
         for i in range(extra):
             front, back = 2 * i, 2 * i + 1
             dst, src = lay.rank(front), lay.rank(back)
-            fold.expect[dst] = [(src, spans[back])]
-            if not is_empty(lay.rects[src]):
-                fold.transfers.append(Transfer(src, dst, lay.rects[src], spans[back]))
+            if lay.involves(front, back):
+                if lay.involves(front):
+                    fold.expect[dst] = [(src, spans[back])]
+                if not is_empty(lay.rects[src]):
+                    fold.transfers.append(Transfer(src, dst, lay.rects[src], spans[back]))
             spans[front] = (front, back + 1)
             idle.add(back)
-        for p in range(n):
+        for p in range(n) if lay.mine is None else (lay.mine,):
             fold.keep[lay.rank(p)] = EMPTY if p in idle else regions[p]
             fold.span[lay.rank(p)] = spans[p]
         rounds.append(fold)
     active = [p for p in range(n) if p not in idle]
-    swap = rounds_for(lay, [2] * (p2.bit_length() - 1), active, spans, regions)
+    factors = [2] * (p2.bit_length() - 1)
+    swap = rounds_for(lay, factors, active, spans, regions)
     for rnd in swap:
-        for p in idle:
+        for p in idle if lay.mine is None else idle & {lay.mine}:
             rnd.keep[lay.rank(p)] = EMPTY
             rnd.span[lay.rank(p)] = spans[p]
     rounds += swap
-    pieces = {lay.rank(p): (EMPTY if p in idle else (rounds[-1].keep[lay.rank(p)] if rounds else lay.union))
-              for p in range(n)}
+    if lay.mine is None:
+        final = {p: (rounds[-1].keep[lay.rank(p)] if rounds else lay.union) for p in active}
+    else:  # the other ranks' pieces without their transfers (the display rank gathers them)
+        final = dict(zip(active, final_regions(factors, len(active), lay.union)))
+    pieces = {lay.rank(p): final.get(p, EMPTY) for p in range(n)}
     return lay.plan(NAME, rounds, pieces, folded=sorted(lay.rank(p) for p in idle))

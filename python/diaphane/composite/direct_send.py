@@ -10,11 +10,12 @@ from .plan import Layout, Plan, Round, exchange, split_rows
 NAME = "direct-send"
 
 
-def plan(rects, order, size, align: int = 1, full: bool = False, **_) -> Plan:
+def plan(rects, order, size, align: int = 1, full: bool = False, rank: int | None = None, **_) -> Plan:
     """``full`` cuts the whole image (not just the union of the rectangles) so that
     the pieces tile the frame; ``align`` puts strip boundaries on multiples of
-    that many rows (16 keeps JPEG blocks inside one piece)."""
-    lay = Layout(rects, order, size)
+    that many rows (16 keeps JPEG blocks inside one piece); ``rank``: that rank's
+    part only (see :class:`~.plan.Layout`)."""
+    lay = Layout(rects, order, size, rank)
     if full:
         lay.union = (0, 0, size[0], size[1])
     positions = list(range(lay.n))

@@ -72,6 +72,9 @@ class Transfer:
 @dataclass
 class Round:
     transfers: list[Transfer] = field(default_factory=list)
+    #: in a plan for one rank (``Plan.rank``), that rank: ``transfers`` and
+    #: ``expect`` then hold only its sends, receives and merges
+    only: int | None = None
     #: per rank taking part: the contributions it merges this round, as
     #: (source rank, span); spans with no transfer are empty (identity)
     expect: dict[int, list[tuple[int, tuple[int, int]]]] = field(default_factory=dict)
@@ -92,12 +95,18 @@ class Round:
             self.__dict__["_idx"] = idx
         return idx[0], idx[1]
 
+    def _check(self, rank: int) -> None:
+        if self.only is not None and rank != self.only:
+            raise ValueError(f"this plan was built for rank {self.only}; it holds no transfers of rank {rank}")
+
     def sends(self, rank: int) -> list[Transfer]:
         """Transfers ``rank`` sends this round."""
+        self._check(rank)
         return self._index()[0].get(rank, [])
 
     def receives(self, rank: int) -> list[Transfer]:
         """Transfers ``rank`` receives this round."""
+        self._check(rank)
         return self._index()[1].get(rank, [])
 
 
@@ -113,20 +122,36 @@ class Plan:
     #: region every rank's image covers before the first round
     start: Rect
     notes: dict = field(default_factory=dict)
+    #: the rank this plan was built for (its transfers and merges only: what
+    #: :func:`~.execute.execute` needs there), or None for every rank's
+    rank: int | None = None
 
     def position(self, rank: int) -> int:
         return self.order.index(rank)
 
 
 class Layout:
-    """Bookkeeping shared by the schedules: the union of rectangles, content of spans."""
+    """Bookkeeping shared by the schedules: the union of rectangles, content of
+    spans, and (``rank``) which rank's part of the plan is wanted: a schedule
+    then lists only that rank's transfers and merges, and its cost per rank
+    grows with N instead of with every rank's messages (radix-k at N = 4096:
+    4 × 7 messages of its own against 115 thousand)."""
 
-    def __init__(self, rects: Sequence[Rect], order: Sequence[int], size: tuple[int, int]) -> None:
+    def __init__(self, rects: Sequence[Rect], order: Sequence[int], size: tuple[int, int],
+                 rank: int | None = None) -> None:
         self.rects = [tuple(int(v) for v in r) if not is_empty(r) else EMPTY for r in rects]
         self.order = list(order)
         self.n = len(self.order)
         if sorted(self.order) != list(range(len(self.rects))):
             raise ValueError(f"visibility order {self.order} is not a permutation of {len(self.rects)} ranks")
+        if rank is not None and not (isinstance(rank, int) and 0 <= rank < self.n):
+            raise ValueError(f"plan for rank {rank!r}: there are {self.n} ranks")
+        self.only = rank
+        self._pos = [0] * self.n
+        for p, r in enumerate(self.order):
+            self._pos[r] = p
+        #: the visibility position of ``rank`` (None for a plan of every rank)
+        self.mine = None if rank is None else self._pos[rank]
         self.size = size
         u = EMPTY
         for r in self.rects:
@@ -149,10 +174,16 @@ class Layout:
         return self.order[position]
 
     def position(self, rank: int) -> int:
-        return self.order.index(rank)
+        return self._pos[rank]
+
+    def involves(self, *positions: int) -> bool:
+        """Whether a transfer between these positions belongs in the plan built."""
+        return self.mine is None or self.mine in positions
 
     def plan(self, strategy: str, rounds: list[Round], pieces: dict[int, Rect], **notes) -> Plan:
-        return Plan(strategy, self.size, self.order, self.rects, rounds, pieces, self.union, dict(notes))
+        for rnd in rounds:
+            rnd.only = self.only
+        return Plan(strategy, self.size, self.order, self.rects, rounds, pieces, self.union, dict(notes), self.only)
 
 
 def exchange(lay: Layout, rnd: Round, members: Sequence[int], spans: dict[int, tuple[int, int]],
@@ -161,10 +192,20 @@ def exchange(lay: Layout, rnd: Round, members: Sequence[int], spans: dict[int, t
     given as visibility positions in order): member ``j`` keeps ``parts[j]`` and
     receives the part ``j`` of every other member's image."""
     merged = (spans[members[0]][0], spans[members[-1]][1])
+    mine = lay.mine
+    inside = mine is None or mine in members
     for j, p in enumerate(members):
         dst = lay.rank(p)
         rnd.keep[dst] = parts[j]
         rnd.span[dst] = merged
+        if not inside:
+            continue  # a group without the plan's rank: only where its members end up
+        if mine is not None and p != mine:
+            # the plan's rank sends member j its part; nothing else of j's is needed
+            rect = intersect(intersect(lay.content(spans[mine]), regions[mine]), parts[j])
+            if not is_empty(rect):
+                rnd.transfers.append(Transfer(lay.rank(mine), dst, rect, spans[mine]))
+            continue
         rnd.expect[dst] = []
         for q in members:
             if q == p:

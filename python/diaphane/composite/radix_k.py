@@ -49,6 +49,8 @@ def rounds_for(lay: Layout, factors: list[int], positions: list[int], base_span:
                regions: dict[int, tuple]) -> list[Round]:
     """Radix-k rounds over ``positions`` (virtual positions: index into this list),
     starting from the given spans and regions (keyed by real position)."""
+    if lay.mine is not None and len(set(regions[p] for p in positions)) <= 1:
+        return _own_rounds(lay, factors, positions, base_span, regions)
     n = len(positions)
     rounds = []
     spans = dict(base_span)
@@ -72,8 +74,62 @@ def rounds_for(lay: Layout, factors: list[int], positions: list[int], base_span:
     return rounds
 
 
-def plan(rects, order, size, k: int | None = None, factors=None, **_) -> Plan:
-    lay = Layout(rects, order, size)
+def _own_rounds(lay: Layout, factors: list[int], positions: list[int], base_span: dict[int, tuple[int, int]],
+                regions: dict[int, tuple]) -> list[Round]:
+    """:func:`rounds_for` for the plan's own rank only, when every position starts
+    from the same region: its group in each round (the positions that differ from
+    it in that round's digit alone) and what they hold, in O(k) per round.
+
+    After the rounds of strides below ``stride``, virtual position ``v`` composites
+    the aligned block of ``stride`` positions holding it, and its region is the
+    union split by its lower digits, the same for every member of its next group."""
+    rounds = []
+    try:
+        v = positions.index(lay.mine)
+    except ValueError:  # not among these positions: no part in the rounds
+        return [Round() for _ in factors]
+    region = regions[positions[v]]
+    low = 0  # v mod stride
+    stride = 1
+    for k in factors:
+        rnd = Round()
+        digit = (v // stride) % k
+        lead = v - digit * stride
+        members, spans, regs = [], {}, {}
+        for j in range(k):
+            m = lead + j * stride
+            start = m - low
+            p = positions[m]
+            members.append(p)
+            spans[p] = (base_span[positions[start]][0], base_span[positions[start + stride - 1]][1])
+            regs[p] = region
+        parts = split_rows(region, k)
+        exchange(lay, rnd, members, spans, regs, parts)
+        region = parts[digit]
+        rounds.append(rnd)
+        low += digit * stride
+        stride *= k
+    return rounds
+
+
+def final_regions(factors: list[int], n: int, region: tuple) -> list[tuple]:
+    """Per virtual position, the region it holds after the rounds of ``factors``
+    when every position starts from ``region``: split by its digits, lowest first
+    (about n splits in all, none of the transfers)."""
+    level = {0: region}
+    stride = 1
+    for k in factors:
+        nxt = {}
+        for low, reg in level.items():
+            for d, part in enumerate(split_rows(reg, k)):
+                nxt[low + d * stride] = part
+        level = nxt
+        stride *= k
+    return [level[v] for v in range(n)] if factors else [region] * n
+
+
+def plan(rects, order, size, k: int | None = None, factors=None, rank: int | None = None, **_) -> Plan:
+    lay = Layout(rects, order, size, rank)
     if factors is None:
         factors = choose_factors(lay.n, k or DEFAULT_K)
     factors = [int(f) for f in factors]
@@ -82,5 +138,9 @@ def plan(rects, order, size, k: int | None = None, factors=None, **_) -> Plan:
     positions = list(range(lay.n))
     rounds = rounds_for(lay, factors, positions, {p: (p, p + 1) for p in positions},
                         {p: lay.union for p in positions})
-    pieces = {lay.rank(p): (rounds[-1].keep[lay.rank(p)] if rounds else lay.union) for p in positions}
+    if lay.mine is None:
+        pieces = {lay.rank(p): (rounds[-1].keep[lay.rank(p)] if rounds else lay.union) for p in positions}
+    else:  # the other ranks' pieces without their transfers (the display rank gathers them)
+        final = final_regions(factors, lay.n, lay.union)
+        pieces = {lay.rank(p): final[p] for p in positions}
     return lay.plan(NAME, rounds, pieces, factors=factors)

@@ -8,14 +8,17 @@ from .plan import EMPTY, Layout, Plan, Round, Transfer, is_empty
 NAME = "serial"
 
 
-def plan(rects, order, size, root: int = 0, **_) -> Plan:
-    lay = Layout(rects, order, size)
+def plan(rects, order, size, root: int = 0, rank: int | None = None, **_) -> Plan:
+    lay = Layout(rects, order, size, rank)
     rnd = Round()
-    rnd.expect[root] = []
+    at_root = lay.involves(lay.position(root)) if 0 <= root < lay.n else True
+    if at_root:
+        rnd.expect[root] = []
     for p, r in enumerate(lay.order):
-        if r == root:
+        if r == root or not (at_root or lay.involves(p)):
             continue
-        rnd.expect[root].append((r, (p, p + 1)))
+        if at_root:
+            rnd.expect[root].append((r, (p, p + 1)))
         if not is_empty(lay.rects[r]):
             rnd.transfers.append(Transfer(r, root, lay.rects[r], (p, p + 1)))
     for r in lay.order:

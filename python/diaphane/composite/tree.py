@@ -9,8 +9,8 @@ from .plan import EMPTY, Layout, Plan, Round, Transfer, is_empty
 NAME = "tree"
 
 
-def plan(rects, order, size, **_) -> Plan:
-    lay = Layout(rects, order, size)
+def plan(rects, order, size, rank: int | None = None, **_) -> Plan:
+    lay = Layout(rects, order, size, rank)
     n = lay.n
     spans = {p: (p, p + 1) for p in range(n)}
     alive = set(range(n))
@@ -23,13 +23,15 @@ def plan(rects, order, size, **_) -> Plan:
             if q >= n:
                 continue
             dst, src = lay.rank(p), lay.rank(q)
-            rnd.expect[dst] = [(src, spans[q])]
-            content = lay.content(spans[q])
-            if not is_empty(content):
-                rnd.transfers.append(Transfer(src, dst, content, spans[q]))
+            if lay.involves(p, q):
+                if lay.involves(p):
+                    rnd.expect[dst] = [(src, spans[q])]
+                content = lay.content(spans[q])
+                if not is_empty(content):
+                    rnd.transfers.append(Transfer(src, dst, content, spans[q]))
             spans[p] = (spans[p][0], spans[q][1])
             alive.discard(q)
-        for p in range(n):
+        for p in range(n) if lay.mine is None else (lay.mine,):
             rnd.keep[lay.rank(p)] = lay.union if p in alive else EMPTY
             rnd.span[lay.rank(p)] = spans[p]
         rounds.append(rnd)

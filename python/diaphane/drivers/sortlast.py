@@ -441,12 +441,13 @@ class SortLastDriver(Driver):
             order = tree.visibility_order(scene.camera, self.pyramid.origin(scene.level), self.direction)
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
-                plan = strat.plan(rects, order, size, root=self.root, **self.options)
+                # this rank's part of the plan: its cost grows with N, not with every rank's messages
+                plan = strat.plan(rects, order, size, root=self.root, rank=comm.rank, **self.options)
             else:
                 # strips of the whole image, 16-row aligned, one per rank: each rank's piece
                 # of the final image is a band it can compress alone (JPEG MCUs never straddle)
                 strat = resolve("direct-send", comm.size, scene.width * scene.height)
-                plan = strat.plan(rects, order, size, align=16, full=True)
+                plan = strat.plan(rects, order, size, align=16, full=True, rank=comm.rank)
             piece = execute(comm, plan, part, self.scratch, self.wire_codec)
         cc = comm.counters.snapshot()
         image, pieces, enc_s = None, None, 0.0

@@ -144,11 +144,14 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
 
 
 def plan_for(strategy: str, rects, order, size, root: int = 0, **options) -> tuple[Plan, float]:
-    """The strategy's real plan for this frame, and the seconds it took to build
-    (every rank builds it each frame): this thread's CPU time, so that other
+    """The strategy's real plan for this frame (every rank's part, which the
+    schedule walks), and the seconds a rank takes to build its own part, as
+    every rank does each frame (:class:`~diaphane.composite.plan.Layout`'s
+    ``rank``): the display rank's, in this thread's CPU time, so that other
     work on a shared machine does not inflate it."""
-    t0 = time.thread_time()
     plan = STRATEGIES[strategy].plan(rects, order, size, root=root, **options)
-    for rnd in plan.rounds:
-        rnd.sends(0)
+    t0 = time.thread_time()
+    own = STRATEGIES[strategy].plan(rects, order, size, root=root, rank=root, **options)
+    for rnd in own.rounds:
+        rnd.sends(root)
     return plan, time.thread_time() - t0
