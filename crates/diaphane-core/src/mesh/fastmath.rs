@@ -86,7 +86,7 @@ mod tests {
             let (a, b) = (exp_neg(t), (-t).exp());
             assert!((a - b).abs() <= 4e-16 * b, "exp -{t}: {a} vs {b}");
         }
-        for v in [1.0, 0.5, 2.0, std::f64::consts::SQRT_2, 0.7071067811865476, f64::MIN_POSITIVE] {
+        for v in [1.0, 0.5, 2.0, std::f64::consts::SQRT_2, std::f64::consts::FRAC_1_SQRT_2, f64::MIN_POSITIVE] {
             assert!((ln_pos(v) - v.ln()).abs() <= 1e-15 * v.ln().abs().max(1.0), "{v}");
         }
         assert_eq!(ln_pos(1.0), 0.0);
