@@ -3,6 +3,7 @@
     .venv/bin/python benches/bench_simulation.py compare --ranks 2,3,4 --sizes 512,1024 --reps 5 --rounds 2
     .venv/bin/python benches/bench_simulation.py scale --ranks 64,256,1024,4096 --sizes 1024,4096
     .venv/bin/python benches/bench_simulation.py merge A/scale.json B/scale.json --out C
+    .venv/bin/python benches/bench_simulation.py plans --ranks 64,256,1024,4096
 
 ``compare``: measure the cost constants (``diaphane bench --calibrate``: the
 kernels, here in wall-clock seconds so that they see the load the real runs
@@ -143,6 +144,42 @@ def merge(args) -> int:
     return 0
 
 
+def plans(args) -> int:
+    """The CPU time of one frame's plan: every rank's (what the simulator walks)
+    against one rank's own part (what each rank builds per frame), per strategy
+    and N, on the scale runs' frame (a dense volume, the default camera)."""
+    import time
+    from diaphane.composite import STRATEGIES
+    from diaphane.simulate.geometry import FrameGeometry
+
+    def cpu(fn) -> float:
+        best = float("inf")
+        for _ in range(args.reps):
+            t0 = time.thread_time()
+            fn()
+            best = min(best, time.thread_time() - t0)
+        return best
+
+    def build(name, geom, rank):
+        plan = STRATEGIES[name].plan(geom.rects, geom.order, geom.size, rank=rank)
+        for rnd in plan.rounds:
+            rnd.sends(0 if rank is None else rank)
+
+    names = [n.strip() for n in args.strategies.split(",")]
+    rows = []
+    print("| N | strategy | every rank's plan ms | rank 0's own ms | rank N/2's own ms |\n|---|---|---|---|---|")
+    for n in (int(v) for v in args.ranks.split(",")):
+        geom = FrameGeometry((args.volume,) * 3, n, (args.size, args.size))
+        for name in names:
+            whole = cpu(lambda: build(name, geom, None)) if n <= args.whole_up_to else float("nan")
+            own = [cpu(lambda: build(name, geom, r)) for r in (0, n // 2)]
+            rows.append({"ranks": n, "strategy": name, "whole_s": whole, "own_s": own})
+            print(f"| {n} | {name} | {whole * 1e3:.1f} | {own[0] * 1e3:.2f} | {own[1] * 1e3:.2f} |", flush=True)
+    with open(os.path.join(args.out, "plans.json"), "w") as fh:
+        json.dump(rows, fh, indent=2)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="what", required=True)
@@ -161,14 +198,21 @@ def main() -> int:
     s.add_argument("--modes", default="sort-last,sort-first,groups")
     s.add_argument("--volume", type=int, default=1024)
     s.add_argument("--calibration", default=None)
+    pl = sub.add_parser("plans")
+    pl.add_argument("--ranks", default="64,256,1024,4096")
+    pl.add_argument("--strategies", default="serial,direct-send,binary-swap,radix-k,tree")
+    pl.add_argument("--size", type=int, default=1024)
+    pl.add_argument("--volume", type=int, default=1024)
+    pl.add_argument("--reps", type=int, default=3)
+    pl.add_argument("--whole-up-to", type=int, default=1024, help="every rank's plan only up to this N (direct send's is N²)")
     m = sub.add_parser("merge")
     m.add_argument("files", nargs="+")
     m.add_argument("--strategies", default="all")
-    for p in (c, s, m):
+    for p in (c, s, pl, m):
         p.add_argument("--out", default=os.path.join(ROOT, "bench-results", "simulation"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    return {"compare": compare, "scale": scale, "merge": merge}[args.what](args)
+    return {"compare": compare, "scale": scale, "plans": plans, "merge": merge}[args.what](args)
 
 
 if __name__ == "__main__":
