@@ -194,6 +194,8 @@ def exchange(lay: Layout, rnd: Round, members: Sequence[int], spans: dict[int, t
     merged = (spans[members[0]][0], spans[members[-1]][1])
     mine = lay.mine
     inside = mine is None or mine in members
+    # what the plan's own rank holds that the others want parts of
+    own = intersect(lay.content(spans[mine]), regions[mine]) if mine is not None and inside else EMPTY
     for j, p in enumerate(members):
         dst = lay.rank(p)
         rnd.keep[dst] = parts[j]
@@ -202,7 +204,7 @@ def exchange(lay: Layout, rnd: Round, members: Sequence[int], spans: dict[int, t
             continue  # a group without the plan's rank: only where its members end up
         if mine is not None and p != mine:
             # the plan's rank sends member j its part; nothing else of j's is needed
-            rect = intersect(intersect(lay.content(spans[mine]), regions[mine]), parts[j])
+            rect = intersect(own, parts[j])
             if not is_empty(rect):
                 rnd.transfers.append(Transfer(lay.rank(mine), dst, rect, spans[mine]))
             continue
