@@ -18,23 +18,18 @@ pub fn bbox_of(width: usize, n: usize, full: impl Fn(usize) -> bool + Sync) -> O
     if width == 0 || n == 0 {
         return None;
     }
-    let rows = n / width;
-    let row = |y: usize| -> Option<(u32, u32, u32)> {
+    // a row's non-empty span: its first pixel from the left, its last from the right
+    let row = |y: usize| -> Option<Rect> {
         let base = y * width;
         let first = (0..width).find(|&x| full(base + x))?;
         let last = (first..width).rev().find(|&x| full(base + x)).unwrap_or(first);
-        Some((y as u32, first as u32, last as u32))
+        Some(Rect::new(first as u32, y as u32, last as u32 + 1, y as u32 + 1))
     };
-    let join = |a: Option<Rect>, b: Option<Rect>| match (a, b) {
-        (Some(a), Some(b)) => Some(a.union(&b)),
-        (a, None) => a,
-        (None, b) => b,
-    };
-    (0..rows)
+    (0..n / width)
         .into_par_iter()
         .with_min_len(ROWS_PER_TASK)
-        .map(|y| row(y).map(|(y, x0, x1)| Rect::new(x0, y, x1 + 1, y + 1)))
-        .reduce(|| None, join)
+        .filter_map(row)
+        .reduce_with(|a, b| a.union(&b))
 }
 
 /// [`bbox_of`] of premultiplied RGBA pixels by their alpha.
