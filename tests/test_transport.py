@@ -332,3 +332,26 @@ def test_adaptive_quality_follows_the_link():
     assert heavy.scale ** 2 * heavy.quality < slow.scale ** 2 * slow.quality
     # without any link measurement the job's own speed decides
     assert a.choose(size, {"bytes_per_s": None}).predicted_fps >= 15
+
+
+def test_link_meter_takes_the_send_buffer_out_of_the_rate():
+    """Every send's first bytes leave at once (a socket's buffer, a token
+    bucket's burst: here 1500 bytes over a 500 kB/s link), so small moving
+    frames look faster than the link; a still frame among them gives the
+    marginal rate, which holds after it has left the window."""
+    from diaphane.view.hub import LinkMeter
+    rate, burst = 500e3, 1500.0
+    send = lambda b: max(b - burst, 0.0) / rate  # noqa: E731
+    plain, fitted = LinkMeter(), LinkMeter()
+    plain.record(9000, send(9000))
+    assert plain.rate == pytest.approx(9000 / 7500 * rate), "small frames alone: the buffer cannot be told apart"
+    fitted.record(150000, send(150000))                      # the still refinement
+    for i in range(3 * LinkMeter.WINDOW):                     # then moving frames of 8.5-9.2 kB
+        b = 8500 + 700 * (i % 5) / 4
+        fitted.record(b, send(b))
+        assert fitted.rate == pytest.approx(rate, rel=0.01), (i, fitted.rate)
+    assert len(fitted.recent) == LinkMeter.WINDOW
+    # a link that gets slower is followed by the plain ratio (the lower of the two)
+    for _ in range(10):
+        fitted.record(9000, 9000 / (rate / 4))
+    assert fitted.rate == pytest.approx(rate / 4, rel=0.05)

@@ -79,8 +79,23 @@ class TokenBucket:
 
 
 class LinkMeter:
-    """Throughput of one viewer's link while it is sending (moving averages of
-    the bytes and the seconds of each whole frame's sends)."""
+    """Throughput of one viewer's link while it is sending.
+
+    Each whole frame's send is timed (bytes, seconds).  The plain estimate is
+    the ratio of moving averages of the two.  It is biased high on small
+    frames: the first bytes of every send leave at once (a socket's buffer, a
+    token bucket's burst), so a 9 KB frame over a 4 Mbit/s link may look 20 %
+    faster than the link, and a choice sized on that rate for a larger frame
+    overshoots.  When the recent frames differ enough in size (a still
+    refinement among moving frames), the seconds are fitted against the bytes
+    (least squares over the last :attr:`WINDOW` sends) and the slope gives the
+    marginal rate, which stays known after the large frames have left the
+    window; :attr:`rate` is the lower of the two.
+    """
+
+    WINDOW = 32
+    #: the fit needs the largest recent frame at least this many times the smallest
+    SPREAD = 2.0
 
     def __init__(self, weight: float = 0.3) -> None:
         self.w = weight
@@ -88,6 +103,8 @@ class LinkMeter:
         self.seconds = 0.0
         self.sending_since: float | None = None
         self.frames = 0
+        self.recent: list[tuple[float, float]] = []
+        self.marginal: float | None = None
 
     def start(self) -> None:
         self.sending_since = time.monotonic()
@@ -95,17 +112,34 @@ class LinkMeter:
     def done(self, nbytes: int) -> None:
         secs = max(time.monotonic() - (self.sending_since or time.monotonic()), 1e-6)
         self.sending_since = None
+        self.record(nbytes, secs)
+
+    def record(self, nbytes: int, secs: float) -> None:
+        """One whole frame of ``nbytes`` took ``secs`` to send."""
         if self.frames == 0:
             self.bytes, self.seconds = float(nbytes), secs
         else:
             self.bytes = (1 - self.w) * self.bytes + self.w * nbytes
             self.seconds = (1 - self.w) * self.seconds + self.w * secs
         self.frames += 1
+        self.recent.append((float(nbytes), float(secs)))
+        del self.recent[:-self.WINDOW]
+        bs = [b for b, _ in self.recent]
+        if min(bs) > 0 and max(bs) >= self.SPREAD * min(bs):
+            mb = sum(bs) / len(bs)
+            mt = sum(t for _, t in self.recent) / len(bs)
+            sbb = sum((b - mb) ** 2 for b in bs)
+            sbt = sum((b - mb) * (t - mt) for b, t in self.recent)
+            if sbt > 0:
+                self.marginal = sbb / sbt
 
     @property
     def rate(self) -> float | None:
         """Bytes per second while busy (None before the first frame)."""
-        return self.bytes / self.seconds if self.frames else None
+        if not self.frames:
+            return None
+        ratio = self.bytes / self.seconds
+        return min(ratio, self.marginal) if self.marginal is not None else ratio
 
     @property
     def stalled(self) -> bool:
