@@ -12,9 +12,14 @@ costs per frame, round and message of the real code on tiny images), run
 ``mpiexec -n N diaphane bench --parallel sort-last`` for each N, and simulate
 the same frames (the ranks' real rectangles, covered pixels and samples) on
 this machine's platform with the mean of the calibrations just before and
-just after the real runs.  Calibration and real runs alternate ``--rounds``
-times; the table gives the median over rounds of the real composite time and
-of the simulated one.
+just after the real runs.  The image kernels (blend, clear, encode, decode,
+bounding box) are further priced per rank and per row with each rank's own
+kernels probed beside that row's frames, all ranks at once
+(``--probe-kernels``; ``--no-probe`` leaves the calibrations' alone): on a
+virtual machine the memory bandwidth of each core moves with its neighbours
+within minutes and differs between the cores of one job.  Calibration and
+real runs alternate ``--rounds`` times; the table gives the median over rounds
+of the real composite time and of the simulated one.
 
 ``scale``: every strategy on both cluster platforms for the given rank counts
 and image sizes (one SimGrid engine per platform and N), written as JSON, a
@@ -47,12 +52,12 @@ def compare(args) -> int:
         # the real runs (the mean of both): under the load the real runs see
         load0 = os.getloadavg()[0]
         before, m0 = calibrate(args.reps, clock="wall")
-        real = cmp.real(ns, sizes, names, args.reps, args.volume_size)
+        real = cmp.real(ns, sizes, names, args.reps, args.volume_size, probe=args.probe)
         after, m1 = calibrate(args.reps, clock="wall")
         costs = Costs(**{f.name: (getattr(before, f.name) + getattr(after, f.name)) / 2
                          for f in fields(Costs) if f.name != "source"}, source=before.source)
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), {"before": m0, "after": m1})
-        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size)
+        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size, real_rows=real if args.probe else None)
         rows = cmp.join(real, sim)
         rounds.append(rows)
         loads.append((load0, os.getloadavg()[0]))
@@ -190,6 +195,9 @@ def main() -> int:
     c.add_argument("--reps", type=int, default=5)
     c.add_argument("--rounds", type=int, default=2)
     c.add_argument("--volume-size", type=int, default=256)
+    c.add_argument("--no-probe", dest="probe", action="store_false",
+                   help="price the image kernels with the calibrations around the runs alone, not with each "
+                        "rank's kernels probed beside its frames")
     s = sub.add_parser("scale")
     s.add_argument("--ranks", default="64,256,1024,4096")
     s.add_argument("--sizes", default="1024,4096")

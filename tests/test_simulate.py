@@ -161,6 +161,69 @@ def test_a_small_simulation_follows_the_platform(tmp_path):
     assert max(phase.render) / 2 <= slow["render"] <= sum(phase.render) / 2 * 1.01
 
 
+@needs_simgrid
+def test_a_rank_on_a_slower_core_is_priced_with_its_own_kernels(tmp_path):
+    """Each rank's own image-kernel costs (probed beside real frames): equal
+    ones give the single-costs simulation exactly; a rank at 3× the blend and
+    clear costs has its own steps priced at 3× and the other rank's left as
+    they were, and either way the frame composites more slowly."""
+    from diaphane.simulate.compare import rank_costs
+    from diaphane.simulate.platforms import local
+    from diaphane.simulate.run import in_process, sort_last_phase
+    c = model.Costs(net_bandwidth=1e10, net_latency=1e-5)
+    plat = local(c, 2, str(tmp_path))
+    geom = FrameGeometry((64, 64, 64), 2, (256, 256))
+    slow = {"blend_pixel": 3 * c.blend_pixel, "blend_large_pixel": 3 * c.blend_large_pixel,
+            "clear_pixel": 3 * c.clear_pixel, "render_sample": 1.0}  # not an image kernel: left alone
+    own = rank_costs(c, [slow, {}])
+    assert own[0].render_sample == c.render_sample and own[0].blend_pixel == 3 * c.blend_pixel
+    assert own[1] == c and rank_costs(c, None) is None
+    phases = {}
+    for name, rc in (("base", None), ("same", [c, c]), ("root", own), ("other", own[::-1])):
+        phases[name] = sort_last_phase(geom, "serial", c, "serial", rank_costs=rc)
+        phases[name].schedule.plan_seconds = 0.0  # timed as it is built: the same for all here
+    sch = {k: ph.schedule for k, ph in phases.items()}
+    own_steps = lambda s, r: [(st.before, st.prepare) for st in s.steps[r]]  # noqa: E731
+    assert own_steps(sch["other"], 0) == own_steps(sch["base"], 0)
+    assert sch["other"].gather_root_cost == sch["base"].gather_root_cost
+    assert own_steps(sch["root"], 1) == own_steps(sch["base"], 1)
+    assert sch["root"].steps[0][0].before == pytest.approx(3 * sch["base"].steps[0][0].before)
+    assert sch["root"].gather_root_cost > sch["base"].gather_root_cost
+    got = {k: in_process(_run_one, plat.path, list(plat.hosts), c, ph) for k, ph in phases.items()}
+    total = lambda k: got[k]["composite"] + got[k]["gather"]  # noqa: E731
+    assert total("same") == total("base")
+    assert total("root") > total("base") and total("other") > total("base")
+    # a message is decoded and blended with its receiver's own costs: a display rank
+    # that decodes at 1 us per pixel pays exactly that on the one message it receives
+    dec = sort_last_phase(geom, "serial", c, "serial",
+                          rank_costs=rank_costs(c, [{"decode_pixel": 1e-6, "decode_sparse_pixel": 1e-6}, {}]))
+    dec.schedule.plan_seconds = 0.0
+    m = next(m for st in dec.schedule.steps[0] for m in st.recvs)
+    slower = in_process(_run_one, plat.path, list(plat.hosts), c, dec)
+    per = c.decode_sparse_pixel if m.sparse else c.decode_pixel
+    assert slower["composite"] - got["base"]["composite"] == pytest.approx(m.npix * (1e-6 - per), rel=1e-6)
+    with pytest.raises(SceneError, match="1 ranks' costs for a frame of 2 ranks"):
+        sort_last_phase(geom, "serial", c, "serial", rank_costs=[c])
+
+
+def test_every_rank_probes_its_image_kernels_beside_the_frames():
+    """``bench --parallel sort-last --probe-kernels``: each row carries every
+    rank's image kernels, positive, timed beside its frames."""
+    from diaphane.bench import run_sort_last_bench
+    from diaphane.simulate.calibrate import PIXEL_KERNELS
+
+    def body(comm):
+        return run_sort_last_bench(comm, "serial", ((64, 64),), 1, volume_size=32, probe=True)
+
+    rows = run_threads(2, body)[0]
+    assert len(rows) == 1 and len(rows[0]["kernels"]) == 2
+    for k in rows[0]["kernels"]:
+        assert set(k) == set(PIXEL_KERNELS) and all(v > 0 for v in k.values())
+    r = subprocess.run([sys.executable, "-m", "diaphane", "bench", "--probe-kernels"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "--probe-kernels" in r.stderr and "--parallel sort-last" in r.stderr
+
+
 def _run_one(path, hosts, costs, phase):
     from diaphane.simulate.actors import Simulation
     return Simulation(path, hosts, costs, 2).run([phase])[0].stages

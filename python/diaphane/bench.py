@@ -104,13 +104,17 @@ def print_table(records: list[dict]) -> None:
 
 
 def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),), reps: int = 5,
-                        volume_size: int = 256, threads: int | None = None, telemetry=None) -> list[dict] | None:
+                        volume_size: int = 256, threads: int | None = None, telemetry=None,
+                        probe: bool = False) -> list[dict] | None:
     """Sort-last frames of the Marschner–Lobb scene per strategy and image size.
 
     Every rank takes its brick of the volume; per frame the records of all ranks
     are gathered, and the frame's stage times are the slowest rank's.  Returns
     the rows (on rank 0; None elsewhere): medians over ``reps`` frames after one
     warm-up frame, and the per-rank records of the last frame (for the Gantt chart).
+    ``probe``: every rank also times the image kernels just before and just after
+    each row's frames, all ranks at once (:func:`~.simulate.calibrate.probe_kernels`;
+    the row's ``kernels``: per rank, the mean of both), for the simulator's comparison.
     """
     from .composite import STRATEGIES, resolve
     from .drivers.sortlast import SortLastRenderer
@@ -125,12 +129,17 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
             strat = resolve(name, comm.size, w * h).name
             renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
             frames, last = [], None
+            before = _probe(comm) if probe else None
             for _ in range(reps):
                 comm.barrier()
                 renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
                 recs = comm.allgather(renderer.records[-1])
                 frames.append(frame_summary(recs))
                 last = recs
+            kernels = None
+            if probe:
+                after = _probe(comm)
+                kernels = comm.allgather({k: (before[k] + after[k]) / 2 for k in before})
             if comm.rank == 0:
                 rows.append({
                     "strategy": strat, "asked": name, "ranks": comm.size, "width": w, "height": h, "reps": reps,
@@ -142,7 +151,16 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
                     "bytes": statistics.median(f["bytes"] for f in frames),
                     "records": last,
                 })
+                if kernels is not None:
+                    rows[-1]["kernels"] = kernels
     return rows if comm.rank == 0 else None
+
+
+def _probe(comm) -> dict:
+    """This rank's image kernels, timed while every rank times its own."""
+    from .simulate.calibrate import probe_kernels
+    comm.barrier()
+    return probe_kernels()
 
 
 def print_sort_last_table(rows: list[dict]) -> None:

@@ -126,6 +126,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--slow", default=None, metavar="RANK:FACTOR", help="sort-first: slow one worker down")
     b.add_argument("--latency", type=float, default=0.0, help="sort-first with --ranks: seconds per message")
     b.add_argument("--strategies", default=None, help="comma-separated compositing strategies (default: all)")
+    b.add_argument("--probe-kernels", action="store_true",
+                   help="sort-last: every rank also times the image kernels beside each row's frames, all at once "
+                        "(the rows' \"kernels\", for the simulator's comparison with real runs)")
     b.add_argument("--ranks", default="1",
                    help="without mpiexec: in-process ranks (sort-first: a list, e.g. 1,2,3,4, for the curves)")
     b.add_argument("--plot", metavar="FILE.svg", help="draw a per-rank timeline of a frame and the table (SVG)")

@@ -31,7 +31,7 @@ def _bench_balance(comm, args: argparse.Namespace) -> int:
 def _bench_sort_last(comm, args: argparse.Namespace) -> int:
     from ..bench import print_sort_last_table, run_sort_last_bench
     rows = run_sort_last_bench(comm, args.strategies, args.sizes, args.reps, args.volume_size, args.threads,
-                               args.telemetry_writer)
+                               args.telemetry_writer, probe=args.probe_kernels)
     if rows is None:
         return 0
     print_sort_last_table(rows)
@@ -179,6 +179,10 @@ def _bench(args: argparse.Namespace) -> int:
     if args.camera_path and args.parallel != "sort-last":
         from ..errors import SceneError
         raise SceneError("--camera-path is for the sort-last balancing experiments: add --parallel sort-last")
+    if args.probe_kernels and (args.parallel != "sort-last" or args.camera_path):
+        from ..errors import SceneError
+        raise SceneError("--probe-kernels times the kernels beside the sort-last benchmark's frames: "
+                         "add --parallel sort-last (without --camera-path)")
     if args.parallel == "sort-last":
         from ..transport import guarded, run_threads, world
         comm = world()

@@ -82,6 +82,9 @@ class SortLastPhase:
     #: set when the simulation starts: the barrier after rendering (composite times
     #: then measure compositing alone, as ``sync=True`` does in the benchmarks)
     sync: Any = None
+    #: per rank: its own constants where its core is not as fast as the others
+    #: (the schedule priced with the same, :func:`~.run.sort_last_phase`); None: the simulation's
+    rank_costs: list[Costs] | None = None
 
 
 @dataclass
@@ -213,7 +216,7 @@ class _Rank:
         self.counts["bytes_recv"] += nbytes
         self.counts["messages_recv"] += 1
 
-    def allgather(self, tag: str, members: list[int], nbytes: int) -> None:
+    def allgather(self, tag: str, members: list[int], nbytes: int, c: Costs | None = None) -> None:
         """Bruck's allgather of ``nbytes`` per member among ``members`` (this rank included)."""
         n = len(members)
         if n < 2:
@@ -227,7 +230,8 @@ class _Rank:
             self.wait(got)
             self.wait(sent)
             k *= 2
-        self.compute(self.c.message + n * nbytes * self.c.encode_pixel / 16)
+        c = c or self.c
+        self.compute(c.message + n * nbytes * c.encode_pixel / 16)
 
     # -- phases --------------------------------------------------------------------------
     def __call__(self) -> None:
@@ -247,21 +251,22 @@ class _Rank:
         """This rank's frame; ``ranks`` maps schedule ranks to actors."""
         sch = ph.schedule
         me = ranks.index(self.me)
+        c = ph.rank_costs[me] if ph.rank_costs is not None else self.c
         before = dict(self.counts)
         t1 = self.clock()
         self.parallel(ph.render[me])
         t2r = self.clock()
         ph.sync.wait()
         t2 = self.clock()
-        self.allgather(f"{tag}/rects", ranks, RECT_BYTES)
-        self.compute(sch.plan_seconds + self.c.frame)
+        self.allgather(f"{tag}/rects", ranks, RECT_BYTES, c)
+        self.compute(sch.plan_seconds + c.frame)
         for ri, st in enumerate(sch.steps[me]):
             rtag = f"{tag}/r{ri}"
             gets = [self.box(rtag, self.me).get_async() for _ in st.recvs]
             self.compute(st.before)
             puts = []
             for m in st.sends:
-                self.compute(send_cost(m, self.c))
+                self.compute(send_cost(m, c))
                 puts.append(self.put(rtag, ranks[m.dst], m, m.nbytes))
             self.compute(st.prepare)
             pending = self.sg.ActivitySet(gets)
@@ -270,7 +275,7 @@ class _Rank:
                 m: Message = done.get_payload()
                 self.got(m.nbytes)
                 self.descheduled(sch.n)
-                self.compute(recv_cost(m, self.c))
+                self.compute(recv_cost(m, c))
             self.wait_all(self.sg.ActivitySet(puts))
         self.compute(sch.final_cost[me])
         comp = dict(self.counts)
@@ -283,11 +288,11 @@ class _Rank:
                 m = self.wait_any(gets).get_payload()
                 self.got(m.nbytes)
                 self.descheduled(sch.n)
-                self.compute(recv_cost(m, self.c))
+                self.compute(recv_cost(m, c))
         else:
             mine = next((m for m in sch.gather if m.src == me), None)
             if mine is not None:
-                self.compute(send_cost(mine, self.c))
+                self.compute(send_cost(mine, c))
                 self.wait(self.put(gtag, ranks[sch.root], mine, mine.nbytes))
         t4 = self.clock()
         if deliver is not None and me == sch.root and self.me != deliver:

@@ -61,30 +61,19 @@ def _partial(w: int, h: int, fill: float, seed: int = 0):
     return Partial("composite", "color", (0, 0, w, h), (w, h), (0, 0, w, h), rgba=rgba)
 
 
-def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clock: str = "cpu") -> dict:
-    """Seconds per unit of every compute constant (see :mod:`.model`)."""
-    from ..errors import SceneError
-    if clock not in CLOCKS:
-        raise SceneError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
-    tick = CLOCKS[clock]
+#: the constants :func:`probe_kernels` measures: the kernels that stream image memory
+PIXEL_KERNELS = ("blend_large_pixel", "blend_pixel", "clear_pixel", "encode_pixel", "decode_pixel",
+                 "encode_sparse_pixel", "decode_sparse_pixel", "bbox_pixel", "bbox_covered_pixel")
 
-    def _median_of(fn, n):  # wall clock: the mean, so that the load's preemptions count
-        return _median(fn, n, tick, mean=clock == "wall")
 
-    from .. import datasets
+def _pixel_kernels(size: int, time_of: Callable[[Callable[[], object], int], float], reps: int = 7) -> dict:
+    """Seconds per pixel of the kernels that stream image memory (blend, clear,
+    encode, decode, bounding box) on ``size``² images, each timed by ``time_of(fn, reps)``."""
     from ..composite.blend import blend_into, empty_partial
     from ..composite.execute import _bbox
-    from ..model.camera import Camera
-    from ..model.scene import Scene
-    from ..model.transfer import TransferFunction
-    from ..render.api import render_scene_partial
     from ..transport.wire import Scratch, decode, encode, max_message_bytes
     out: dict[str, float] = {}
-    vol = datasets.marschner_lobb(volume_size)
-    scene = Scene(Camera.fit(vol, 30, 20), TransferFunction.default_for_range(vol.value_range), 256, 256,
-                  early_termination=None)
-    samples = render_scene_partial(vol, scene, threads=1).stats["samples"]
-    out["render_sample"] = _median_of(lambda: render_scene_partial(vol, scene, threads=1), max(3, reps // 2)) / samples
+    _median_of = time_of
     w = h = int(size)
     npix = w * h
     dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
@@ -110,6 +99,49 @@ def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clo
     blank = empty_partial("composite", (w, h))
     out["bbox_pixel"] = _median_of(lambda: _bbox(blank), reps) / npix
     out["bbox_covered_pixel"] = max(_median_of(lambda: _bbox(dense), reps) / npix - out["bbox_pixel"], 1e-12)
+    return out
+
+
+def probe_kernels(size: int = 1024, reps: int = 5) -> dict:
+    """:data:`PIXEL_KERNELS` timed in this process's CPU seconds (medians of
+    ``reps``), for a rank to run beside the real frames of a benchmark, at the
+    same time as the other ranks: on a virtual machine the memory bandwidth one
+    core gets moves with its neighbours within minutes and differs between the
+    cores of one job by up to 2× (2026-12-25: a 1024² blend at 3.5 ns per pixel
+    on one rank's core and 6.8 on the other's, in the same seconds), so costs
+    measured in another process at another time miss what the frames saw.
+    CPU time: the sharing of cores between ranks is the simulator's to model,
+    not the probe's; the process's, not the thread's, since the native kernels
+    run on their thread pool (the bounding box's scan: 0.01 ns per pixel in the
+    calling thread's time, 0.5-1 in the process's)."""
+    return _pixel_kernels(int(size), lambda fn, n: _median(fn, n, time.process_time), reps)
+
+
+def measure_kernels(reps: int = 7, size: int = 1024, volume_size: int = 128, clock: str = "cpu") -> dict:
+    """Seconds per unit of every compute constant (see :mod:`.model`)."""
+    from ..errors import SceneError
+    if clock not in CLOCKS:
+        raise SceneError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+    tick = CLOCKS[clock]
+
+    def _median_of(fn, n):  # wall clock: the mean, so that the load's preemptions count
+        return _median(fn, n, tick, mean=clock == "wall")
+
+    from .. import datasets
+    from ..composite.blend import blend_into, empty_partial
+    from ..model.camera import Camera
+    from ..model.scene import Scene
+    from ..model.transfer import TransferFunction
+    from ..render.api import render_scene_partial
+    from ..transport.wire import Scratch, decode, encode, max_message_bytes
+    out: dict[str, float] = {}
+    vol = datasets.marschner_lobb(volume_size)
+    scene = Scene(Camera.fit(vol, 30, 20), TransferFunction.default_for_range(vol.value_range), 256, 256,
+                  early_termination=None)
+    samples = render_scene_partial(vol, scene, threads=1).stats["samples"]
+    out["render_sample"] = _median_of(lambda: render_scene_partial(vol, scene, threads=1), max(3, reps // 2)) / samples
+    out.update(_pixel_kernels(int(size), _median_of, reps))
+    scratch = Scratch()
     one = _partial(1, 1, 1.0, 3)
     small = np.empty(max_message_bytes((0, 0, 1, 1), "color"), np.uint8)
     tiny = empty_partial("composite", (1, 1))

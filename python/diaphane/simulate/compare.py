@@ -48,8 +48,10 @@ def bench_frame(n: int, size: tuple[int, int], volume_size: int = 256):
 
 
 def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequence[str], reps: int = 5,
-         volume_size: int = 256, timeout: float = 900.0) -> list[dict]:
-    """Rows of ``mpiexec -n N diaphane bench --parallel sort-last`` for each N."""
+         volume_size: int = 256, timeout: float = 900.0, probe: bool = False) -> list[dict]:
+    """Rows of ``mpiexec -n N diaphane bench --parallel sort-last`` for each N
+    (``probe``: with every rank's image kernels timed beside each row's frames,
+    ``--probe-kernels``)."""
     mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
     if not os.path.exists(mpiexec):
         raise DiaphaneError(f"no mpiexec beside {sys.executable} (pip install mpi4py mpich)")
@@ -60,6 +62,8 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
             cmd = [mpiexec, "-n", str(n), sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last",
                    "--sizes", ",".join(f"{w}x{h}" for w, h in sizes), "--strategies", ",".join(strategies),
                    "--reps", str(reps), "--volume-size", str(volume_size), "--json", out]
+            if probe:
+                cmd.append("--probe-kernels")
             env = dict(os.environ, RAYON_NUM_THREADS=str(max(1, (os.cpu_count() or 1) // n)))
             res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
             if res.returncode != 0:
@@ -72,7 +76,17 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
     return rows
 
 
-def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int) -> list[dict]:
+def rank_costs(costs: Costs, kernels: Sequence[dict] | None) -> list[Costs] | None:
+    """``costs`` with each rank's probed image kernels (a real row's ``kernels``) in place."""
+    if not kernels:
+        return None
+    from dataclasses import replace
+    from .calibrate import PIXEL_KERNELS
+    return [replace(costs, **{k: max(float(v), 1e-12) for k, v in kr.items() if k in PIXEL_KERNELS}) for kr in kernels]
+
+
+def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores: int,
+               kernels: dict | None = None) -> list[dict]:
     from .actors import Simulation
     from .platforms import local
     from .run import sort_last_phase
@@ -83,7 +97,8 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
         for size in sizes:
             geom = bench_frame(n, tuple(size), volume_size)
             for s in strategies:
-                phases.append(sort_last_phase(geom, s, costs, s))
+                own = rank_costs(costs, (kernels or {}).get((s, tuple(size))))
+                phases.append(sort_last_phase(geom, s, costs, s, rank_costs=own))
                 meta.append((s, tuple(size)))
         results = Simulation(plat.path, list(plat.hosts), costs, plat.cores, polling=True).run(phases)
     for (s, size), res in zip(meta, results):
@@ -95,14 +110,18 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
 
 
 def simulated(costs: Costs, ns: Sequence[int], sizes, strategies, volume_size: int = 256,
-              cores: int | None = None) -> list[dict]:
-    """The same frames on this machine's platform (one engine per N, each in its own process)."""
+              cores: int | None = None, real_rows: Sequence[dict] | None = None) -> list[dict]:
+    """The same frames on this machine's platform (one engine per N, each in its own process).
+    ``real_rows`` with ``kernels`` (:func:`real` with ``probe``): each rank's image kernels as
+    probed beside that row's real frames replace the calibration's."""
     from .run import in_process
     cores = cores or os.cpu_count() or 1
     rows = []
     for n in ns:
+        kernels = {(r["strategy"], (r["width"], r["height"])): r["kernels"]
+                   for r in (real_rows or []) if r["ranks"] == n and r.get("kernels")}
         rows += in_process(_simulated, costs, int(n), [tuple(s) for s in sizes], list(strategies), volume_size,
-                           int(cores))
+                           int(cores), kernels or None)
     return rows
 
 

@@ -32,11 +32,22 @@ def strategies(names: str | Sequence[str] | None) -> list[str]:
     return out
 
 
-def sort_last_phase(geom: Any, strategy: str, costs: Costs, name: str, options: dict | None = None) -> SortLastPhase:
+def sort_last_phase(geom: Any, strategy: str, costs: Costs, name: str, options: dict | None = None,
+                    rank_costs: Sequence[Costs] | None = None) -> SortLastPhase:
+    """The sort-last frame of ``geom`` composited by ``strategy``.  ``rank_costs``:
+    each rank's own constants (cores of unequal speed): every rank's steps are
+    priced, and its actor's messages charged, with its own."""
     plan, secs = plan_for(strategy, geom.rects, geom.order, geom.size, **(options or {}))
     sched = build(plan, geom, costs, 0, secs)
-    render = [float(geom.samples[r]) * costs.render_sample for r in range(geom.n)]
-    return SortLastPhase(sched, render, name)
+    if rank_costs is not None:
+        if len(rank_costs) != geom.n:
+            raise SceneError(f"{len(rank_costs)} ranks' costs for a frame of {geom.n} ranks")
+        own = [build(plan, geom, c, 0, secs) for c in rank_costs]
+        sched.steps = [own[r].steps[r] for r in range(geom.n)]
+        sched.final_cost = [own[r].final_cost[r] for r in range(geom.n)]
+        sched.gather_root_cost = own[sched.root].gather_root_cost
+    render = [float(geom.samples[r]) * (rank_costs or [costs] * geom.n)[r].render_sample for r in range(geom.n)]
+    return SortLastPhase(sched, render, name, rank_costs=list(rank_costs) if rank_costs is not None else None)
 
 
 def sort_first_phase(geom: FrameGeometry, workers: int, costs: Costs, name: str) -> SortFirstPhase:
