@@ -148,14 +148,26 @@ def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray, codec
         runs = _runs(full.reshape(-1))
         hdr[2], hdr[9], hdr[10] = RUNS, runs.size, nfull
         parts = [hdr.view(np.uint8), runs.view(np.uint8)]
-        flat = full.reshape(-1)
-        if p.kind == "color":
-            parts.append(np.ascontiguousarray(arrays[0].reshape(-1, 4)[flat]).view(np.uint8).reshape(-1))
-        else:
-            parts.append(np.ascontiguousarray(arrays[0].reshape(-1)[flat]).view(np.uint8))
-            parts.append(np.ascontiguousarray(arrays[1].reshape(-1)[flat]).view(np.uint8))
+        # the non-empty pixels in row-major order, picked from the (strided) view itself:
+        # reshaping a sub-rectangle's view first would copy all of it
+        for a in arrays:
+            parts.append(np.ascontiguousarray(a[full]).view(np.uint8).reshape(-1))
     else:
         hdr[10] = nfull
+        wc = wire_codec(codec)
+        if not wc.id:
+            # dense and uncompressed: each array copied once, straight from its view of the
+            # image (a sub-rectangle's rows are strided) into the buffer; a contiguous copy
+            # first made every dense message cost an allocation and two copies
+            n = hdr.nbytes + sum(a.nbytes for a in arrays)
+            if n > out.nbytes:
+                raise ParallelError(f"encoded piece of {n} bytes exceeds its {out.nbytes}-byte buffer")
+            out[:hdr.nbytes] = hdr.view(np.uint8)
+            o = hdr.nbytes
+            for a in arrays:
+                np.copyto(out[o:o + a.nbytes].view(a.dtype).reshape(a.shape), a)
+                o += a.nbytes
+            return out[:n]
         parts = [hdr.view(np.uint8)] + [np.ascontiguousarray(a).view(np.uint8).reshape(-1) for a in arrays]
     wc = wire_codec(codec)
     if wc.id:
