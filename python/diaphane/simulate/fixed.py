@@ -18,11 +18,16 @@ preemptions of a loaded machine):
 
 * ``exchange_big``: the same exchange on a dense 256×256 image, against the
   simulated time for it (:func:`effective_bandwidth`).
+* ``driver``: composite + gather of the real sort-last driver's frames of an
+  8×8 image (direct send), each after its render: what a frame pays beyond
+  the tight loop of ``exchange`` (the driver's own steps, the visibility
+  order, the plan, and code and data gone cold while the rank rendered:
+  0.3-0.4 ms a frame here against 0.1 ms in the loop).
 
 The model's constants follow: ``round = (idle8 − idle0) / 8``,
 ``message = (exchange − idle0 − round − 2 latency) / 4``, and ``frame`` is
 ``idle0`` plus what the allgather costs beyond the model's own Bruck exchange
-(one latency and one message end); and the bandwidth of this machine's
+(one latency and one message end) plus ``driver − exchange``; and the bandwidth of this machine's
 platform is the one at which the simulated dense exchange takes as long as the
 real one.
 """
@@ -87,8 +92,26 @@ def measure(comm, reps: int = 200, stat: str = "median") -> dict:
                 t0 = time.perf_counter()
                 fn()
                 ts.append(time.perf_counter() - t0)
+    mine["driver"] = _driver_frames(comm, max(10, reps // 4))
     every = comm.allgather(mine)
     return {k: STATS[stat]([max(r[k][i] for r in every) for i in range(len(mine[k]))]) for k in mine}
+
+
+def _driver_frames(comm, reps: int) -> list[float]:
+    """This rank's composite + gather seconds in ``reps`` frames of the real
+    sort-last driver (8×8, direct send, a 16³ volume, rendered before each)."""
+    from .. import datasets
+    from ..bench import ml_bands_tf, ml_camera
+    from ..drivers.sortlast import SortLastRenderer
+    r = SortLastRenderer(comm, datasets.marschner_lobb(16))
+    cam, tf = ml_camera(), ml_bands_tf()
+    out = []
+    for i in range(reps + 1):
+        r.render(cam, tf, SIZE[0], SIZE[1], strategy="direct-send", sync=True)
+        rec = r.records[-1]
+        if i:  # after a warm-up frame
+            out.append(rec.get("composite", 0.0) + rec.get("gather", 0.0))
+    return out
 
 
 def constants(timings: dict, latency: float, message_model: float) -> dict:
@@ -97,7 +120,8 @@ def constants(timings: dict, latency: float, message_model: float) -> dict:
     end ``message_model`` (a first guess of ``message``)."""
     rnd = max(FLOOR, (timings["idle8"] - timings["idle0"]) / 8)
     msg = max(FLOOR, (timings["exchange"] - timings["idle0"] - rnd - 2 * latency) / 4)
-    frame = max(FLOOR, timings["idle0"] + max(0.0, timings["allgather"] - latency - message_model))
+    frame = max(FLOOR, timings["idle0"] + max(0.0, timings["allgather"] - latency - message_model)
+                + max(0.0, timings.get("driver", 0.0) - timings["exchange"]))
     return {"frame": frame, "round": rnd, "message": msg}
 
 
