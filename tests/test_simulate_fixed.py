@@ -54,6 +54,11 @@ def test_constants_from_the_tiny_timings():
     assert c["round"] == pytest.approx(2e-6)
     assert c["message"] == pytest.approx((80e-6 - 20e-6 - 2e-6 - 10e-6) / 4)
     assert c["frame"] == pytest.approx(20e-6 + (30e-6 - 5e-6 - 4e-6))
+    # the driver's tiny frames beyond the tight loop's exchange are paid once a frame
+    d = constants(dict(t, driver=300e-6), latency=5e-6, message_model=4e-6)
+    assert d["frame"] == pytest.approx(c["frame"] + 300e-6 - 80e-6)
+    assert {k: v for k, v in d.items() if k != "frame"} == {k: v for k, v in c.items() if k != "frame"}
+    assert constants(dict(t, driver=50e-6), 5e-6, 4e-6) == c  # no faster than the loop: nothing added
     # noise that makes a difference negative gives the floor, never a negative cost
     c = constants({"allgather": 1e-6, "idle0": 20e-6, "idle8": 10e-6, "exchange": 15e-6}, 5e-6, 4e-6)
     assert c == {"frame": 20e-6, "round": FLOOR, "message": FLOOR}
@@ -64,8 +69,9 @@ def test_measure_times_the_real_code_on_two_ranks():
     got = run_threads(2, measure, 50)
     assert got[0] == got[1]  # every rank returns the same medians (the slowest rank's per repetition)
     t = got[0]
-    assert set(t) == {"allgather", "idle0", "idle8", "exchange", "exchange_big"}
+    assert set(t) == {"allgather", "idle0", "idle8", "exchange", "exchange_big", "driver"}
     assert t["exchange_big"] > t["exchange"]  # 256² dense pixels cost more than 8²
+    assert t["driver"] > t["idle0"]  # the driver's frame does the exchange's work and more
     assert all(0 < v < 1.0 for v in t.values())
     mean = run_threads(2, measure, 50, "mean")[0]
     assert all(0 < v < 1.0 for v in mean.values())
