@@ -222,6 +222,9 @@ def test_every_rank_probes_its_image_kernels_beside_the_frames():
     r = subprocess.run([sys.executable, "-m", "diaphane", "bench", "--probe-kernels"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "--probe-kernels" in r.stderr and "--parallel sort-last" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last", "--ranks", "2",
+                        "--probe-kernels"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "under mpiexec" in r.stderr
 
 
 def _run_one(path, hosts, costs, phase):

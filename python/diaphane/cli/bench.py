@@ -194,6 +194,10 @@ def _bench(args: argparse.Namespace) -> int:
                 from ..errors import SceneError
                 raise SceneError(f"unknown camera path {args.camera_path!r}; choose one of {', '.join(PATHS)}")
         if comm.size == 1 and ranks > 1:
+            if args.probe_kernels:
+                from ..errors import SceneError
+                raise SceneError("--probe-kernels times each rank's process: run the ranks under mpiexec, "
+                                 "not in one process (--ranks)")
             run_threads(ranks, body, args)
             return 0
         return guarded(comm, body, comm, args)
