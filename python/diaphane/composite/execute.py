@@ -22,27 +22,38 @@ TAG_GATHER = 99
 
 
 class OrderedMerge:
-    """Merges pieces into ``image`` in visibility order as they arrive."""
+    """Merges the pieces a rank receives in a round into ``image`` in visibility
+    order, in one fixed sequence: the pieces in front, nearest first, then those
+    behind, nearest first (``expect``: every (source, span) the round brings).
+    ``over`` is associative only up to rounding, so merging in the order the
+    pieces arrive made the same frame differ by an ulp from run to run; a piece
+    that comes before its turn waits for it."""
 
-    def __init__(self, image: Partial | None, span: tuple[int, int]) -> None:
+    def __init__(self, image: Partial | None, span: tuple[int, int], expect) -> None:
         self.image = image
         self.lo, self.hi = span
-        self.pending: list[tuple[tuple[int, int], Partial | None]] = []
+        spans = [tuple(sp) for _, sp in expect]
+        front = sorted((sp for sp in spans if sp[1] <= self.lo), key=lambda sp: -sp[1])
+        back = sorted((sp for sp in spans if sp[0] >= self.hi), key=lambda sp: sp[0])
+        if len(front) + len(back) != len(spans):
+            raise ParallelError(f"pieces {spans} overlap the span {span} they are merged into")
+        self.order = front + back
+        self.pending: dict[tuple[int, int], Partial | None] = {}
 
     def add(self, piece: Partial | None, span: tuple[int, int]) -> None:
-        self.pending.append((span, piece))
-        merged = True
-        while merged:
-            merged = False
-            for i, (sp, pc) in enumerate(self.pending):
-                if sp[1] == self.lo or sp[0] == self.hi:
-                    front = sp[1] == self.lo
-                    if pc is not None and self.image is not None:
-                        blend_into(self.image, pc, src_in_front=front)
-                    self.lo, self.hi = (sp[0], self.hi) if front else (self.lo, sp[1])
-                    del self.pending[i]
-                    merged = True
-                    break
+        span = tuple(span)
+        if span in self.pending or span not in self.order:
+            raise ParallelError(f"a piece of span {span} was not expected (expected {self.order})")
+        self.pending[span] = piece
+        while self.order and self.order[0] in self.pending:
+            sp = self.order.pop(0)
+            pc = self.pending.pop(sp)
+            front = sp[1] == self.lo
+            if not front and sp[0] != self.hi:
+                raise ParallelError(f"the piece of span {sp} does not adjoin the span {self.span}")
+            if pc is not None and self.image is not None:
+                blend_into(self.image, pc, src_in_front=front)
+            self.lo, self.hi = (sp[0], self.hi) if front else (self.lo, sp[1])
 
     @property
     def span(self) -> tuple[int, int]:
@@ -88,7 +99,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
             new = empty_partial(method, size, keep)
             if cur is not None:
                 blend_into(new, cur, src_in_front=True)
-        merge = OrderedMerge(new, span)
+        merge = OrderedMerge(new, span, rnd.expect.get(me, []))
         senders = {t.src for t in incoming}
         for src, sp in rnd.expect.get(me, []):
             if src not in senders:
