@@ -183,6 +183,77 @@ def test_a_ranks_own_plan_is_its_part_of_the_whole_plan(strategy):
         STRATEGIES[strategy].plan([(0, 0, 4, 4)] * 3, [0, 1, 2], (8, 8), rank=5)
 
 
+def test_a_still_view_reuses_its_plan_and_a_moved_one_does_not(scene):
+    """The driver keeps the last plan while its inputs repeat: the same plan object
+    for a second frame of the same view (and the same image), a new one when the
+    camera moves, the strategy changes or its options do."""
+    vol, tf, cams, _ = scene
+    cam = next(iter(cams.values()))
+    moved = cam.orbit(40, 10)
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        out = []
+        for c, strat, opts in ((cam, "radix-k", None), (cam, "radix-k", None), (moved, "radix-k", None),
+                               (moved, "binary-swap", None), (moved, "radix-k", {"factors": [3]})):
+            img = r.render(c, tf, 48, 40, strategy=strat, options=opts, early_termination=None)
+            out.append((r._plan_cache[1], None if img is None else img.rgba.copy()))
+        return out
+
+    for rank, frames in enumerate(run_threads(3, body)):
+        plans = [p for p, _ in frames]
+        assert plans[1] is plans[0], rank
+        assert all(plans[i] is not plans[i - 1] for i in (2, 3, 4)), rank
+        assert plans[4].rank == rank
+        if rank == 0:
+            assert np.array_equal(frames[0][1], frames[1][1])
+            ref = diaphane.render(vol, moved, tf, 48, 40, early_termination=None)
+            for _, img in frames[2:]:
+                assert np.abs(img - ref.rgba).max() <= 1e-5
+
+
+def test_a_rounds_pieces_merge_to_the_same_bits_in_any_arrival_order():
+    """Two pieces in front and two behind a rank's own span: every order of
+    arrival gives the same image bit for bit (the fixed sequence), equal within
+    rounding to blending all five front to back; a piece nobody expects, or one
+    that does not adjoin, is refused by name."""
+    import itertools
+    from diaphane.composite.blend import blend_into, empty_partial
+    from diaphane.composite.execute import OrderedMerge
+    from diaphane.model.image import Partial
+    rng = np.random.default_rng(3)
+
+    def piece(seed):
+        a = rng.uniform(0.05, 0.95, (6, 5, 1)).astype(np.float32)
+        rgb = rng.random((6, 5, 3)).astype(np.float32) * a
+        return Partial("composite", "color", (0, 0, 5, 6), (5, 6), None, rgba=np.concatenate([rgb, a], axis=2))
+
+    own = piece(0)
+    spans = {(0, 1): piece(1), (1, 2): piece(2), (3, 4): piece(3), (4, 5): piece(4)}
+    expect = [(i, sp) for i, sp in enumerate(spans)]
+    results = set()
+    for order in itertools.permutations(spans):
+        img = empty_partial("composite", (5, 6))
+        blend_into(img, own, src_in_front=False)
+        m = OrderedMerge(img, (2, 3), expect)
+        for sp in order:
+            m.add(spans[sp], sp)
+        assert m.span == (0, 5)
+        results.add(img.rgba.tobytes())
+    assert len(results) == 1
+    ref = empty_partial("composite", (5, 6))
+    for p in (spans[(0, 1)], spans[(1, 2)], own, spans[(3, 4)], spans[(4, 5)]):
+        blend_into(ref, p, src_in_front=False)
+    assert np.abs(np.frombuffer(results.pop(), np.float32).reshape(6, 5, 4) - ref.rgba).max() <= 1e-6
+    with pytest.raises(ParallelError, match=r"span \(5, 6\) was not expected"):
+        OrderedMerge(None, (2, 3), expect).add(None, (5, 6))
+    with pytest.raises(ParallelError, match="overlap"):
+        OrderedMerge(None, (2, 4), expect)
+    with pytest.raises(ParallelError, match="does not adjoin"):
+        gap = OrderedMerge(None, (2, 3), [(0, (4, 5))])
+        gap.add(None, (4, 5))
+
+
 def test_empty_ranks_send_nothing_and_nobody_waits(scene):
     """Zoomed into one corner, most bricks project outside the image: their ranks
     send no byte in any strategy, and the result is still exact."""

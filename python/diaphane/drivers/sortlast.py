@@ -154,6 +154,7 @@ class SortLastDriver(Driver):
         self.gpu_budget, self.threads = gpu_budget, threads
         self.gpu_device = resolve_gpu_device(gpu_device, comm)
         self.strategy, self.options = strategy, dict(options or {})
+        self._plan_cache: tuple | None = None  # (its inputs, this rank's last plan)
         self.in_flight, self.sync = max(1, int(in_flight)), bool(sync)
         self.wire_codec = wire_codec_of(wire_codec).name
         self.weights = None if weights is None else list(weights)
@@ -424,6 +425,20 @@ class SortLastDriver(Driver):
                                stats={"samples": 0, "seconds": 0.0})
         return part, tl, read
 
+    def _plan(self, strat, rects, order, size):
+        """This rank's part of ``strat``'s plan, the last one again while its inputs
+        repeat (a still view, a time series under a fixed camera): a plan is a pure
+        function of the rectangles, the order, the size, the root, the rank and the
+        options, and at thousands of ranks its build is most of a small frame's
+        compositing (12 ms of radix-k's 22 at N = 4096, 1024², docs/simulation.md)."""
+        key = (strat.name, tuple(map(tuple, rects)), tuple(order), tuple(size), self.root, self.comm.rank,
+               repr(sorted(self.options.items())))
+        if self._plan_cache is not None and self._plan_cache[0] == key:
+            return self._plan_cache[1]
+        plan = strat.plan(rects, order, size, root=self.root, rank=self.comm.rank, **self.options)
+        self._plan_cache = (key, plan)
+        return plan
+
     def _finish(self, r: _Rendered, deliver, encode) -> None:
         """Composite one rendered frame and hand it to the display side."""
         if r.timeline is None:  # rendered on the thread
@@ -442,7 +457,7 @@ class SortLastDriver(Driver):
             if encode is None:
                 strat = resolve(self.strategy, comm.size, scene.width * scene.height)
                 # this rank's part of the plan: its cost grows with N, not with every rank's messages
-                plan = strat.plan(rects, order, size, root=self.root, rank=comm.rank, **self.options)
+                plan = self._plan(strat, rects, order, size)
             else:
                 # strips of the whole image, 16-row aligned, one per rank: each rank's piece
                 # of the final image is a band it can compress alone (JPEG MCUs never straddle)
