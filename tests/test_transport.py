@@ -171,10 +171,8 @@ def test_compressed_compositing_equals_float32(vol, n, strategy):
                 err = np.abs(a.rgba - b.rgba).max()
                 assert err <= bound, f"{codec} N={n}: {err:.3g} > {bound:.3g}"
                 assert err > 0, "float16 is lossy: a zero error means it did not travel as float16"
-            elif strategy == "binary-swap":  # one piece per round: the same operations in the same order
+            else:  # lossless: the same pieces merged in the same fixed sequence, whatever their arrival
                 assert np.array_equal(a.rgba, b.rgba), f"{codec} N={n} {scenes[k].method}: not bit-exact"
-            else:  # pieces merge in arrival order: float32 rounding differs run to run, codec or not
-                assert np.abs(a.rgba - b.rgba).max() <= 1e-6, f"{codec} N={n} {scenes[k].method}"
 
 
 # -- PNG from bands ---------------------------------------------------------------------
