@@ -270,12 +270,17 @@ class _Rank:
                 puts.append(self.put(rtag, ranks[m.dst], m, m.nbytes))
             self.compute(st.prepare)
             pending = self.sg.ActivitySet(gets)
+            turn = {m.src: i for i, m in enumerate(st.recvs)}
+            arrived, nxt = set(), 0
             while not pending.empty():
                 done = self.wait_any(pending)
                 m: Message = done.get_payload()
                 self.got(m.nbytes)
                 self.descheduled(sch.n)
-                self.compute(recv_cost(m, c))
+                arrived.add(turn[m.src])
+                while nxt in arrived:  # blended in the merge's fixed sequence
+                    self.compute(recv_cost(st.recvs[nxt], c))
+                    nxt += 1
             self.wait_all(self.sg.ActivitySet(puts))
         self.compute(sch.final_cost[me])
         comp = dict(self.counts)

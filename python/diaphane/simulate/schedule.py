@@ -38,8 +38,10 @@ class Message:
 class Step:
     """One rank's part of one round: compute before sending (``before``: the
     first round's region of identities with the rank's own partial in it), the
-    sends, the kept region (``prepare``), the receives (each decoded and blended
-    as it arrives)."""
+    sends, the kept region (``prepare``), the receives (each decoded as it
+    arrives and blended in ``recvs``' order, the fixed sequence of
+    :class:`~diaphane.composite.execute.OrderedMerge`: one that arrives before
+    its turn waits for the ones ahead of it)."""
 
     before: float = 0.0
     prepare: float = 0.0
@@ -103,6 +105,8 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
     transfers = 0
     for me in range(n):
         cur: Rect | None = None if is_empty(plan.start) else plan.start
+        pos = plan.position(me)
+        span = (pos, pos + 1)
         first = Step()
         if cur is not None:
             # a region of identities, then the rank's own partial blended into it
@@ -120,8 +124,12 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
             else:
                 new = keep
                 st.prepare += costs.clear_pixel * area(keep) + (costs.blend(area(intersect(cur, keep))) if cur else 0)
-            for t in rnd.receives(me):
+            # the merge's sequence: the pieces in front nearest first, then those behind
+            incoming = sorted(rnd.receives(me), key=lambda t: (0, -t.span[1]) if t.span[1] <= span[0]
+                              else (1, t.span[0]))
+            for t in incoming:
                 st.recvs.append(_message(coverage, t.src, t.dst, t.rect, t.span))
+            span = tuple(rnd.span.get(me, span))
             transfers += len(st.sends)
             steps[me].append(st)
             cur = new
