@@ -73,32 +73,31 @@ def _pixel_kernels(size: int, time_of: Callable[[Callable[[], object], int], flo
     from ..composite.execute import _bbox
     from ..transport.wire import Scratch, decode, encode, max_message_bytes
     out: dict[str, float] = {}
-    _median_of = time_of
     w = h = int(size)
     npix = w * h
     dense, sparse = _partial(w, h, 1.0, 1), _partial(w, h, 0.3, 2)
     dst = empty_partial("composite", (w, h))
-    out["blend_large_pixel"] = _median_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
+    out["blend_large_pixel"] = time_of(lambda: blend_into(dst, dense, src_in_front=False), reps) / npix
     near = _partial(512, 512, 1.0, 4)  # the kernel streams memory: a smaller image blends faster per pixel
     into = empty_partial("composite", (512, 512))
-    out["blend_pixel"] = _median_of(lambda: blend_into(into, near, src_in_front=False), reps) / (512 * 512)
+    out["blend_pixel"] = time_of(lambda: blend_into(into, near, src_in_front=False), reps) / (512 * 512)
     # a new region is only paid for when the blend that fills it first touches its pages
-    fresh = _median_of(lambda: blend_into(empty_partial("composite", (w, h)), dense, src_in_front=False), reps)
+    fresh = time_of(lambda: blend_into(empty_partial("composite", (w, h)), dense, src_in_front=False), reps)
     out["clear_pixel"] = max(fresh / npix - out["blend_large_pixel"],
-                             _median_of(lambda: empty_partial("composite", (w, h)), reps) / npix)
+                             time_of(lambda: empty_partial("composite", (w, h)), reps) / npix)
     scratch = Scratch()
     buf = np.empty(max_message_bytes((0, 0, w, h), "color"), np.uint8)
     rect = (0, 0, w, h)
-    out["encode_pixel"] = _median_of(lambda: encode(dense, rect, (0, 1), buf), reps) / npix
+    out["encode_pixel"] = time_of(lambda: encode(dense, rect, (0, 1), buf), reps) / npix
     msg = encode(dense, rect, (0, 1), buf).copy()
-    out["decode_pixel"] = max(_median_of(lambda: decode(msg, "composite", (w, h), scratch, ("d",)), reps) / npix, 1e-12)
-    out["encode_sparse_pixel"] = _median_of(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
+    out["decode_pixel"] = max(time_of(lambda: decode(msg, "composite", (w, h), scratch, ("d",)), reps) / npix, 1e-12)
+    out["encode_sparse_pixel"] = time_of(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
     smsg = encode(sparse, rect, (0, 1), buf).copy()
-    out["decode_sparse_pixel"] = _median_of(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
+    out["decode_sparse_pixel"] = time_of(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
     # an empty image costs the scan; a dense one adds the indices of every pixel found
     blank = empty_partial("composite", (w, h))
-    out["bbox_pixel"] = _median_of(lambda: _bbox(blank), reps) / npix
-    out["bbox_covered_pixel"] = max(_median_of(lambda: _bbox(dense), reps) / npix - out["bbox_pixel"], 1e-12)
+    out["bbox_pixel"] = time_of(lambda: _bbox(blank), reps) / npix
+    out["bbox_covered_pixel"] = max(time_of(lambda: _bbox(dense), reps) / npix - out["bbox_pixel"], 1e-12)
     return out
 
 

@@ -144,6 +144,7 @@ def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray, codec
     nfull = int(np.count_nonzero(full))
     hdr = np.zeros(HEADER_INTS, np.int32)
     hdr[:9] = [MAGIC, KIND[p.kind], DENSE, *rect, *span]
+    wc = wire_codec(codec)
     if nfull < RLE_BELOW * npix:
         runs = _runs(full.reshape(-1))
         hdr[2], hdr[9], hdr[10] = RUNS, runs.size, nfull
@@ -154,7 +155,6 @@ def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray, codec
             parts.append(np.ascontiguousarray(a[full]).view(np.uint8).reshape(-1))
     else:
         hdr[10] = nfull
-        wc = wire_codec(codec)
         if not wc.id:
             # dense and uncompressed: each array copied once, straight from its view of the
             # image (a sub-rectangle's rows are strided) into the buffer; a contiguous copy
@@ -169,7 +169,6 @@ def encode(p: Partial, rect: Rect, span: tuple[int, int], out: np.ndarray, codec
                 o += a.nbytes
             return out[:n]
         parts = [hdr.view(np.uint8)] + [np.ascontiguousarray(a).view(np.uint8).reshape(-1) for a in arrays]
-    wc = wire_codec(codec)
     if wc.id:
         parts = _compress(wc, hdr, parts, p.kind, scratch or Scratch())
     n = sum(x.nbytes for x in parts)
