@@ -21,6 +21,18 @@ TAG_ROUND = 100
 TAG_GATHER = 99
 
 
+def merge_order(spans, span: tuple[int, int]) -> list[tuple[int, int]]:
+    """The fixed sequence in which pieces of ``spans`` merge into a rank's ``span``:
+    those in front, nearest first, then those behind, nearest first (the
+    simulator's schedule walks the same)."""
+    spans = [tuple(sp) for sp in spans]
+    front = sorted((sp for sp in spans if sp[1] <= span[0]), key=lambda sp: -sp[1])
+    back = sorted((sp for sp in spans if sp[0] >= span[1]), key=lambda sp: sp[0])
+    if len(front) + len(back) != len(spans):
+        raise ParallelError(f"pieces {spans} overlap the span {tuple(span)} they are merged into")
+    return front + back
+
+
 class OrderedMerge:
     """Merges the pieces a rank receives in a round into ``image`` in visibility
     order, in one fixed sequence: the pieces in front, nearest first, then those
@@ -32,12 +44,7 @@ class OrderedMerge:
     def __init__(self, image: Partial | None, span: tuple[int, int], expect) -> None:
         self.image = image
         self.lo, self.hi = span
-        spans = [tuple(sp) for _, sp in expect]
-        front = sorted((sp for sp in spans if sp[1] <= self.lo), key=lambda sp: -sp[1])
-        back = sorted((sp for sp in spans if sp[0] >= self.hi), key=lambda sp: sp[0])
-        if len(front) + len(back) != len(spans):
-            raise ParallelError(f"pieces {spans} overlap the span {span} they are merged into")
-        self.order = front + back
+        self.order = merge_order([sp for _, sp in expect], span)
         self.pending: dict[tuple[int, int], Partial | None] = {}
 
     def add(self, piece: Partial | None, span: tuple[int, int]) -> None:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..composite import STRATEGIES
+from ..composite.execute import merge_order
 from ..composite.plan import EMPTY, Plan, area, intersect, is_empty
 from ..transport.wire import RLE_BELOW, message_bytes
 from .model import Costs
@@ -124,10 +125,10 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
             else:
                 new = keep
                 st.prepare += costs.clear_pixel * area(keep) + (costs.blend(area(intersect(cur, keep))) if cur else 0)
-            # the merge's sequence: the pieces in front nearest first, then those behind
-            incoming = sorted(rnd.receives(me), key=lambda t: (0, -t.span[1]) if t.span[1] <= span[0]
-                              else (1, t.span[0]))
-            for t in incoming:
+            # in the merge's sequence (execute's own)
+            incoming = {tuple(t.span): t for t in rnd.receives(me)}
+            for sp in merge_order(list(incoming), span):
+                t = incoming[sp]
                 st.recvs.append(_message(coverage, t.src, t.dst, t.rect, t.span))
             span = tuple(rnd.span.get(me, span))
             transfers += len(st.sends)
