@@ -198,8 +198,9 @@ def test_threads_and_task_shapes_change_no_bit():
 def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
     """The tile loops compiled for AVX-512 and AVX2 (float32 bricks sampled
     eight lanes at a time) and the baseline one are bit-identical: every method, shading, early
-    termination on and off, skipping off, NaN voxels, and a transposed array
-    (strided x axis, gathered corners)."""
+    termination on and off, skipping off, pre-integrated segments unshaded and
+    shaded, NaN voxels, and a transposed array (strided x axis, gathered
+    corners)."""
     code = (
         "import numpy as np, diaphane, sys, warnings\n"
         "sys.path.insert(0, %r)\n"
@@ -213,22 +214,27 @@ def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
         "    tf = diaphane.TransferFunction.preset('viridis', (float(np.nanmin(a)), float(np.nanmax(a))), 'bands', 0.6)\n"
         "    cam = diaphane.Camera.fit(vol, azimuth=30, elevation=20)\n"
         "    for method in ['composite', 'mip', 'minip', 'average']:\n"
-        "        for kw in [{}, {'early_termination': None}, {'skipping': False}, {'shading': True}]:\n"
+        "        pre = [{'preintegrated': True}, {'preintegrated': True, 'shading': True}] if method == 'composite' else []\n"
+        "        for kw in [{}, {'early_termination': None}, {'skipping': False}, {'shading': True}] + pre:\n"
         "            img = diaphane.render(vol, cam, tf, 40, 30, method=method, **kw)\n"
         "            out[f'{name}-{method}-{sorted(kw)}'] = img.rgba\n"
         "np.savez(sys.argv[1], **out)\n"
         "print(diaphane._native.isa())\n" % os.path.dirname(__file__))
     outs = {}
-    for isa in ("auto", "avx2", "baseline"):
+    # "own": the eight-lane paths reading the volume's own voxels, no bricked copy
+    for label, isa, budget in (("auto", "auto", None), ("avx2", "avx2", None), ("baseline", "baseline", None), ("own", "auto", "0")):
         env = dict(os.environ, DIAPHANE_ISA=isa)
-        path = tmp_path / f"{isa}.npz"
+        env.pop("DIAPHANE_BRICK_BUDGET", None)
+        if budget is not None:
+            env["DIAPHANE_BRICK_BUDGET"] = budget
+        path = tmp_path / f"{label}.npz"
         r = subprocess.run([sys.executable, "-c", code, str(path)], env=env, capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
-        outs[isa] = (r.stdout.strip(), dict(np.load(path)))
+        outs[label] = (r.stdout.strip(), dict(np.load(path)))
     assert outs["baseline"][0] == "baseline"
     base = outs["baseline"][1]
-    assert len(base) == 48
-    for isa in ("auto", "avx2"):
+    assert len(base) == 54
+    for isa in ("auto", "avx2", "own"):
         name, imgs = outs[isa]
         assert imgs.keys() == base.keys()
         for key in imgs:

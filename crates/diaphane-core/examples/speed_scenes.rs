@@ -9,7 +9,8 @@
 //!
 //! Other switches (environment): BRICKS=1 the bricked copy, NOSKIP=1 no empty-space
 //! skipping, NOET=1 no early termination, EMPTY=1 a fully transparent transfer
-//! function, N=edge the volume's size (256), TILE=WxH a fixed tile shape.
+//! function, N=edge the volume's size (256), TILE=WxH a fixed tile shape, STEP=s the
+//! lattice step in voxels (0.5), PREINT=1 pre-integrated segments.
 
 use std::time::Instant;
 
@@ -19,6 +20,7 @@ use diaphane_core::grid::bricks::{BrickedVolume, VisibleCells};
 use diaphane_core::grid::macrocell::MacrocellGrid;
 use diaphane_core::grid::volume::{Brick, StridedView};
 use diaphane_core::scene::camera::{Camera, Projection};
+use diaphane_core::scene::preint::PreTable;
 use diaphane_core::scene::shading::Shading;
 use diaphane_core::scene::transfer::TransferFunction;
 
@@ -90,7 +92,7 @@ fn main() {
     let s = 2.0 / (n - 1) as f64;
     let view = StridedView::from_slice(&data, [n, n, n]).unwrap();
     let brick = Brick::whole(view, [s; 3], [-1.0; 3]).unwrap();
-    let step = 0.5;
+    let step: f64 = std::env::var("STEP").map(|v| v.parse().expect("STEP: the step in voxels")).unwrap_or(0.5);
     let mut tf = scene_tf(&scene);
     if std::env::var("EMPTY").is_ok() {
         tf.opacities = vec![(0.0, 0.0), (1.0, 0.0)];
@@ -110,7 +112,11 @@ fn main() {
         eprintln!("visible cells: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
         Some(v)
     });
-    let prep = Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref(), visible: visible.as_ref(), preint: None };
+    let pre = std::env::var("PREINT")
+        .is_ok()
+        .then(|| PreTable::build(&tf, diaphane_core::scene::preint::PREINT_SIZE, step).unwrap());
+    let prep =
+        Prepared { cells: &cells, table: &table, classes: &classes, bricked: bricked.as_ref(), visible: visible.as_ref(), preint: pre.as_ref() };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let el = 30f64.to_radians();
     let (mut total, mut total_cpu) = (0.0, 0.0);
@@ -124,6 +130,7 @@ fn main() {
         };
         let mut params = RenderParams::new(cam, size, size);
         params.step = step;
+        params.preintegrated = pre.is_some();
         params.skipping = std::env::var("NOSKIP").is_err();
         if let Ok(t) = std::env::var("TILE") {
             let v: Vec<u32> = t.split('x').map(|x| x.parse().expect("TILE: WxH in pixels, e.g. 16x16")).collect();

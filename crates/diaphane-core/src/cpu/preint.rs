@@ -87,11 +87,43 @@ impl<T: Voxel> Ctx<'_, T> {
         (t0, t1)
     }
 
+    /// The gradient at a segment's lit sample, [`Self::gradient`]'s bits: with
+    /// AVX2 (`V` >= 1) an interior cell takes its eight corner gradients from
+    /// twelve loads ([`super::shade8`]), from the bricked copy when the cell
+    /// has a cell of its copy's brick on every side (a few cache lines), else
+    /// from float32 voxels with x contiguous; other cells the scalar 48.
+    #[inline(always)]
+    fn lit_gradient<const V: u8>(&self, lit: Loc) -> [f32; 3] {
+        let g = self.global(lit.l);
+        #[cfg(target_arch = "x86_64")]
+        if V >= 1 && (0..3).all(|a| g[a] >= 1 && g[a] <= self.dims[a] - 3) {
+            use crate::grid::bricks::{BRICK_CELLS, BRICK_SIDE};
+            let (ys, zs) = (BRICK_SIDE as isize, (BRICK_SIDE * BRICK_SIDE) as isize);
+            let at = match self.bricked {
+                Some(bv) if lit.l.iter().all(|&c| (1..=BRICK_CELLS - 2).contains(&(c & (BRICK_CELLS - 1)))) => {
+                    // SAFETY: the cell and its neighbours lie in one brick of the copy
+                    Some((unsafe { bv.as_ptr().add(bv.cell_offset(lit.l)) }, ys, zs))
+                }
+                _ if T::IS_F32 && self.strides[0] == 1 => {
+                    // SAFETY: a located cell is stored; float32 voxels
+                    Some((unsafe { (self.data.as_ptr() as *const f32).offset(self.local_offset(lit.l)) }, self.strides[1], self.strides[2]))
+                }
+                _ => None,
+            };
+            if let Some((p, sy, sz)) = at {
+                // SAFETY: V >= 1 only in the AVX2 and AVX-512 tile loops; an
+                // interior cell's neighbour planes are stored (the ghost check)
+                return unsafe { super::shade8::blend(&super::shade8::corners(p, sy, sz, self.grad_scale), lit.f) };
+            }
+        }
+        self.gradient(g, self.local_offset(lit.l), lit.f)
+    }
+
     /// Add a segment of premultiplied `e` (shaded by the gradient at `lit`)
     /// that covers `len` of a full step (1 for every segment but those cut by
     /// the domain's faces); true when the ray is finished.
     #[inline(always)]
-    fn add_segment<const SHADE: bool>(&self, m: &mut March<Composite<'_>>, mut e: [f32; 4], lit: Loc, len: f32) -> bool {
+    fn add_segment<const SHADE: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, mut e: [f32; 4], lit: Loc, len: f32) -> bool {
         if len < 1.0 {
             let a = 1.0 - (1.0 - e[3]).powf(len.max(0.0));
             let scale = if e[3] > 0.0 { a / e[3] } else { 0.0 };
@@ -102,7 +134,7 @@ impl<T: Voxel> Ctx<'_, T> {
         }
         if SHADE {
             let (sh, light) = m.acc.shading.expect("shaded march has shading");
-            if let Some([d, s]) = sh.factors(self.gradient(self.global(lit.l), self.local_offset(lit.l), lit.f), light) {
+            if let Some([d, s]) = sh.factors(self.lit_gradient::<V>(lit), light) {
                 // light the straight colour e / α: (e/α · d + s).min(1) · α
                 let a = e[3];
                 for x in e.iter_mut().take(3) {
@@ -137,28 +169,61 @@ impl<T: Voxel> Ctx<'_, T> {
     /// looked up and corrected to its length, so the image follows the
     /// continuous model instead of the chord.
     #[inline(always)]
-    fn take<const SHADE: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, front: &End, back: &End, lit: Loc, span: (f64, f32)) -> bool {
-        let ((vf, vb), (t0, len)) = ((front.v, back.v), span);
+    fn take<const SHADE: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, front: &End, back: &End, lit: Loc, span: (f64, f32)) -> bool {
+        let (vf, vb) = (front.v, back.v);
         if vf.is_nan() || vb.is_nan() || m.acc.table.transparent_over(vf.min(vb), vf.max(vb)) {
             return false;
         }
+        self.take_open::<SHADE, V>(m, pt, front, back, lit, span)
+    }
+
+    /// [`Self::take`] of a segment already known to have opacity somewhere
+    /// over its value range (neither value NaN).
+    #[inline(always)]
+    fn take_open<const SHADE: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, front: &End, back: &End, lit: Loc, span: (f64, f32)) -> bool {
+        let ((vf, vb), (t0, len)) = ((front.v, back.v), span);
         let h = len * self.dt as f32;
         let rise = vb - vf;
         let n = pt.pieces((front.slope * h - rise).abs().max((back.slope * h - rise).abs()));
         if n == 1 {
-            return self.add_segment::<SHADE>(m, pt.lookup(vf, vb), lit, len);
+            return self.add_segment::<SHADE, V>(m, pt.lookup(vf, vb), lit, len);
         }
+        self.take_pieces::<SHADE>(m, pt, (vf, vb), lit, (t0, len), n)
+    }
+
+    /// The trilinear value at `l` ([`Self::value_at`]'s bits), from the
+    /// bricked copy when there is one: the field between a segment's samples
+    /// lies in the cells the walk has just read there.
+    #[inline(always)]
+    fn field_at(&self, l: Loc) -> f32 {
+        match self.bricked {
+            Some(bv) => {
+                let o = bv.cell_offset(l.l);
+                let c: [f32; 8] = std::array::from_fn(|n| bv.corner(o, n & 1, (n >> 1) & 1, n >> 2));
+                super::sampling::trilinear(c, l.f)
+            }
+            None => self.value_at(self.local_offset(l.l), l.f),
+        }
+    }
+
+    /// [`Self::take`]'s segment from value `vf` to `vb` cut into `n` > 1
+    /// pieces.  Out of line (its gradients scalar): few segments bend (7 % of
+    /// those with opacity on scene A at azimuth 45, 512²), and the walk's
+    /// common case keeps its registers.
+    #[cold]
+    #[inline(never)]
+    fn take_pieces<const SHADE: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, (vf, vb): (f32, f32), lit: Loc, (t0, len): (f64, f32), n: u32) -> bool {
         let (piece, dtp) = (len / n as f32, len as f64 * self.dt / n as f64);
         let (mut va, mut la) = (vf, lit);
         for j in 1..=n {
             // the last piece ends at the back sample; the others at the field between
             let next = if j < n { Some(self.at_t(m, t0 + j as f64 * dtp)) } else { None };
             let vc = match next {
-                Some(l) => self.value_at(self.local_offset(l.l), l.f),
+                Some(l) => self.field_at(l),
                 None => vb,
             };
             if let Some(e) = self.segment(m, pt, va, vc) {
-                if self.add_segment::<SHADE>(m, e, la, piece) {
+                if self.add_segment::<SHADE, 0>(m, e, la, piece) {
                     return true;
                 }
             }
@@ -169,6 +234,56 @@ impl<T: Voxel> Ctx<'_, T> {
         false
     }
 
+    /// The back samples `k .. k + 8` of a batch (all in the region) eight
+    /// lanes at a time, from the bricked copy when there is one (the same
+    /// floats as the brick's own voxels), with [`Self::value_slope`]'s bits;
+    /// false where this build or brick has no eight-lane path.
+    #[inline(always)]
+    fn backs8<const V: u8>(&self, m: &March<Composite<'_>>, k: u64, back: &mut [End; BATCH]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if V >= 1 {
+            if let Some(b) = &self.batch8 {
+                let src = match (b.bricks, self.bricked) {
+                    (Some(_), Some(bv)) => bv.as_ptr(),
+                    _ => self.data.as_ptr() as *const f32,
+                };
+                // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
+                // AVX-512 one; batch8 is set for float32 voxels or a bricked
+                // copy (src says which); points k..k+8 lie in the region.
+                let s = unsafe { super::simd::slopes8::<V>(b, src, m.r.u0, m.r.du, k) };
+                for (i, e) in back.iter_mut().enumerate() {
+                    let l = [s.l[0][i] as usize, s.l[1][i] as usize, s.l[2][i] as usize];
+                    *e = End { v: s.vals[i], loc: Loc { l, f: [s.f[0][i], s.f[1][i], s.f[2][i]] }, slope: s.slopes[i] };
+                }
+                return true;
+            }
+        }
+        let _ = (m, k, back);
+        false
+    }
+
+    /// Which of the eight segments (`front`, back 0), (back 0, back 1), ...,
+    /// (back 6, back 7) have opacity over their value range: bit i where
+    /// [`crate::scene::transfer::Table::transparent_over`] is false and neither
+    /// value is NaN (the same test, eight lanes at once).
+    #[inline(always)]
+    fn open8<const V: u8>(&self, m: &March<Composite<'_>>, front: f32, back: &[End; BATCH]) -> u32 {
+        let v: [f32; BATCH] = std::array::from_fn(|i| back[i].v);
+        #[cfg(target_arch = "x86_64")]
+        if V >= 1 {
+            // SAFETY: V >= 1 only in the AVX2 and AVX-512 tile loops.
+            return unsafe { super::simd::open8(m.acc.table, front, &v) };
+        }
+        let mut open = 0u32;
+        let mut prev = front;
+        for (i, &x) in v.iter().enumerate() {
+            let t = prev.is_nan() || x.is_nan() || m.acc.table.transparent_over(prev.min(x), prev.max(x));
+            open |= (!t as u32) << i;
+            prev = x;
+        }
+        open
+    }
+
     /// March a ray through pre-integrated segments; `m.k ..= m.k1` are the
     /// lattice points in the region (the segments' front samples).  The
     /// domain's faces cut the first and last segments of a ray: the piece
@@ -176,7 +291,7 @@ impl<T: Voxel> Ctx<'_, T> {
     /// taken by the renderer owning that point, and the last segment ends
     /// where the ray leaves (their opacity corrected to their length).
     #[inline(always)]
-    pub(super) fn march_preint<const SHADE: bool, const SKIP: bool>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
+    pub(super) fn march_preint<const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
         let mut front: Option<End> = None;
         let mut k = m.k;
         let (t_in, t_out) = self.domain_span(m);
@@ -186,7 +301,7 @@ impl<T: Voxel> Ctx<'_, T> {
             if len > 0.0 {
                 let b = self.sample_clamped(m, k);
                 // lit at its back sample, the first lattice point
-                if self.take::<SHADE>(m, pt, &self.end_at_t(m, t_in), &b, b.loc, (t_in, len.min(1.0))) {
+                if self.take::<SHADE, V>(m, pt, &self.end_at_t(m, t_in), &b, b.loc, (t_in, len.min(1.0))) {
                     return;
                 }
                 front = Some(b);
@@ -217,7 +332,33 @@ impl<T: Voxel> Ctx<'_, T> {
             // taking it instead of skipping it adds exactly nothing.
             let k_end = (k + BATCH as u64 - 1).min(m.k1);
             let n = (k_end - k + 1) as usize;
+            // every back sample inside the region (so inside the domain, none clamped)
+            let inside = k_end < m.k1;
             let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
+            if inside && self.backs8::<V>(m, k + 1, &mut back) {
+                let f0 = match front.take() {
+                    Some(s) => s,
+                    None => self.sample_clamped(m, k),
+                };
+                // only the segments with opacity over their value range, found
+                // eight at once: the others add exactly nothing
+                let mut todo = self.open8::<V>(m, f0.v, &back);
+                while todo != 0 {
+                    let i = todo.trailing_zeros() as usize;
+                    todo &= todo - 1;
+                    let f = if i == 0 { &f0 } else { &back[i - 1] };
+                    let t_k = ((k + i as u64) as i64) as f64 * self.dt;
+                    if self.take_open::<SHADE, V>(m, pt, f, &back[i], f.loc, (t_k, 1.0)) {
+                        m.samples += i as u64 + 1;
+                        k += i as u64;
+                        break 'walk;
+                    }
+                }
+                m.samples += BATCH as u64;
+                front = Some(back[BATCH - 1]);
+                k = k_end + 1;
+                continue;
+            }
             for (i, b) in back.iter_mut().enumerate().take(n) {
                 *b = self.sample_clamped(m, k + 1 + i as u64);
             }
@@ -228,14 +369,13 @@ impl<T: Voxel> Ctx<'_, T> {
                     None => self.sample_clamped(m, kk),
                 };
                 m.samples += 1;
-                let next = self.point(&m.r, kk + 1);
                 let t_k = (kk as i64) as f64 * self.dt;
-                let done = if self.in_domain(next) {
-                    self.take::<SHADE>(m, pt, &f, b, f.loc, (t_k, 1.0))
+                let done = if inside || self.in_domain(self.point(&m.r, kk + 1)) {
+                    self.take::<SHADE, V>(m, pt, &f, b, f.loc, (t_k, 1.0))
                 } else {
                     // the ray leaves the domain inside this segment
                     let len = (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0);
-                    self.take::<SHADE>(m, pt, &f, &self.end_at_t(m, t_out), f.loc, (t_k, len))
+                    self.take::<SHADE, V>(m, pt, &f, &self.end_at_t(m, t_out), f.loc, (t_k, len))
                 };
                 if done {
                     k = kk;
@@ -272,3 +412,4 @@ pub(super) fn check<'a, T: Voxel>(
     brick.check_layers(layers, &format!("pre-integrated at step {}", params.step))?;
     Ok(Some(pt))
 }
+

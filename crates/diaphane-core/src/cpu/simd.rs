@@ -97,6 +97,17 @@ impl Batch8 {
 /// every stored cell's eight corners are readable at the offsets `Batch8` gives.
 #[inline(always)]
 pub(super) unsafe fn values8(b: &Batch8, data: *const f32, vis: *const u32, u0: [f64; 3], du: [f64; 3], k: u64) -> Option<Lanes> {
+    let (l, f, inner) = place8(b, u0, du, k);
+    corners8(b, data, vis, l, f, inner)
+}
+
+/// Where lattice points `k .. k + 8` of the ray fall: their local cells per
+/// axis, their fractions, and which cells are interior (all-ones lanes).
+///
+/// # Safety
+/// The CPU must have AVX2; the points lie in the region.
+#[inline(always)]
+unsafe fn place8(b: &Batch8, u0: [f64; 3], du: [f64; 3], k: u64) -> ([__m256i; 3], [__m256; 3], __m256i) {
     let dt = _mm256_set1_pd(b.dt);
     // (k + i) as f64 exactly, as the scalar path's i64 -> f64 conversion gives
     let kf = _mm256_set1_pd((k as i64) as f64);
@@ -120,7 +131,7 @@ pub(super) unsafe fn values8(b: &Batch8, data: *const f32, vis: *const u32, u0: 
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
         l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, vis, l, f, inner)
+    (l, f, inner)
 }
 
 /// Lanes of `g` (global cell indices) in `1 ..= inner_hi`, as all-ones lanes.
@@ -140,6 +151,16 @@ unsafe fn interior(g: __m256i, inner_hi: i32) -> __m256i {
 /// As [`values8`], and the CPU must have AVX-512 F, VL and DQ.
 #[inline(always)]
 pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, vis: *const u32, u0: [f64; 3], du: [f64; 3], k: u64) -> Option<Lanes> {
+    let (l, f, inner) = place8_512(b, u0, du, k);
+    corners8(b, data, vis, l, f, inner)
+}
+
+/// [`place8`] in 512-bit lanes, to the same bits.
+///
+/// # Safety
+/// As [`place8`], and the CPU must have AVX-512 F, VL and DQ.
+#[inline(always)]
+unsafe fn place8_512(b: &Batch8, u0: [f64; 3], du: [f64; 3], k: u64) -> ([__m256i; 3], [__m256; 3], __m256i) {
     let kf = _mm512_set1_pd((k as i64) as f64);
     let t = _mm512_mul_pd(_mm512_add_pd(kf, _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)), _mm512_set1_pd(b.dt));
     let mut l = [_mm256_setzero_si256(); 3];
@@ -152,21 +173,23 @@ pub(super) unsafe fn values8_512(b: &Batch8, data: *const f32, vis: *const u32, 
         inner = _mm256_and_si256(inner, interior(g, b.inner_hi[a]));
         l[a] = _mm256_sub_epi32(g, _mm256_set1_epi32(b.stored_lo[a]));
     }
-    corners8(b, data, vis, l, f, inner)
+    (l, f, inner)
 }
 
-/// The trilinear values of the cells `l` (local indices per axis) at fractions
-/// `f`, which are not NaN, and where the points fell.  The corners come from
-/// `data` in the brick's layout, or in the bricked layout when `b.bricks` is set.
+/// The element offsets of cells `l` in the brick's own voxels and in the
+/// array their corners are read from (the bricked copy when `b.bricks` is
+/// set), which cells have a cell of their copy's brick on every side, and the
+/// strides of that array; None when the visible-cell mask `vis` (non-null
+/// only with a bricked copy) marks none of the cells.
 ///
 /// # Safety
-/// As [`values8`].
+/// AVX2; as [`values8`].
 #[inline(always)]
-unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Option<Lanes> {
+unsafe fn offsets8(b: &Batch8, vis: *const u32, l: [__m256i; 3]) -> Option<(__m256i, __m256i, __m256i, [i32; 3])> {
     let mul = |v: __m256i, s: i32| _mm256_mullo_epi32(v, _mm256_set1_epi32(s));
     let own = _mm256_add_epi32(_mm256_add_epi32(mul(l[0], b.strides[0]), mul(l[1], b.strides[1])), mul(l[2], b.strides[2]));
     let mut binner = _mm256_setzero_si256();
-    let (off, [sx, sy, sz]) = match b.bricks {
+    let (off, strides) = match b.bricks {
         None => (own, b.strides),
         Some(nb) => {
             // cell l = BRICK_CELLS b + c along an axis sits at b * (brick
@@ -219,20 +242,43 @@ unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3
             (off, [1, side, side * side])
         }
     };
-    let mut o = [0i32; 8];
-    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
-    let c = if sx == 1 {
+    Some((own, off, binner, strides))
+}
+
+/// The eight corners of the cells at element offsets `o` (the same as the
+/// lanes of `off`) of `data` with `strides`, as eight vectors in the order of
+/// [`trilinear`](super::sampling::trilinear).
+///
+/// # Safety
+/// AVX2; every cell's eight corners readable.
+#[inline(always)]
+unsafe fn load8(data: *const f32, o: &[i32; 8], off: __m256i, [sx, sy, sz]: [i32; 3]) -> [__m256; 8] {
+    if sx == 1 {
         // x neighbours are adjacent: four 8-byte loads per lane beat eight
         // gathers (slow on some CPUs, microcoded on others)
-        let (c0, c1) = pairs8(data, &o, 0);
-        let (c2, c3) = pairs8(data, &o, sy as isize);
-        let (c4, c5) = pairs8(data, &o, sz as isize);
-        let (c6, c7) = pairs8(data, &o, (sy + sz) as isize);
+        let (c0, c1) = pairs8(data, o, 0);
+        let (c2, c3) = pairs8(data, o, sy as isize);
+        let (c4, c5) = pairs8(data, o, sz as isize);
+        let (c6, c7) = pairs8(data, o, (sy + sz) as isize);
         [c0, c1, c2, c3, c4, c5, c6, c7]
     } else {
         let at = |d: i32| _mm256_i32gather_ps::<4>(data, _mm256_add_epi32(off, _mm256_set1_epi32(d)));
         [at(0), at(sx), at(sy), at(sx + sy), at(sz), at(sx + sz), at(sy + sz), at(sx + sy + sz)]
-    };
+    }
+}
+
+/// The trilinear values of the cells `l` (local indices per axis) at fractions
+/// `f`, which are not NaN, and where the points fell.  The corners come from
+/// `data` in the brick's layout, or in the bricked layout when `b.bricks` is set.
+///
+/// # Safety
+/// As [`values8`].
+#[inline(always)]
+unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Option<Lanes> {
+    let (own, off, binner, strides) = offsets8(b, vis, l)?;
+    let mut o = [0i32; 8];
+    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
+    let c = load8(data, &o, off, strides);
     let one = _mm256_set1_ps(1.0);
     let lerp = |a: __m256, b: __m256, f: __m256| {
         _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f))
@@ -257,6 +303,84 @@ unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3
         _mm256_storeu_ps(out.f[a].as_mut_ptr(), f[a]);
     }
     Some(out)
+}
+
+/// Lattice points `k .. k + 8` of a ray for the pre-integrated walk: their
+/// values, the field's slope along the ray at each, and where they fell
+/// (local cells and fractions, as [`Ctx::locate`](super::Ctx) gives them).
+pub(super) struct Slopes {
+    pub vals: [f32; 8],
+    pub slopes: [f32; 8],
+    pub l: [[i32; 8]; 3],
+    pub f: [[f32; 8]; 3],
+}
+
+/// [`Slopes`] of points `k .. k + 8` of the ray `u = u0 + (k dt) du`: the
+/// value and slope of [`Ctx::value_slope`](super::Ctx) lane by lane, the same
+/// operations in the same order, so the same bits (`du32` is `du` narrowed to
+/// float32 as the scalar path narrows it).  `V`: 2 places the points in
+/// 512-bit lanes.
+///
+/// # Safety
+/// As [`values8`] (and AVX-512 F, VL, DQ when `V` is 2).
+#[inline(always)]
+pub(super) unsafe fn slopes8<const V: u8>(b: &Batch8, data: *const f32, u0: [f64; 3], du: [f64; 3], k: u64) -> Slopes {
+    let (l, f, _) = if V == 2 { place8_512(b, u0, du, k) } else { place8(b, u0, du, k) };
+    // without a mask every batch has its corners
+    let Some((_, off, _, strides)) = offsets8(b, std::ptr::null(), l) else { unreachable!() };
+    let mut o = [0i32; 8];
+    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
+    let c = load8(data, &o, off, strides);
+    let one = _mm256_set1_ps(1.0);
+    let lerp = |a: __m256, b: __m256, f: __m256| {
+        _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f))
+    };
+    let d = |i: usize, j: usize| _mm256_sub_ps(c[j], c[i]);
+    let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
+    let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
+    let v = lerp(x0, x1, f[2]);
+    let gx = lerp(lerp(d(0, 1), d(2, 3), f[1]), lerp(d(4, 5), d(6, 7), f[1]), f[2]);
+    let gy = lerp(lerp(d(0, 2), d(1, 3), f[0]), lerp(d(4, 6), d(5, 7), f[0]), f[2]);
+    let w = |a: usize| _mm256_set1_ps(du[a] as f32);
+    let slope = _mm256_add_ps(
+        _mm256_add_ps(_mm256_mul_ps(gx, w(0)), _mm256_mul_ps(gy, w(1))),
+        _mm256_mul_ps(_mm256_sub_ps(x1, x0), w(2)),
+    );
+    let mut out = Slopes { vals: [0.0; 8], slopes: [0.0; 8], l: [[0; 8]; 3], f: [[0.0; 8]; 3] };
+    _mm256_storeu_ps(out.vals.as_mut_ptr(), v);
+    _mm256_storeu_ps(out.slopes.as_mut_ptr(), slope);
+    for a in 0..3 {
+        _mm256_storeu_si256(out.l[a].as_mut_ptr() as *mut __m256i, l[a]);
+        _mm256_storeu_ps(out.f[a].as_mut_ptr(), f[a]);
+    }
+    out
+}
+
+/// Which of the eight segments `(front, v[0]), (v[0], v[1]), ..., (v[6],
+/// v[7])` have opacity over their value range: bit i where neither end is NaN
+/// and [`Table::transparent_over`] of the two values' range is false (the
+/// same arithmetic lane by lane, so the same answer).
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[inline(always)]
+pub(super) unsafe fn open8(table: &Table, front: f32, v: &[f32; 8]) -> u32 {
+    let (lo, scale, last, alpha) = table.simd_parts();
+    let counts = table.nonzero_counts();
+    let cur = _mm256_loadu_ps(v.as_ptr());
+    // the segments' front values: front, v[0], ..., v[6]
+    let prev = _mm256_blend_ps::<1>(_mm256_permutevar8x32_ps(cur, _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6)), _mm256_set1_ps(front));
+    let ord = _mm256_cmp_ps::<_CMP_ORD_Q>(prev, cur);
+    let zero = _mm256_setzero_ps();
+    // NaN lanes (masked by ord) land on entry 0: max returns its second operand
+    let x = |v: __m256| _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_sub_ps(v, _mm256_set1_ps(lo)), _mm256_set1_ps(scale)), zero), _mm256_set1_ps(last));
+    let i0 = _mm256_max_epi32(_mm256_sub_epi32(_mm256_cvttps_epi32(x(_mm256_min_ps(prev, cur))), _mm256_set1_epi32(1)), _mm256_setzero_si256());
+    let i1 = _mm256_min_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(x(_mm256_max_ps(prev, cur))), _mm256_set1_epi32(2)), _mm256_set1_epi32(alpha.len() as i32 - 1));
+    // SAFETY: 0 <= i0 and i1 + 1 <= n, the prefix counts' last index
+    let above = _mm256_i32gather_epi32::<4>(counts.as_ptr() as *const i32, _mm256_add_epi32(i1, _mm256_set1_epi32(1)));
+    let below = _mm256_i32gather_epi32::<4>(counts.as_ptr() as *const i32, i0);
+    let shut = _mm256_castsi256_ps(_mm256_cmpeq_epi32(above, below));
+    _mm256_movemask_ps(_mm256_andnot_ps(shut, ord)) as u32
 }
 
 /// Eight values classified against `table` as [`Table::coord`] and
@@ -321,4 +445,64 @@ unsafe fn pairs8(p: *const f32, o: &[i32; 8], d: isize) -> (__m256, __m256) {
     let a = _mm256_set_m128(two(4, 5), two(0, 1));
     let b = _mm256_set_m128(two(6, 7), two(2, 3));
     (_mm256_shuffle_ps::<0b10_00_10_00>(a, b), _mm256_shuffle_ps::<0b11_01_11_01>(a, b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::transfer::TransferFunction;
+
+    /// `open8` finds exactly the segments `transparent_over` (and the NaN
+    /// test) lets through, on values inside, outside and at the edges of the
+    /// domain, NaN included, for transfer functions with narrow bands, a
+    /// ramp and none at all.
+    #[test]
+    fn open8_is_the_scalar_transparency_test_lane_by_lane() {
+        if !is_x86_feature_detected!("avx2") {
+            return; // the eight-lane path is not taken on this CPU either
+        }
+        let tfs = [
+            vec![(0.0, 0.0), (0.40, 0.0), (0.50, 0.20), (0.60, 0.0), (0.85, 0.0), (1.0, 0.05)],
+            vec![(0.0, 0.0), (1.0, 1.0)],
+            vec![(0.0, 0.0), (0.299, 0.0), (0.3, 0.7), (0.301, 0.0), (1.0, 0.0)],
+            vec![(0.0, 0.0), (1.0, 0.0)],
+        ];
+        let mut state = 0x9e3779b97f4a7c15u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let (mut open_seen, mut shut_seen) = (0, 0);
+        for op in tfs {
+            let tf = TransferFunction { colors: vec![(0.0, [1.0; 3]), (1.0, [1.0; 3])], opacities: op, domain: (-0.2, 1.3) };
+            let table = tf.bake(256, 1.0).unwrap();
+            for case in 0..4000 {
+                let mut v = [0.0f32; 9];
+                for x in v.iter_mut() {
+                    let u = next();
+                    // mostly close to the previous value, as along a ray; some jumps,
+                    // values beyond the domain and NaN
+                    *x = match case % 7 {
+                        0 => u * 2.0 - 0.5,
+                        1 if u < 0.1 => f32::NAN,
+                        _ => 0.3 + 0.4 * u,
+                    };
+                }
+                let want: u32 = (0..8)
+                    .map(|i| {
+                        let (a, b) = (v[i], v[i + 1]);
+                        let shut = a.is_nan() || b.is_nan() || table.transparent_over(a.min(b), a.max(b));
+                        (!shut as u32) << i
+                    })
+                    .sum();
+                let back: [f32; 8] = std::array::from_fn(|i| v[i + 1]);
+                // SAFETY: AVX2 checked above
+                let got = unsafe { open8(&table, v[0], &back) };
+                assert_eq!(got, want, "values {v:?}");
+                open_seen += want.count_ones();
+                shut_seen += 8 - want.count_ones();
+            }
+        }
+        assert!(open_seen > 1000 && shut_seen > 1000, "both kinds of segment were tried");
+    }
 }

@@ -91,10 +91,10 @@ impl<T: Voxel> TileJob<'_, T> {
                     (None, true, _) => self.rays::<_, true, V>(tile, make, store),
                     (None, false, _) => self.rays::<_, false, V>(tile, make, store),
                     // pre-integrated segments (see super::preint)
-                    (Some(pt), true, true) => self.rays_with(tile, make, store, Segments::<_, true, true> { ctx: self.ctx, pt }),
-                    (Some(pt), true, false) => self.rays_with(tile, make, store, Segments::<_, true, false> { ctx: self.ctx, pt }),
-                    (Some(pt), false, true) => self.rays_with(tile, make, store, Segments::<_, false, true> { ctx: self.ctx, pt }),
-                    (Some(pt), false, false) => self.rays_with(tile, make, store, Segments::<_, false, false> { ctx: self.ctx, pt }),
+                    (Some(pt), true, true) => self.rays_with(tile, make, store, Segments::<_, true, true, V> { ctx: self.ctx, pt }),
+                    (Some(pt), true, false) => self.rays_with(tile, make, store, Segments::<_, true, false, V> { ctx: self.ctx, pt }),
+                    (Some(pt), false, true) => self.rays_with(tile, make, store, Segments::<_, false, true, V> { ctx: self.ctx, pt }),
+                    (Some(pt), false, false) => self.rays_with(tile, make, store, Segments::<_, false, false, V> { ctx: self.ctx, pt }),
                 }
             }
             Method::Maximum => self.rays::<_, false, V>(
@@ -228,15 +228,15 @@ impl<A: Accumulate, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> 
 }
 
 /// Pre-integrated segments ([`Ctx::march_preint`]).
-struct Segments<'c, T, const SHADE: bool, const SKIP: bool> {
+struct Segments<'c, T, const SHADE: bool, const SKIP: bool, const V: u8> {
     ctx: &'c Ctx<'c, T>,
     pt: &'c PreTable,
 }
 
-impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool> Walk<Composite<'t>> for Segments<'_, T, SHADE, SKIP> {
+impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> Walk<Composite<'t>> for Segments<'_, T, SHADE, SKIP, V> {
     #[inline(always)]
     fn walk(&self, m: &mut March<Composite<'t>>) {
-        self.ctx.march_preint::<SHADE, SKIP>(m, self.pt)
+        self.ctx.march_preint::<SHADE, SKIP, V>(m, self.pt)
     }
 }
 
