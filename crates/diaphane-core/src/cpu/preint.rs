@@ -28,6 +28,38 @@ struct End {
     slope: f32,
 }
 
+/// A pre-integrated ray between steps: the front sample of its next segment
+/// when known, and where the ray leaves the domain.
+pub(super) struct PreRay {
+    front: Option<End>,
+    t_out: f64,
+}
+
+#[cfg(target_arch = "x86_64")]
+use super::simd::Slopes as Backs;
+
+/// Where this build has no eight-lane walk (never made).
+#[cfg(not(target_arch = "x86_64"))]
+struct Backs {
+    vals: [f32; BATCH],
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+impl Backs {
+    fn end(&self, _: usize) -> End {
+        unreachable!("no eight-lane walk on this architecture")
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Backs {
+    /// Lane `i` as a segment's end.
+    #[inline(always)]
+    fn end(&self, i: usize) -> End {
+        End { v: self.vals[i], loc: Loc { l: [0, 1, 2].map(|a| self.l[a][i] as usize), f: [0, 1, 2].map(|a| self.f[a][i]) }, slope: self.slopes[i] }
+    }
+}
+
 impl<T: Voxel> Ctx<'_, T> {
     /// Point `u` clamped into the stored box (only a back sample beyond the
     /// domain's faces is ever moved by it).
@@ -237,9 +269,9 @@ impl<T: Voxel> Ctx<'_, T> {
     /// The back samples `k .. k + 8` of a batch (all in the region) eight
     /// lanes at a time, from the bricked copy when there is one (the same
     /// floats as the brick's own voxels), with [`Self::value_slope`]'s bits;
-    /// false where this build or brick has no eight-lane path.
+    /// None where this build or brick has no eight-lane path.
     #[inline(always)]
-    fn backs8<const V: u8>(&self, m: &March<Composite<'_>>, k: u64, back: &mut [End; BATCH]) -> bool {
+    fn backs8<const V: u8>(&self, m: &March<Composite<'_>>, k: u64) -> Option<Backs> {
         #[cfg(target_arch = "x86_64")]
         if V >= 1 {
             if let Some(b) = &self.batch8 {
@@ -250,16 +282,11 @@ impl<T: Voxel> Ctx<'_, T> {
                 // SAFETY: V is 1 only in the AVX2 tile loop and 2 only in the
                 // AVX-512 one; batch8 is set for float32 voxels or a bricked
                 // copy (src says which); points k..k+8 lie in the region.
-                let s = unsafe { super::simd::slopes8::<V>(b, src, m.r.u0, m.r.du, k) };
-                for (i, e) in back.iter_mut().enumerate() {
-                    let l = [s.l[0][i] as usize, s.l[1][i] as usize, s.l[2][i] as usize];
-                    *e = End { v: s.vals[i], loc: Loc { l, f: [s.f[0][i], s.f[1][i], s.f[2][i]] }, slope: s.slopes[i] };
-                }
-                return true;
+                return Some(unsafe { super::simd::slopes8::<V>(b, src, m.r.u0, m.r.du, k) });
             }
         }
-        let _ = (m, k, back);
-        false
+        let _ = (m, k);
+        None
     }
 
     /// Which of the eight segments (`front`, back 0), (back 0, back 1), ...,
@@ -267,12 +294,11 @@ impl<T: Voxel> Ctx<'_, T> {
     /// [`crate::scene::transfer::Table::transparent_over`] is false and neither
     /// value is NaN (the same test, eight lanes at once).
     #[inline(always)]
-    fn open8<const V: u8>(&self, m: &March<Composite<'_>>, front: f32, back: &[End; BATCH]) -> u32 {
-        let v: [f32; BATCH] = std::array::from_fn(|i| back[i].v);
+    fn open8<const V: u8>(&self, m: &March<Composite<'_>>, front: f32, v: &[f32; BATCH]) -> u32 {
         #[cfg(target_arch = "x86_64")]
         if V >= 1 {
             // SAFETY: V >= 1 only in the AVX2 and AVX-512 tile loops.
-            return unsafe { super::simd::open8(m.acc.table, front, &v) };
+            return unsafe { super::simd::open8(m.acc.table, front, v) };
         }
         let mut open = 0u32;
         let mut prev = front;
@@ -292,9 +318,18 @@ impl<T: Voxel> Ctx<'_, T> {
     /// where the ray leaves (their opacity corrected to their length).
     #[inline(always)]
     pub(super) fn march_preint<const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
-        let mut front: Option<End> = None;
-        let mut k = m.k;
+        if let Some(mut ray) = self.preint_start::<SHADE, V>(m, pt) {
+            while !self.preint_step::<SHADE, SKIP, V>(m, pt, &mut ray) {}
+        }
+    }
+
+    /// The segment from where the ray enters the domain to its first lattice
+    /// point when this renderer owns that point; None when it finished the ray.
+    #[inline(always)]
+    pub(super) fn preint_start<const SHADE: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) -> Option<PreRay> {
+        let k = m.k;
         let (t_in, t_out) = self.domain_span(m);
+        let mut ray = PreRay { front: None, t_out };
         if k > 0 && !self.in_domain(self.point(&m.r, k - 1)) {
             let t_k = (k as i64) as f64 * self.dt;
             let len = ((t_k - t_in) * self.inv_dt) as f32;
@@ -302,90 +337,101 @@ impl<T: Voxel> Ctx<'_, T> {
                 let b = self.sample_clamped(m, k);
                 // lit at its back sample, the first lattice point
                 if self.take::<SHADE, V>(m, pt, &self.end_at_t(m, t_in), &b, b.loc, (t_in, len.min(1.0))) {
-                    return;
+                    return None;
                 }
-                front = Some(b);
+                ray.front = Some(b);
             }
         }
-        'walk: while k <= m.k1 {
-            if SKIP {
-                let l = self.cell_of(self.point(&m.r, k));
-                let c = [l[0] >> self.shift, l[1] >> self.shift, l[2] >> self.shift];
-                let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
-                // SAFETY: stored cells map to macrocells < dims, so mi is in range.
-                let lv = unsafe { *self.climb.get_unchecked(mi) };
-                if lv > 0 {
-                    let land = if lv == 1 { self.run_cells(&m.r, c, mi, k) } else { self.jump_from(&m.r, c, lv as u32 - 1, k) };
-                    // one point early: the segment into the next cell is kept
-                    let kn = land - 1;
-                    if kn > k {
-                        k = kn;
-                        front = None;
-                        continue;
-                    }
-                }
-            }
-            // a batch of segments: the back samples first (independent
-            // loads the processor overlaps), then the segments in order.  The
-            // skipping test runs once per batch: a segment inside a transparent
-            // cell is transparent (its values stay in the cell's range), so
-            // taking it instead of skipping it adds exactly nothing.
-            let k_end = (k + BATCH as u64 - 1).min(m.k1);
-            let n = (k_end - k + 1) as usize;
-            // every back sample inside the region (so inside the domain, none clamped)
-            let inside = k_end < m.k1;
-            let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
-            if inside && self.backs8::<V>(m, k + 1, &mut back) {
-                let f0 = match front.take() {
-                    Some(s) => s,
-                    None => self.sample_clamped(m, k),
-                };
-                // only the segments with opacity over their value range, found
-                // eight at once: the others add exactly nothing
-                let mut todo = self.open8::<V>(m, f0.v, &back);
-                while todo != 0 {
-                    let i = todo.trailing_zeros() as usize;
-                    todo &= todo - 1;
-                    let f = if i == 0 { &f0 } else { &back[i - 1] };
-                    let t_k = ((k + i as u64) as i64) as f64 * self.dt;
-                    if self.take_open::<SHADE, V>(m, pt, f, &back[i], f.loc, (t_k, 1.0)) {
-                        m.samples += i as u64 + 1;
-                        k += i as u64;
-                        break 'walk;
-                    }
-                }
-                m.samples += BATCH as u64;
-                front = Some(back[BATCH - 1]);
-                k = k_end + 1;
-                continue;
-            }
-            for (i, b) in back.iter_mut().enumerate().take(n) {
-                *b = self.sample_clamped(m, k + 1 + i as u64);
-            }
-            for (i, b) in back.iter().enumerate().take(n) {
-                let kk = k + i as u64;
-                let f = match front.take() {
-                    Some(s) => s,
-                    None => self.sample_clamped(m, kk),
-                };
-                m.samples += 1;
-                let t_k = (kk as i64) as f64 * self.dt;
-                let done = if inside || self.in_domain(self.point(&m.r, kk + 1)) {
-                    self.take::<SHADE, V>(m, pt, &f, b, f.loc, (t_k, 1.0))
-                } else {
-                    // the ray leaves the domain inside this segment
-                    let len = (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0);
-                    self.take::<SHADE, V>(m, pt, &f, &self.end_at_t(m, t_out), f.loc, (t_k, len))
-                };
-                if done {
-                    k = kk;
-                    break 'walk;
-                }
-                front = Some(*b);
-            }
-            k = k_end + 1;
+        Some(ray)
+    }
+
+    /// One step of the walk from lattice point `m.k`: a skip over
+    /// transparent macrocells or a batch of up to [`BATCH`] segments; true
+    /// when the ray is finished.
+    #[inline(always)]
+    pub(super) fn preint_step<const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, ray: &mut PreRay) -> bool {
+        let (k, t_out) = (m.k, ray.t_out);
+        if k > m.k1 {
+            return true;
         }
-        m.k = k;
+        if SKIP {
+            let l = self.cell_of(self.point(&m.r, k));
+            let c = [l[0] >> self.shift, l[1] >> self.shift, l[2] >> self.shift];
+            let mi = c[0] + self.mdims[0] * (c[1] + self.mdims[1] * c[2]);
+            // SAFETY: stored cells map to macrocells < dims, so mi is in range.
+            let lv = unsafe { *self.climb.get_unchecked(mi) };
+            if lv > 0 {
+                let land = if lv == 1 { self.run_cells(&m.r, c, mi, k) } else { self.jump_from(&m.r, c, lv as u32 - 1, k) };
+                // one point early: the segment into the next cell is kept
+                let kn = land - 1;
+                if kn > k {
+                    m.k = kn;
+                    ray.front = None;
+                    return kn > m.k1;
+                }
+            }
+        }
+        // a batch of segments: the back samples first (independent
+        // loads the processor overlaps), then the segments in order.  The
+        // skipping test runs once per batch: a segment inside a transparent
+        // cell is transparent (its values stay in the cell's range), so
+        // taking it instead of skipping it adds exactly nothing.
+        let k_end = (k + BATCH as u64 - 1).min(m.k1);
+        let n = (k_end - k + 1) as usize;
+        // every back sample inside the region (so inside the domain, none clamped)
+        let inside = k_end < m.k1;
+        let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
+        if let Some(s) = if inside { self.backs8::<V>(m, k + 1) } else { None } {
+            let f0 = match ray.front.take() {
+                Some(s) => s,
+                None => self.sample_clamped(m, k),
+            };
+            // only the segments with opacity over their value range, found
+            // eight at once: the others add exactly nothing (and their ends
+            // are never unpacked)
+            let mut todo = self.open8::<V>(m, f0.v, &s.vals);
+            while todo != 0 {
+                let i = todo.trailing_zeros() as usize;
+                todo &= todo - 1;
+                let f = if i == 0 { f0 } else { s.end(i - 1) };
+                let t_k = ((k + i as u64) as i64) as f64 * self.dt;
+                if self.take_open::<SHADE, V>(m, pt, &f, &s.end(i), f.loc, (t_k, 1.0)) {
+                    m.samples += i as u64 + 1;
+                    m.k = k + i as u64;
+                    return true;
+                }
+            }
+            m.samples += BATCH as u64;
+            ray.front = Some(s.end(BATCH - 1));
+            m.k = k_end + 1;
+            return m.k > m.k1;
+        }
+        for (i, b) in back.iter_mut().enumerate().take(n) {
+            *b = self.sample_clamped(m, k + 1 + i as u64);
+        }
+        for (i, b) in back.iter().enumerate().take(n) {
+            let kk = k + i as u64;
+            let f = match ray.front.take() {
+                Some(s) => s,
+                None => self.sample_clamped(m, kk),
+            };
+            m.samples += 1;
+            let t_k = (kk as i64) as f64 * self.dt;
+            let done = if inside || self.in_domain(self.point(&m.r, kk + 1)) {
+                self.take::<SHADE, V>(m, pt, &f, b, f.loc, (t_k, 1.0))
+            } else {
+                // the ray leaves the domain inside this segment
+                let len = (((t_out - t_k) * self.inv_dt) as f32).clamp(0.0, 1.0);
+                self.take::<SHADE, V>(m, pt, &f, &self.end_at_t(m, t_out), f.loc, (t_k, len))
+            };
+            if done {
+                m.k = kk;
+                return true;
+            }
+            ray.front = Some(*b);
+        }
+        m.k = k_end + 1;
+        m.k > m.k1
     }
 }
 

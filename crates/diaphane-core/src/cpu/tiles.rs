@@ -238,6 +238,42 @@ impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> Walk<Compos
     fn walk(&self, m: &mut March<Composite<'t>>) {
         self.ctx.march_preint::<SHADE, SKIP, V>(m, self.pt)
     }
+
+    /// A step of each in turn while both go on (one ray's loads overlap the
+    /// other's segments), then the survivor alone.
+    #[inline(always)]
+    fn walk2(&self, a: &mut March<Composite<'t>>, b: &mut March<Composite<'t>>) {
+        let (ctx, pt) = (self.ctx, self.pt);
+        let (mut ra, mut rb) = match (ctx.preint_start::<SHADE, V>(a, pt), ctx.preint_start::<SHADE, V>(b, pt)) {
+            (Some(ra), Some(rb)) => (ra, rb),
+            // one ray or both finished on entering the domain
+            (ra, rb) => {
+                if let Some(mut r) = ra {
+                    while !ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut r) {}
+                }
+                if let Some(mut r) = rb {
+                    while !ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut r) {}
+                }
+                return;
+            }
+        };
+        loop {
+            let da = ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut ra);
+            let db = ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut rb);
+            match (da, db) {
+                (false, false) => {}
+                (true, true) => return,
+                (true, false) => {
+                    while !ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut rb) {}
+                    return;
+                }
+                (false, true) => {
+                    while !ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut ra) {}
+                    return;
+                }
+            }
+        }
+    }
 }
 
 /// # Safety
