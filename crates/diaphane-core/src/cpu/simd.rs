@@ -245,15 +245,18 @@ unsafe fn offsets8(b: &Batch8, vis: *const u32, l: [__m256i; 3]) -> Option<(__m2
     Some((own, off, binner, strides))
 }
 
-/// The eight corners of the cells at element offsets `o` (the same as the
-/// lanes of `off`) of `data` with `strides`, as eight vectors in the order of
-/// [`trilinear`](super::sampling::trilinear).
+/// The eight corners of the cells at element offsets `off` of `data` with
+/// `strides`, as eight vectors in the order of
+/// [`trilinear`](super::sampling::trilinear), and the offsets as an array.
 ///
 /// # Safety
 /// AVX2; every cell's eight corners readable.
 #[inline(always)]
-unsafe fn load8(data: *const f32, o: &[i32; 8], off: __m256i, [sx, sy, sz]: [i32; 3]) -> [__m256; 8] {
-    if sx == 1 {
+unsafe fn load8(data: *const f32, off: __m256i, [sx, sy, sz]: [i32; 3]) -> ([__m256; 8], [i32; 8]) {
+    let mut o = [0i32; 8];
+    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
+    let o = &o;
+    let c = if sx == 1 {
         // x neighbours are adjacent: four 8-byte loads per lane beat eight
         // gathers (slow on some CPUs, microcoded on others)
         let (c0, c1) = pairs8(data, o, 0);
@@ -264,7 +267,18 @@ unsafe fn load8(data: *const f32, o: &[i32; 8], off: __m256i, [sx, sy, sz]: [i32
     } else {
         let at = |d: i32| _mm256_i32gather_ps::<4>(data, _mm256_add_epi32(off, _mm256_set1_epi32(d)));
         [at(0), at(sx), at(sy), at(sx + sy), at(sz), at(sx + sz), at(sy + sz), at(sx + sy + sz)]
-    }
+    };
+    (c, *o)
+}
+
+/// `a (1 - f) + b f` lane by lane, the scalar [`lerp`](super::sampling)'s
+/// operations (exact at both ends).
+///
+/// # Safety
+/// AVX.
+#[inline(always)]
+unsafe fn lerp8(a: __m256, b: __m256, f: __m256) -> __m256 {
+    _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(_mm256_set1_ps(1.0), f)), _mm256_mul_ps(b, f))
 }
 
 /// The trilinear values of the cells `l` (local indices per axis) at fractions
@@ -276,13 +290,8 @@ unsafe fn load8(data: *const f32, o: &[i32; 8], off: __m256i, [sx, sy, sz]: [i32
 #[inline(always)]
 unsafe fn corners8(b: &Batch8, data: *const f32, vis: *const u32, l: [__m256i; 3], f: [__m256; 3], inner: __m256i) -> Option<Lanes> {
     let (own, off, binner, strides) = offsets8(b, vis, l)?;
-    let mut o = [0i32; 8];
-    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
-    let c = load8(data, &o, off, strides);
-    let one = _mm256_set1_ps(1.0);
-    let lerp = |a: __m256, b: __m256, f: __m256| {
-        _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f))
-    };
+    let (c, o) = load8(data, off, strides);
+    let lerp = |a, b, f| lerp8(a, b, f);
     let x00 = lerp(c[0], c[1], f[0]);
     let x10 = lerp(c[2], c[3], f[0]);
     let x01 = lerp(c[4], c[5], f[0]);
@@ -317,8 +326,8 @@ pub(super) struct Slopes {
 
 /// [`Slopes`] of points `k .. k + 8` of the ray `u = u0 + (k dt) du`: the
 /// value and slope of [`Ctx::value_slope`](super::Ctx) lane by lane, the same
-/// operations in the same order, so the same bits (`du32` is `du` narrowed to
-/// float32 as the scalar path narrows it).  `V`: 2 places the points in
+/// operations in the same order, so the same bits (`du` narrowed to float32
+/// for the slope, as the scalar path narrows it).  `V`: 2 places the points in
 /// 512-bit lanes.
 ///
 /// # Safety
@@ -328,13 +337,8 @@ pub(super) unsafe fn slopes8<const V: u8>(b: &Batch8, data: *const f32, u0: [f64
     let (l, f, _) = if V == 2 { place8_512(b, u0, du, k) } else { place8(b, u0, du, k) };
     // without a mask every batch has its corners
     let Some((_, off, _, strides)) = offsets8(b, std::ptr::null(), l) else { unreachable!() };
-    let mut o = [0i32; 8];
-    _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, off);
-    let c = load8(data, &o, off, strides);
-    let one = _mm256_set1_ps(1.0);
-    let lerp = |a: __m256, b: __m256, f: __m256| {
-        _mm256_add_ps(_mm256_mul_ps(a, _mm256_sub_ps(one, f)), _mm256_mul_ps(b, f))
-    };
+    let (c, _) = load8(data, off, strides);
+    let lerp = |a, b, f| lerp8(a, b, f);
     let d = |i: usize, j: usize| _mm256_sub_ps(c[j], c[i]);
     let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
     let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
