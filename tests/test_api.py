@@ -199,8 +199,8 @@ def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
     """The tile loops compiled for AVX-512 and AVX2 (float32 bricks sampled
     eight lanes at a time) and the baseline one are bit-identical: every method, shading, early
     termination on and off, skipping off, pre-integrated segments unshaded and
-    shaded, NaN voxels, and a transposed array (strided x axis, gathered
-    corners)."""
+    shaded, NaN voxels, a transposed array (strided x axis, gathered corners)
+    and uint16 voxels (eight lanes from the bricked copy only)."""
     code = (
         "import numpy as np, diaphane, sys, warnings\n"
         "sys.path.insert(0, %r)\n"
@@ -209,9 +209,10 @@ def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
         "a = smooth_field((30, 26, 22), seed=4).astype(np.float32)\n"
         "holes = a.copy(); holes[5:9, 4:12, 6:10] = np.nan\n"
         "out = {}\n"
-        "for name, arr in [('plain', a), ('nan', holes), ('strided', np.ascontiguousarray(a.transpose(2, 1, 0)).transpose(2, 1, 0))]:\n"
+        "u16 = np.round((a - a.min()) / (a.max() - a.min()) * 4000).astype(np.uint16)\n"
+        "for name, arr in [('plain', a), ('nan', holes), ('strided', np.ascontiguousarray(a.transpose(2, 1, 0)).transpose(2, 1, 0)), ('u16', u16)]:\n"
         "    vol = diaphane.Volume(arr)\n"
-        "    tf = diaphane.TransferFunction.preset('viridis', (float(np.nanmin(a)), float(np.nanmax(a))), 'bands', 0.6)\n"
+        "    tf = diaphane.TransferFunction.preset('viridis', (float(np.nanmin(arr)), float(np.nanmax(arr))), 'bands', 0.6)\n"
         "    cam = diaphane.Camera.fit(vol, azimuth=30, elevation=20)\n"
         "    for method in ['composite', 'mip', 'minip', 'average']:\n"
         "        pre = [{'preintegrated': True}, {'preintegrated': True, 'shading': True}] if method == 'composite' else []\n"
@@ -233,7 +234,7 @@ def test_portable_and_simd_paths_give_the_same_bits(tmp_path):
         outs[label] = (r.stdout.strip(), dict(np.load(path)))
     assert outs["baseline"][0] == "baseline"
     base = outs["baseline"][1]
-    assert len(base) == 54
+    assert len(base) == 72
     for isa in ("auto", "avx2", "own"):
         name, imgs = outs[isa]
         assert imgs.keys() == base.keys()

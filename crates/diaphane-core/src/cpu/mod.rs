@@ -294,7 +294,7 @@ fn render_with<T: Voxel>(
     };
     #[cfg(target_arch = "x86_64")]
     if T::IS_F32 || ctx.bricked.is_some() {
-        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims, ctx.bricked);
+        ctx.batch8 = simd::Batch8::new(dt, ctx.cell_hi, ctx.stored_lo, s, ctx.strides, ctx.dims, ctx.bricked, T::IS_F32);
     }
     let out = out_ptrs(&mut image);
     let threshold = params.early_termination.unwrap_or(f32::INFINITY);

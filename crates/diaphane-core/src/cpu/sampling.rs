@@ -79,12 +79,7 @@ impl<T: Voxel> Ctx<'_, T> {
     pub(super) fn value_slope(&self, l: [usize; 3], f: [f32; 3], du: [f64; 3]) -> (f32, f32) {
         // SAFETY: a located cell is stored, with its 8 corners.
         let c = unsafe { corners_in(&self.data, self.strides, self.local_offset(l)) };
-        let gx = lerp(lerp(c[1] - c[0], c[3] - c[2], f[1]), lerp(c[5] - c[4], c[7] - c[6], f[1]), f[2]);
-        let gy = lerp(lerp(c[2] - c[0], c[3] - c[1], f[0]), lerp(c[6] - c[4], c[7] - c[5], f[0]), f[2]);
-        let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
-        let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
-        let slope = gx * du[0] as f32 + gy * du[1] as f32 + (x1 - x0) * du[2] as f32;
-        (trilinear(c, f), slope)
+        value_slope_of(c, f, du)
     }
 
     /// Central-difference gradient at a sample (cell at global index `g`, local
@@ -192,6 +187,18 @@ unsafe fn corners_in<T: Voxel>(data: &StridedView<'_, T>, s: [isize; 3], off: is
 pub(super) fn lerp(a: f32, b: f32, f: f32) -> f32 {
     // exact at both ends: f = 0 gives a, f = 1 gives b
     a * (1.0 - f) + b * f
+}
+
+/// The trilinear value of a cell's corners `c` at fraction `f` and the
+/// field's derivative along `du` ([`Ctx::value_slope`]).
+#[inline(always)]
+pub(super) fn value_slope_of(c: [f32; 8], f: [f32; 3], du: [f64; 3]) -> (f32, f32) {
+    let gx = lerp(lerp(c[1] - c[0], c[3] - c[2], f[1]), lerp(c[5] - c[4], c[7] - c[6], f[1]), f[2]);
+    let gy = lerp(lerp(c[2] - c[0], c[3] - c[1], f[0]), lerp(c[6] - c[4], c[7] - c[5], f[0]), f[2]);
+    let x0 = lerp(lerp(c[0], c[1], f[0]), lerp(c[2], c[3], f[0]), f[1]);
+    let x1 = lerp(lerp(c[4], c[5], f[0]), lerp(c[6], c[7], f[0]), f[1]);
+    let slope = gx * du[0] as f32 + gy * du[1] as f32 + (x1 - x0) * du[2] as f32;
+    (trilinear(c, f), slope)
 }
 
 #[inline(always)]

@@ -57,7 +57,10 @@ pub(super) struct Lanes {
 
 impl Batch8 {
     /// `None` when some offset in a brick of `shape` with `strides` would not fit
-    /// in an i32 lane (bricks of over 2^31 elements take the scalar path).
+    /// in an i32 lane (bricks of over 2^31 elements take the scalar path), or
+    /// when the voxels are not float32 (`own_f32` false) and there is no
+    /// bricked copy whose offsets fit: the batch reads one or the other.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         dt: f64,
         cell_hi: [i64; 3],
@@ -66,6 +69,7 @@ impl Batch8 {
         strides: [isize; 3],
         dims: [i64; 3],
         bricked: Option<&BrickedVolume>,
+        own_f32: bool,
     ) -> Option<Self> {
         let mut reach: i128 = 0;
         for a in 0..3 {
@@ -77,6 +81,10 @@ impl Batch8 {
         }
         // a copy too large for i32 offsets is not used
         let bricked = bricked.filter(|bv| BrickedVolume::bytes_for(bv.shape) / 4 < i32::MAX as u64);
+        if bricked.is_none() && !own_f32 {
+            // the batch would read integer voxels as float32
+            return None;
+        }
         Some(Batch8 {
             dt,
             cell_hi: cell_hi.map(|v| v as i32),
@@ -456,6 +464,84 @@ mod tests {
     use super::*;
     use crate::scene::transfer::TransferFunction;
 
+    /// `slopes8` gives `value_slope`'s value and slope bit for bit, and the
+    /// scalar walk's cells and fractions, lane by lane: from the volume's own
+    /// voxels (x contiguous: pair loads; a transposed view: gathers) and from
+    /// the bricked copy, on rays that cross bricks' edges, both placements.
+    #[test]
+    fn slopes8_is_value_slope_lane_by_lane() {
+        use crate::grid::volume::StridedView;
+        if !is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let avx512 = is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq");
+        let n = [37usize, 21, 19];
+        let data: Vec<f32> = (0..n[0] * n[1] * n[2]).map(|i| ((i as f32 * 0.37).sin() * 3.0 + (i % 7) as f32 * 0.11)).collect();
+        let own = StridedView::from_slice(&data, n).unwrap();
+        // the same voxels stored z fastest: strided x, gathered corners
+        let mut zfast = vec![0.0f32; data.len()];
+        for k in 0..n[2] {
+            for j in 0..n[1] {
+                for i in 0..n[0] {
+                    zfast[(i * n[1] + j) * n[2] + k] = own.at(i, j, k);
+                }
+            }
+        }
+        let bv = BrickedVolume::build(&own);
+        let dims = n.map(|v| v as i64);
+        let cell_hi = dims.map(|v| v - 2);
+        let own_strides = [1isize, n[0] as isize, (n[0] * n[1]) as isize];
+        let z_strides = [(n[1] * n[2]) as isize, n[2] as isize, 1];
+        let dt = 0.37;
+        let mut state = 0x2545f4914f6cdd1du64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut lanes = 0;
+        for case in 0..600 {
+            let (src, strides, bricked): (*const f32, [isize; 3], Option<&BrickedVolume>) = match case % 3 {
+                0 => (data.as_ptr(), own_strides, None),
+                1 => (zfast.as_ptr(), z_strides, None),
+                _ => (bv.as_ptr(), own_strides, Some(&bv)),
+            };
+            let b = Batch8::new(dt, cell_hi, [0; 3], n, strides, dims, bricked, true).unwrap();
+            assert_eq!(b.bricks.is_some(), bricked.is_some());
+            // a ray whose points k .. k + 8 stay inside the box
+            let du = [next() - 0.5, next() - 0.5, next() - 0.5];
+            let k = (next() * 50.0) as u64;
+            let reach = 8.0 * dt + k as f64 * dt;
+            let u0: [f64; 3] = std::array::from_fn(|a| {
+                let lo = (-du[a] * reach).max(0.0) + 0.01;
+                let hi = (dims[a] - 1) as f64 - (du[a] * reach).max(0.0) - 0.01;
+                lo + next() * (hi - lo)
+            });
+            for v in [1u8, 2] {
+                if v == 2 && !avx512 {
+                    continue;
+                }
+                // SAFETY: AVX2 (and AVX-512 for 2) checked; the points lie in the box
+                let got = unsafe { if v == 2 { slopes8::<2>(&b, src, u0, du, k) } else { slopes8::<1>(&b, src, u0, du, k) } };
+                for i in 0..8 {
+                    let t = ((k + i as u64) as i64) as f64 * dt;
+                    let u: [f64; 3] = std::array::from_fn(|a| u0[a] + t * du[a]);
+                    let g: [usize; 3] = std::array::from_fn(|a| (u[a] as i64).min(cell_hi[a]) as usize);
+                    let f: [f32; 3] = std::array::from_fn(|a| (u[a] - g[a] as f64) as f32);
+                    let c: [f32; 8] = std::array::from_fn(|m| own.at(g[0] + (m & 1), g[1] + ((m >> 1) & 1), g[2] + (m >> 2)));
+                    let (val, slope) = super::super::sampling::value_slope_of(c, f, du);
+                    assert_eq!(got.vals[i].to_bits(), val.to_bits(), "case {case} V {v} lane {i}: value");
+                    assert_eq!(got.slopes[i].to_bits(), slope.to_bits(), "case {case} V {v} lane {i}: slope");
+                    for a in 0..3 {
+                        assert_eq!(got.l[a][i] as usize, g[a]);
+                        assert_eq!(got.f[a][i].to_bits(), f[a].to_bits());
+                    }
+                    lanes += 1;
+                }
+            }
+        }
+        assert!(lanes >= 4800);
+    }
+
     /// `open8` finds exactly the segments `transparent_over` (and the NaN
     /// test) lets through, on values inside, outside and at the edges of the
     /// domain, NaN included, for transfer functions with narrow bands, a
@@ -470,6 +556,7 @@ mod tests {
             vec![(0.0, 0.0), (1.0, 1.0)],
             vec![(0.0, 0.0), (0.299, 0.0), (0.3, 0.7), (0.301, 0.0), (1.0, 0.0)],
             vec![(0.0, 0.0), (1.0, 0.0)],
+            vec![(0.0, 0.6), (0.1, 0.0), (1.0, 0.0)],
         ];
         let mut state = 0x9e3779b97f4a7c15u64;
         let mut next = || {
@@ -489,6 +576,7 @@ mod tests {
                     *x = match case % 7 {
                         0 => u * 2.0 - 0.5,
                         1 if u < 0.1 => f32::NAN,
+                        2 if u < 0.1 => [f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, 3.0e38, -3.0e38, -0.2, 1.3][(u * 80.0) as usize % 8],
                         _ => 0.3 + 0.4 * u,
                     };
                 }
