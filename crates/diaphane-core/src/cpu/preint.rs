@@ -319,8 +319,14 @@ impl<T: Voxel> Ctx<'_, T> {
     #[inline(always)]
     pub(super) fn march_preint<const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable) {
         if let Some(mut ray) = self.preint_start::<SHADE, V>(m, pt) {
-            while !self.preint_step::<SHADE, SKIP, V>(m, pt, &mut ray) {}
+            self.preint_finish::<SHADE, SKIP, V>(m, pt, &mut ray);
         }
+    }
+
+    /// The steps of a started ray to its end.
+    #[inline(always)]
+    pub(super) fn preint_finish<const SHADE: bool, const SKIP: bool, const V: u8>(&self, m: &mut March<Composite<'_>>, pt: &PreTable, ray: &mut PreRay) {
+        while !self.preint_step::<SHADE, SKIP, V>(m, pt, ray) {}
     }
 
     /// The segment from where the ray enters the domain to its first lattice
@@ -380,7 +386,6 @@ impl<T: Voxel> Ctx<'_, T> {
         let n = (k_end - k + 1) as usize;
         // every back sample inside the region (so inside the domain, none clamped)
         let inside = k_end < m.k1;
-        let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
         if let Some(s) = if inside { self.backs8::<V>(m, k + 1) } else { None } {
             let f0 = match ray.front.take() {
                 Some(s) => s,
@@ -406,6 +411,8 @@ impl<T: Voxel> Ctx<'_, T> {
             m.k = k_end + 1;
             return m.k > m.k1;
         }
+        // the batch at the region's end (or without eight lanes), one sample at a time
+        let mut back = [End { v: 0.0, loc: Loc { l: [0; 3], f: [0.0; 3] }, slope: 0.0 }; BATCH];
         for (i, b) in back.iter_mut().enumerate().take(n) {
             *b = self.sample_clamped(m, k + 1 + i as u64);
         }

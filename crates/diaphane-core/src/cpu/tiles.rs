@@ -244,33 +244,21 @@ impl<'t, T: Voxel, const SHADE: bool, const SKIP: bool, const V: u8> Walk<Compos
     #[inline(always)]
     fn walk2(&self, a: &mut March<Composite<'t>>, b: &mut March<Composite<'t>>) {
         let (ctx, pt) = (self.ctx, self.pt);
-        let (mut ra, mut rb) = match (ctx.preint_start::<SHADE, V>(a, pt), ctx.preint_start::<SHADE, V>(b, pt)) {
-            (Some(ra), Some(rb)) => (ra, rb),
-            // one ray or both finished on entering the domain
-            (ra, rb) => {
-                if let Some(mut r) = ra {
-                    while !ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut r) {}
-                }
-                if let Some(mut r) = rb {
-                    while !ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut r) {}
-                }
-                return;
-            }
-        };
+        // None: finished (on entering the domain, or at a step)
+        let (mut ra, mut rb) = (ctx.preint_start::<SHADE, V>(a, pt), ctx.preint_start::<SHADE, V>(b, pt));
         loop {
-            let da = ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut ra);
-            let db = ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut rb);
-            match (da, db) {
-                (false, false) => {}
-                (true, true) => return,
-                (true, false) => {
-                    while !ctx.preint_step::<SHADE, SKIP, V>(b, pt, &mut rb) {}
-                    return;
+            match (ra.as_mut(), rb.as_mut()) {
+                (Some(x), Some(y)) => {
+                    if ctx.preint_step::<SHADE, SKIP, V>(a, pt, x) {
+                        ra = None;
+                    }
+                    if ctx.preint_step::<SHADE, SKIP, V>(b, pt, y) {
+                        rb = None;
+                    }
                 }
-                (false, true) => {
-                    while !ctx.preint_step::<SHADE, SKIP, V>(a, pt, &mut ra) {}
-                    return;
-                }
+                (Some(x), None) => return ctx.preint_finish::<SHADE, SKIP, V>(a, pt, x),
+                (None, Some(y)) => return ctx.preint_finish::<SHADE, SKIP, V>(b, pt, y),
+                (None, None) => return,
             }
         }
     }
