@@ -15,6 +15,12 @@
 //!   map, background, 8-bit, PNG, and sparse run-length coding;
 //! * [`mesh`]: cell projection of tetrahedral meshes in visibility order.
 
+// Tests that must also reject NaN are negated comparisons (`!(x > 0.0)`) on
+// purpose; the kernels index several arrays by one axis or lane counter; and
+// `is_multiple_of` is newer than the crate's minimum Rust version.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
+#![allow(unknown_lints, clippy::manual_is_multiple_of)]
+
 pub mod backend;
 pub mod cpu;
 pub mod error;

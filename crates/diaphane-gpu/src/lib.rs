@@ -176,9 +176,9 @@ impl GpuVolume {
         cpu.check_layers(layers, &why).map_err(|e| GpuError::Invalid(e.to_string()))?;
         let dims = cpu.grid.dims;
         for b in &self.res.bricks {
-            for a in 0..3 {
+            for (a, &n) in dims.iter().enumerate() {
                 let lo = b.leaf.owned.lo[a].saturating_sub(layers.0).max(cpu.stored.lo[a]);
-                let hi = (b.leaf.owned.hi[a] + layers.1).min(dims[a]).min(cpu.stored.hi[a]);
+                let hi = (b.leaf.owned.hi[a] + layers.1).min(n).min(cpu.stored.hi[a]);
                 if b.stored.lo[a] > lo || b.stored.hi[a] < hi {
                     return Err(GpuError::Invalid(format!(
                         "the GPU bricks store fewer ghost planes than {why} needs (planned for another step)"

@@ -100,9 +100,9 @@ impl Residency {
         // the ghost planes around an owned box (within the domain)
         let grown = |b: &IndexBox| {
             let mut g = *b;
-            for a in 0..3 {
+            for (a, &n) in dims.iter().enumerate() {
                 g.lo[a] = b.lo[a].saturating_sub(glo);
-                g.hi[a] = (b.hi[a] + ghi).min(dims[a]);
+                g.hi[a] = (b.hi[a] + ghi).min(n);
             }
             g
         };

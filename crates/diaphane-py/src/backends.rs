@@ -78,6 +78,11 @@ pub(crate) fn backends() -> Vec<&'static str> {
     BACKENDS.iter().map(|b| b.name).collect()
 }
 
+/// `owned=`: the owned voxel box, `((x0, x1), (y0, y1), (z0, z1))`.
+type OwnedArg = ((usize, usize), (usize, usize), (usize, usize));
+/// `crop=`: the world-space box kept, `((x0, y0, z0), (x1, y1, z1))`.
+type CropArg = ((f64, f64, f64), (f64, f64, f64));
+
 /// Render the handle's brick (or the whole volume) into a rectangle of the image.
 ///
 /// Returns a dict with `rect`, `kind` ("color" or "scalar"), the pixel arrays
@@ -98,12 +103,12 @@ pub(crate) fn render<'py>(
     height: u32,
     tf: TfArg,
     rect: Option<(u32, u32, u32, u32)>,
-    owned: Option<((usize, usize), (usize, usize), (usize, usize))>,
+    owned: Option<OwnedArg>,
     step: f64,
     method: &str,
     shading: Option<(f32, f32, f32, f32)>,
     early_termination: Option<f32>,
-    crop: Option<((f64, f64, f64), (f64, f64, f64))>,
+    crop: Option<CropArg>,
     clip_planes: Option<Vec<([f64; 3], [f64; 3])>>,
     tile: Option<(u32, u32)>,
     threads: Option<usize>,

@@ -476,7 +476,7 @@ mod tests {
         }
         let avx512 = is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512vl") && is_x86_feature_detected!("avx512dq");
         let n = [37usize, 21, 19];
-        let data: Vec<f32> = (0..n[0] * n[1] * n[2]).map(|i| ((i as f32 * 0.37).sin() * 3.0 + (i % 7) as f32 * 0.11)).collect();
+        let data: Vec<f32> = (0..n[0] * n[1] * n[2]).map(|i| (i as f32 * 0.37).sin() * 3.0 + (i % 7) as f32 * 0.11).collect();
         let own = StridedView::from_slice(&data, n).unwrap();
         // the same voxels stored z fastest: strided x, gathered corners
         let mut zfast = vec![0.0f32; data.len()];
