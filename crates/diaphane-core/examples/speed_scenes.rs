@@ -9,7 +9,7 @@
 //!
 //! Other switches (environment): BRICKS=1 the bricked copy, NOSKIP=1 no empty-space
 //! skipping, NOET=1 no early termination, EMPTY=1 a fully transparent transfer
-//! function, N=edge the volume's size (256), TILE=WxH a fixed tile shape, STEP=s the
+//! function, FULL=1 a faint constant opacity (every sample composited), N=edge the volume's size (256), TILE=WxH a fixed tile shape, STEP=s the
 //! lattice step in voxels (0.5), PREINT=1 pre-integrated segments.
 
 use std::time::Instant;
@@ -96,6 +96,9 @@ fn main() {
     let mut tf = scene_tf(&scene);
     if std::env::var("EMPTY").is_ok() {
         tf.opacities = vec![(0.0, 0.0), (1.0, 0.0)];
+    }
+    if std::env::var("FULL").is_ok() {
+        tf.opacities = vec![(0.0, 0.002), (1.0, 0.002)];
     }
     let table = tf.bake(1024, step).unwrap();
     let cells = MacrocellGrid::build(&view);
