@@ -112,6 +112,23 @@ def _normalize(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def lowbias32(x: np.ndarray) -> np.ndarray:
+    """The integer hash of the jitter (DESIGN §6), in uint32 wrapping arithmetic."""
+    x = np.asarray(x, np.uint32).copy()
+    x ^= x >> np.uint32(16)
+    x *= np.uint32(0x7FEB352D)
+    x ^= x >> np.uint32(15)
+    x *= np.uint32(0x846CA68B)
+    x ^= x >> np.uint32(16)
+    return x
+
+
+def jitter_offsets(width: int, height: int) -> np.ndarray:
+    """j(px, py) = lowbias32(py * 65536 + px) / 2^32 per pixel, H×W (row = py)."""
+    py, px = np.mgrid[0:height, 0:width].astype(np.uint32)
+    return lowbias32(py * np.uint32(65536) + px).astype(np.float64) / 2.0 ** 32
+
+
 def camera_rays(cam: RefCamera, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Ray starts and directions, each H×W×3 float64 (row 0 at the top)."""
     position = np.asarray(cam.position, np.float64)
@@ -302,6 +319,7 @@ def render(
     boundary_eps: float = 1e-9,
     threshold_eps: float = 1e-5,
     clip_planes: Sequence = (),
+    jitter: bool = False,
 ) -> RefResult:
     """Render ``array_zyx`` (indexed [z, y, x]) exactly as the conventions say.
 
@@ -319,6 +337,10 @@ def render(
 
     # --- rays
     start, direction = camera_rays(camera, width, height)
+    if jitter:
+        # the lattice of pixel (px, py) moves forward by j(px, py) dt (DESIGN §6)
+        j = jitter_offsets(width, height)
+        start = start + direction * (j * (step * np.asarray(spacing, np.float64).min()))[..., None]
     start = start.reshape(-1, 3)
     direction = direction.reshape(-1, 3)
     nrays = len(start)

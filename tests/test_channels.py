@@ -237,3 +237,33 @@ def test_a_list_of_transfer_functions_works_wherever_a_channel_transfer_does():
     assert isinstance(diaphane.Scene(cam, tfs, W, H).transfer_function, diaphane.ChannelTransfer)
     img = run_threads(2, lambda comm: render_sort_last(comm, vol, cam, tfs, W, H, early_termination=None))[0]
     assert np.abs(img.rgba - ref.rgba).max() <= 1e-5
+
+
+def test_jittered_channels_use_the_volume_s_offsets():
+    # the channel walk has its own ray start: with jitter on, a channel with
+    # zero opacity still leaves the other exactly as that volume alone renders
+    # jittered (the same per-pixel offsets, DESIGN §6), and a split volume
+    # composites to the whole
+    va, vb, mc = two_channels()
+    cam = diaphane.Camera.fit(va, azimuth=25, elevation=15)
+    tfa = ramp_tf(*va.value_range)
+    kw = dict(early_termination=None, step=1.0)
+    alone = diaphane.render(va, cam, tfa, W, H, jitter=True, **kw)
+    both = diaphane.render(mc, cam, [tfa, zero_tf(*vb.value_range)], W, H, jitter=True, **kw)
+    unjittered = diaphane.render(mc, cam, [tfa, zero_tf(*vb.value_range)], W, H, **kw)
+    assert np.abs(both.rgba - unjittered.rgba).max() > 1e-3, "jitter must move the samples"
+    assert np.abs(both.rgba - alone.rgba).max() <= 1e-6
+    tfs = [tfa, ramp_tf(*vb.value_range, color=(0.2, 0.9, 0.4), alpha=0.2)]
+    ref = diaphane.render(mc, cam, tfs, W, H, jitter=True, **kw)
+
+    def body(comm):
+        return SortLastRenderer(comm, mc).render(cam, tfs, W, H, jitter=True, **kw)
+
+    assert np.abs(run_threads(3, body)[0].rgba - ref.rgba).max() <= 1e-5
+
+
+def test_channels_refuse_pre_integration():
+    va, vb, mc = two_channels()
+    with pytest.raises(diaphane.DiaphaneError, match="not to several channels"):
+        diaphane.render(mc, diaphane.Camera.fit(va), [ramp_tf(*va.value_range), ramp_tf(*vb.value_range)], 8, 8,
+                        preintegrated=True)

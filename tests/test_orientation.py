@@ -192,10 +192,13 @@ def test_rotation_changes_the_image():
     assert np.abs(a.rgba - b.rgba).max() > 0.05
 
 
+@pytest.mark.parametrize("reflected", [False, True], ids=["rotated", "reflected"])
 @pytest.mark.parametrize("split", ["kd", "grid"])
-def test_parallel_equals_serial_with_a_rotated_volume(artifacts, split):
+def test_parallel_equals_serial_with_a_rotated_volume(artifacts, split, reflected):
     ref = world()
     r = rotation_z(30) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])  # not a permutation of the axes
+    if reflected:  # a left-handed index frame (det -1), as a flipped NIfTI axis gives
+        r = r @ np.diag([-1.0, 1.0, 1.0])
     vol = diaphane.Volume(ref.array, SPACING, ORIGIN, r)
     lo, hi = vol.value_range
     tf = tf_for(lo, hi)
@@ -213,7 +216,7 @@ def test_parallel_equals_serial_with_a_rotated_volume(artifacts, split):
         serial = diaphane.render(vol, cam, tf, W, H, early_termination=None, shading=True)
         err = float(np.abs(img.rgba - serial.rgba).max())
         if err > 1e-5:
-            folder = save_comparison(artifacts, f"rotated-N3-{split}-{i}", img.rgba, serial.rgba)
+            folder = save_comparison(artifacts, f"rotated-N3-{split}-{reflected}-{i}", img.rgba, serial.rgba)
             raise AssertionError(f"camera {i}: parallel differs from serial by {err:.3g} ({folder})")
 
 

@@ -21,7 +21,7 @@ from diaphane.parallel.comm import run_threads
 from diaphane.parallel.sortlast import SortLastRenderer
 
 import test_sortfirst
-from conftest import mpi_missing
+from conftest import mpi_missing, smooth_field
 from test_mpi import mpirun
 from test_sortlast import cameras, make_volume, tf_for
 
@@ -58,6 +58,16 @@ def test_skipping_changes_nothing_and_the_segments_differ_from_samples():
             assert np.array_equal(a.rgba, b.rgba), (cn, shading)
     plain = diaphane.render(vol, cam, tf, 37, 29, early_termination=None, step=0.8)
     assert np.abs(plain.rgba - a.rgba).max() > 1e-3
+    # a volume of several macrocells a side, where skipping passes over much
+    big = diaphane.Volume(smooth_field((40, 36, 30), seed=2), spacing=(1, 1, 1.5))
+    tf, cam = banded(big), diaphane.Camera.fit(big, 25, 15)
+    for shading in (False, True):
+        kw = dict(preintegrated=True, shading=shading, early_termination=None, step=1.0)
+        a = diaphane.render(big, cam, tf, 48, 40, **kw)
+        b = diaphane.render(big, cam, tf, 48, 40, skipping=False, **kw)
+        assert np.array_equal(a.rgba, b.rgba), shading
+        assert a.rgba[..., 3].max() > 0.2
+        assert a.stats["samples"] < 0.95 * b.stats["samples"], "skipping must skip something here"
 
 
 @pytest.mark.parametrize("step", [0.5, 1.0, 2.5])
@@ -93,6 +103,71 @@ def test_parallel_equals_serial_under_mpiexec(mode):
     assert rc == 0, out[-2000:] + err[-2000:]
     lines = [l for l in out.splitlines() if "N=3" in l]
     assert lines and all(l.endswith("ok") for l in lines), out[-2000:]
+
+
+def kept_length(step, plane_z, keep_above, z_start=45.5, z_lo=0.0, z_hi=11.0):
+    """The ray length a pre-integrated render keeps along a ray travelling -z
+    from z_start through the domain [z_lo, z_hi] with one clip plane z = plane_z
+    (DESIGN §6: a segment is kept when its front sample is): the lattice points
+    z_start - k step in the domain each own the segment to the next point (cut
+    at the domain's exit), and the first one also owns the piece from the
+    domain's entry to it."""
+    pts = [z_start - k * step for k in range(int((z_start - z_lo) / step) + 2)]
+    pts = [z for z in pts if z_lo <= z <= z_hi]
+    kept = (lambda z: z >= plane_z) if keep_above else (lambda z: z <= plane_z)
+    total = 0.0
+    for i, z in enumerate(pts):
+        if kept(z):
+            total += z - max(z - step, z_lo) + (z_hi - z if i == 0 else 0.0)
+    return total
+
+
+@pytest.mark.parametrize("step", [0.5, 1.0])
+def test_a_clip_plane_keeps_a_segment_with_its_front_sample(step):
+    # a constant field: every segment is its point sample's opacity over its
+    # length, so the alpha of a ray says how much of it was kept
+    n, a = 12, 0.3
+    vol = diaphane.Volume(np.full((n, n, n), 0.5, np.float32))
+    c = vol.center
+    tf = diaphane.TransferFunction(colors=[(0, 1, 1, 1), (1, 1, 1, 1)], opacities=[(0, a), (1, a)], domain=(0, 1))
+    cam = diaphane.Camera((c[0], c[1], c[2] + 40), c, (0, 1, 0), projection="orthographic", view_height=8.0)
+    kw = dict(step=step, preintegrated=True, early_termination=None)
+    for plane_z, above in ((4.37, True), (6.81, True), (6.81, False), (4.0, False)):
+        normal = (0, 0, 1) if above else (0, 0, -1)
+        planes = [((0, 0, plane_z), normal)]
+        img = diaphane.render(vol, cam, tf, 8, 8, clip_planes=planes, **kw)
+        alpha = img.rgba[..., 3]
+        assert np.ptp(alpha) <= 1e-6, "every ray crosses the same lattice"
+        length = np.log1p(-float(alpha[4, 4])) / np.log1p(-a)
+        want = kept_length(step, plane_z, above)
+        assert abs(length - want) <= 1e-4, (plane_z, above, length, want)
+        # (the scenes tell the rule from cutting segments at the plane)
+        assert abs(want - ((n - 1) - plane_z if above else plane_z)) >= 0.1 or plane_z == 4.0
+        # the crop box of the same half-space is the same six-plane rule
+        lo, hi = ((-1, -1, plane_z), (n, n, n)) if above else ((-1, -1, -1), (n, n, plane_z))
+        cropped = diaphane.render(vol, cam, tf, 8, 8, crop=(lo, hi), **kw)
+        assert np.array_equal(cropped.rgba, img.rgba), (plane_z, above)
+    whole = diaphane.render(vol, cam, tf, 8, 8, **kw)
+    assert abs(np.log1p(-float(whole.rgba[4, 4, 3])) / np.log1p(-a) - (n - 1)) <= 1e-4
+
+
+def test_sort_last_with_clip_planes_equals_serial():
+    vol = make_volume()
+    tf = banded(vol)
+    c = vol.center
+    planes = [((c[0] + 0.13, c[1], c[2]), (-1.0, 0.2, 0.1)), ((c[0], c[1] - 0.21, c[2]), (0.1, 1.0, -0.3))]
+    kw = dict(preintegrated=True, shading=True, early_termination=None, step=1.0, clip_planes=planes)
+    cams = cameras(vol)
+    refs = {cn: diaphane.render(vol, cam, tf, 37, 29, **kw) for cn, cam in cams.items()}
+    unclipped = diaphane.render(vol, cams["front"], tf, 37, 29, **{**kw, "clip_planes": None})
+    assert np.abs(unclipped.rgba - refs["front"].rgba).max() > 0.05, "the planes must cut something visible"
+
+    def body(comm):
+        r = SortLastRenderer(comm, vol)
+        return {cn: r.render(cam, tf, 37, 29, **kw) for cn, cam in cams.items()}
+
+    for cn, img in run_threads(3, body)[0].items():
+        assert np.abs(img.rgba - refs[cn].rgba).max() <= 1e-5, cn
 
 
 def test_ghosts_follow_the_step():

@@ -628,3 +628,36 @@ def test_early_termination_is_inclusive(threshold, tmp_path):
     # nothing here: compare all pixels
     expected.et_ambiguous[:] = False
     assert_matches(img, expected, tmp_path, f"et-inclusive-{threshold}")
+
+
+@pytest.mark.parametrize("shading", [False, True], ids=["flat", "shaded"])
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+def test_jitter_matches_reference(projection, shading, tmp_path, monkeypatch):
+    """jitter=True moves the lattice of pixel (px, py) forward by j(px, py) dt
+    with the hash of DESIGN §6 written out independently in the reference; a
+    reference that swaps px and py, or scales by the step in voxels instead of
+    dt (anisotropic spacing: dt = step * min(spacing) != step), misses by far."""
+    array = as_dtype(smooth_field(seed=3), "float32")
+    cam = oblique_camera(projection)
+    tf = make_tf(array)
+    step = 1.0
+    vol = diaphane.Volume(array, spacing=SPACING, origin=ORIGIN)
+    img = diaphane.render(vol, cam.diaphane(), tf.diaphane(), WIDTH, HEIGHT, step=step, shading=shading,
+                          early_termination=None, jitter=True)
+
+    def reference():
+        return ref.render(array, SPACING, ORIGIN, cam.reference(), tf.reference(), WIDTH, HEIGHT, step=step,
+                          shading=bool(shading), jitter=True)
+
+    expected = reference()
+    plain = ref.render(array, SPACING, ORIGIN, cam.reference(), tf.reference(), WIDTH, HEIGHT, step=step,
+                       shading=bool(shading))
+    assert np.abs(plain.rgba - expected.rgba).max() > MUTANT_MIN_DIFF, "jitter must change this scene"
+    assert_matches(img, expected, tmp_path, f"jitter-{projection}-{shading}", data=array)
+    offsets = ref.jitter_offsets
+    for name, mutant in (("px and py swapped", lambda w, h: offsets(h, w).T),
+                         ("scaled by the step", lambda w, h: offsets(w, h) * step / min(SPACING))):
+        with monkeypatch.context() as m:
+            m.setattr(ref, "jitter_offsets", mutant)
+            bad = reference()
+        assert np.abs(img.rgba - bad.rgba).max() > MUTANT_MIN_DIFF, name

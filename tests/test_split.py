@@ -55,6 +55,13 @@ def cameras(vol):
     # eye inside the volume, off-centre, looking across a split plane
     out["inside"] = diaphane.Camera(tuple(c + np.array([0.9, -0.7, 0.4])), tuple(c + np.array([-3, 2, -1])),
                                     (0, 0, 1), fov=80.0)
+    # orthographic: the order goes by the view direction, not by the eye's side
+    # of a split plane; an eye inside the box, and one between the x planes of
+    # the splits whose rays still cross them
+    out["ortho-inside"] = diaphane.Camera(tuple(c + np.array([0.9, -0.7, 0.4])), tuple(c + np.array([-3, 2, -1])),
+                                          (0, 0, 1), projection="orthographic", view_height=d)
+    out["ortho-between"] = diaphane.Camera(tuple(c + np.array([-0.2, -40, 0.5])), tuple(c + np.array([3, 0, -1])),
+                                           (0, 0, 1), projection="orthographic", view_height=d)
     return out
 
 
