@@ -127,6 +127,25 @@ def test_a_plane_that_keeps_everything_changes_no_bit():
     assert diaphane.render(vol, scene=cut_all).rgba.max() == 0.0
 
 
+@pytest.mark.parametrize("shading", [False, True])
+def test_a_crop_is_six_axis_planes(shading):
+    # DESIGN §6: the crop box is the special case of six axis planes, the
+    # same per-sample rule, so the images are the same bit for bit
+    vol = diaphane.datasets.marschner_lobb(24)
+    (lo, hi) = vol.bounds
+    box_lo = tuple(l + 0.31 * (h - l) for l, h in zip(lo, hi))
+    box_hi = tuple(l + 0.83 * (h - l) for l, h in zip(lo, hi))
+    planes = [(box_lo, tuple(float(a == i) for a in range(3))) for i in range(3)]
+    planes += [(box_hi, tuple(-float(a == i) for a in range(3))) for i in range(3)]
+    for az, el in ((30, 20), (-115, -40)):
+        s = diaphane.Scene(diaphane.Camera.fit(vol, az, el), None, 40, 32, early_termination=None, shading=shading)
+        cropped = diaphane.render(vol, scene=s.replace(crop=(box_lo, box_hi)))
+        clipped = diaphane.render(vol, scene=s.replace(clip_planes=planes))
+        whole = diaphane.render(vol, scene=s)
+        assert np.abs(cropped.rgba - whole.rgba).max() > 0.1, "the box must cut something visible"
+        np.testing.assert_array_equal(cropped.rgba, clipped.rgba)
+
+
 def test_scene_files_and_bad_planes(tmp_path):
     vol = diaphane.datasets.marschner_lobb(16)
     s = diaphane.Scene(diaphane.Camera.fit(vol), diaphane.TransferFunction.default(vol.value_range), 32, 24,

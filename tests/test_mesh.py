@@ -573,3 +573,23 @@ def test_a_series_of_meshes_renders_by_processor_groups(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert sorted(os.listdir(out)) == [f"frame_{t:05d}.png" for t in range(4)]
+
+
+def test_the_default_unit_distance_is_the_median_edge_length():
+    # DESIGN §6: a mesh's opacity reference length defaults to the median length
+    # of its tetrahedra's edges; renderer="projection" on a volume uses
+    # min(spacing), as the ray caster does
+    mesh = l_block(6)
+    tets = mesh.tetrahedra()[0].astype(np.int64)
+    p = mesh.points[tets]
+    edges = [np.linalg.norm(p[:, j] - p[:, i], axis=1) for i in range(4) for j in range(i + 1, 4)]
+    m = float(np.median(np.concatenate(edges)))
+    cam = CAMERAS["perspective"](mesh)
+    default = diaphane.render(mesh, cam, tf(), 40, 32)
+    assert default.stats["unit_distance"] == pytest.approx(m, rel=1e-12)
+    assert np.array_equal(default.rgba, diaphane.render(mesh, cam, tf(), 40, 32, unit_distance=m).rgba)
+    assert np.abs(default.rgba - diaphane.render(mesh, cam, tf(), 40, 32, unit_distance=2 * m).rgba).max() > 0.01
+    vol = diaphane.Volume(wavy(12), spacing=(0.1, 0.12, 0.09))
+    t = diaphane.TransferFunction.preset("viridis", vol.value_range, "ramp", 0.25)
+    proj = diaphane.render(vol, diaphane.Camera.fit(vol, 30, 20), t, 24, 20, renderer="projection")
+    assert proj.stats["unit_distance"] == 0.09
