@@ -86,6 +86,17 @@ def test_bench_writes_json(tmp_path):
     (("render", "--demo", "ml", "-o", "x.png", "--crop", "1,2,3"), ["crop"]),
     (("render", "--demo", "ml", "-o", "x.png", "--scene", "missing.json"), ["missing.json"]),
     (("render", "--demo", "ml", "-o", "no/such/folder/x.png"), ["does not exist"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--step", "1e-9"), ["step", "too small"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--fov", "0"), ["fov", "(0, 180)"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--azimuth", "inf"), ["--azimuth", "finite"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--gpu-budget", "-5"), ["--gpu-budget"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--channel-tf", "0:viridis"), ["channel axis"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--labels", "missing.nii"), ["missing.nii"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--save-scene", "no/such/s.json"), ["does not exist"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--save-scene", "s.txt"), ["JSON"]),
+    (("serve", "--demo", "ml", "--port", "99999"), ["--port", "65535"]),
+    (("animate", "--demo", "ml", "-o", "m.mp4", "--fps", "-3"), ["--fps"]),
+    (("animate", "--demo", "ml", "-o", "m.mp4", "--groups", "abc"), ["--groups"]),
     (("info", "nope.raw"), ["nope.raw"]),
     (("frobnicate",), ["invalid choice"]),
 ])
@@ -111,3 +122,29 @@ def test_output_never_overwrites_the_input(tmp_path):
     rc, _, err = run("render", src, "-o", src, "--format", "raw", "--dims", "2,2,2", "--dtype", "uint8")
     assert_one_line_error(rc, err, "overwrite")
     assert src.read_bytes() == b"not really a volume"
+    # nor the scene file: it must be a .json, checked before anything is rendered
+    vol = tmp_path / "v.npy"
+    np.save(vol, np.zeros((4, 4, 4), np.float32))
+    kept = vol.read_bytes()
+    rc, _, err = run("render", vol, "-o", tmp_path / "o.png", "--save-scene", vol)
+    assert_one_line_error(rc, err, "JSON")
+    assert vol.read_bytes() == kept and not (tmp_path / "o.png").exists()
+    (tmp_path / "d.png").mkdir()
+    rc, _, err = run("render", vol, "-o", tmp_path / "d.png")
+    assert_one_line_error(rc, err, "folder")
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_negative_values_in_comma_lists_and_empty_images(tmp_path):
+    # a CT window in Hounsfield units and a camera at negative coordinates,
+    # without the --opt=value form; an image with nothing in it says so
+    out = tmp_path / "o.png"
+    rc, _, err = run("render", "--demo", "ct-phantom", "--demo-size", "24", "-o", out, "--size", "16x16",
+                     "--domain", "-1000,400", "--camera-position", "-500,-20,10", "--focal-point", "0,0,0")
+    assert rc == 0, err
+    assert "empty" not in err
+    np.save(tmp_path / "c.npy", np.full((6, 6, 6), 5.0, np.float32))
+    rc, _, err = run("render", tmp_path / "c.npy", "-o", out, "--size", "16x16")
+    assert rc == 0 and "the image is empty" in err and "constant" in err, err
+    rc, _, err = run("render", "--demo", "ml", "--demo-size", "16", "-o", out, "--size", "16x16", "--domain", "5,6")
+    assert rc == 0 and "misses the data" in err, err

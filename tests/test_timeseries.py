@@ -80,8 +80,8 @@ def test_prefetch_hides_the_read_time(tmp_path):
     overlapped the run is faster by most of the total read time (shown per
     stage: the render loop no longer waits for data).  The renders use one
     thread so that the reader has a core of its own, and each setting runs
-    twice, interleaved, its best run counting: a loaded machine slows single
-    runs, not the best of two."""
+    three times, interleaved, its best run counting: a loaded machine slows
+    single runs, not the best of three."""
     arr = diaphane.datasets.time_varying_array(40, 64)
     for t in range(64):
         np.save(tmp_path / f"s{t:03d}.npy", arr[t])
@@ -95,7 +95,7 @@ def test_prefetch_hides_the_read_time(tmp_path):
                                    threads=1).stats["seconds"] for _ in range(5))
     read_latency = min(0.006, 0.4 * t_render)
     runs: dict[bool, list] = {True: [], False: []}
-    for _ in range(2):
+    for _ in range(3):
         for prefetch in (True, False):
             res = run_threads(1, ts.render_series, ser, cam, tf, 112, 112, write=None, prefetch=prefetch,
                               read_delay=lambda t: read_latency, early_termination=None, step=0.25,

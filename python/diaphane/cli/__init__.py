@@ -38,7 +38,7 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {
 
 
 def make_parser() -> argparse.ArgumentParser:
-    from .options import (_Parser, _positive_float, _positive_int, _size, add_balance_options, add_input_options,
+    from .options import (_Parser, _port, _positive_float, _positive_int, _size, add_balance_options, add_input_options,
                           add_render_options, add_series_options)
     from .relay import add_relay_parser
     p = _Parser(prog="diaphane", description="Parallel and distributed direct volume rendering.")
@@ -62,7 +62,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="orbit, zoom-in, zoom-out, or a JSON file of cameras (one per frame)")
     a.add_argument("--steps", default=None, metavar="A:B",
                    help="a range of time steps (default: from the scene's time step to the end)")
-    a.add_argument("--fps", type=float, default=24.0, help="video frame rate")
+    a.add_argument("--fps", type=_positive_float, default=24.0, help="video frame rate")
     a.add_argument("--overwrite", action="store_true", help="replace existing frames or video")
     a.add_argument("--json", metavar="FILE", help="write the metrics and per-step records")
     add_render_options(a)
@@ -70,7 +70,7 @@ def make_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("serve", help=COMMANDS["serve"][1], description=COMMANDS["serve"][1])
     add_input_options(v, series=True)
     v.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    v.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
+    v.add_argument("--port", type=_port, default=8765, help="port (0: any free port)")
     v.add_argument("--no-token", action="store_true", help="do not require the access token (trusted networks only)")
     v.add_argument("--max-size", type=max_size, default=2048, metavar="N",
                    help="longest side of a frame in pixels (default 2048): the viewer renders at its window's "
@@ -143,8 +143,9 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .options import join_negative_values
     parser = make_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_negative_values(list(sys.argv[1:] if argv is None else argv)))
     if not args.command:
         parser.print_help()
         return 2

@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 from typing import Any, Callable
 
 from ..errors import SceneError
@@ -104,6 +105,53 @@ def _slow(text: str) -> dict[int, float]:
     return {r: f}
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number in 0..65535, got {text!r}")
+    if not 0 <= v < 65536:
+        raise argparse.ArgumentTypeError(f"expected a port number in 0..65535, got {text!r}")
+    return v
+
+
+def _groups(text: str) -> str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of groups >= 1 or auto, got {text!r}")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number of groups >= 1 or auto, got {text!r}")
+    return str(v)
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}")
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--domain -1000,400`` as ``--domain=-1000,400``: argparse takes a
+    value that starts with a minus and holds a comma for an option, so a CT
+    window in Hounsfield units or a camera at negative coordinates would need
+    the ``=`` form."""
+    out: list[str] = []
+    for tok in argv:
+        if (out and out[-1].startswith("--") and "=" not in out[-1]
+                and re.fullmatch(r"-(\d|\.\d)[\d.eE+-]*(,[-+]?[\d.eE+-]+)+", tok)):
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2
         self.exit(2, f"{self.prog}: error: {message}\n")
@@ -138,10 +186,10 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     """Render options shared by ``render`` and, later, ``animate`` and ``serve``."""
     g = p.add_argument_group("image and camera")
     g.add_argument("--size", type=_size, default=(512, 512), metavar="WxH", help="image size (default 512x512)")
-    g.add_argument("--azimuth", type=float, default=None, help="degrees about the up axis (default 30)")
-    g.add_argument("--elevation", type=float, default=None, help="degrees above the horizon (default 20)")
+    g.add_argument("--azimuth", type=_finite_float, default=None, help="degrees about the up axis (default 30)")
+    g.add_argument("--elevation", type=_finite_float, default=None, help="degrees above the horizon (default 20)")
     g.add_argument("--zoom", type=_positive_float, default=1.0, help="magnification of the fitted view")
-    g.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees")
+    g.add_argument("--fov", type=_finite_float, default=30.0, help="vertical field of view in degrees")
     g.add_argument("--orthographic", action="store_true", help="parallel projection")
     g.add_argument("--camera-position", type=_floats(3, "camera position"), metavar="X,Y,Z")
     g.add_argument("--focal-point", type=_floats(3, "focal point"), metavar="X,Y,Z")
@@ -194,7 +242,7 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
                    help="meshes: world length the opacity is given for (default: the median edge length)")
     g.add_argument("--gpu-device", default=None, metavar="auto|N",
                    help="GPU adapter: N, or auto (each rank by its local rank: one rank per GPU of a node)")
-    g.add_argument("--gpu-budget", type=float, default=None, metavar="MiB", help="GPU memory for the volume")
+    g.add_argument("--gpu-budget", type=_positive_float, default=None, metavar="MiB", help="GPU memory for the volume")
     g.add_argument("--memory-budget", type=_positive_float, default=None, metavar="MiB",
                    help="render out of core: hold at most this much of the volume (per rank) in memory, reading "
                         "it brick by brick from chunked storage (Zarr, HDF5)")
@@ -239,7 +287,7 @@ def add_balance_options(g) -> None:
 def add_series_options(p: argparse.ArgumentParser) -> None:
     """Time series across processor groups (``animate``, ``serve``)."""
     g = p.add_argument_group("time series")
-    g.add_argument("--groups", default=None, metavar="L|auto",
+    g.add_argument("--groups", type=_groups, default=None, metavar="L|auto",
                    help="processor groups rendering whole time steps (1..N, or auto); --parallel is the mode "
                         "inside a group")
     g.add_argument("--budget", type=_positive_float, default=1024.0, metavar="MiB",
@@ -291,6 +339,11 @@ def load_input(args: argparse.Namespace) -> Any:
         if getattr(args, "level", None):
             from ..io.pyramid import level_volume
             vol = level_volume(vol, args.level)
+        if getattr(args, "channel_tf", None):
+            raise SceneError(f"--channel-tf needs an image with a channel axis (OME-Zarr, TIFF); the demo "
+                             f"{args.demo} has one channel")
+        if getattr(args, "labels", None):
+            return with_labels(vol, args.labels)
         return vol
     if not inputs:
         raise SceneError("no input: give a volume file or --demo NAME (e.g. --demo marschner-lobb)")
@@ -327,7 +380,7 @@ def with_labels(src: Any, path: str):
     """The source's volume and the label volume in ``path`` as one :class:`~diaphane.MultiChannel`."""
     from ..io import open_volume
     from ..model.channels import Labels, MultiChannel
-    vol = src.volume(0)
+    vol = src.volume(0) if hasattr(src, "volume") else src
     lab = open_volume(path)
     if lab.dims != vol.dims:
         raise SceneError(f"{path}: the labels have dims {lab.dims}, the volume {vol.dims}; they must share its grid")
@@ -548,13 +601,19 @@ def run_ranks(args: argparse.Namespace, body: Callable[..., Any], *extra: Any) -
 
 # -- output -------------------------------------------------------------------------
 
-def check_output(path: str, args: argparse.Namespace) -> str:
+def check_output(path: str, args: argparse.Namespace, suffix: str = ".png", what: str = "the image") -> str:
+    """The absolute path of an output file, checked before any work: its
+    suffix, that it is not one of the inputs, that its folder exists and that
+    it is not a folder itself."""
     out = os.path.abspath(path)
-    if not out.lower().endswith(".png"):
-        raise SceneError(f"{path}: output images are PNG; give a path ending in .png")
+    if not out.lower().endswith(suffix):
+        kind = "output images are PNG" if suffix == ".png" else f"{what} is written as {suffix.lstrip('.').upper()}"
+        raise SceneError(f"{path}: {kind}; give a path ending in {suffix}")
     for inp in _inputs(args):
         if os.path.exists(inp) and os.path.exists(out) and os.path.samefile(out, inp):
-            raise SceneError(f"{path}: refusing to overwrite the input volume with the image")
+            raise SceneError(f"{path}: refusing to overwrite the input volume with {what}")
+    if os.path.isdir(out):
+        raise SceneError(f"{path}: is a folder, not a file")
     parent = os.path.dirname(out)
     if not os.path.isdir(parent):
         raise SceneError(f"{path}: folder {parent} does not exist")

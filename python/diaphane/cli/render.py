@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
+import warnings
 
+from ..errors import SceneError
 from ..model.channels import ChannelTransfer
 from .options import build_scene, channel_transfer, check_output, load_input, open_for, run_ranks
 from .progress import Progress
@@ -12,6 +15,10 @@ from .progress import Progress
 
 def cmd_render(args: argparse.Namespace) -> int:
     out = check_output(args.output, args)
+    if args.save_scene:
+        args.save_scene = check_output(args.save_scene, args, ".json", "the scene")
+        if args.save_scene == out:
+            raise SceneError(f"{args.save_scene}: the scene and the image cannot be the same file")
     args.balance_default = "static"  # one frame: nothing to learn from
     run_ranks(args, _render_rank, out)
     return 0
@@ -43,11 +50,32 @@ def _render_rank(comm, args: argparse.Namespace, out: str) -> int:
     if img is None:
         return 0
     img.save(out, background=scene.background)
+    if not args.quiet and not (img.rgba[..., 3] > 0).any():
+        warnings.warn(_empty_image(out, scene, driver))
     if args.save_scene:
         scene.save(args.save_scene)
     if not args.quiet:
         print(_summary(out, img, scene, driver, time.perf_counter() - t0, args))
     return 0
+
+
+def _empty_image(out: str, scene, driver) -> str:
+    """Why a written image may show nothing, for the warning."""
+    why = []
+    vr = getattr(driver.domain, "value_range", None)
+    vr = vr() if callable(vr) else vr
+    tf = scene.transfer_function
+    if vr is not None and all(map(math.isfinite, vr)):
+        lo, hi = vr
+        if lo == hi:
+            why.append(f"the volume is constant ({lo:g})")
+        dom = getattr(tf, "domain", None)
+        if dom is not None and lo != hi and (dom[1] < lo or dom[0] > hi):
+            why.append(f"the transfer function's domain {dom[0]:g}..{dom[1]:g} misses the data's {lo:g}..{hi:g}")
+    if scene.crop is not None or scene.clip_planes:
+        why.append("the crop or the clip planes may remove everything")
+    hint = "; ".join(why) if why else "no sample had opacity under the transfer function, or the view misses the volume"
+    return f"{out}: the image is empty ({hint})"
 
 
 def _say_renderer(name: str) -> None:

@@ -12,6 +12,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from .._files import write_atomic
 from ..errors import SceneError
 from ..model.camera import Camera
 from ..model.image import Image
@@ -245,10 +246,6 @@ def frames_writer(folder: str) -> Callable[[int, bytes], None]:
     os.makedirs(folder, exist_ok=True)
 
     def write(t: int, data: bytes) -> None:
-        path = os.path.join(folder, f"frame_{t:05d}.png")
-        tmp = path + ".part"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
+        write_atomic(os.path.join(folder, f"frame_{t:05d}.png"), data)
 
     return write

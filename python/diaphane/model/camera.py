@@ -121,6 +121,11 @@ class Camera:
         lo, hi = volume.bounds
         centre = np.add(lo, hi) / 2
         radius = 0.5 * float(np.linalg.norm(np.subtract(hi, lo))) * float(margin)
+        azimuth, elevation = _angle("azimuth", azimuth), _angle("elevation", elevation)
+        if projection != "orthographic":
+            f = _angle("camera fov", fov)
+            if not 0.0 < f < 180.0:
+                raise SceneError(f"camera fov must be in (0, 180) degrees, got {fov!r}")
         az, el = math.radians(float(azimuth)), math.radians(float(elevation))
         if abs(math.cos(el)) < 1e-9:
             raise SceneError(f"elevation {elevation} looks straight along the up axis; use |elevation| < 90")
@@ -137,6 +142,7 @@ class Camera:
     def orbit(self, azimuth: float = 0.0, elevation: float = 0.0) -> "Camera":
         """Turn the camera about the focal point: ``azimuth`` about ``view_up``,
         ``elevation`` about the camera's right axis (degrees)."""
+        azimuth, elevation = _angle("azimuth", azimuth), _angle("elevation", elevation)
         f, r, u = self.basis()
         foc = np.asarray(self.focal_point)
         back = np.subtract(self.position, foc)
@@ -195,3 +201,14 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     c, s = math.cos(angle), math.sin(angle)
     return v * c + np.cross(axis, v) * s + axis * np.dot(axis, v) * (1 - c)
+
+
+def _angle(name: str, value: Any) -> float:
+    """An angle argument in degrees: a finite number."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{name} must be a number of degrees, got {value!r}") from exc
+    if not math.isfinite(v):
+        raise SceneError(f"{name} must be a finite number of degrees, got {value!r}")
+    return v

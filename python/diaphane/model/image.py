@@ -98,12 +98,8 @@ class Image:
         p = os.fspath(path)
         if not p.lower().endswith(".png"):
             raise SceneError(f"{p}: images are written as PNG; give a path ending in .png")
-        data = self.png_bytes(background, fast=False)
-        tmp = p + ".part"
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, p)
-        return p
+        from .._files import write_atomic
+        return write_atomic(p, self.png_bytes(background, fast=False))
 
     def _repr_png_(self) -> bytes:
         return self.png_bytes()

@@ -119,12 +119,8 @@ class Preset:
 
 
 def _write_json(path, payload: dict) -> str:
-    p = os.fspath(path)
-    with open(p + ".part", "w") as fh:
-        json.dump(payload, fh, indent=2)
-        fh.write("\n")
-    os.replace(p + ".part", p)
-    return p
+    from .._files import write_atomic
+    return write_atomic(path, json.dumps(payload, indent=2) + "\n")
 
 
 def read_json(path, what: str = "file") -> Any:

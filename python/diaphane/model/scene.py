@@ -103,7 +103,14 @@ def step_arg(step: Any) -> float:
         raise SceneError(f"step must be a number of voxel spacings, got {step!r}") from exc
     if not (math.isfinite(v) and v > 0):
         raise SceneError(f"step must be positive (in units of the smallest voxel spacing), got {step!r}")
+    if v < MIN_STEP:
+        raise SceneError(f"step {step!r} is too small: at least {MIN_STEP} voxel spacings (finer steps take hours "
+                         f"per frame and change nothing visible; a reference render uses 0.05)")
     return v
+
+
+#: the smallest lattice step accepted, in voxel spacings
+MIN_STEP = 1e-3
 
 
 def image_size(width: Any, height: Any) -> tuple[int, int]:
@@ -310,13 +317,8 @@ class Scene:
                 **self.settings()}
 
     def save(self, path: str | os.PathLike) -> str:
-        p = os.fspath(path)
-        tmp = p + ".part"
-        with open(tmp, "w") as fh:
-            json.dump(self.to_dict(), fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, p)
-        return p
+        from .._files import write_atomic
+        return write_atomic(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def from_dict(cls, d: Any, where: str = "scene") -> "Scene":

@@ -77,6 +77,10 @@ def render_scene_partial(target: Any, scene: Scene, *, rect: Sequence[int] | Non
         rect = tuple(int(v) for v in rect)
         if len(rect) != 4:
             raise SceneError(f"rect must be (x0, y0, x1, y1), got {rect!r}")
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+            raise SceneError(f"threads must be a whole number >= 1 (or None for all cores), got {threads!r}")
+        threads = int(threads)
     backend = BACKENDS[resolve_renderer(renderer if renderer is not None else scene.renderer, target)]
     for option, able in (("jitter", ("cpu", "gpu")), ("preintegrated", ("cpu", "gpu"))):
         if getattr(scene, option) and backend.name == "projection":

@@ -92,7 +92,8 @@ class SelfComm:
         return self
 
     def abort(self, message: str) -> None:
-        raise ParallelError(f"rank 0 failed: {message}")
+        # one process: nobody else to name it to
+        raise ParallelError(message)
 
 
 def guarded(comm: Comm, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
@@ -101,7 +102,8 @@ def guarded(comm: Comm, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> An
     try:
         return fn(*args, **kwargs)
     except KeyboardInterrupt:
-        comm.abort("interrupted")
+        if comm.size > 1:
+            comm.abort("interrupted")
         raise
     except Exception as exc:  # noqa: BLE001 - every failure ends the run, named
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""

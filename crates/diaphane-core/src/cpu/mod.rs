@@ -60,6 +60,10 @@ use tiles::{out_ptrs, TileJob};
 /// Samples whose values are computed together before the method sees them.
 const BATCH: usize = 8;
 
+/// The most lattice points one ray may cross (the domain's diagonal over the
+/// step): 10^7, a 16384³ volume at a step of 0.003 voxels.
+const MAX_SAMPLES_PER_RAY: f64 = 1e7;
+
 pub(crate) struct Ctx<'a, T> {
     data: StridedView<'a, T>,
     /// The owned region (∩ crop) in continuous voxel coordinates of the domain.
@@ -181,6 +185,20 @@ fn render_with<T: Voxel>(
     }
     if !(params.step > 0.0 && params.step.is_finite()) {
         return invalid(format!("step must be positive, got {}", params.step));
+    }
+    {
+        // a ray crosses at most the domain's diagonal: refuse a lattice so fine
+        // that one ray alone would take longer than a frame should (and a tile
+        // longer than a cancel should wait)
+        let g = &brick.grid;
+        let diag = (0..3).map(|a| ((g.dims[a].max(1) - 1) as f64 * g.spacing[a]).powi(2)).sum::<f64>().sqrt();
+        let per_ray = diag / (params.step * g.spacing.iter().cloned().fold(f64::INFINITY, f64::min));
+        if per_ray > MAX_SAMPLES_PER_RAY {
+            return invalid(format!(
+                "step {} is too small for this volume: a ray through it would take {per_ray:.3e} samples (at most {MAX_SAMPLES_PER_RAY:e})",
+                params.step
+            ));
+        }
     }
     let frame = params.ray_frame(brick.grid.origin)?;
     let r = params.rect;
