@@ -133,6 +133,16 @@ def test_output_never_overwrites_the_input(tmp_path):
     rc, _, err = run("render", vol, "-o", tmp_path / "d.png")
     assert_one_line_error(rc, err, "folder")
     assert not list(tmp_path.glob("*.part"))
+    # an earlier render is replaced, any other file only when asked
+    notes = tmp_path / "notes.png"
+    notes.write_text("precious")
+    rc, _, err = run("render", vol, "-o", notes, "--size", "8x8")
+    assert_one_line_error(rc, err, "--overwrite")
+    assert notes.read_text() == "precious"
+    for extra in (["--overwrite"], []):
+        rc, _, err = run("render", vol, "-o", notes, "--size", "8x8", *extra)
+        assert rc == 0, err
+        assert png_size(notes) == (8, 8)
 
 
 def test_negative_values_in_comma_lists_and_empty_images(tmp_path):

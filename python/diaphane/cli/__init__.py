@@ -47,8 +47,10 @@ def make_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     r = sub.add_parser("render", help=COMMANDS["render"][1], description=COMMANDS["render"][1])
     add_input_options(r)
-    r.add_argument("-o", "--output", required=True, help="output PNG file")
+    r.add_argument("-o", "--output", required=True, help="output PNG file (an earlier PNG there is replaced)")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the output (or --save-scene) file even when it is not an earlier image (scene)")
     add_render_options(r)
     i = sub.add_parser("info", help=COMMANDS["info"][1], description=COMMANDS["info"][1])
     add_input_options(i)

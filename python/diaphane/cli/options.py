@@ -617,7 +617,24 @@ def check_output(path: str, args: argparse.Namespace, suffix: str = ".png", what
     parent = os.path.dirname(out)
     if not os.path.isdir(parent):
         raise SceneError(f"{path}: folder {parent} does not exist")
+    if os.path.exists(out) and not getattr(args, "overwrite", False) and not _is_ours(out, suffix):
+        raise SceneError(f"{path}: exists and is not {'a PNG image' if suffix == '.png' else 'a JSON file'}; "
+                         f"pass --overwrite to replace it")
     return out
+
+
+def _is_ours(path: str, suffix: str) -> bool:
+    """Whether an existing output file is of the kind the command writes (a
+    PNG, a JSON object): replacing an earlier render is expected, replacing
+    anything else is data loss."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError:
+        return False
+    if suffix == ".png":
+        return head == b"\x89PNG\r\n\x1a\n"
+    return head.lstrip()[:1] == b"{" or not head
 
 
 def write_json(path: str, payload: dict) -> None:

@@ -175,12 +175,12 @@ def detect_format(path: str) -> Format:
             if fmt.folder is not None and fmt.folder(path):
                 return fmt
         raise DataError(f"{path}: the folder holds no volume of a known format (Zarr metadata, "
-                        "DICOM files or TIFF slices); give format=")
+                        "DICOM files or TIFF slices); give format= (--format)")
     if not os.path.exists(path):
         raise DataFileNotFound(f"{path}: file does not exist")
     known = ", ".join(e for e, _ in sorted(ends))
-    raise DataError(f"{path}: unknown file type (known extensions: {known}); give format= one "
-                    f"of {', '.join(FORMATS)}")
+    raise DataError(f"{path}: unknown file type (known extensions: {known}); give format= (--format) "
+                    f"one of {', '.join(FORMATS)}")
 
 
 def open_source(path: str | os.PathLike, format: str | None = None, **options: Any) -> Source:

@@ -71,8 +71,8 @@ class RawSource(MappedSource):
         meta.update({k: v for k, v in given.items() if v is not None})
         for key in ("dims", "dtype"):
             if key not in meta:
-                raise DataError(f"{path}: no {key} for a raw file: give {key}= or write it in "
-                                f"the sidecar {side}")
+                raise DataError(f"{path}: no {key} for a raw file: give {key}= (--{key}) or write it "
+                                f"in the sidecar {side}")
         dims3, n_steps = check_dims(path, meta["dims"])
         dt = parse_dtype(path, meta["dtype"], meta.get("byte_order"))
         skip = meta.get("offset", 0)

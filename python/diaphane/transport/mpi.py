@@ -101,6 +101,6 @@ class MPIComm:
         sys.stderr.flush()
         # give the launcher a moment to forward the line before the job is torn down
         time.sleep(0.3)
-        self.comm.Abort(1)
+        self.comm.Abort(2)  # the command line's exit status for an error
 
 
