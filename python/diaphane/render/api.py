@@ -251,7 +251,8 @@ def render(volume: Volume, camera: Camera | None = None, tf: TransferFunction | 
     camera : Camera, optional
         Defaults to ``Camera.fit(volume, aspect=width / height)``.
     tf : TransferFunction, optional
-        Defaults to :meth:`TransferFunction.default` over the finite value range.
+        Defaults to :meth:`TransferFunction.default_for` the volume: its background
+        peaks transparent, a gentle ramp over robust percentiles of the rest.
     width, height : int
         Image size in pixels.
     step : float
