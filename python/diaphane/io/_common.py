@@ -500,6 +500,10 @@ class ReaderSource(Source):
             total = vol.array.size
             warn(f"{self.path}: {n} of {total} voxels{step} are NaN; they are rendered "
                  "transparent")
+            try:
+                vol._nan_warned = True  # render() does not say it again
+            except AttributeError:
+                pass
         return vol
 
     def __getstate__(self) -> dict[str, Any]:
