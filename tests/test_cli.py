@@ -97,6 +97,10 @@ def test_bench_writes_json(tmp_path):
     (("serve", "--demo", "ml", "--port", "99999"), ["--port", "65535"]),
     (("animate", "--demo", "ml", "-o", "m.mp4", "--fps", "-3"), ["--fps"]),
     (("animate", "--demo", "ml", "-o", "m.mp4", "--groups", "abc"), ["--groups"]),
+    (("animate", "--demo", "time-varying", "-o", "movie.avi"), ["movie.avi", ".mp4"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--composite", "nonsense"), ["--composite", "radix-k"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--wire-codec", "bogus"), ["--wire-codec", "f16"]),
+    (("render", "--demo", "ml", "-o", "x.png", "--dims", "1,2,3"), ["--dims", "demo"]),
     (("info", "nope.raw"), ["nope.raw"]),
     (("frobnicate",), ["invalid choice"]),
 ])

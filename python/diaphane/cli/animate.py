@@ -52,6 +52,7 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
     scenes = [scene.replace(camera=c, time_step=t) for c, t in zip(cams, steps)]
     out = args.output
     video = out.lower().endswith((".mp4", ".mkv", ".mov", ".webm"))
+
     write, close = None, None
     bar = Progress("animating", not args.quiet and comm.rank == 0)
     if comm.rank == 0:
@@ -128,6 +129,9 @@ def _video_writer(path: str, width: int, height: int, fps: float):
 def cmd_animate(args: argparse.Namespace) -> int:
     out = args.output
     if not out.lower().endswith((".mp4", ".mkv", ".mov", ".webm")):
+        if os.path.splitext(out.rstrip("/"))[1] and not os.path.isdir(out):
+            raise SceneError(f"{out}: a video is .mp4, .mkv, .mov or .webm; PNG frames go to a folder (a path "
+                             f"without an extension)")
         if os.path.exists(out) and not os.path.isdir(out):
             raise SceneError(f"{out}: exists and is not a folder; give a folder for the PNG frames or a video file")
         if os.path.isdir(out) and any(n.startswith("frame_") for n in os.listdir(out)) and not args.overwrite:

@@ -105,6 +105,20 @@ def _slow(text: str) -> dict[int, float]:
     return {r: f}
 
 
+def _strategy(text: str) -> str:
+    from ..composite import NAMES
+    if text.strip().lower() not in NAMES:
+        raise argparse.ArgumentTypeError(f"unknown compositing strategy {text!r}; choose one of {', '.join(NAMES)}")
+    return text.strip().lower()
+
+
+def _wire_codec(text: str) -> str:
+    from ..transport.wire import WIRE_CODECS
+    if text.strip().lower() not in WIRE_CODECS:
+        raise argparse.ArgumentTypeError(f"unknown wire codec {text!r}; choose one of {', '.join(WIRE_CODECS)}")
+    return text.strip().lower()
+
+
 def _port(text: str) -> int:
     try:
         v = int(text)
@@ -250,12 +264,12 @@ def add_render_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--parallel", choices=("sort-last", "sort-first"), default=None,
                    help="sort-last: every rank renders its brick, partial images are composited; "
                         "sort-first: every worker holds the volume, rank 0 hands out strips or tiles")
-    g.add_argument("--composite", default="auto", metavar="STRATEGY",
+    g.add_argument("--composite", type=_strategy, default="auto", metavar="STRATEGY",
                    help="serial, direct-send, binary-swap, radix-k, tree or auto (default)")
     g.add_argument("--radix-k", type=_positive_int, default=None, metavar="K", help="radix-k group size bound")
     g.add_argument("--split", choices=("kd", "grid"), default="kd", help="brick decomposition (default kd)")
     add_balance_options(g)
-    g.add_argument("--wire-codec", default="none", metavar="CODEC",
+    g.add_argument("--wire-codec", type=_wire_codec, default="none", metavar="CODEC",
                    help="sort-last: how partial images travel while compositing: none (float32), lz4 or zstd "
                         "(byte-shuffled float32, bit-exact), f16, f16+lz4, f16+zstd (float16 colour: lossy, "
                         "bounded; docs/transport.md)")
@@ -329,6 +343,11 @@ def load_input(args: argparse.Namespace) -> Any:
     if args.demo and inputs:
         raise SceneError("give either INPUT or --demo, not both")
     if args.demo:
+        given = [f"--{k.replace('_', '-')}" for k in ("dims", "dtype", "spacing", "origin", "byte_order", "channel",
+                                                     "format", "field", "dataset") if getattr(args, k, None) is not None]
+        if given:
+            raise SceneError(f"{', '.join(given)} describe{'s' if len(given) == 1 else ''} a volume file; "
+                             f"the demo {args.demo} has its own")
         if args.demo in SERIES_DEMOS:
             n = args.demo_size or 64
             steps = getattr(args, "demo_steps", 16)
