@@ -120,6 +120,19 @@ def test_bad_raw_input_is_one_line(tmp_path):
     assert_one_line_error(rc, err, "v.raw")
 
 
+def test_a_wild_spacing_is_named_not_rendered_for_hours(tmp_path):
+    # one spacing 1e9 times the others (a damaged header): the step counts in the
+    # smallest, so a ray would take ~1e10 samples; the error names file and spacing
+    raw = tmp_path / "v.raw"
+    raw.write_bytes(bytes(range(64)))
+    (tmp_path / "v.json").write_text(json.dumps({"dims": [4, 4, 4], "dtype": "uint8", "spacing": [1e9, 1, 1]}))
+    rc, _, err = run("render", raw, "-o", tmp_path / "x.png", "--size", "8x8")
+    assert_one_line_error(rc, err, "v.raw", "spacing", "--spacing", "larger step")
+    assert not (tmp_path / "x.png").exists()
+    rc, _, err = run("render", raw, "-o", tmp_path / "x.png", "--size", "8x8", "--spacing", "1,1,1")
+    assert rc == 0, err
+
+
 def test_output_never_overwrites_the_input(tmp_path):
     src = tmp_path / "in.png"
     src.write_bytes(b"not really a volume")

@@ -19,7 +19,7 @@ from ..model.channels import ChannelTransfer, Labels, MultiChannel, channel_args
 from ..model.clip import clip_arg
 from ..model.image import Image, Partial
 from ..model.orientation import is_identity
-from ..model.scene import Scene, crop_arg, shading_arg
+from ..model.scene import Scene, check_samples_per_ray, crop_arg, shading_arg
 from ..model.transfer import TransferFunction
 from ..model.volume import Brick, Volume
 from .backends import BACKENDS, resolve_renderer
@@ -169,6 +169,8 @@ def render_scene(volume: Any, scene: Scene, **options: Any) -> Image:
     elif isinstance(volume, Labels) and scene.transfer_function is None:  # labels take their colours
         scene = scene.replace(transfer_function=TransferFunction.default((0, 1)))
     scene = scene.resolved(_DefaultsOf(volume))
+    if isinstance(volume, Volume):
+        check_samples_per_ray(repr(volume), volume.dims, volume.spacing, scene.step)
     if isinstance(volume, Volume) and volume.dtype.kind == "f" and not getattr(volume, "_nan_warned", False) \
             and volume.nan_count:
         volume._nan_warned = True
