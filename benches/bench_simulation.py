@@ -52,7 +52,7 @@ def compare(args) -> int:
         # the real runs (the mean of both): under the load the real runs see
         load0 = os.getloadavg()[0]
         before, m0 = calibrate(args.reps, clock="wall")
-        real = cmp.real(ns, sizes, names, args.reps, args.volume_size, probe=args.probe)
+        real = cmp.real(ns, sizes, names, args.reps, args.volume_size, probe=args.probe, bind=args.bind)
         after, m1 = calibrate(args.reps, clock="wall")
         costs = Costs(**{f.name: (getattr(before, f.name) + getattr(after, f.name)) / 2
                          for f in fields(Costs) if f.name != "source"}, source=before.source)
@@ -198,6 +198,9 @@ def main() -> int:
     c.add_argument("--no-probe", dest="probe", action="store_false",
                    help="price the image kernels with the calibrations around the runs alone, not with each "
                         "rank's kernels probed beside its frames")
+    c.add_argument("--bind", action="store_true",
+                   help="hold each rank on one core (mpiexec -bind-to core): this VM's two cores stream memory "
+                        "at different speeds, and a rank that moves between them composites at neither's probe")
     s = sub.add_parser("scale")
     s.add_argument("--ranks", default="64,256,1024,4096")
     s.add_argument("--sizes", default="1024,4096")

@@ -48,10 +48,12 @@ def bench_frame(n: int, size: tuple[int, int], volume_size: int = 256):
 
 
 def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequence[str], reps: int = 5,
-         volume_size: int = 256, timeout: float = 900.0, probe: bool = False) -> list[dict]:
+         volume_size: int = 256, timeout: float = 900.0, probe: bool = False,
+         bind: bool = False) -> list[dict]:
     """Rows of ``mpiexec -n N diaphane bench --parallel sort-last`` for each N
     (``probe``: with every rank's image kernels timed beside each row's frames,
-    ``--probe-kernels``)."""
+    ``--probe-kernels``; ``bind``: each rank held on one core, ``-bind-to core``,
+    so that the kernels a rank's probe timed are those of the core it composites on)."""
     mpiexec = os.path.join(os.path.dirname(sys.executable), "mpiexec")
     if not os.path.exists(mpiexec):
         raise DiaphaneError(f"no mpiexec beside {sys.executable} (pip install mpi4py mpich)")
@@ -59,7 +61,7 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
     for n in ns:
         with tempfile.TemporaryDirectory() as tmp:
             out = os.path.join(tmp, "bench.json")
-            cmd = [mpiexec, "-n", str(n), sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last",
+            cmd = [mpiexec, *(["-bind-to", "core"] if bind else []), "-n", str(n), sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last",
                    "--sizes", ",".join(f"{w}x{h}" for w, h in sizes), "--strategies", ",".join(strategies),
                    "--reps", str(reps), "--volume-size", str(volume_size), "--json", out]
             if probe:
