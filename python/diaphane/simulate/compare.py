@@ -61,7 +61,8 @@ def real(ns: Sequence[int], sizes: Sequence[tuple[int, int]], strategies: Sequen
     for n in ns:
         with tempfile.TemporaryDirectory() as tmp:
             out = os.path.join(tmp, "bench.json")
-            cmd = [mpiexec, *(["-bind-to", "core"] if bind else []), "-n", str(n), sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last",
+            cmd = [mpiexec, *(["-bind-to", "core"] if bind else []), "-n", str(n), sys.executable, "-m", "diaphane",
+                   "bench", "--parallel", "sort-last",
                    "--sizes", ",".join(f"{w}x{h}" for w, h in sizes), "--strategies", ",".join(strategies),
                    "--reps", str(reps), "--volume-size", str(volume_size), "--json", out]
             if probe:
