@@ -59,6 +59,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(registry::bake_table, m)?)?;
     m.add_function(wrap_pyfunction!(registry::threads_default, m)?)?;
     m.add("TABLE_SIZE", diaphane_core::scene::transfer::DEFAULT_TABLE_SIZE)?;
+    m.add("MAX_SAMPLES_PER_RAY", diaphane_core::cpu::MAX_SAMPLES_PER_RAY)?;
     m.add_function(wrap_pyfunction!(registry::isa, m)?)?;
     m.add_function(wrap_pyfunction!(hostcpu::cpu_features, m)?)?;
     m.add_function(wrap_pyfunction!(gpu::gpu_info, m)?)?;

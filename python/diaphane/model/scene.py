@@ -112,22 +112,22 @@ def step_arg(step: Any) -> float:
 #: the smallest lattice step accepted, in voxel spacings
 MIN_STEP = 1e-3
 
-#: the most samples one ray may take (the core's ``MAX_SAMPLES_PER_RAY``, crates/diaphane-core/src/cpu/mod.rs)
-MAX_SAMPLES_PER_RAY = 1e7
-
 
 def check_samples_per_ray(name: str, dims, spacing, step: float) -> None:
     """Refuse a step that would make one ray through the volume's diagonal take
-    more than :data:`MAX_SAMPLES_PER_RAY` samples, naming the volume and its
+    more samples than the core allows (its ``MAX_SAMPLES_PER_RAY``, which it
+    checks itself without naming the volume), naming the volume and its
     spacing: the step counts in the smallest spacing, so one tiny spacing (a
     damaged or misread header, a unit slip) makes every ray long."""
+    from .. import _native
+    limit = _native.MAX_SAMPLES_PER_RAY
     spacing = [float(s) for s in spacing]
     diag = math.sqrt(sum(((max(int(d), 1) - 1) * s) ** 2 for d, s in zip(dims, spacing)))
     per_ray = diag / (step * min(spacing))
-    if per_ray > MAX_SAMPLES_PER_RAY:
+    if per_ray > limit:
         spread = max(spacing) / min(spacing)
         raise SceneError(
-            f"{name}: step {step:g} would take {per_ray:.3g} samples per ray (at most {MAX_SAMPLES_PER_RAY:g}): "
+            f"{name}: step {step:g} would take {per_ray:.3g} samples per ray (at most {limit:g}): "
             f"the step counts in the smallest voxel spacing, and the spacing {tuple(round(s, 6) for s in spacing)} "
             f"spans {spread:.3g}:1 between axes; check the file's spacing (--spacing overrides it) or give a "
             f"larger step")

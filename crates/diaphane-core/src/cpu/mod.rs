@@ -62,7 +62,7 @@ const BATCH: usize = 8;
 
 /// The most lattice points one ray may cross (the domain's diagonal over the
 /// step): 10^7, a 16384³ volume at a step of 0.003 voxels.
-const MAX_SAMPLES_PER_RAY: f64 = 1e7;
+pub const MAX_SAMPLES_PER_RAY: f64 = 1e7;
 
 pub(crate) struct Ctx<'a, T> {
     data: StridedView<'a, T>,
