@@ -14,6 +14,9 @@ from ..errors import SceneError
 from .options import build_scene, driver_options, is_series, load_input, run_ranks, telemetry_writer
 from .progress import Progress
 
+#: outputs written as a video (anything else is a folder of PNG frames)
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".webm")
+
 
 def _steps(args: argparse.Namespace, n_steps: int, start: int) -> list[int]:
     steps = list(range(n_steps))
@@ -51,8 +54,7 @@ def _animate_rank(comm, args: argparse.Namespace) -> int:
         cams = [scene.camera] * len(steps)
     scenes = [scene.replace(camera=c, time_step=t) for c, t in zip(cams, steps)]
     out = args.output
-    video = out.lower().endswith((".mp4", ".mkv", ".mov", ".webm"))
-
+    video = out.lower().endswith(VIDEO_SUFFIXES)
     write, close = None, None
     bar = Progress("animating", not args.quiet and comm.rank == 0)
     if comm.rank == 0:
@@ -128,7 +130,7 @@ def _video_writer(path: str, width: int, height: int, fps: float):
 
 def cmd_animate(args: argparse.Namespace) -> int:
     out = args.output
-    if not out.lower().endswith((".mp4", ".mkv", ".mov", ".webm")):
+    if not out.lower().endswith(VIDEO_SUFFIXES):
         if os.path.splitext(out.rstrip("/"))[1] and not os.path.isdir(out):
             raise SceneError(f"{out}: a video is .mp4, .mkv, .mov or .webm; PNG frames go to a folder (a path "
                              f"without an extension)")

@@ -78,8 +78,7 @@ class Camera:
             raise SceneError(f"camera fov must be a number, got {self.fov!r}") from exc
         object.__setattr__(self, "fov", fov)
         if self.projection == "perspective":
-            if not 0.0 < fov < 180.0:
-                raise SceneError(f"camera fov must be in (0, 180) degrees, got {fov!r}")
+            _perspective_fov(fov)
         else:
             if self.view_height is None:
                 raise SceneError("an orthographic camera needs view_height (full view height in world units)")
@@ -123,9 +122,7 @@ class Camera:
         radius = 0.5 * float(np.linalg.norm(np.subtract(hi, lo))) * float(margin)
         azimuth, elevation = _angle("azimuth", azimuth), _angle("elevation", elevation)
         if projection != "orthographic":
-            f = _angle("camera fov", fov)
-            if not 0.0 < f < 180.0:
-                raise SceneError(f"camera fov must be in (0, 180) degrees, got {fov!r}")
+            _perspective_fov(fov)  # before the distance is derived from it
         az, el = math.radians(float(azimuth)), math.radians(float(elevation))
         if abs(math.cos(el)) < 1e-9:
             raise SceneError(f"elevation {elevation} looks straight along the up axis; use |elevation| < 90")
@@ -201,6 +198,14 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     c, s = math.cos(angle), math.sin(angle)
     return v * c + np.cross(axis, v) * s + axis * np.dot(axis, v) * (1 - c)
+
+
+def _perspective_fov(value: Any) -> float:
+    """A perspective camera's vertical field of view: degrees in (0, 180)."""
+    f = _angle("camera fov", value)
+    if not 0.0 < f < 180.0:
+        raise SceneError(f"camera fov must be in (0, 180) degrees, got {value!r}")
+    return f
 
 
 def _angle(name: str, value: Any) -> float:
