@@ -9,6 +9,7 @@ and fail with a one-line error naming the file.
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -51,7 +52,10 @@ def write_ome(path, levels, version, scale=(2.0, 0.75, 0.5), translation=(10.0, 
     need("ome_zarr")
     import zarr
     from ome_zarr.format import FormatV04, FormatV05
-    from ome_zarr.writer import write_multiscale
+    with warnings.catch_warnings():
+        # the module's own default argument (a deprecated Scaler) warns at import
+        warnings.filterwarnings("ignore", message=".*deprecated class Scaler", category=DeprecationWarning)
+        from ome_zarr.writer import write_multiscale
     fmt = FormatV04() if version == "0.4" else FormatV05()
     group = zarr.open_group(str(path), mode="w", zarr_format=2 if version == "0.4" else 3)
     lead = len(axes) - 3
@@ -59,8 +63,17 @@ def write_ome(path, levels, version, scale=(2.0, 0.75, 0.5), translation=(10.0, 
                    {"type": "translation", "translation": [0.0] * lead + [t + (2 ** k - 1) / 2 * s
                                                                          for t, s in zip(translation, scale)]}]
                   for k in range(len(levels))]
-    write_multiscale(levels, group, fmt=fmt, axes=list(axes), coordinate_transformations=transforms,
+    # ome-zarr derives each level's scale from `scale` (its `coordinate_transformations`
+    # argument is deprecated) and writes no translation: the NGFF placement this
+    # test needs goes into the metadata afterwards, as a writer of the spec would put it
+    write_multiscale(levels, group, fmt=fmt, axes=list(axes),
+                     scale=dict(zip(axes, [1.0] * lead + list(scale))),
                      storage_options={"chunks": levels[0].shape[:lead] + (2, 3, 4)})
+    attrs = group.attrs.asdict()
+    ms = (attrs["ome"] if "ome" in attrs else attrs)["multiscales"][0]
+    for ds, tr in zip(ms["datasets"], transforms):
+        ds["coordinateTransformations"] = tr
+    group.attrs.update(attrs)
     return str(path)
 
 

@@ -11,7 +11,7 @@ from diaphane.simulate import model
 from diaphane.simulate.actors import simgrid_reason
 from diaphane.simulate.fixed import FLOOR, constants, measure
 from diaphane.simulate.geometry import FrameGeometry, Opaque, traffic_frame
-from diaphane.simulate.schedule import build, plan_for
+from diaphane.simulate.schedule import build, plan_for, recv_cost
 from diaphane.transport.threads import run_threads
 
 needs_simgrid = pytest.mark.skipif(simgrid_reason() is not None, reason=simgrid_reason() or "")
@@ -140,12 +140,19 @@ def test_blend_cost_per_pixel_follows_the_image_size():
     assert c.blend((lo + hi) / 2) == pytest.approx((lo + hi) / 2 * 4e-9)
     assert c.blend(4 * hi) == pytest.approx(4 * hi * 6e-9)
     assert c.blend(0) == 0.0
-    # the schedule prices the display rank's full-frame blend at the large rate
+    # the schedule prices a round's full-frame blend at the large rate ...
     rects, order = traffic_frame(2, (1024, 1024))
     plan, _ = plan_for("serial", rects, order, (1024, 1024))
-    a = build(plan, Opaque(), model.Costs(blend_pixel=2e-9, blend_large_pixel=2e-9)).gather_root_cost
-    b = build(plan, Opaque(), c).gather_root_cost
-    assert b - a == pytest.approx(1024 * 1024 * 4e-9)
+    flat = model.Costs(blend_pixel=2e-9, blend_large_pixel=2e-9)
+    m = next(m for st in build(plan, Opaque(), c).steps[0] for m in st.recvs)
+    assert m.npix == 1024 * 1024
+    assert recv_cost(m, c) - recv_cost(m, flat) == pytest.approx(1024 * 1024 * 4e-9)
+    # ... while the display rank blends nothing in the gather: its own piece is
+    # copied into the frame (place_pixel per pixel), whatever the blend costs
+    assert build(plan, Opaque(), c).gather_root_cost == build(plan, Opaque(), flat).gather_root_cost
+    a = build(plan, Opaque(), model.Costs(place_pixel=1e-9)).gather_root_cost
+    b = build(plan, Opaque(), model.Costs(place_pixel=3e-9)).gather_root_cost
+    assert b - a == pytest.approx(1024 * 1024 * 2e-9)
 
 
 def test_oversubscribed_wait_from_the_tiny_exchanges():

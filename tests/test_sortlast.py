@@ -183,6 +183,31 @@ def test_a_ranks_own_plan_is_its_part_of_the_whole_plan(strategy):
         STRATEGIES[strategy].plan([(0, 0, 4, 4)] * 3, [0, 1, 2], (8, 8), rank=5)
 
 
+@pytest.mark.parametrize("strategy", list(STRATEGIES))
+def test_the_final_pieces_tile_the_start_region(strategy):
+    """Every pixel of a plan's start region lies in exactly one rank's final piece,
+    and no piece reaches outside the image: the display rank copies each piece
+    into a new frame without blending (``gather``), which is only right when no
+    two pieces overlap."""
+    for n in (1, 2, 3, 4, 5, 7, 8, 9, 12, 16, 17, 27, 64):
+        for seed in range(3):
+            rects, order, size = _random_frame(n, 7 * n + seed)
+            opts = [{}] + ([{"full": True, "align": 16}] if strategy == "direct-send" else []) + \
+                ([{"k": 3}] if strategy == "radix-k" else [])
+            for o in opts:
+                plan = STRATEGIES[strategy].plan(rects, order, size, **o)
+                cover = np.zeros((size[1], size[0]), np.int32)
+                for r, (x0, y0, x1, y1) in plan.pieces.items():
+                    if x1 <= x0 or y1 <= y0:
+                        continue
+                    assert 0 <= x0 and 0 <= y0 and x1 <= size[0] and y1 <= size[1], (n, r, o)
+                    cover[y0:y1, x0:x1] += 1
+                assert cover.max() <= 1, f"{strategy} n={n} {o}: pieces overlap"
+                x0, y0, x1, y1 = plan.start
+                if x1 > x0 and y1 > y0:
+                    assert (cover[y0:y1, x0:x1] == 1).all(), f"{strategy} n={n} {o}: a pixel of the start has no piece"
+
+
 def test_a_still_view_reuses_its_plan_and_a_moved_one_does_not(scene):
     """The driver keeps the last plan while its inputs repeat: the same plan object
     for a second frame of the same view (and the same image), a new one when the

@@ -136,6 +136,32 @@ def test_wire_codecs_round_trip(codec, kind, fill):
         assert np.array_equal(q.value[hit].view(np.uint32), p.value[sl][hit].view(np.uint32))
 
 
+@pytest.mark.parametrize("codec", list(wire.WIRE_CODECS))
+@pytest.mark.parametrize("kind", ["color", "scalar"])
+@pytest.mark.parametrize("fill", [0.2, 0.95])  # run-coded and dense
+def test_placing_a_piece_equals_blending_it_into_a_new_frame(codec, kind, fill):
+    """``wire.place`` (how the display rank gathers) writes the same bits into a
+    fresh frame as decoding the message and blending it in front; a message whose
+    rectangle is not the one expected is refused with both named."""
+    from diaphane.composite.blend import blend_into, empty_partial
+    p = partial(kind, fill)
+    rect = (5, 4, 40, 31)
+    out = np.empty(wire.max_message_bytes(rect, kind), np.uint8)
+    msg = wire.encode(p, rect, (1, 3), out, codec, wire.Scratch()).copy()
+    want = empty_partial(p.method, p.size)
+    q, _ = wire.decode(msg, p.method, p.size, wire.Scratch(), ("t",))
+    blend_into(want, q, src_in_front=True)
+    got = empty_partial(p.method, p.size)
+    assert wire.place(msg, got, wire.Scratch(), ("t",), expect=rect) == (rect, (1, 3))
+    if kind == "color":
+        assert np.array_equal(got.rgba.view(np.uint32), want.rgba.view(np.uint32))
+    else:
+        assert np.array_equal(got.count, want.count)
+        assert np.array_equal(got.value.view(np.uint32), want.value.view(np.uint32))
+    with pytest.raises(diaphane.errors.ParallelError, match=r"covers \(5, 4, 40, 31\).*expects \(5, 4, 40, 30\)"):
+        wire.place(msg, empty_partial(p.method, p.size), wire.Scratch(), ("t",), expect=(5, 4, 40, 30))
+
+
 def test_unknown_wire_codec_is_refused():
     with pytest.raises(SceneError, match="wire codec 'gzip'"):
         wire.wire_codec("gzip")

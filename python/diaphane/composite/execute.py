@@ -10,10 +10,12 @@ codec ``codec`` (``--wire-codec``: none, or shuffled lz4/zstd, or float16).
 
 from __future__ import annotations
 
+import numpy as np
+
 from .. import _native
 from ..errors import ParallelError
 from ..model.image import Partial
-from ..transport.wire import Scratch, decode, encode, max_message_bytes
+from ..transport.wire import Scratch, decode, encode, max_message_bytes, place
 from .blend import blend_into, empty_partial
 from .plan import EMPTY, Plan, is_empty
 
@@ -141,10 +143,22 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
     kind = "color" if method == "composite" else "scalar"
     me = comm.rank
     if me == root:
+        # The pieces tile the plan's start region without overlapping, so each
+        # lands on pixels still transparent in a new frame: colour pieces are
+        # copied into place (wire.place) instead of blended, one pass over the
+        # piece instead of reading and writing both images.
         w, h = plan.size
         out = empty_partial(method, plan.size, (0, 0, w, h))
         if piece is not None:
-            blend_into(out, piece, src_in_front=True)
+            want = plan.pieces.get(me, EMPTY)
+            if tuple(piece.rect) != tuple(want):
+                raise ParallelError(f"rank {me}: its piece covers {tuple(piece.rect)}, the {plan.strategy} "
+                                    f"plan gives it {tuple(want)}")
+            if out.kind == "color" and piece.kind == "color":
+                x0, y0, x1, y1 = want
+                np.copyto(out.rgba[y0:y1, x0:x1], piece.rgba)
+            else:
+                blend_into(out, piece, src_in_front=True)
         senders = [r for r, rect in sorted(plan.pieces.items()) if r != root and not is_empty(rect)]
         reqs, bufs = [], []
         for i, r in enumerate(senders):
@@ -155,8 +169,11 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
         while pending:
             j, nbytes = comm.waitany([reqs[i] for i in pending])
             i = pending.pop(j)
-            pc, _ = decode(bufs[i][:nbytes], method, plan.size, scratch, ("gdec", i))
-            blend_into(out, pc, src_in_front=True)
+            r = senders[i]
+            try:
+                place(bufs[i][:nbytes], out, scratch, ("gdec", i), expect=tuple(plan.pieces[r]))
+            except ParallelError as e:
+                raise ParallelError(f"gather on rank {me}, the piece of rank {r}: {e}") from None
         out.bbox = None if is_empty(plan.start) else _bbox(out)
         return out
     if piece is not None:

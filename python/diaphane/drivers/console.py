@@ -43,13 +43,13 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..composite.blend import blend_into, empty_partial
+from ..composite.blend import empty_partial
 from ..decompose.balance import DEFAULT_ALPHA, Balancer, equal_strips, row_costs
 from ..errors import ParallelError, SceneError
 from ..model.image import Partial
 from ..model.scene import Scene
 from ..render import finish
-from ..transport.wire import Scratch, decode, max_message_bytes
+from ..transport.wire import Scratch, max_message_bytes, place
 from .base import STOP, Piece
 
 TAG_CONTROL, TAG_RESULT = 11, 12
@@ -278,8 +278,9 @@ class Console:
             fr.pieces[t] = Piece(tuple(fr.tasks[t]), data[PREFIX * 8:].tobytes(), float(enc_s))
             fr.enc[wk] = fr.enc.get(wk, 0.0) + float(enc_s)
         else:
-            piece, _ = decode(data[PREFIX * 8:], fr.scene.method, fr.image.size, self.scratch, ("dec", wk))
-            blend_into(fr.image, piece, src_in_front=True)
+            # the tasks tile the frame and each is taken once (above): a strip lands
+            # on pixels still transparent, so it is copied into place, not blended
+            place(data[PREFIX * 8:], fr.image, self.scratch, ("dec", wk), expect=tuple(fr.tasks[t]))
         fr.done.add(t)
         fr.work[wk] = fr.work.get(wk, 0.0) + samples
         fr.secs[wk] = fr.secs.get(wk, 0.0) + secs

@@ -32,7 +32,7 @@ from typing import Any
 
 from ..errors import DiaphaneError
 from .model import Costs
-from .schedule import Message, Schedule, recv_cost, send_cost
+from .schedule import Message, Schedule, place_cost, recv_cost, send_cost
 
 
 class SimulationUnavailable(DiaphaneError, ImportError):
@@ -293,7 +293,7 @@ class _Rank:
                 m = self.wait_any(gets).get_payload()
                 self.got(m.nbytes)
                 self.descheduled(sch.n)
-                self.compute(recv_cost(m, c))
+                self.compute(place_cost(m, c))
         else:
             mine = next((m for m in sch.gather if m.src == me), None)
             if mine is not None:
@@ -338,7 +338,7 @@ class _Rank:
             while not gets.empty():
                 m = gets.wait_any().get_payload()
                 self.got(m.nbytes)
-                self.compute(recv_cost(m, self.c))
+                self.compute(place_cost(m, self.c))
             self.sg.ActivitySet(puts).wait_all()
             _stage(res, "frame", self.clock() - t0)
             return

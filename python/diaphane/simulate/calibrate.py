@@ -63,7 +63,8 @@ def _partial(w: int, h: int, fill: float, seed: int = 0):
 
 #: the constants :func:`probe_kernels` measures: the kernels that stream image memory
 PIXEL_KERNELS = ("blend_large_pixel", "blend_pixel", "clear_pixel", "encode_pixel", "decode_pixel",
-                 "encode_sparse_pixel", "decode_sparse_pixel", "bbox_pixel", "bbox_covered_pixel")
+                 "encode_sparse_pixel", "decode_sparse_pixel", "place_pixel", "place_sparse_pixel",
+                 "bbox_pixel", "bbox_covered_pixel")
 
 
 def _pixel_kernels(size: int, time_of: Callable[[Callable[[], object], int], float], reps: int = 7) -> dict:
@@ -71,7 +72,7 @@ def _pixel_kernels(size: int, time_of: Callable[[Callable[[], object], int], flo
     encode, decode, bounding box) on ``size``² images, each timed by ``time_of(fn, reps)``."""
     from ..composite.blend import blend_into, empty_partial
     from ..composite.execute import _bbox
-    from ..transport.wire import Scratch, decode, encode, max_message_bytes
+    from ..transport.wire import Scratch, decode, encode, max_message_bytes, place
     out: dict[str, float] = {}
     w = h = int(size)
     npix = w * h
@@ -94,6 +95,11 @@ def _pixel_kernels(size: int, time_of: Callable[[Callable[[], object], int], flo
     out["encode_sparse_pixel"] = time_of(lambda: encode(sparse, rect, (0, 1), buf), reps) / npix
     smsg = encode(sparse, rect, (0, 1), buf).copy()
     out["decode_sparse_pixel"] = time_of(lambda: decode(smsg, "composite", (w, h), scratch, ("s",)), reps) / npix
+    # the gather's pieces written into a frame whose pages are already touched
+    # (their first touch is clear_pixel's)
+    frame = empty_partial("composite", (w, h))
+    out["place_pixel"] = time_of(lambda: place(msg, frame, scratch, ("p",)), reps) / npix
+    out["place_sparse_pixel"] = time_of(lambda: place(smsg, frame, scratch, ("ps",)), reps) / npix
     # an empty image costs the scan; a dense one adds the indices of every pixel found
     blank = empty_partial("composite", (w, h))
     out["bbox_pixel"] = time_of(lambda: _bbox(blank), reps) / npix

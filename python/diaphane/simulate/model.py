@@ -18,6 +18,10 @@ node is assumed to have cores as fast as this machine's (say otherwise with
 * ``encode_pixel`` / ``decode_pixel``: the wire format's dense copy, per pixel;
 * ``encode_sparse_pixel`` / ``decode_sparse_pixel``: the run-length path, per
   pixel of the rectangle scanned;
+* ``place_pixel`` / ``place_sparse_pixel``: a gathered piece written into the
+  display rank's frame (:func:`~diaphane.transport.wire.place`: the dense
+  message copied, the run-coded one scattered), per pixel of its rectangle;
+  the pieces tile the frame, so nothing is blended there;
 * ``message``: the fixed software cost of one message on each side (Python,
   the wire header, the transport's request), measured with one-pixel pieces;
 * ``bbox_pixel`` / ``bbox_covered_pixel``: finding the bounding box of the
@@ -65,8 +69,10 @@ class Costs:
     decode_pixel: float = 4.4e-12
     encode_sparse_pixel: float = 1.59e-8
     decode_sparse_pixel: float = 1.34e-8
+    place_pixel: float = 7.9e-10
+    place_sparse_pixel: float = 1.1e-8
     message: float = 5.8e-6
-    frame: float = 1.7e-5
+    frame: float = 3.0e-4
     round: float = 2.5e-6
     oversubscribed_wait: float = 1.6e-3
     bbox_pixel: float = 4.9e-10
@@ -75,7 +81,9 @@ class Costs:
     net_bandwidth: float = 2.06e9
     #: where the numbers come from (a machine, a date), for the reports
     source: str = ("the development machine's calibration (2 cores, x86_64, cpu clock, 2026-12-15; "
-                   "the bounding box's native scan 2026-12-24); run `diaphane bench --calibrate` for this one's")
+                   "the bounding box's native scan 2026-12-24; the sort-last driver's fixed cost per frame "
+                   "and the gather's placing of pieces 2026-12-25); "
+                   "run `diaphane bench --calibrate` for this one's")
 
     def __post_init__(self) -> None:
         for f in fields(self):

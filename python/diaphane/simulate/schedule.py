@@ -93,7 +93,14 @@ def send_cost(m: Message, c: Costs) -> float:
 
 
 def recv_cost(m: Message, c: Costs) -> float:
+    """A message of a round: decoded, then blended into the rank's image."""
     return c.message + m.npix * (c.decode_sparse_pixel if m.sparse else c.decode_pixel) + c.blend(m.npix)
+
+
+def place_cost(m: Message, c: Costs) -> float:
+    """A piece the display rank gathers (or a sort-first strip the console
+    assembles): written into the frame where it belongs, not blended."""
+    return c.message + m.npix * (c.place_sparse_pixel if m.sparse else c.place_pixel)
 
 
 def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: float = 0.0) -> Schedule:
@@ -148,7 +155,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
     root_cost = (costs.clear_pixel + costs.bbox_pixel) * w * h + costs.bbox_covered_pixel * covered
     mine = plan.pieces.get(root, EMPTY)
     if not is_empty(mine):
-        root_cost += costs.blend(area(mine))
+        root_cost += costs.place_pixel * area(mine)  # its own piece, copied into the frame
     return Schedule(plan.strategy, n, (w, h), root, steps, gather, root_cost, final, plan_seconds, transfers)
 
 

@@ -219,6 +219,52 @@ def decode(buf: np.ndarray, method: str, size: tuple[int, int], scratch: Scratch
     return Partial(method, kind, rect, size, rect, value=value.reshape(h, w), count=count.reshape(h, w)), span
 
 
+def place(buf: np.ndarray, dst: Partial, scratch: Scratch, key: tuple,
+          expect: Rect | None = None) -> tuple[Rect, tuple]:
+    """Decode a colour piece straight into its rectangle of ``dst`` (a colour
+    partial covering it, still transparent there): dense pixels are copied from
+    the message, run-coded ones written where their runs say (the empty ones
+    stay as they are); returns the piece's (rect, span).
+
+    On a region that is still transparent this is what decoding and blending
+    the piece in front would give, for finite pixels bit for bit (``f + (1 −
+    a)·0 = f``), in one pass instead of the blend's read, modify and write of
+    both images: the display rank gathers disjoint pieces (every plan's pieces
+    tile its start region) this way.  Scalar pieces are decoded and blended
+    (their identities are not zero), likewise into ``dst``.  ``expect``: the
+    rectangle the piece must cover (the plan's), else an error names both."""
+    hdr = buf[:HEADER_INTS * 4].view(np.int32)
+    if hdr[0] != MAGIC:
+        raise ParallelError("corrupt compositing message (bad magic number)")
+    rect = tuple(int(v) for v in hdr[3:7])
+    if expect is not None and rect != tuple(expect):
+        raise ParallelError(f"compositing message covers {rect}, the plan expects {tuple(expect)}")
+    if hdr[1] != KIND["color"] or dst.kind != "color":
+        from ..composite.blend import blend_into
+        pc, span = decode(buf, dst.method, dst.size, scratch, key)
+        blend_into(dst, pc, src_in_front=True)
+        return rect, span
+    if hdr[11]:
+        buf = _decompress(buf, scratch, key)
+        hdr = buf[:HEADER_INTS * 4].view(np.int32)
+    span = (int(hdr[7]), int(hdr[8]))
+    d = dst.rect
+    if not (d[0] <= rect[0] and d[1] <= rect[1] and rect[2] <= d[2] and rect[3] <= d[3]):
+        raise ParallelError(f"compositing message for rectangle {rect} lies outside the image's {tuple(d)}")
+    h, w = rect[3] - rect[1], rect[2] - rect[0]
+    npix = h * w
+    view = dst.rgba[rect[1] - d[1]:rect[3] - d[1], rect[0] - d[0]:rect[2] - d[0]]
+    body = buf[HEADER_INTS * 4:]
+    if hdr[2] == DENSE:
+        np.copyto(view, body[:npix * 16].view(np.float32).reshape(h, w, 4))
+        return rect, span
+    nruns, nfull = int(hdr[9]), int(hdr[10])
+    runs = body[:nruns * 4].view(np.uint32)
+    mask = np.repeat(np.tile(np.array([False, True]), (nruns + 1) // 2)[:nruns], runs).reshape(h, w)
+    view[mask] = body[nruns * 4:nruns * 4 + nfull * 16].view(np.float32).reshape(nfull, 4)
+    return rect, span
+
+
 def encoded_size(buf: np.ndarray) -> int:
     """Length of the piece encoded at the start of ``buf`` (from its header)."""
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
