@@ -25,6 +25,8 @@ from diaphane.simulate.schedule import build, plan_for
 from diaphane.transport.threads import run_threads
 from diaphane.transport.wire import _runs, encode, max_message_bytes, message_bytes
 
+from conftest import mpi_missing
+
 RANKS = (2, 3, 4, 5, 7, 8, 16, 64, 256)
 needs_simgrid = pytest.mark.skipif(simgrid_reason() is not None, reason=simgrid_reason() or "")
 
@@ -225,6 +227,26 @@ def test_every_rank_probes_its_image_kernels_beside_the_frames():
     r = subprocess.run([sys.executable, "-m", "diaphane", "bench", "--parallel", "sort-last", "--ranks", "2",
                         "--probe-kernels"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "under mpiexec" in r.stderr
+
+
+@pytest.mark.skipif(mpi_missing() is not None, reason=mpi_missing() or "")
+def test_the_real_runs_of_the_comparison_bind_ranks_when_asked():
+    """``compare --bind`` (``compare.real(bind=True)``): each rank of the real
+    ``mpiexec`` frames runs on one core of its own; without it, on every core
+    this process may use.  The rows say where each rank ran."""
+    from diaphane.simulate.compare import real
+    mine = sorted(os.sched_getaffinity(0))
+    for bind in (False, True):
+        rows = real([2], [(32, 32)], ["serial"], reps=1, volume_size=16, bind=bind, timeout=300)
+        assert len(rows) == 1 and rows[0]["ranks"] == 2 and rows[0]["composite_s"] > 0, rows
+        cores = rows[0]["cores"]
+        assert len(cores) == 2, cores
+        if bind:
+            assert all(len(c) == 1 for c in cores), cores
+            if len(mine) >= 2:
+                assert cores[0] != cores[1], f"both ranks bound to core {cores[0]}"
+        else:
+            assert cores == [mine, mine], (cores, mine)
 
 
 def _run_one(path, hosts, costs, phase):

@@ -140,6 +140,8 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
             if probe:
                 after = _probe(comm)
                 kernels = comm.allgather({k: (before[k] + after[k]) / 2 for k in before})
+            # the cores each rank may run on (one each under mpiexec -bind-to core)
+            cores = comm.allgather(sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
             if comm.rank == 0:
                 rows.append({
                     "strategy": strat, "asked": name, "ranks": comm.size, "width": w, "height": h, "reps": reps,
@@ -149,6 +151,7 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
                     "exchange_s": statistics.median(f["composite"] for f in frames),
                     "gather_s": statistics.median(f["gather"] for f in frames),
                     "bytes": statistics.median(f["bytes"] for f in frames),
+                    "cores": cores,
                     "records": last,
                 })
                 if kernels is not None:
