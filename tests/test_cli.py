@@ -175,3 +175,29 @@ def test_negative_values_in_comma_lists_and_empty_images(tmp_path):
     assert rc == 0 and "the image is empty" in err and "constant" in err, err
     rc, _, err = run("render", "--demo", "ml", "--demo-size", "16", "-o", out, "--size", "16x16", "--domain", "5,6")
     assert rc == 0 and "misses the data" in err, err
+
+
+def test_warnings_name_their_package_and_the_format_is_put_back():
+    """A command's warnings are one line each: diaphane's own as they are,
+    another package's with its name in front, other packages' deprecation
+    notices not at all; after the command, Python's warning format is what it
+    was (programs that call ``main`` keep their own).  In a fresh interpreter:
+    pytest records warnings instead of printing them."""
+    code = """
+import os, sys, warnings
+import diaphane, diaphane.cli as cli
+ours = os.path.join(os.path.dirname(diaphane.__file__), "io", "_common.py")
+def noisy(args):
+    warnings.warn_explicit("a library's notice", UserWarning, "/x/site-packages/somelib/io.py", 3, module="somelib.io")
+    warnings.warn_explicit("an old call", DeprecationWarning, "/x/site-packages/somelib/io.py", 4, module="somelib.io")
+    warnings.warn_explicit("our notice", UserWarning, ours, 5, module="diaphane.io._common")
+    return 0
+before = warnings.formatwarning
+cli.COMMANDS["info"] = (noisy, "test")
+rc = cli.main(["info", "anything.npy"])
+print(rc, warnings.formatwarning is before)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.split() == ["0", "True"], (r.stdout, r.stderr)
+    assert r.stderr.splitlines() == ["diaphane: warning: somelib: a library's notice",
+                                     "diaphane: warning: our notice"], r.stderr

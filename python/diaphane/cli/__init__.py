@@ -9,6 +9,7 @@ problem and exit status 2; no traceback (``--debug`` shows one).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from typing import Callable, Sequence
@@ -152,10 +153,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     func = COMMANDS[args.command][0]
+    shown = warnings.formatwarning
     try:
         with warnings.catch_warnings():
+            # every warning once per place, one line each; other packages'
+            # deprecation notices are meant for their callers' developers, not
+            # for someone running a command
             warnings.simplefilter("default")
-            warnings.formatwarning = lambda m, c, f, l, line=None: f"diaphane: warning: {m}\n"
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            warnings.filterwarnings("ignore", category=PendingDeprecationWarning)
+            warnings.filterwarnings("default", category=DeprecationWarning, module=r"diaphane(\.|$)")
+            warnings.formatwarning = format_warning
             return func(args)
     except KeyboardInterrupt:
         print("diaphane: interrupted", file=sys.stderr)
@@ -171,6 +179,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"diaphane: error: {exc} (an optional dependency is missing)", file=sys.stderr)
         return 2
+    finally:
+        warnings.formatwarning = shown  # catch_warnings does not restore it
+
+
+def format_warning(message, category, filename, lineno, line=None) -> str:
+    """One line per warning: diaphane's own as they are, another package's
+    with that package's name in front (``diaphane: warning: tifffile: ...``)."""
+    parts = os.path.normpath(str(filename)).split(os.sep)
+    ours = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.abspath(str(filename)).startswith(ours + os.sep):
+        return f"diaphane: warning: {message}\n"
+    where = next((parts[i + 1] for i in range(len(parts) - 2, -1, -1)
+                  if parts[i] in ("site-packages", "dist-packages")), None)
+    where = where or os.path.splitext(parts[-1])[0] or "python"
+    return f"diaphane: warning: {where}: {message}\n"
 
 
 if __name__ == "__main__":
