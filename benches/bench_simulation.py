@@ -57,7 +57,8 @@ def compare(args) -> int:
         costs = Costs(**{f.name: (getattr(before, f.name) + getattr(after, f.name)) / 2
                          for f in fields(Costs) if f.name != "source"}, source=before.source)
         save(costs, os.path.join(args.out, f"calibration-{k}.json"), {"before": m0, "after": m1})
-        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size, real_rows=real if args.probe else None)
+        sim = cmp.simulated(costs, ns, sizes, names, args.volume_size, real_rows=real if args.probe else None,
+                            pricing=args.pricing)
         rows = cmp.join(real, sim)
         rounds.append(rows)
         loads.append((load0, os.getloadavg()[0]))
@@ -78,7 +79,8 @@ def compare(args) -> int:
     print(f"all: {sum(abs(r['ratio'] - 1) <= 0.25 for r in merged)} of {len(merged)} within 25 %, "
           f"median ratio {statistics.median(r['ratio'] for r in merged):.2f}; load averages {loads}")
     with open(os.path.join(args.out, "compare.json"), "w") as fh:
-        json.dump({"rounds": rounds, "median": merged, "load_average": loads}, fh, indent=2)
+        json.dump({"rounds": rounds, "median": merged, "load_average": loads, "pricing": args.pricing,
+                   "bind": args.bind}, fh, indent=2)
     with open(os.path.join(args.out, "compare.md"), "w") as fh:
         fh.write(text + "\n")
     return 0
@@ -198,6 +200,9 @@ def main() -> int:
     c.add_argument("--no-probe", dest="probe", action="store_false",
                    help="price the image kernels with the calibrations around the runs alone, not with each "
                         "rank's kernels probed beside its frames")
+    c.add_argument("--pricing", choices=("in-frame", "probe"), default="in-frame",
+                   help="price each rank's image kernels at what they took inside its real frames (in-frame, "
+                        "the default) or at what they took when probed alone beside them (probe)")
     c.add_argument("--bind", action="store_true",
                    help="hold each rank on one core (mpiexec -bind-to core): this VM's two cores stream memory "
                         "at different speeds, and a rank that moves between them composites at neither's probe")

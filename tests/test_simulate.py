@@ -221,6 +221,11 @@ def test_every_rank_probes_its_image_kernels_beside_the_frames():
     assert len(rows) == 1 and len(rows[0]["kernels"]) == 2
     for k in rows[0]["kernels"]:
         assert set(k) == set(PIXEL_KERNELS) and all(v > 0 for v in k.values())
+    # and as they ran inside the frames: the display rank placed and boxed, the other encoded
+    root, other = rows[0]["kernels_in_frame"]
+    assert set(root) | set(other) <= set(PIXEL_KERNELS) and all(v > 0 for v in [*root.values(), *other.values()])
+    assert {"place_pixel", "bbox_pixel", "clear_pixel"} <= set(root), root
+    assert {"encode_pixel", "encode_sparse_pixel"} & set(other) and "bbox_pixel" not in other, other
     r = subprocess.run([sys.executable, "-m", "diaphane", "bench", "--probe-kernels"], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "--probe-kernels" in r.stderr and "--parallel sort-last" in r.stderr
@@ -247,6 +252,41 @@ def test_the_real_runs_of_the_comparison_bind_ranks_when_asked():
                 assert cores[0] != cores[1], f"both ranks bound to core {cores[0]}"
         else:
             assert cores == [mine, mine], (cores, mine)
+
+
+def test_kernels_are_metered_per_thread_and_only_while_asked():
+    from diaphane.composite.meter import active, metering, timed
+    assert active() is None and timed("blend_pixel", 10, lambda x: x + 1, 1) == 2
+    with metering() as m:
+        timed("blend_pixel", 10, lambda: None)
+        timed(lambda out: "encode_sparse_pixel" if out else "encode_pixel", 5, lambda: True)
+        with metering() as inner:
+            timed("clear_pixel", 4, lambda: None)
+        assert active() is m and set(inner.pixels) == {"clear_pixel"}
+        # another thread (a thread rank of the in-process communicator) has its own
+        import threading
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(active()))
+        t.start()
+        t.join()
+        assert seen == [None]
+    assert active() is None
+    assert m.pixels == {"blend_pixel": 10, "encode_sparse_pixel": 5}
+    assert set(m.rates()) == {"blend_pixel", "encode_sparse_pixel"} and m.rates(min_pixels=6).keys() == {"blend_pixel"}
+
+
+def test_a_real_row_is_priced_in_frame_or_by_its_probe():
+    from diaphane.simulate.compare import row_kernels
+    probe = [{"blend_pixel": 1e-9, "blend_large_pixel": 2e-9, "place_pixel": 5e-10}, {"blend_pixel": 1e-9}]
+    frame = [{"blend_pixel": 4e-9}, {}]
+    row = {"kernels": probe, "kernels_in_frame": frame}
+    assert row_kernels(row, "probe") == probe
+    got = row_kernels(row)
+    assert got[0] == {"blend_pixel": 4e-9, "blend_large_pixel": 4e-9, "place_pixel": 5e-10}
+    assert got[1] == probe[1]
+    assert row_kernels({"kernels": probe}) == probe and row_kernels({}) is None
+    with pytest.raises(Exception, match="unknown pricing 'wall'"):
+        row_kernels(row, "wall")
 
 
 def _run_one(path, hosts, costs, phase):

@@ -114,9 +114,12 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
     warm-up frame, and the per-rank records of the last frame (for the Gantt chart).
     ``probe``: every rank also times the image kernels just before and just after
     each row's frames, all ranks at once (:func:`~.simulate.calibrate.probe_kernels`;
-    the row's ``kernels``: per rank, the mean of both), for the simulator's comparison.
+    the row's ``kernels``: per rank, the mean of both), and the same kernels as
+    they ran inside the frames (``kernels_in_frame``: per rank, seconds per pixel
+    of each kernel it ran, :mod:`~.composite.meter`), for the simulator's comparison.
     """
     from .composite import STRATEGIES, resolve
+    from .composite.meter import metering
     from .drivers.sortlast import SortLastRenderer
     from .telemetry import frame_summary
     names = list(STRATEGIES) if not strategies else [s.strip() for s in strategies.split(",")]
@@ -130,16 +133,18 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
             renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
             frames, last = [], None
             before = _probe(comm) if probe else None
-            for _ in range(reps):
-                comm.barrier()
-                renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
-                recs = comm.allgather(renderer.records[-1])
-                frames.append(frame_summary(recs))
-                last = recs
-            kernels = None
+            with metering() as meter:  # the kernels as they run inside these frames
+                for _ in range(reps):
+                    comm.barrier()
+                    renderer.render(cam, tf, w, h, strategy=strat, threads=threads, sync=True)
+                    recs = comm.allgather(renderer.records[-1])
+                    frames.append(frame_summary(recs))
+                    last = recs
+            kernels = in_frame = None
             if probe:
                 after = _probe(comm)
                 kernels = comm.allgather({k: (before[k] + after[k]) / 2 for k in before})
+                in_frame = comm.allgather(meter.rates())
             # the cores each rank may run on (one each under mpiexec -bind-to core)
             cores = comm.allgather(sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None)
             if comm.rank == 0:
@@ -156,6 +161,7 @@ def run_sort_last_bench(comm, strategies: str | None = None, sizes=((512, 512),)
                 })
                 if kernels is not None:
                     rows[-1]["kernels"] = kernels
+                    rows[-1]["kernels_in_frame"] = in_frame
     return rows if comm.rank == 0 else None
 
 

@@ -15,12 +15,43 @@ import numpy as np
 from .. import _native
 from ..errors import ParallelError
 from ..model.image import Partial
-from ..transport.wire import Scratch, decode, encode, max_message_bytes, place
-from .blend import blend_into, empty_partial
-from .plan import EMPTY, Plan, is_empty
+from ..transport.wire import Scratch, decode, encode, max_message_bytes, place, run_coded
+from . import blend as _blend
+from .meter import timed
+from .plan import EMPTY, Plan, area, intersect, is_empty
 
 TAG_ROUND = 100
 TAG_GATHER = 99
+
+
+# the image kernels, timed while a frame is metered (meter.metering: bench --probe-kernels)
+def empty_partial(method: str, size, rect=None) -> Partial:
+    r = tuple(rect) if rect is not None else (0, 0, size[0], size[1])
+    return timed("clear_pixel", area(r), _blend.empty_partial, method, size, r)
+
+
+def blend_into(dst: Partial, src: Partial, src_in_front: bool) -> None:
+    timed("blend_pixel", area(intersect(tuple(dst.rect), tuple(src.rect))), _blend.blend_into, dst, src, src_in_front)
+
+
+def _coded(dense: str, sparse: str):
+    return lambda msg: sparse if run_coded(msg) else dense
+
+
+def _decoded(buf, method, size, scratch, key):
+    kind = "decode_sparse_pixel" if run_coded(buf) else "decode_pixel"
+    return timed(kind, _rect_area(buf), decode, buf, method, size, scratch, key)
+
+
+def _placed(buf, out, scratch, key, expect):
+    kind = "place_sparse_pixel" if run_coded(buf) else "place_pixel"
+    return timed(kind, area(expect), place, buf, out, scratch, key, expect=expect)
+
+
+def _rect_area(buf) -> int:
+    from ..transport.wire import HEADER_INTS
+    x0, y0, x1, y1 = (int(v) for v in buf[:HEADER_INTS * 4].view(np.int32)[3:7])
+    return max(0, x1 - x0) * max(0, y1 - y0)
 
 
 def merge_order(spans, span: tuple[int, int]) -> list[tuple[int, int]]:
@@ -96,8 +127,8 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
         for i, t in enumerate(outgoing):
             if cur is None:
                 raise ParallelError(f"rank {me}: plan {plan.strategy} sends from an empty image")
-            msg = encode(cur, t.rect, t.span, scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)),
-                         codec, scratch)
+            msg = timed(_coded("encode_pixel", "encode_sparse_pixel"), area(t.rect), encode, cur, t.rect, t.span,
+                        scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)), codec, scratch)
             send_reqs.append(comm.isend(msg, t.dst, tag))
         keep = rnd.keep.get(me, EMPTY)
         if is_empty(keep):
@@ -117,7 +148,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
         while pending:
             j, nbytes = comm.waitany([recv_reqs[i] for i in pending])
             i = pending.pop(j)
-            piece, sp = decode(recv_bufs[i][:nbytes], method, size, scratch, ("dec", ri, i))
+            piece, sp = _decoded(recv_bufs[i][:nbytes], method, size, scratch, ("dec", ri, i))
             merge.add(piece, sp)
         if send_reqs:
             comm.waitall(send_reqs)
@@ -156,7 +187,7 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
                                     f"plan gives it {tuple(want)}")
             if out.kind == "color" and piece.kind == "color":
                 x0, y0, x1, y1 = want
-                np.copyto(out.rgba[y0:y1, x0:x1], piece.rgba)
+                timed("place_pixel", area(want), np.copyto, out.rgba[y0:y1, x0:x1], piece.rgba)
             else:
                 blend_into(out, piece, src_in_front=True)
         senders = [r for r, rect in sorted(plan.pieces.items()) if r != root and not is_empty(rect)]
@@ -171,15 +202,15 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
             i = pending.pop(j)
             r = senders[i]
             try:
-                place(bufs[i][:nbytes], out, scratch, ("gdec", i), expect=tuple(plan.pieces[r]))
+                _placed(bufs[i][:nbytes], out, scratch, ("gdec", i), tuple(plan.pieces[r]))
             except ParallelError as e:
                 raise ParallelError(f"gather on rank {me}, the piece of rank {r}: {e}") from None
-        out.bbox = None if is_empty(plan.start) else _bbox(out)
+        out.bbox = None if is_empty(plan.start) else timed("bbox_pixel", w * h, _bbox, out)
         return out
     if piece is not None:
         rect = tuple(piece.rect)
-        msg = encode(piece, rect, (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)),
-                     codec, scratch)
+        msg = timed(_coded("encode_pixel", "encode_sparse_pixel"), area(rect), encode, piece, rect,
+                    (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)), codec, scratch)
         comm.waitall([comm.isend(msg, root, TAG_GATHER)])
     return None
 

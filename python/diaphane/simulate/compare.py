@@ -112,16 +112,43 @@ def _simulated(costs: Costs, n: int, sizes, strategies, volume_size: int, cores:
     return rows
 
 
+#: how :func:`simulated` prices a rank's image kernels from a real row
+PRICINGS = ("in-frame", "probe")
+
+
+def row_kernels(row: dict, pricing: str = "in-frame") -> list[dict] | None:
+    """Each rank's image kernels for a real row: as probed beside its frames
+    (``probe``), or (``in-frame``) as they ran inside them where the frames ran
+    them (:mod:`diaphane.composite.meter`), the probe's for the others.  The
+    frames' blend has one rate over their sizes, so it stands for both of the
+    model's blend constants."""
+    if pricing not in PRICINGS:
+        raise DiaphaneError(f"unknown pricing {pricing!r}; choose one of {', '.join(PRICINGS)}")
+    probed = row.get("kernels")
+    if not probed:
+        return None
+    if pricing == "probe" or not row.get("kernels_in_frame"):
+        return probed
+    out = []
+    for p, f in zip(probed, row["kernels_in_frame"]):
+        k = dict(p, **f)
+        if "blend_pixel" in f:
+            k["blend_large_pixel"] = f["blend_pixel"]
+        out.append(k)
+    return out
+
+
 def simulated(costs: Costs, ns: Sequence[int], sizes, strategies, volume_size: int = 256,
-              cores: int | None = None, real_rows: Sequence[dict] | None = None) -> list[dict]:
+              cores: int | None = None, real_rows: Sequence[dict] | None = None,
+              pricing: str = "in-frame") -> list[dict]:
     """The same frames on this machine's platform (one engine per N, each in its own process).
-    ``real_rows`` with ``kernels`` (:func:`real` with ``probe``): each rank's image kernels as
-    probed beside that row's real frames replace the calibration's."""
+    ``real_rows`` with ``kernels`` (:func:`real` with ``probe``): each rank's image kernels
+    from that row's real frames replace the calibration's (:func:`row_kernels`)."""
     from .run import in_process
     cores = cores or os.cpu_count() or 1
     rows = []
     for n in ns:
-        kernels = {(r["strategy"], (r["width"], r["height"])): r["kernels"]
+        kernels = {(r["strategy"], (r["width"], r["height"])): row_kernels(r, pricing)
                    for r in (real_rows or []) if r["ranks"] == n and r.get("kernels")}
         rows += in_process(_simulated, costs, int(n), [tuple(s) for s in sizes], list(strategies), volume_size,
                            int(cores), kernels or None)

@@ -265,6 +265,11 @@ def place(buf: np.ndarray, dst: Partial, scratch: Scratch, key: tuple,
     return rect, span
 
 
+def run_coded(buf: np.ndarray) -> bool:
+    """Whether the message at the start of ``buf`` is run-length coded (else dense)."""
+    return int(buf[:HEADER_INTS * 4].view(np.int32)[2]) == RUNS
+
+
 def encoded_size(buf: np.ndarray) -> int:
     """Length of the piece encoded at the start of ``buf`` (from its header)."""
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
