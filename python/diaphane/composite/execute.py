@@ -15,7 +15,7 @@ import numpy as np
 from .. import _native
 from ..errors import ParallelError
 from ..model.image import Partial
-from ..transport.wire import Scratch, decode, encode, max_message_bytes, place, run_coded
+from ..transport.wire import HEADER_INTS, Scratch, decode, encode, max_message_bytes, place, run_coded
 from . import blend as _blend
 from .meter import timed
 from .plan import EMPTY, Plan, area, intersect, is_empty
@@ -34,8 +34,8 @@ def blend_into(dst: Partial, src: Partial, src_in_front: bool) -> None:
     timed("blend_pixel", area(intersect(tuple(dst.rect), tuple(src.rect))), _blend.blend_into, dst, src, src_in_front)
 
 
-def _coded(dense: str, sparse: str):
-    return lambda msg: sparse if run_coded(msg) else dense
+def _encoded(msg) -> str:
+    return "encode_sparse_pixel" if run_coded(msg) else "encode_pixel"
 
 
 def _decoded(buf, method, size, scratch, key):
@@ -49,7 +49,6 @@ def _placed(buf, out, scratch, key, expect):
 
 
 def _rect_area(buf) -> int:
-    from ..transport.wire import HEADER_INTS
     x0, y0, x1, y1 = (int(v) for v in buf[:HEADER_INTS * 4].view(np.int32)[3:7])
     return max(0, x1 - x0) * max(0, y1 - y0)
 
@@ -127,7 +126,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
         for i, t in enumerate(outgoing):
             if cur is None:
                 raise ParallelError(f"rank {me}: plan {plan.strategy} sends from an empty image")
-            msg = timed(_coded("encode_pixel", "encode_sparse_pixel"), area(t.rect), encode, cur, t.rect, t.span,
+            msg = timed(_encoded, area(t.rect), encode, cur, t.rect, t.span,
                         scratch.get(("send", ri, i), max_message_bytes(t.rect, partial.kind)), codec, scratch)
             send_reqs.append(comm.isend(msg, t.dst, tag))
         keep = rnd.keep.get(me, EMPTY)
@@ -209,7 +208,7 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
         return out
     if piece is not None:
         rect = tuple(piece.rect)
-        msg = timed(_coded("encode_pixel", "encode_sparse_pixel"), area(rect), encode, piece, rect,
+        msg = timed(_encoded, area(rect), encode, piece, rect,
                     (0, len(plan.order)), scratch.get(("gsend",), max_message_bytes(rect, kind)), codec, scratch)
         comm.waitall([comm.isend(msg, root, TAG_GATHER)])
     return None
