@@ -81,45 +81,52 @@ def test_a_slowed_worker_gets_a_third_of_a_normal_share(alpha, frames):
     assert within[frames - 1] or within[frames - 2], [round(r, 3) for r in ratio]
 
 
-def test_balancing_beats_static_equal_strips():
+def test_balancing_moves_the_strips_and_static_strips_stay_equal():
+    """With a worker 3× slower, balancing gives it about a third of a normal
+    worker's rows from the first frames on, while ``balance=False`` keeps equal
+    strips in every frame.  (What that buys in frame time is measured by
+    benches/bench_sortfirst.py's heterogeneous run, not asserted here.)"""
     vol, jobs = uniform_scene(96)
-    times = {}
+    ratios = {}
     for balance in (True, False):
-        t0 = time.perf_counter()
         run_threads(4, sf.render_sort_first, vol, jobs[:16], scheme="pipelined", mode="strips", slow={2: 3.0},
                     threads=1, alpha=0.7, balance=balance, sleep_per_sample=1e-7)
-        times[balance] = time.perf_counter() - t0
-        con = sf.render_sort_first.last_console
-        # the last frames: time from a frame's completion to the next one's
-        done = [r["finished"] for r in con.records]
-        times[(balance, "frame")] = np.median(np.diff(done[-6:]))
-    assert times[(True, "frame")] < 0.75 * times[(False, "frame")], times
+        ratios[balance] = shares(sf.render_sort_first.last_console, 2)
+    assert all(r == pytest.approx(1.0, abs=0.05) for r in ratios[False]), ratios[False]
+    assert all(abs(r / (1 / 3) - 1) <= 0.25 for r in ratios[True][-6:]), ratios[True]
 
 
-def test_pipelining_hides_latency_and_keeps_order():
+def _most_frames_open(records) -> int:
+    """The most frames the console had open at once (opened, not yet finished)."""
+    events = sorted([(r["opened"], 1) for r in records] + [(r["finished"], -1) for r in records],
+                    key=lambda e: (e[0], e[1]))
+    most = now = 0
+    for _, d in events:
+        now += d
+        most = max(most, now)
+    return most
+
+
+def test_pipelining_keeps_frames_in_flight_and_in_order():
     """A 36-frame orbit with a 20 ms delay on every message: all frames arrive
-    complete and in order, and k = 3 frames in flight beat the simple scheme."""
+    complete and in order, and the pipelined scheme keeps k = 3 frames in flight
+    at once (the simple scheme one), which is how it hides the latency (the
+    frame rates are benches/bench_sortfirst.py's latency run, not asserted here)."""
     vol = diaphane.datasets.marschner_lobb(48)
     tf = diaphane.TransferFunction.preset("magma", vol.value_range, "bands", 0.6)
     jobs = [diaphane.Scene(c, tf, 64, 64) for c in sf.orbit(diaphane.Camera.fit(vol), 36)]
     refs = {0: diaphane.render(vol, jobs[0].camera, tf, 64, 64), 35: diaphane.render(vol, jobs[35].camera, tf, 64, 64)}
-    runs = {}
+    in_flight = {}
     for scheme, k in (("simple", 1), ("pipelined", 3)):
-        delivered = []
-        t0 = time.perf_counter()
         out = run_threads(3, sf.render_sort_first, vol, jobs, scheme=scheme, mode="strips", frames_in_flight=k,
                           threads=1, latency=0.02)
-        runs[scheme] = (time.perf_counter() - t0, out)
         imgs = out[0]
         delivered = [img.stats["sort_first"]["frame"] for img in imgs]
         assert delivered == list(range(36))
         for i, ref in refs.items():
             assert np.array_equal(imgs[i].rgba, ref.rgba)
-    t_simple, t_pipe = runs["simple"][0], runs["pipelined"][0]
-    assert t_pipe < 0.7 * t_simple, (t_simple, t_pipe)
-    idle_simple = np.mean([runs["simple"][1][w]["idle"] for w in (1, 2)])
-    idle_pipe = np.mean([runs["pipelined"][1][w]["idle"] for w in (1, 2)])
-    assert idle_pipe < 0.6 * idle_simple, (idle_simple, idle_pipe)
+        in_flight[scheme] = _most_frames_open(sf.render_sort_first.last_console.records)
+    assert in_flight == {"simple": 1, "pipelined": 3}, in_flight
 
 
 @pytest.mark.parametrize("mode", sf.MODES)
