@@ -166,8 +166,8 @@ def test_a_small_simulation_follows_the_platform(tmp_path):
 @needs_simgrid
 def test_a_rank_on_a_slower_core_is_priced_with_its_own_kernels(tmp_path):
     """Each rank's own image-kernel costs (probed beside real frames): equal
-    ones give the single-costs simulation exactly; a rank at 3× the blend and
-    clear costs has its own steps priced at 3× and the other rank's left as
+    ones give the single-costs simulation exactly; a rank at 3× the blend,
+    clear and copy costs has its own steps priced at 3× and the other rank's left as
     they were, and either way the frame composites more slowly."""
     from diaphane.simulate.compare import rank_costs
     from diaphane.simulate.platforms import local
@@ -176,7 +176,8 @@ def test_a_rank_on_a_slower_core_is_priced_with_its_own_kernels(tmp_path):
     plat = local(c, 2, str(tmp_path))
     geom = FrameGeometry((64, 64, 64), 2, (256, 256))
     slow = {"blend_pixel": 3 * c.blend_pixel, "blend_large_pixel": 3 * c.blend_large_pixel,
-            "clear_pixel": 3 * c.clear_pixel, "render_sample": 1.0}  # not an image kernel: left alone
+            "clear_pixel": 3 * c.clear_pixel, "place_pixel": 3 * c.place_pixel,
+            "render_sample": 1.0}  # not an image kernel: left alone
     own = rank_costs(c, [slow, {}])
     assert own[0].render_sample == c.render_sample and own[0].blend_pixel == 3 * c.blend_pixel
     assert own[1] == c and rank_costs(c, None) is None

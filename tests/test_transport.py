@@ -162,6 +162,26 @@ def test_placing_a_piece_equals_blending_it_into_a_new_frame(codec, kind, fill):
         wire.place(msg, empty_partial(p.method, p.size), wire.Scratch(), ("t",), expect=(5, 4, 40, 30))
 
 
+@pytest.mark.parametrize("kind", ["color", "scalar"])
+def test_copying_into_a_new_region_equals_blending_there(kind):
+    """``copy_into`` (a rank's own partial into its first region, what it keeps
+    into the next round's, its piece into the frame) writes the bits that
+    blending into the same new region writes, on any overlap, bounding box too."""
+    from diaphane.composite.blend import blend_into, copy_into, empty_partial
+    p = partial(kind, 0.6)
+    p.bbox = (10, 8, 30, 20)
+    for rect in [(0, 0, 50, 40), (5, 4, 40, 31), (20, 10, 60, 45), (40, 30, 50, 40)]:
+        want, got = empty_partial(p.method, p.size, rect), empty_partial(p.method, p.size, rect)
+        blend_into(want, p, src_in_front=True)
+        copy_into(got, p)
+        assert got.bbox == want.bbox == (10, 8, 30, 20)
+        if kind == "color":
+            assert np.array_equal(got.rgba.view(np.uint32), want.rgba.view(np.uint32)), rect
+        else:
+            assert np.array_equal(got.count, want.count), rect
+            assert np.array_equal(got.value.view(np.uint32), want.value.view(np.uint32)), rect
+
+
 def test_unknown_wire_codec_is_refused():
     with pytest.raises(SceneError, match="wire codec 'gzip'"):
         wire.wire_codec("gzip")

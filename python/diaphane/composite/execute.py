@@ -34,6 +34,12 @@ def blend_into(dst: Partial, src: Partial, src_in_front: bool) -> None:
     timed("blend_pixel", area(intersect(tuple(dst.rect), tuple(src.rect))), _blend.blend_into, dst, src, src_in_front)
 
 
+def copy_into(dst: Partial, src: Partial) -> None:
+    """``src`` into a region of ``dst`` that is still transparent (a copy, see
+    :func:`.blend.copy_into`)."""
+    timed("place_pixel", area(intersect(tuple(dst.rect), tuple(src.rect))), _blend.copy_into, dst, src)
+
+
 def _encoded(msg) -> str:
     return "encode_sparse_pixel" if run_coded(msg) else "encode_pixel"
 
@@ -112,7 +118,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
     if not is_empty(plan.start):
         cur = empty_partial(method, size, plan.start)
         if partial.bbox is not None:
-            blend_into(cur, partial, src_in_front=True)
+            copy_into(cur, partial)
     for ri, rnd in enumerate(plan.rounds):
         tag = TAG_ROUND + ri
         incoming = rnd.receives(me)
@@ -137,7 +143,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
         else:
             new = empty_partial(method, size, keep)
             if cur is not None:
-                blend_into(new, cur, src_in_front=True)
+                copy_into(new, cur)
         merge = OrderedMerge(new, span, rnd.expect.get(me, []))
         senders = {t.src for t in incoming}
         for src, sp in rnd.expect.get(me, []):
@@ -161,7 +167,7 @@ def execute(comm, plan: Plan, partial: Partial, scratch: Scratch | None = None,
         return None
     if tuple(cur.rect) != tuple(piece):
         out = empty_partial(method, size, piece)
-        blend_into(out, cur, src_in_front=True)
+        copy_into(out, cur)
         cur = out
     return cur
 
@@ -175,8 +181,8 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
     if me == root:
         # The pieces tile the plan's start region without overlapping, so each
         # lands on pixels still transparent in a new frame: colour pieces are
-        # copied into place (wire.place) instead of blended, one pass over the
-        # piece instead of reading and writing both images.
+        # copied into place (copy_into, wire.place) instead of blended, one pass
+        # over the piece instead of reading and writing both images.
         w, h = plan.size
         out = empty_partial(method, plan.size, (0, 0, w, h))
         if piece is not None:
@@ -184,11 +190,7 @@ def gather(comm, plan: Plan, piece: Partial | None, method: str, root: int = 0,
             if tuple(piece.rect) != tuple(want):
                 raise ParallelError(f"rank {me}: its piece covers {tuple(piece.rect)}, the {plan.strategy} "
                                     f"plan gives it {tuple(want)}")
-            if out.kind == "color" and piece.kind == "color":
-                x0, y0, x1, y1 = want
-                timed("place_pixel", area(want), np.copyto, out.rgba[y0:y1, x0:x1], piece.rgba)
-            else:
-                blend_into(out, piece, src_in_front=True)
+            copy_into(out, piece)
         senders = [r for r, rect in sorted(plan.pieces.items()) if r != root and not is_empty(rect)]
         reqs, bufs = [], []
         for i, r in enumerate(senders):

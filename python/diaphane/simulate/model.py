@@ -18,10 +18,12 @@ node is assumed to have cores as fast as this machine's (say otherwise with
 * ``encode_pixel`` / ``decode_pixel``: the wire format's dense copy, per pixel;
 * ``encode_sparse_pixel`` / ``decode_sparse_pixel``: the run-length path, per
   pixel of the rectangle scanned;
-* ``place_pixel`` / ``place_sparse_pixel``: a gathered piece written into the
-  display rank's frame (:func:`~diaphane.transport.wire.place`: the dense
-  message copied, the run-coded one scattered), per pixel of its rectangle;
-  the pieces tile the frame, so nothing is blended there;
+* ``place_pixel`` / ``place_sparse_pixel``: an image written into a region
+  that is still transparent, per pixel (a rank's own partial into its first
+  region, what it keeps of its image into the next round's, a gathered piece
+  into the display rank's frame: :func:`~diaphane.composite.blend.copy_into`
+  and :func:`~diaphane.transport.wire.place`, the dense message copied, the
+  run-coded one scattered); there "over" is a copy, so nothing is blended;
 * ``message``: the fixed software cost of one message on each side (Python,
   the wire header, the transport's request), measured with one-pixel pieces;
 * ``bbox_pixel`` / ``bbox_covered_pixel``: finding the bounding box of the

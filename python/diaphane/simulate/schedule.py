@@ -117,8 +117,8 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
         span = (pos, pos + 1)
         first = Step()
         if cur is not None:
-            # a region of identities, then the rank's own partial blended into it
-            first.before = costs.clear_pixel * area(cur) + costs.blend(area(intersect(cur, plan.rects[me])))
+            # a region of identities, then the rank's own partial copied into it
+            first.before = costs.clear_pixel * area(cur) + costs.place_pixel * area(intersect(cur, plan.rects[me]))
         for ri, rnd in enumerate(plan.rounds):
             st = first if ri == 0 else Step()
             st.prepare += costs.round  # the round's own requests, merge and checks
@@ -131,7 +131,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
                 new = cur
             else:
                 new = keep
-                st.prepare += costs.clear_pixel * area(keep) + (costs.blend(area(intersect(cur, keep))) if cur else 0)
+                st.prepare += costs.clear_pixel * area(keep) + (costs.place_pixel * area(intersect(cur, keep)) if cur else 0)
             # in the merge's sequence (execute's own)
             incoming = {tuple(t.span): t for t in rnd.receives(me)}
             for sp in merge_order(list(incoming), span):
@@ -145,7 +145,7 @@ def build(plan: Plan, coverage: Any, costs: Costs, root: int = 0, plan_seconds: 
             steps[me].append(first)
         piece = plan.pieces.get(me, EMPTY)
         if cur is not None and not is_empty(piece) and tuple(cur) != tuple(piece):
-            final[me] = costs.clear_pixel * area(piece) + costs.blend(area(piece))
+            final[me] = costs.clear_pixel * area(piece) + costs.place_pixel * area(piece)
     gather = []
     for r, rect in sorted(plan.pieces.items()):
         if r == root or is_empty(rect):
