@@ -13,6 +13,7 @@ byte for byte.
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -164,10 +165,22 @@ def plan_for(strategy: str, rects, order, size, root: int = 0, **options) -> tup
     schedule walks), and the seconds a rank takes to build its own part, as
     every rank does each frame (:class:`~diaphane.composite.plan.Layout`'s
     ``rank``): the display rank's, in this thread's CPU time, so that other
-    work on a shared machine does not inflate it."""
+    work on a shared machine does not inflate it, the fastest of three builds
+    with the garbage collector held off: a full collection can fall into a
+    single timed build (at N = 4096 the tree's plan once came out at 245 ms;
+    its build alone takes about 16 ms here, 50 ms with a collection inside)."""
     plan = STRATEGIES[strategy].plan(rects, order, size, root=root, **options)
-    t0 = time.thread_time()
-    own = STRATEGIES[strategy].plan(rects, order, size, root=root, rank=root, **options)
-    for rnd in own.rounds:
-        rnd.sends(root)
-    return plan, time.thread_time() - t0
+    best = float("inf")
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(3):
+            t0 = time.thread_time()
+            own = STRATEGIES[strategy].plan(rects, order, size, root=root, rank=root, **options)
+            for rnd in own.rounds:
+                rnd.sends(root)
+            best = min(best, time.thread_time() - t0)
+    finally:
+        if was:
+            gc.enable()
+    return plan, best
