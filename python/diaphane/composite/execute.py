@@ -10,12 +10,10 @@ codec ``codec`` (``--wire-codec``: none, or shuffled lz4/zstd, or float16).
 
 from __future__ import annotations
 
-import numpy as np
-
 from .. import _native
 from ..errors import ParallelError
 from ..model.image import Partial
-from ..transport.wire import HEADER_INTS, Scratch, decode, encode, max_message_bytes, place, run_coded
+from ..transport.wire import Scratch, decode, encode, max_message_bytes, message_rect, place, run_coded
 from . import blend as _blend
 from .meter import timed
 from .plan import EMPTY, Plan, area, intersect, is_empty
@@ -40,23 +38,22 @@ def copy_into(dst: Partial, src: Partial) -> None:
     timed("place_pixel", area(intersect(tuple(dst.rect), tuple(src.rect))), _blend.copy_into, dst, src)
 
 
+def _kernel(name: str, msg) -> str:
+    """The meter's name of kernel ``name`` on message ``msg``: dense and run-coded are priced apart."""
+    return f"{name}_sparse_pixel" if run_coded(msg) else f"{name}_pixel"
+
+
 def _encoded(msg) -> str:
-    return "encode_sparse_pixel" if run_coded(msg) else "encode_pixel"
+    return _kernel("encode", msg)
 
 
 def _decoded(buf, method, size, scratch, key):
-    kind = "decode_sparse_pixel" if run_coded(buf) else "decode_pixel"
-    return timed(kind, _rect_area(buf), decode, buf, method, size, scratch, key)
+    x0, y0, x1, y1 = message_rect(buf)
+    return timed(_kernel("decode", buf), max(0, x1 - x0) * max(0, y1 - y0), decode, buf, method, size, scratch, key)
 
 
 def _placed(buf, out, scratch, key, expect):
-    kind = "place_sparse_pixel" if run_coded(buf) else "place_pixel"
-    return timed(kind, area(expect), place, buf, out, scratch, key, expect=expect)
-
-
-def _rect_area(buf) -> int:
-    x0, y0, x1, y1 = (int(v) for v in buf[:HEADER_INTS * 4].view(np.int32)[3:7])
-    return max(0, x1 - x0) * max(0, y1 - y0)
+    return timed(_kernel("place", buf), area(expect), place, buf, out, scratch, key, expect=expect)
 
 
 def merge_order(spans, span: tuple[int, int]) -> list[tuple[int, int]]:

@@ -190,7 +190,7 @@ def decode(buf: np.ndarray, method: str, size: tuple[int, int], scratch: Scratch
         buf = _decompress(buf, scratch, key)
         hdr = buf[:HEADER_INTS * 4].view(np.int32)
     kind = "color" if hdr[1] == 0 else "scalar"
-    rect = tuple(int(v) for v in hdr[3:7])
+    rect = message_rect(buf)
     span = (int(hdr[7]), int(hdr[8]))
     h, w = rect[3] - rect[1], rect[2] - rect[0]
     npix = h * w
@@ -205,7 +205,7 @@ def decode(buf: np.ndarray, method: str, size: tuple[int, int], scratch: Scratch
     nruns, nfull = int(hdr[9]), int(hdr[10])
     runs = body[:nruns * 4].view(np.uint32)
     data = body[nruns * 4:]
-    mask = np.repeat(np.tile(np.array([False, True]), (nruns + 1) // 2)[:nruns], runs)
+    mask = _run_mask(runs)
     if kind == "color":
         dense = scratch.get(key + ("rgba",), npix * 16).view(np.float32).reshape(npix, 4)
         dense[:] = 0
@@ -236,7 +236,7 @@ def place(buf: np.ndarray, dst: Partial, scratch: Scratch, key: tuple,
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
     if hdr[0] != MAGIC:
         raise ParallelError("corrupt compositing message (bad magic number)")
-    rect = tuple(int(v) for v in hdr[3:7])
+    rect = message_rect(buf)
     if expect is not None and rect != tuple(expect):
         raise ParallelError(f"compositing message covers {rect}, the plan expects {tuple(expect)}")
     if hdr[1] != KIND["color"] or dst.kind != "color":
@@ -260,9 +260,20 @@ def place(buf: np.ndarray, dst: Partial, scratch: Scratch, key: tuple,
         return rect, span
     nruns, nfull = int(hdr[9]), int(hdr[10])
     runs = body[:nruns * 4].view(np.uint32)
-    mask = np.repeat(np.tile(np.array([False, True]), (nruns + 1) // 2)[:nruns], runs).reshape(h, w)
+    mask = _run_mask(runs).reshape(h, w)
     view[mask] = body[nruns * 4:nruns * 4 + nfull * 16].view(np.float32).reshape(nfull, 4)
     return rect, span
+
+
+def message_rect(buf: np.ndarray) -> Rect:
+    """The rectangle of the piece encoded at the start of ``buf`` (from its header)."""
+    return tuple(int(v) for v in buf[:HEADER_INTS * 4].view(np.int32)[3:7])
+
+
+def _run_mask(runs: np.ndarray) -> np.ndarray:
+    """Which pixels are non-empty, from the lengths of alternating empty and non-empty runs."""
+    n = runs.size
+    return np.repeat(np.tile(np.array([False, True]), (n + 1) // 2)[:n], runs)
 
 
 def run_coded(buf: np.ndarray) -> bool:
@@ -275,7 +286,7 @@ def encoded_size(buf: np.ndarray) -> int:
     hdr = buf[:HEADER_INTS * 4].view(np.int32)
     if hdr[11]:
         return HEADER_INTS * 4 + int(hdr[12])
-    x0, y0, x1, y1 = (int(v) for v in hdr[3:7])
+    x0, y0, x1, y1 = message_rect(buf)
     npix = (x1 - x0) * (y1 - y0)
     color = hdr[1] == 0
     if hdr[2] == DENSE:
